@@ -1,0 +1,40 @@
+"""The ``microneuro`` command line. Each subcommand lives in app/commands/ and registers
+itself with ``add_parser(subparsers)``; its handler returns the process exit code."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+from app.commands import demo, params_cmd, perf
+
+COMMANDS = (demo, params_cmd, perf)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="microneuro",
+        description="MicroNeuro Console: teleoperation and visual servoing of a dual-segment "
+        "flexible neuro-endoscope, in simulation or on the real robot.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for module in COMMANDS:
+        module.add_parser(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.handler(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+    except ValueError as err:  # bad files and inputs: a clear message, no traceback
+        print(f"microneuro {args.command}: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,37 @@
+"""``microneuro perf``: medians and p99 of each pipeline stage, measured in one run."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+
+from app.perf.robot_sections import robot_sections
+from robot.params import load
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("perf", help="time each pipeline stage (median and p99)")
+    p.add_argument("--cycles", type=int, default=1000, help="timed cycles per stage")
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.add_argument("--params", help="device parameter TOML")
+    p.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.cycles < 1:
+        raise ValueError("--cycles must be at least 1")
+    params = load(args.params)
+    timings = robot_sections(params, args.cycles)
+    if args.json:
+        print(
+            json.dumps(
+                {"machine": platform.platform(), "timings": [t.as_dict() for t in timings]},
+                indent=2,
+            )
+        )
+        return 0
+    print(f"{'stage':38s} {'n':>6s} {'median ms':>10s} {'p99 ms':>10s}")
+    for t in timings:
+        print(t.row())
+    return 0

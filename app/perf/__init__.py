@@ -1,0 +1,1 @@
+"""Benchmarks for ``microneuro perf``: each section times one stage over many cycles."""

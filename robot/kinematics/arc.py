@@ -1,0 +1,143 @@
+"""One constant-curvature arc in linear bending coordinates (u, v), exact at straight.
+
+A segment of arc length L bent by angle theta toward direction phi is written with
+u = theta cos(phi), v = theta sin(phi) (Della Santina et al., RA-L 2020). In these
+coordinates the transform is analytic everywhere, including theta = 0 where phi is undefined:
+
+    p = L * (u f2, v f2, f1)                       f1 = sin(t)/t,   f2 = (1 - cos t)/t^2
+    R = I + f1 K + f2 K^2,  K = [w]x,  w = (-v, u, 0)   (rotation by t about (-sin phi, cos phi, 0))
+
+This R equals Rz(phi) Ry(theta) Rz(-phi): the frame at the arc's end is parallel-transported
+(no twist about the backbone), which is the material frame of a notched tube. The paper's
+eq. (base2tip) writes Rz(phi) tau_x Ry tau_x without the trailing Rz(-phi); see chain.py.
+
+f1, f2 and their derivatives g1 = f1'/t, g2 = f2'/t are smooth functions of t^2; near zero we
+evaluate their Taylor series, elsewhere the closed forms.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+# Below this bend angle the closed forms of g1 and g2 lose digits to cancellation; the series
+# truncated after 6 terms is exact to ~1e-17 there.
+_SERIES_BELOW = 0.2
+_N_TERMS = 6
+
+
+def _series(t2: np.ndarray, coeffs: list[float]) -> np.ndarray:
+    out = np.zeros_like(t2)
+    for c in reversed(coeffs):
+        out = out * t2 + c
+    return out
+
+
+def _coeffs() -> dict[str, list[float]]:
+    f = math.factorial
+    return {
+        # f1 = sum (-1)^k t^2k / (2k+1)!
+        "f1": [(-1) ** k / f(2 * k + 1) for k in range(_N_TERMS)],
+        # f2 = sum (-1)^k t^2k / (2k+2)!
+        "f2": [(-1) ** k / f(2 * k + 2) for k in range(_N_TERMS)],
+        # g1 = f1'(t)/t = sum_{k>=1} (-1)^k 2k t^(2k-2) / (2k+1)!
+        "g1": [(-1) ** k * 2 * k / f(2 * k + 1) for k in range(1, _N_TERMS + 1)],
+        # g2 = f2'(t)/t = sum_{k>=1} (-1)^k 2k t^(2k-2) / (2k+2)!
+        "g2": [(-1) ** k * 2 * k / f(2 * k + 2) for k in range(1, _N_TERMS + 1)],
+    }
+
+
+_C = _coeffs()
+
+
+def shape_functions(
+    u: np.ndarray, v: np.ndarray, derivatives: bool = True
+) -> tuple[np.ndarray, ...]:
+    """Return (f1, f2, g1, g2), or (f1, f2) without derivatives, finite and smooth everywhere."""
+    t2 = np.asarray(u, float) ** 2 + np.asarray(v, float) ** 2
+    small = t2 < _SERIES_BELOW**2
+    t2s = np.where(small, t2, 0.0)
+    t2b = np.where(small, 1.0, t2)  # keeps the closed forms away from 0/0 on masked entries
+    t = np.sqrt(t2b)
+    s, c = np.sin(t), np.cos(t)
+    f1 = np.where(small, _series(t2s, _C["f1"]), s / t)
+    f2 = np.where(small, _series(t2s, _C["f2"]), (1.0 - c) / t2b)
+    if not derivatives:
+        return f1, f2
+    g1 = np.where(small, _series(t2s, _C["g1"]), (t * c - s) / (t2b * t))
+    g2 = np.where(small, _series(t2s, _C["g2"]), (t * s - 2.0 * (1.0 - c)) / (t2b * t2b))
+    return f1, f2, g1, g2
+
+
+def arc_rotation(u: np.ndarray, v: np.ndarray, f1: np.ndarray, f2: np.ndarray) -> np.ndarray:
+    """Rotation at the end of the arc, shape (..., 3, 3)."""
+    uu, vv, uv = u * u, v * v, u * v
+    return np.stack(
+        [
+            np.stack([1 - f2 * uu, -f2 * uv, f1 * u], -1),
+            np.stack([-f2 * uv, 1 - f2 * vv, f1 * v], -1),
+            np.stack([-f1 * u, -f1 * v, 1 - f2 * (uu + vv)], -1),
+        ],
+        -2,
+    )
+
+
+def arc_transform(u: np.ndarray, v: np.ndarray, length: np.ndarray) -> np.ndarray:
+    """Homogeneous transform from the arc's base to its end, shape (..., 4, 4)."""
+    u, v, length = np.broadcast_arrays(
+        np.asarray(u, float), np.asarray(v, float), np.asarray(length, float)
+    )
+    f1, f2 = shape_functions(u, v, derivatives=False)
+    t = np.zeros((*u.shape, 4, 4))
+    t[..., :3, :3] = arc_rotation(u, v, f1, f2)
+    t[..., 0, 3] = length * u * f2
+    t[..., 1, 3] = length * v * f2
+    t[..., 2, 3] = length * f1
+    t[..., 3, 3] = 1.0
+    return t
+
+
+def arc_derivatives(
+    u: np.ndarray, v: np.ndarray, length: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Derivatives of the arc's end position and rotation.
+
+    Returns (dp_du, dp_dv, dp_dL) each (..., 3) and (dR_du, dR_dv) each (..., 3, 3).
+    """
+    f1, f2, g1, g2 = shape_functions(u, v)
+    uu, vv, uv, t2 = u * u, v * v, u * v, u * u + v * v
+    dp_du = length[..., None] * np.stack([f2 + uu * g2, uv * g2, u * g1], -1)
+    dp_dv = length[..., None] * np.stack([uv * g2, f2 + vv * g2, v * g1], -1)
+    dp_dl = np.stack([u * f2, v * f2, f1], -1)
+
+    def d_rot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        # derivative w.r.t. a of R written with (a, b) = (u, v); the (v, u) case is its mirror.
+        d00 = -(g2 * a**3 + 2 * f2 * a)  # d/da (1 - f2 a^2)
+        d01 = -(g2 * a * a * b + f2 * b)  # d/da (-f2 a b)
+        d02 = g1 * a * a + f1  # d/da (f1 a)
+        d11 = -g2 * a * b * b  # d/da (1 - f2 b^2)
+        d12 = g1 * a * b  # d/da (f1 b)
+        d22 = -(g2 * a * t2 + 2 * f2 * a)  # d/da (1 - f2 t^2)
+        return d00, d01, d02, d11, d12, d22
+
+    a00, a01, a02, a11, a12, a22 = d_rot(u, v)
+    dR_du = np.stack(
+        [
+            np.stack([a00, a01, a02], -1),
+            np.stack([a01, a11, a12], -1),
+            np.stack([-a02, -a12, a22], -1),
+        ],
+        -2,
+    )
+    # with (a, b) = (v, u): d00 is d/dv of R11, d11 of R00, d02 of R12, d12 of R02.
+    b11, b01, b12, b00, b02, b22 = d_rot(v, u)
+    dR_dv = np.stack(
+        [
+            np.stack([b00, b01, b02], -1),
+            np.stack([b01, b11, b12], -1),
+            np.stack([-b02, -b12, b22], -1),
+        ],
+        -2,
+    )
+    return dp_du, dp_dv, dp_dl, dR_du, dR_dv

@@ -1,0 +1,141 @@
+"""The planar target boards of the paper's four experiments: layout and meshes.
+
+A board is a plane with its own frame: x right and y down as printed, so z points into the
+board, away from a viewer reading it (like the frame of a camera facing it). Poses are given
+in the robot's base frame. Its markers are
+AprilTag 36h11 tags; their images are drawn by the camera issue's renderer from this layout,
+which is the single source of truth for where every tag is.
+
+At the start of every experiment the robot is straight in steering mode 1, so the camera sits
+at z = z_b + z_s on the base axis looking along +z; boards stand ``distance`` in front of it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import trimesh
+
+from robot.meshes.phantom import Phantom
+from robot.params import MM, RobotParams
+
+TAG_SIZE = 3.0 * MM  # black square edge of a printed tag (the 36h11 8x8-cell border square)
+BOARD_DISTANCE = 20.0 * MM  # the paper: marker 20 mm from the camera
+
+
+@dataclass(frozen=True)
+class Marker:
+    tag_id: int
+    centre: np.ndarray  # (2,) on the board [m]
+    size: float = TAG_SIZE
+
+
+@dataclass(frozen=True)
+class Board:
+    name: str
+    pose: np.ndarray  # (4, 4) base <- board
+    size: tuple[float, float]  # width, height [m]
+    markers: tuple[Marker, ...]
+    strokes: tuple[np.ndarray, ...] = field(default=())  # printed polylines (k, 2) [m]
+
+    def marker_corners(self, marker: Marker) -> np.ndarray:
+        """(4, 3) corners in the base frame, AprilTag order (counter-clockwise in the image
+        of a camera facing the board: top-left, top-right, bottom-right, bottom-left)."""
+        h = marker.size / 2
+        local = marker.centre + np.array([[-h, -h], [h, -h], [h, h], [-h, h]])
+        return self.to_base(local)
+
+    def to_base(self, xy: np.ndarray) -> np.ndarray:
+        xy = np.atleast_2d(xy)
+        pts = np.column_stack([xy, np.zeros(len(xy))])
+        return pts @ self.pose[:3, :3].T + self.pose[:3, 3]
+
+    def mesh(self, thickness: float = 0.3 * MM) -> trimesh.Trimesh:
+        box = trimesh.creation.box(extents=[self.size[0], self.size[1], thickness])
+        box.apply_translation([0.0, 0.0, thickness / 2])  # printed face at board z = 0
+        box.apply_transform(self.pose)
+        return box
+
+
+def _facing_camera(centre: np.ndarray) -> np.ndarray:
+    """Board pose at ``centre`` facing a camera that looks along base +z: the board frame is
+    then the base frame translated (x right and y down as printed and as imaged)."""
+    pose = np.eye(4)
+    pose[:3, 3] = centre
+    return pose
+
+
+def _plane_ahead(params: RobotParams, distance: float = BOARD_DISTANCE) -> np.ndarray:
+    return np.array([0.0, 0.0, params.sheath_length + distance])
+
+
+def static_circle_board(params: RobotParams, radius: float = 8.0 * MM) -> Board:
+    """Experiment 1: six markers at 60 deg intervals on a printed circle."""
+    ang = np.deg2rad(np.arange(6) * 60.0)
+    markers = tuple(Marker(i, radius * np.array([np.cos(a), np.sin(a)])) for i, a in enumerate(ang))
+    circle = radius * np.column_stack(
+        [np.cos(np.linspace(0, 2 * np.pi, 97)), np.sin(np.linspace(0, 2 * np.pi, 97))]
+    )
+    return Board(
+        "static_circle",
+        _facing_camera(_plane_ahead(params)),
+        (40 * MM, 40 * MM),
+        markers,
+        (circle,),
+    )
+
+
+def linear_guide_board(params: RobotParams) -> Board:
+    """Experiment 2: one marker on a linear guide (the scenario moves the board's pose)."""
+    return Board(
+        "linear_guide",
+        _facing_camera(_plane_ahead(params)),
+        (12 * MM, 12 * MM),
+        (Marker(10, np.zeros(2)),),
+    )
+
+
+# Key points of the letters C, A, I, R in board millimetres (x right, y down), 6 mm tall.
+CAIR_LETTERS_MM: dict[str, np.ndarray] = {
+    "C": np.array([[2.0, -3.0], [0.0, -3.0], [-1.0, -2.0], [-1.0, 2.0], [0.0, 3.0], [2.0, 3.0]]),
+    "A": np.array([[-1.5, 3.0], [0.0, -3.0], [1.5, 3.0], [0.75, 0.0], [-0.75, 0.0]]),
+    "I": np.array([[-1.0, -3.0], [1.0, -3.0], [0.0, -3.0], [0.0, 3.0], [-1.0, 3.0], [1.0, 3.0]]),
+    "R": np.array(
+        [[-1.0, 3.0], [-1.0, -3.0], [1.0, -3.0], [1.5, -1.5], [1.0, 0.0], [-1.0, 0.0], [1.5, 3.0]]
+    ),
+}
+CAIR_OFFSETS_MM = {"C": -7.5, "A": -2.5, "I": 2.5, "R": 7.5}
+
+
+def cair_letters(scale: float = 1.0) -> dict[str, np.ndarray]:
+    """The letters' key points on the board [m], each letter centred at its own offset."""
+    return {
+        k: (v * scale + np.array([CAIR_OFFSETS_MM[k], 0.0])) * MM
+        for k, v in CAIR_LETTERS_MM.items()
+    }
+
+
+def cair_board(params: RobotParams) -> Board:
+    """Experiment 3: a board printed with CAIR and one marker whose image follows the letters."""
+    return Board(
+        "cair",
+        _facing_camera(_plane_ahead(params)),
+        (40 * MM, 40 * MM),
+        (Marker(20, np.zeros(2)),),
+        tuple(cair_letters().values()),
+    )
+
+
+def pineal_marker_board(phantom: Phantom) -> Board:
+    """Experiment 4: a marker in the pineal region, facing the foramen of Monro."""
+    fm = 0.5 * (phantom.foramen_of_monro.p0 + phantom.foramen_of_monro.p1)
+    centre_b = phantom.to_base(phantom.pineal)
+    z = centre_b - phantom.to_base(fm)  # into the board, away from the foramen
+    z /= np.linalg.norm(z)
+    x = np.cross([0.0, 0.0, 1.0], z)
+    x /= np.linalg.norm(x)
+    pose = np.eye(4)
+    pose[:3, :3] = np.column_stack([x, np.cross(z, x), z])
+    pose[:3, 3] = centre_b
+    return Board("pineal_marker", pose, (6 * MM, 6 * MM), (Marker(30, np.zeros(2)),))

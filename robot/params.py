@@ -1,0 +1,233 @@
+"""Device parameters: the TOML file (mm, deg) validated and converted to SI once.
+
+``load(path=None)`` reads ``robot/params.toml`` (the documented defaults) or a user file that
+must give every key. Errors name the key: ``ParamsError("sheath.cable_offset_mm: ...")``.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+DEFAULT_PATH = Path(__file__).with_name("params.toml")
+
+# Cable bearings around the backbone, in each segment's material frame (see kinematics):
+# pulling cable 2 (at +90 deg) alone bends the segment toward phi = +90 deg.
+CABLE_BEARINGS_RAD = np.deg2rad([-30.0, 90.0, 210.0])
+
+MM = 1e-3
+DEG = math.pi / 180.0
+
+
+class ParamsError(ValueError):
+    """A device parameter file is missing a key, has an unknown key or a bad value."""
+
+
+def _num(lo: float, hi: float) -> Any:
+    return Annotated[float, Field(ge=lo, le=hi, allow_inf_nan=False)]
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=False, frozen=True)
+
+
+class InsertionFile(_Section):
+    min_mm: _num(-500, 500)
+    max_mm: _num(-500, 500)
+    speed_mm_s: _num(0.1, 200)
+
+    @model_validator(mode="after")
+    def _ordered(self) -> InsertionFile:
+        if self.max_mm <= self.min_mm:
+            raise ValueError("max_mm must be greater than min_mm")
+        return self
+
+
+class RigidTubeFile(_Section):
+    length_mm: _num(1, 1000)
+    outer_diameter_mm: _num(0.5, 20)
+
+
+class SheathFile(_Section):
+    bending_length_mm: _num(2, 200)
+    cable_offset_mm: _num(0.05, 10)
+    outer_diameter_mm: _num(0.5, 20)
+    lumen_diameter_mm: _num(0.1, 20)
+    notch_units: Annotated[int, Field(ge=2, le=64, strict=True)]
+    max_bend_deg: _num(1, 270)
+    cable_stroke_mm: _num(0.01, 50)
+    cable_speed_mm_s: _num(0.01, 100)
+
+    @model_validator(mode="after")
+    def _fits(self) -> SheathFile:
+        if self.cable_offset_mm >= self.outer_diameter_mm / 2:
+            raise ValueError("cable_offset_mm must be inside the outer radius")
+        if self.lumen_diameter_mm >= self.outer_diameter_mm:
+            raise ValueError("lumen_diameter_mm must be below outer_diameter_mm")
+        return self
+
+
+class EndoscopeFile(_Section):
+    extension_min_mm: _num(0, 200)
+    extension_max_mm: _num(0.1, 200)
+    extension_speed_mm_s: _num(0.1, 200)
+    cable_offset_mm: _num(0.05, 10)
+    outer_diameter_mm: _num(0.3, 20)
+    notch_units: Annotated[int, Field(ge=2, le=64, strict=True)]
+    max_curvature_deg_per_mm: _num(0.01, 90)
+    cable_stroke_mm: _num(0.01, 50)
+    cable_speed_mm_s: _num(0.01, 100)
+
+    @model_validator(mode="after")
+    def _fits(self) -> EndoscopeFile:
+        if self.extension_max_mm <= self.extension_min_mm:
+            raise ValueError("extension_max_mm must be greater than extension_min_mm")
+        if self.cable_offset_mm >= self.outer_diameter_mm / 2:
+            raise ValueError("cable_offset_mm must be inside the outer radius")
+        return self
+
+
+class CamerasFile(_Section):
+    inner_offset_mm: _num(-10, 10)
+    sheath_offset_mm: _num(-10, 10)
+
+
+class ParamsFile(_Section):
+    insertion: InsertionFile
+    rigid_tube: RigidTubeFile
+    sheath: SheathFile
+    endoscope: EndoscopeFile
+    cameras: CamerasFile
+
+    @model_validator(mode="after")
+    def _nested(self) -> ParamsFile:
+        if self.endoscope.outer_diameter_mm >= self.sheath.lumen_diameter_mm:
+            raise ValueError("endoscope.outer_diameter_mm must fit in sheath.lumen_diameter_mm")
+        return self
+
+
+@dataclass(frozen=True)
+class SegmentParams:
+    """One notched segment in SI units."""
+
+    cable_offset: float  # rho [m]
+    outer_radius: float  # [m]
+    notch_units: int
+    cable_stroke: float  # |l| limit [m]
+    cable_speed: float  # [m/s]
+
+
+@dataclass(frozen=True)
+class RobotParams:
+    """The device, in SI units (metres, radians, seconds). Build it with ``load()``."""
+
+    insertion_range: tuple[float, float]  # z_b [m]
+    insertion_speed: float  # [m/s]
+    rigid_tube_length: float  # [m]
+    rigid_tube_radius: float  # [m]
+    sheath: SegmentParams
+    sheath_length: float  # z_s [m]
+    sheath_max_bend: float  # [rad]
+    sheath_lumen_radius: float  # [m]
+    endoscope: SegmentParams
+    extension_range: tuple[float, float]  # z_e [m]
+    extension_speed: float  # [m/s]
+    endoscope_max_curvature: float  # [rad/m]
+    inner_camera_offset: float  # d_e [m]
+    sheath_camera_offset: float  # d_s [m]
+    source: str = "defaults"
+
+    @property
+    def q_min(self) -> np.ndarray:
+        """Lower actuator limits, q = (z_b, l_s1..3, z_e, l_e1..3)."""
+        s, e = self.sheath.cable_stroke, self.endoscope.cable_stroke
+        return np.array([self.insertion_range[0], -s, -s, -s, self.extension_range[0], -e, -e, -e])
+
+    @property
+    def q_max(self) -> np.ndarray:
+        s, e = self.sheath.cable_stroke, self.endoscope.cable_stroke
+        return np.array([self.insertion_range[1], s, s, s, self.extension_range[1], e, e, e])
+
+    @property
+    def qdot_max(self) -> np.ndarray:
+        s, e = self.sheath.cable_speed, self.endoscope.cable_speed
+        return np.array([self.insertion_speed, s, s, s, self.extension_speed, e, e, e])
+
+    @property
+    def rho(self) -> np.ndarray:
+        """(rho_s, rho_e) [m]."""
+        return np.array([self.sheath.cable_offset, self.endoscope.cable_offset])
+
+
+def format_validation_error(err: ValidationError) -> str:
+    lines = []
+    for e in err.errors():
+        loc = ".".join(str(p) for p in e["loc"]) or "(file)"
+        if e["type"] == "extra_forbidden":
+            lines.append(f"{loc}: unknown key (units are part of key names, e.g. *_mm, *_deg)")
+        elif e["type"] == "missing":
+            lines.append(f"{loc}: missing key")
+        else:
+            lines.append(f"{loc}: {e['msg']} (got {e.get('input')!r})")
+    return "; ".join(lines)
+
+
+def from_dict(data: dict[str, Any], source: str = "<dict>") -> RobotParams:
+    """Validate a parsed parameter file and convert it to SI."""
+    try:
+        f = ParamsFile.model_validate(data)
+    except ValidationError as err:
+        raise ParamsError(f"{source}: {format_validation_error(err)}") from None
+    s, e = f.sheath, f.endoscope
+    return RobotParams(
+        insertion_range=(f.insertion.min_mm * MM, f.insertion.max_mm * MM),
+        insertion_speed=f.insertion.speed_mm_s * MM,
+        rigid_tube_length=f.rigid_tube.length_mm * MM,
+        rigid_tube_radius=f.rigid_tube.outer_diameter_mm * MM / 2,
+        sheath=SegmentParams(
+            cable_offset=s.cable_offset_mm * MM,
+            outer_radius=s.outer_diameter_mm * MM / 2,
+            notch_units=s.notch_units,
+            cable_stroke=s.cable_stroke_mm * MM,
+            cable_speed=s.cable_speed_mm_s * MM,
+        ),
+        sheath_length=s.bending_length_mm * MM,
+        sheath_max_bend=s.max_bend_deg * DEG,
+        sheath_lumen_radius=s.lumen_diameter_mm * MM / 2,
+        endoscope=SegmentParams(
+            cable_offset=e.cable_offset_mm * MM,
+            outer_radius=e.outer_diameter_mm * MM / 2,
+            notch_units=e.notch_units,
+            cable_stroke=e.cable_stroke_mm * MM,
+            cable_speed=e.cable_speed_mm_s * MM,
+        ),
+        extension_range=(e.extension_min_mm * MM, e.extension_max_mm * MM),
+        extension_speed=e.extension_speed_mm_s * MM,
+        endoscope_max_curvature=e.max_curvature_deg_per_mm * DEG / MM,
+        inner_camera_offset=f.cameras.inner_offset_mm * MM,
+        sheath_camera_offset=f.cameras.sheath_offset_mm * MM,
+        source=source,
+    )
+
+
+def read_toml(path: Path) -> dict[str, Any]:
+    """Parse a TOML file, turning I/O and syntax errors into ``ParamsError``."""
+    try:
+        with open(path, "rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise ParamsError(f"{path}: no such file") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ParamsError(f"{path}: not valid TOML: {err}") from None
+
+
+def load(path: str | Path | None = None) -> RobotParams:
+    """Load device parameters; ``None`` gives the shipped, documented defaults."""
+    p = DEFAULT_PATH if path is None else Path(path)
+    return from_dict(read_toml(p), source=str(p) if path is not None else "defaults")

@@ -1,0 +1,137 @@
+"""Quasi-static tendon mechanics of one notched segment made of n discrete units.
+
+This is the plant's model family, deliberately not the controller's single PCC arc. Each notch
+unit j (length l_j, compliance c_j = l_j / EI_j) bends by a 2-vector b_j = (u_j, v_j) under the
+moments of its cables and of external loads. Cable m (offset rho_m, bearing e_m) pulled by p_m
+carries tension T_m >= 0 at the motor side; capstan friction attenuates it along the wrap angle
+alpha_j as f_mj = exp(-mu sigma_m alpha_j), with sigma_m the sign of the cable's last motion
+(pulling: +1, so distal units see less tension; releasing: -1): this is the hysteresis.
+
+    b_j   = c_j sum_m T_m f_mj rho_m e_m + b_ext_j                     unit equilibrium
+    s_m   = rho_m e_m . sum_j b_j + sum_n T_n fbar_n / k_ax              path shortening
+    w_m   = s_m + T_m / k_c - p_m >= 0,  T_m >= 0,  w_m T_m = 0          taut or slack
+
+The last line is a 3x3 linear complementarity problem (cables only pull, and go slack); we solve
+it exactly by enumerating the 8 active sets in one batched solve. With rigid cables
+(stretch disabled) the bend is fixed by cable kinematics alone and the LCP degenerates; then the
+total bend B and the axial compression c solve rho_m e_m . B + c = p_m (the paper's
+eq. angle_param with the true geometry) and B is spread over the units by their compliance.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+
+_SUBSETS = np.array(list(itertools.product([False, True], repeat=3)))  # (8, 3) taut masks
+
+
+@dataclass(frozen=True)
+class SegmentModel:
+    """The true (perturbed) geometry and mechanics of one segment, in SI units."""
+
+    rho: np.ndarray  # (3,) cable offsets [m]
+    bearing: np.ndarray  # (3,) cable bearings in the segment's material frame [rad]
+    unit_weight: np.ndarray  # (n,) relative unit compliance (mean 1)
+    bending_stiffness: float  # EI [N m^2]
+    max_curvature: float  # notch closure [rad/m]; inf disables the hard stop
+
+    @property
+    def directions(self) -> np.ndarray:
+        """(3, 2) unit vectors e_m."""
+        return np.stack([np.cos(self.bearing), np.sin(self.bearing)], -1)
+
+    @property
+    def n_units(self) -> int:
+        return int(self.unit_weight.shape[0])
+
+
+@dataclass(frozen=True)
+class SegmentSolution:
+    bends: np.ndarray  # (n, 2) unit bend vectors
+    tensions: np.ndarray  # (3,) motor-side cable tensions [N]
+    compression: float  # axial shortening [m]
+    slack: np.ndarray  # (3,) bool
+
+
+def _solve_lcp(m: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """w = M T + q, T >= 0, w >= 0, T.w = 0 for a 3x3 P-matrix, by active-set enumeration."""
+    a = np.broadcast_to(np.eye(3), (8, 3, 3)).copy()
+    rhs = np.zeros((8, 3))
+    taut = _SUBSETS
+    a[taut] = np.broadcast_to(m, (8, 3, 3))[taut]
+    rhs[taut] = np.broadcast_to(-q, (8, 3))[taut]
+    t = np.linalg.solve(a, rhs[..., None])[..., 0]
+    w = t @ m.T + q
+    # exactly one active set is feasible for a P-matrix; argmin also survives round-off
+    scale = np.abs(m).max() + 1.0
+    violation = np.maximum(-t, 0).sum(-1) * scale + np.maximum(-w, 0).sum(-1)
+    best = int(np.argmin(violation))
+    return np.maximum(t[best], 0.0)
+
+
+def solve_segment(
+    seg: SegmentModel,
+    pull: np.ndarray,
+    length: float,
+    *,
+    cable_compliance: float | None,
+    axial_compliance: float,
+    friction: float,
+    direction: np.ndarray,
+    wrap_offset: float,
+    previous_bends: np.ndarray,
+    external_bends: np.ndarray,
+) -> SegmentSolution:
+    """Equilibrium bends of one segment for effective cable pulls ``pull`` (3,) [m].
+
+    ``cable_compliance`` is 1/k_c [m/N], or None for rigid cables. ``previous_bends`` (n, 2)
+    set the friction wrap angles (quasi-static lag of one step); ``external_bends`` (n, 2) are
+    c_j times the local external moments.
+    """
+    n = seg.n_units
+    lj = np.full(n, length / n)
+    cj = seg.unit_weight * lj / seg.bending_stiffness
+    e = seg.directions
+    if friction > 0.0:
+        mag = np.linalg.norm(previous_bends, axis=-1)
+        alpha = wrap_offset + np.cumsum(mag) - 0.5 * mag  # wrap angle at each unit's middle
+        f = np.exp(-friction * direction[:, None] * alpha[None, :])  # (3, n)
+    else:
+        f = np.ones((3, n))
+    fbar = f.mean(axis=1)
+    if cable_compliance is None:
+        # rigid cables: kinematics fixes the total bend and compression
+        a = np.column_stack([seg.rho[:, None] * e, np.ones(3)])
+        sol = np.linalg.solve(a, pull)
+        total, comp = sol[:2], float(sol[2])
+        weight = seg.unit_weight * (f.mean(axis=0) if friction > 0 else 1.0)
+        bends = np.outer(weight / weight.sum(), total)
+        moment_dirs = (cj[None, :, None] * (f * seg.rho[:, None])[:, :, None] * e[:, None, :]).sum(
+            1
+        )
+        tensions = np.maximum(np.linalg.lstsq(moment_dirs.T, total, rcond=None)[0], 0.0)
+        return SegmentSolution(bends, tensions, comp, tensions <= 0.0)
+    # per-unit bend per unit tension of cable n: (n_units, 3, 2)
+    unit_gain = cj[:, None, None] * (f.T * seg.rho[None, :])[:, :, None] * e[None, :, :]
+    total_gain = unit_gain.sum(axis=0)  # (3 cables n, 2)
+    m = (seg.rho[:, None] * e) @ total_gain.T  # M_mn = rho_m e_m . sum_j gain_jn
+    m = m + axial_compliance * fbar[None, :] + cable_compliance * np.eye(3)
+    ext_total = external_bends.sum(axis=0)
+    q = seg.rho * (e @ ext_total) - pull
+    t = _solve_lcp(m, q)
+    bends = np.einsum("jn,jnk->jk", np.broadcast_to(t, (n, 3)), unit_gain) + external_bends
+    comp = float(axial_compliance * (t * fbar).sum())
+    w = m @ t + q
+    return SegmentSolution(bends, t, comp, w > 1e-12)
+
+
+def hard_stop(bends: np.ndarray, unit_length: float, max_curvature: float) -> np.ndarray:
+    """Notch closure: each unit bends at most max_curvature * unit_length."""
+    if not np.isfinite(max_curvature):
+        return bends
+    limit = max_curvature * unit_length
+    mag = np.linalg.norm(bends, axis=-1, keepdims=True)
+    return np.where(mag > limit, bends * (limit / np.maximum(mag, 1e-300)), bends)
