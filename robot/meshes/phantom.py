@@ -25,21 +25,34 @@ MM = 1e-3
 @dataclass(frozen=True)
 class Ellipsoid:
     centre: np.ndarray  # (3,) [m]
-    semi_axes: np.ndarray  # (3,) [m]
+    semi_axes: np.ndarray  # (3,) [m], along the columns of ``rotation``
+    rotation: np.ndarray = field(default_factory=lambda: np.eye(3))  # world <- ellipsoid
 
     def mesh(self, subdivisions: int = 3) -> trimesh.Trimesh:
         m = trimesh.creation.icosphere(subdivisions=subdivisions)
         m.apply_scale(self.semi_axes)
-        m.apply_translation(self.centre)
+        t = np.eye(4)
+        t[:3, :3], t[:3, 3] = self.rotation, self.centre
+        m.apply_transform(t)
         return m
 
+    def local(self, p: np.ndarray) -> np.ndarray:
+        """Points in the unit-sphere coordinates of the ellipsoid."""
+        return ((np.asarray(p) - self.centre) @ self.rotation) / self.semi_axes
+
     def contains(self, p: np.ndarray) -> np.ndarray:
-        return (((np.asarray(p) - self.centre) / self.semi_axes) ** 2).sum(-1) <= 1.0
+        return (self.local(p) ** 2).sum(-1) <= 1.0
+
+    def transformed(self, t: np.ndarray) -> Ellipsoid:
+        """The same ellipsoid in another frame (t: new <- old, rigid)."""
+        return Ellipsoid(
+            t[:3, :3] @ self.centre + t[:3, 3], self.semi_axes, t[:3, :3] @ self.rotation
+        )
 
     def ray_exit(self, origin: np.ndarray, direction: np.ndarray) -> float:
         """Distance along a unit ray from an inside point to the surface."""
-        o = (origin - self.centre) / self.semi_axes
-        d = direction / self.semi_axes
+        o = self.local(origin)
+        d = (np.asarray(direction) @ self.rotation) / self.semi_axes
         a, b, c = d @ d, 2 * o @ d, o @ o - 1.0
         return float((-b + np.sqrt(b * b - 4 * a * c)) / (2 * a))
 
@@ -93,6 +106,21 @@ class Phantom:
         elif frame != "world":
             raise ValueError(f"frame must be 'world' or 'base', got {frame!r}")
         return parts
+
+    def cavities(self, frame: str = "base") -> list[Ellipsoid]:
+        """The fluid-filled spaces a camera can look around in: both lateral ventricles, the
+        third ventricle and the foramen of Monro's passage (an ellipsoid along the trajectory)."""
+        fm = self.foramen_of_monro
+        axis = fm.p1 - fm.p0
+        z = axis / np.linalg.norm(axis)
+        x = np.cross(z, [1.0, 0.0, 0.0] if abs(z[0]) < 0.9 else [0.0, 1.0, 0.0])
+        x /= np.linalg.norm(x)
+        rot = np.column_stack([x, np.cross(z, x), z])
+        passage = Ellipsoid(0.5 * (fm.p0 + fm.p1), np.array([fm.radius, fm.radius, 9 * MM]), rot)
+        out = [*self.lateral_ventricles, self.third_ventricle, passage]
+        if frame == "base":
+            return [e.transformed(self.base_from_world) for e in out]
+        return out
 
     def to_base(self, p_world: np.ndarray) -> np.ndarray:
         p = np.asarray(p_world, float)

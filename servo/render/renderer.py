@@ -1,0 +1,264 @@
+"""The simulated endoscope image: what a camera sees from its pose, as pixels to be read.
+
+Per camera, once: the undistorted ray of every sensor pixel (``cv2.undistortPoints``), a coarse
+ray grid, and the lens's vignetting with the circular field. Per frame:
+
+1. walls: the coarse rays are cast against the phantom's cavities (ellipsoids); the hit points
+   give texture coordinates on a tileable tissue texture and a distance;
+2. printed planes: each plane's texture coordinates for every pixel are a homography of the
+   undistorted rays (``cv2.perspectiveTransform``), sampled with ``cv2.remap`` over the walls;
+3. light: the tip LED's falloff with distance (inverse square, from the coarse distances),
+   vignetting, illumination level, then motion blur at speed, sensor noise, and the resize from
+   the 400 x 400 sensor to the output size (710 x 710).
+
+Nothing of the scene's truth leaves the renderer but the image.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from robot.meshes.phantom import Ellipsoid
+from servo.camera.model import SENSOR_SIZE, CameraModel
+from servo.render.textures import TexturedPlane, tissue_texture
+
+COARSE = 50  # coarse ray grid for walls and lighting (upsampled: smooth quantities only)
+
+
+@dataclass(frozen=True)
+class RenderSettings:
+    illumination: float = 1.0  # LED level 0..1 (the console's slider)
+    reference_distance: float = 0.02  # [m] distance at which the LED gives full exposure
+    noise_sigma: float = 2.0  # sensor noise [grey levels]
+    vignetting: float = 0.35  # brightness lost at the rim of the field
+    exposure: float = 0.5  # fraction of the frame period the shutter is open (motion blur)
+    seed: int = 0
+
+
+@dataclass
+class Scene:
+    """What the cameras can see, in the robot's base frame."""
+
+    planes: list[TexturedPlane] = field(default_factory=list)
+    cavities: list[Ellipsoid] = field(default_factory=list)  # walls seen from inside
+    background_bgr: tuple[int, int, int] = (40, 45, 55)  # bench scenes: a dark table far away
+    background_distance: float = 0.08
+
+
+def _coarse_grid(model: CameraModel) -> tuple[np.ndarray, np.ndarray]:
+    """Coarse pixel grid (COARSE, COARSE, 2) spanning the sensor, and its undistorted rays."""
+    lin = np.linspace(0, model.width - 1, COARSE)
+    gx, gy = np.meshgrid(lin, lin)
+    px = np.stack([gx, gy], -1).reshape(-1, 2)
+    xy = model.normalise(px)
+    rays = np.column_stack([xy, np.ones(len(xy))]).reshape(COARSE, COARSE, 3)
+    return px.reshape(COARSE, COARSE, 2), rays
+
+
+def _line_kernel(streak: np.ndarray) -> np.ndarray:
+    """Normalised line kernel along ``streak`` (dx, dy) pixels, at most 31 px long."""
+    length = min(float(np.hypot(*streak)), 31.0)
+    size = int(np.ceil(length)) | 1
+    k = np.zeros((size, size), np.float32)
+    c = size // 2
+    d = streak / max(np.hypot(*streak), 1e-9) * (length / 2)
+    cv2.line(
+        k,
+        (round(c - d[0]), round(c - d[1])),
+        (round(c + d[0]), round(c + d[1])),
+        1.0,
+        1,
+        cv2.LINE_AA,
+    )
+    return k / k.sum()
+
+
+class EndoscopeRenderer:
+    """Renders one camera. ``model`` is the *output* camera (e.g. 710 x 710); the image is
+    formed on the 400 x 400 sensor and resized, as in the paper."""
+
+    def __init__(self, model: CameraModel, settings: RenderSettings | None = None) -> None:
+        self.output = model
+        self.sensor = model.scaled(SENSOR_SIZE, SENSOR_SIZE)
+        self.settings = settings or RenderSettings()
+        s = self.sensor
+        gx, gy = np.meshgrid(np.arange(s.width, dtype=np.float64), np.arange(s.height))
+        px = np.stack([gx, gy], -1).reshape(-1, 2)
+        self._xy = s.normalise(px).astype(np.float32).reshape(-1, 1, 2)  # undistorted rays
+        self._coarse_px, self._coarse_rays = _coarse_grid(s)
+        r = np.hypot(gx - s.cx, gy - s.cy)
+        radius = s.field_radius_px or np.inf
+        edge = np.clip((radius - r) / 1.5, 0.0, 1.0)  # soft rim of the circular field
+        rel = np.clip(r / (radius if np.isfinite(radius) else s.width / 2), 0, 1)
+        self._lens = (edge * (1.0 - self.settings.vignetting * rel**2)).astype(np.float32)
+        self._tissue = tissue_texture(512, self.settings.seed)
+        self._rng = np.random.default_rng(self.settings.seed)
+        # sensor noise: a bank of pre-drawn frames, picked, flipped and shifted per frame
+        # (drawing 480k normals per frame would cost more than the whole render)
+        self._noise_bank = [
+            self._rng.normal(0.0, self.settings.noise_sigma, (s.height, s.width, 3)).astype(
+                np.float32
+            )
+            for _ in range(4)
+        ]
+
+    # ---- layers -------------------------------------------------------------------------
+    def _background(self, bgr: tuple[int, int, int]) -> np.ndarray:
+        """A cached full frame of one colour (numpy's broadcast fill of a 3-vector is slow)."""
+        if getattr(self, "_bg_key", None) != bgr:
+            s = self.sensor
+            self._bg_img = np.empty((s.height, s.width, 3), np.uint8)
+            self._bg_img[:] = np.asarray(bgr, np.uint8)
+            self._bg_key = bgr
+        return self._bg_img
+
+    def _walls(self, cam: np.ndarray, scene: Scene, img: np.ndarray) -> np.ndarray:
+        """Tissue on the cavity walls into ``img``; returns coarse distances (COARSE^2,)."""
+        rot, origin = cam[:3, :3], cam[:3, 3]
+        d = self._coarse_rays.reshape(-1, 3) @ rot.T
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        dist = np.full(len(d), scene.background_distance)
+        if not scene.cavities:
+            np.copyto(img, self._background(scene.background_bgr))
+            return dist
+        t_now = np.zeros(len(d))
+        hit_e = np.full(len(d), -1)
+        intervals = []
+        for e in scene.cavities:
+            o = ((origin - e.centre) @ e.rotation) / e.semi_axes
+            dl = (d @ e.rotation) / e.semi_axes
+            a, b, c = (dl * dl).sum(1), 2 * dl @ o, o @ o - 1.0
+            disc = b * b - 4 * a * c
+            sq = np.sqrt(np.maximum(disc, 0.0))
+            t0, t1 = (-b - sq) / (2 * a), (-b + sq) / (2 * a)
+            ok = disc > 0
+            intervals.append((np.where(ok, t0, np.inf), np.where(ok, t1, -np.inf)))
+        for _ in range(len(scene.cavities)):  # walk through overlapping cavities
+            for k, (t0, t1) in enumerate(intervals):
+                inside = (t0 <= t_now + 1e-9) & (t1 > t_now)
+                t_now = np.where(inside, t1, t_now)
+                hit_e = np.where(inside, k, hit_e)
+        dist = np.where(hit_e >= 0, t_now, scene.background_distance)
+        # texture coordinates: longitude / latitude on each ellipsoid, in metres of arc
+        u = np.zeros(len(d))
+        v = np.zeros(len(d))
+        for k, e in enumerate(scene.cavities):
+            m = hit_e == k
+            p = e.local(origin + d[m] * t_now[m, None])
+            scale = float(e.semi_axes.mean())
+            u[m] = np.arctan2(p[:, 1], p[:, 0]) * scale + 0.05 * k
+            v[m] = np.arcsin(np.clip(p[:, 2], -1, 1)) * scale
+        tex_per_m = 20e3  # 20 px per mm of wall
+        s = self.sensor
+        half = (s.width // 2, s.height // 2)  # tissue is soft: sample it at half resolution
+        maps = np.stack([u * tex_per_m, v * tex_per_m], -1).reshape(COARSE, COARSE, 2)
+        maps = cv2.resize(maps.astype(np.float32), half, interpolation=cv2.INTER_LINEAR)
+        small = cv2.remap(self._tissue, maps, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+        cv2.resize(small, (s.width, s.height), dst=img, interpolation=cv2.INTER_LINEAR)
+        no_wall = (hit_e < 0).reshape(COARSE, COARSE).astype(np.uint8)
+        if no_wall.any():
+            mask = cv2.resize(no_wall, (s.width, s.height), interpolation=cv2.INTER_NEAREST) > 0
+            np.copyto(img, self._background(scene.background_bgr), where=mask[..., None])
+        return dist
+
+    def _plane(self, cam: np.ndarray, plane: TexturedPlane, img: np.ndarray, dist: np.ndarray):
+        """Sample one printed plane over ``img``; update the coarse distances."""
+        cam_from_plane = np.linalg.inv(cam) @ plane.pose
+        r, t = cam_from_plane[:3, :3], cam_from_plane[:3, 3]
+        n = r[:, 2]  # plane normal in the camera frame
+        if n @ t <= 0:  # the camera is behind the print
+            return
+        h_img_plane = np.column_stack([r[:, 0], r[:, 1], t])  # plane (x, y, 1) -> ray
+        g = plane.texture_from_plane() @ np.linalg.inv(h_img_plane)
+        # coarse pass: which rays land on the print in front of the camera, and how far
+        ray = self._coarse_rays.reshape(-1, 3)
+        denom = ray @ n
+        depth = (n @ t) / np.where(np.abs(denom) > 1e-12, denom, np.nan)
+        front = depth > 0
+        tex = cv2.perspectiveTransform(self._coarse_xy(), g).reshape(-1, 2)
+        th, tw = plane.texture.shape[:2]
+        on = front & (tex[:, 0] >= 0) & (tex[:, 1] >= 0) & (tex[:, 0] < tw) & (tex[:, 1] < th)
+        dist[on] = np.minimum(dist[on], (depth * np.linalg.norm(ray, axis=1))[on])
+        # fine pass, only over the print's bounding box (one coarse cell of margin)
+        s = self.sensor
+        step = (s.width - 1) / (COARSE - 1)
+        pts = self._coarse_px.reshape(-1, 2)[on]  # (col, row) of coarse rays on the print
+        # a small print can fall between coarse rays: add where its corners project
+        corners = np.array([[0, 0, 1], [tw, 0, 1], [tw, th, 1], [0, th, 1]], float)
+        hom = corners @ np.linalg.inv(g).T
+        if np.all(hom[:, 2] > 0):
+            ray = np.column_stack([hom[:, :2] / hom[:, 2:], np.ones(4)])
+            pts = np.concatenate([pts, s.project(ray)])
+        inside = (pts[:, 0] > -step) & (pts[:, 1] > -step)
+        inside &= (pts[:, 0] < s.width + step) & (pts[:, 1] < s.height + step)
+        pts = pts[inside]
+        if len(pts) == 0:
+            return
+        c0, r0 = np.maximum(np.floor(pts.min(0) - step), 0).astype(int)
+        c1, r1 = np.minimum(np.ceil(pts.max(0) + step) + 1, [s.width, s.height]).astype(int)
+        xy = self._xy.reshape(s.height, s.width, 2)[r0:r1, c0:c1].reshape(-1, 1, 2)
+        maps = cv2.perspectiveTransform(xy, g).reshape(r1 - r0, c1 - c0, 2)
+        if not front.all():
+            bad = (
+                cv2.resize(
+                    (~front).reshape(COARSE, COARSE).astype(np.uint8),
+                    (s.width, s.height),
+                    interpolation=cv2.INTER_NEAREST,
+                )
+                > 0
+            )
+            maps[bad[r0:r1, c0:c1]] = -1e6
+        roi = np.ascontiguousarray(img[r0:r1, c0:c1])
+        cv2.remap(
+            plane.texture, maps, None, cv2.INTER_LINEAR, dst=roi, borderMode=cv2.BORDER_TRANSPARENT
+        )
+        img[r0:r1, c0:c1] = roi
+
+    def _coarse_xy(self) -> np.ndarray:
+        return self._coarse_rays[..., :2].reshape(-1, 1, 2).astype(np.float32)
+
+    # ---- the frame ----------------------------------------------------------------------
+    def render(
+        self,
+        cam_pose: np.ndarray,
+        scene: Scene,
+        motion_px: np.ndarray | None = None,
+        illumination: float | None = None,
+    ) -> np.ndarray:
+        """BGR uint8 image (output size) of the camera at ``cam_pose`` (4, 4, base <- camera).
+
+        ``motion_px`` (2,) is the image motion over one frame period in output pixels (blurred
+        over the exposure); ``illumination`` overrides the LED level.
+        """
+        st, s = self.settings, self.sensor
+        img = np.empty((s.height, s.width, 3), np.uint8)
+        dist = self._walls(cam_pose, scene, img)
+        for plane in scene.planes:
+            self._plane(cam_pose, plane, img, dist)
+        level = st.illumination if illumination is None else float(np.clip(illumination, 0, 1))
+        falloff = np.clip((st.reference_distance / np.maximum(dist, 1e-4)) ** 2, 0.0, 1.6) * level
+        light = cv2.resize(
+            falloff.reshape(COARSE, COARSE).astype(np.float32),
+            (s.width, s.height),
+            interpolation=cv2.INTER_LINEAR,
+        )
+        gain = cv2.multiply(light, self._lens)
+        out = cv2.multiply(img, cv2.merge([gain, gain, gain]), dtype=cv2.CV_32F)
+        if motion_px is not None:
+            streak = np.asarray(motion_px, float) * st.exposure * s.width / self.output.width
+            length = float(np.hypot(*streak))
+            if length >= 1.5:
+                out = cv2.filter2D(out, -1, _line_kernel(streak))
+        if st.noise_sigma > 0:
+            noise = self._noise_bank[int(self._rng.integers(len(self._noise_bank)))]
+            shift = int(self._rng.integers(noise.shape[0]))
+            cv2.add(out[:shift], noise[-shift:] if shift else noise[:0], dst=out[:shift])
+            cv2.add(out[shift:], noise[: noise.shape[0] - shift], dst=out[shift:])
+        sensor = cv2.convertScaleAbs(np.maximum(out, 0.0, out=out))  # saturates at 255
+        o = self.output
+        if (o.width, o.height) == (s.width, s.height):
+            return sensor
+        return cv2.resize(sensor, (o.width, o.height), interpolation=cv2.INTER_LINEAR)

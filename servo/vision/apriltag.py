@@ -1,0 +1,98 @@
+"""AprilTag 36h11 detection with pupil-apriltags, corrected for the endoscope's distortion.
+
+pupil-apriltags fits each tag's quad in the (distorted) image. We undistort its four corners,
+take the centre as the intersection of the diagonals in the ideal pinhole image (exact under
+perspective), and distort it back; the pose comes from ``cv2.solvePnP`` (IPPE_SQUARE) on the
+corners with the full distortion model and the known tag size.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import pupil_apriltags
+
+from servo.camera.model import CameraModel
+
+
+@dataclass(frozen=True)
+class Detection:
+    tag_id: int
+    centre_px: np.ndarray  # (2,) projected tag centre [px]
+    corners_px: np.ndarray  # (4, 2) [px]: top-right, top-left, bottom-left, bottom-right
+    decision_margin: float
+    hamming: int
+    pose: np.ndarray | None  # (4, 4) camera <- tag, if a tag size was given
+    depth: float | None  # z of the tag centre in the camera frame [m]
+
+
+def _diagonal_centre(c: np.ndarray) -> np.ndarray:
+    """Intersection of the quad's diagonals (c0-c2, c1-c3) in homogeneous coordinates."""
+    h = np.column_stack([c, np.ones(4)])
+    p = np.cross(np.cross(h[0], h[2]), np.cross(h[1], h[3]))
+    return p[:2] / p[2]
+
+
+class TagDetector:
+    """Detects tags in BGR or grey frames of one camera."""
+
+    def __init__(
+        self,
+        camera: CameraModel,
+        tag_size: float | None = 3e-3,
+        quad_decimate: float = 1.0,
+        threads: int = 1,
+    ) -> None:
+        self.camera = camera
+        self.tag_size = tag_size
+        self._det = pupil_apriltags.Detector(
+            families="tag36h11",
+            nthreads=threads,
+            quad_decimate=quad_decimate,
+            refine_edges=1,
+            decode_sharpening=0.25,
+        )
+        h = (tag_size or 1.0) / 2
+        # IPPE_SQUARE's required object points, in the tag frame x right, y down (as printed),
+        # z into the print: bottom-left, bottom-right, top-right, top-left
+        self._object = np.array([[-h, h, 0], [h, h, 0], [h, -h, 0], [-h, -h, 0]], np.float64)
+
+    def detect(self, image: np.ndarray) -> list[Detection]:
+        grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        if grey.dtype != np.uint8:
+            raise ValueError(f"expected an 8-bit image, got {grey.dtype}")
+        out = []
+        cam = self.camera
+        for d in self._det.detect(grey):
+            # pupil-apriltags puts pixel centres at +0.5 (the image's corner is 0, 0); ours are
+            # at integers, as in OpenCV
+            corners = np.asarray(d.corners, float) - 0.5
+            xy = cam.normalise(corners)
+            centre = cam.project(np.append(_diagonal_centre(xy), 1.0)[None])[0]
+            pose, depth = None, None
+            if self.tag_size:
+                # pupil-apriltags gives, for an upright print, top-right, top-left,
+                # bottom-left, bottom-right (tests/test_vision.py checks the resulting pose)
+                img_pts = corners[[2, 3, 0, 1]]
+                ok, rvec, tvec = cv2.solvePnP(
+                    self._object, img_pts, cam.K, cam.dist, flags=cv2.SOLVEPNP_IPPE_SQUARE
+                )
+                if ok:
+                    pose = np.eye(4)
+                    pose[:3, :3] = cv2.Rodrigues(rvec)[0]
+                    pose[:3, 3] = tvec.ravel()
+                    depth = float(tvec[2, 0])
+            out.append(
+                Detection(
+                    tag_id=int(d.tag_id),
+                    centre_px=centre,
+                    corners_px=corners,
+                    decision_margin=float(d.decision_margin),
+                    hamming=int(d.hamming),
+                    pose=pose,
+                    depth=depth,
+                )
+            )
+        return out
