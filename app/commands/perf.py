@@ -7,6 +7,7 @@ import json
 import platform
 
 from app.perf.robot_sections import robot_sections
+from app.perf.vision_sections import vision_sections
 from robot.params import load
 
 
@@ -22,7 +23,7 @@ def run(args: argparse.Namespace) -> int:
     if args.cycles < 1:
         raise ValueError("--cycles must be at least 1")
     params = load(args.params)
-    timings = robot_sections(params, args.cycles)
+    timings = robot_sections(params, args.cycles) + vision_sections(params, args.cycles)
     if args.json:
         print(
             json.dumps(

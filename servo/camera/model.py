@@ -4,7 +4,7 @@ Default intrinsics (the paper, Section V): the OV6946 delivers 400 x 400 images,
 710 x 710. The maximum permissible error is 2.6 mm = 30 px at a working distance of 20 mm, so at
 the image centre (where distortion vanishes)
 
-    f_710 = 30 px * 20 mm / 2.6 mm = 230.77 px,   f_400 = f_710 * 400 / 710 = 130.0 px,
+    f_710 = 30 px * 20 mm / 2.6 mm = 230.77 px,   f_400 = f_710 * 400 / 710 = 130.01 px,
 
 a 113 deg diagonal-free field across the 400 px width (2 atan(200 / 130)), matching the
 OV6946's 120 deg. Barrel distortion k1 = -0.25, k2 = 0.05 keeps the radial map monotonic over
@@ -21,6 +21,7 @@ import numpy as np
 
 PAPER_IMAGE_SIZE = 710
 SENSOR_SIZE = 400
+_UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-14)
 MPE_PX = 30.0
 MPE_M = 2.6e-3
 WORKING_DISTANCE_M = 20e-3
@@ -73,7 +74,10 @@ class CameraModel:
     def normalise(self, pixels: np.ndarray) -> np.ndarray:
         """Undistorted normalised coordinates (N, 2) = (X/Z, Y/Z) of pixels (N, 2)."""
         px = np.asarray(pixels, float).reshape(-1, 1, 2)
-        return cv2.undistortPoints(px, self.K, self.dist).reshape(-1, 2)
+        # the default 5 iterations leave ~1e-4 of error at the rim of a wide-angle lens
+        return cv2.undistortPoints(
+            px, self.K, self.dist, None, None, None, _UNDISTORT_CRITERIA
+        ).reshape(-1, 2)
 
     def unproject(self, pixels: np.ndarray, depth: np.ndarray | float) -> np.ndarray:
         """Points (N, 3) in the camera frame at depth Z for pixels (N, 2)."""

@@ -25,7 +25,7 @@ from robot.meshes.phantom import Ellipsoid
 from servo.camera.model import SENSOR_SIZE, CameraModel
 from servo.render.textures import TexturedPlane, tissue_texture
 
-COARSE = 50  # coarse ray grid for walls and lighting (upsampled: smooth quantities only)
+COARSE = 32  # coarse ray grid for walls and lighting (upsampled: smooth quantities only)
 
 
 @dataclass(frozen=True)
@@ -99,9 +99,9 @@ class EndoscopeRenderer:
         # sensor noise: a bank of pre-drawn frames, picked, flipped and shifted per frame
         # (drawing 480k normals per frame would cost more than the whole render)
         self._noise_bank = [
-            self._rng.normal(0.0, self.settings.noise_sigma, (s.height, s.width, 3)).astype(
-                np.float32
-            )
+            np.round(self._rng.normal(0.0, self.settings.noise_sigma, (s.height, s.width, 3)))
+            .clip(-127, 127)
+            .astype(np.int16)
             for _ in range(4)
         ]
 
@@ -124,33 +124,36 @@ class EndoscopeRenderer:
         if not scene.cavities:
             np.copyto(img, self._background(scene.background_bgr))
             return dist
+        # all cavities at once: rays in each ellipsoid's unit-sphere coordinates (E, N, 3)
+        cen = np.stack([e.centre for e in scene.cavities])
+        rot = np.stack([e.rotation for e in scene.cavities])
+        axes = np.stack([e.semi_axes for e in scene.cavities])
+        o = ((origin - cen)[:, None, :] @ rot)[:, 0, :] / axes  # (E, 3)
+        dl = (d[None] @ rot) / axes[:, None, :]  # (E, N, 3)
+        a = (dl * dl).sum(-1)
+        b = 2 * (dl @ o[:, :, None])[..., 0]
+        c = (o * o).sum(-1)[:, None] - 1.0
+        disc = b * b - 4 * a * c
+        sq = np.sqrt(np.maximum(disc, 0.0))
+        t0 = np.where(disc > 0, (-b - sq) / (2 * a), np.inf)
+        t1 = np.where(disc > 0, (-b + sq) / (2 * a), -np.inf)
         t_now = np.zeros(len(d))
         hit_e = np.full(len(d), -1)
-        intervals = []
-        for e in scene.cavities:
-            o = ((origin - e.centre) @ e.rotation) / e.semi_axes
-            dl = (d @ e.rotation) / e.semi_axes
-            a, b, c = (dl * dl).sum(1), 2 * dl @ o, o @ o - 1.0
-            disc = b * b - 4 * a * c
-            sq = np.sqrt(np.maximum(disc, 0.0))
-            t0, t1 = (-b - sq) / (2 * a), (-b + sq) / (2 * a)
-            ok = disc > 0
-            intervals.append((np.where(ok, t0, np.inf), np.where(ok, t1, -np.inf)))
-        for _ in range(len(scene.cavities)):  # walk through overlapping cavities
-            for k, (t0, t1) in enumerate(intervals):
-                inside = (t0 <= t_now + 1e-9) & (t1 > t_now)
-                t_now = np.where(inside, t1, t_now)
-                hit_e = np.where(inside, k, hit_e)
+        for _ in range(len(scene.cavities)):  # walk on through overlapping cavities
+            inside = (t0 <= t_now + 1e-9) & (t1 > t_now)  # (E, N)
+            exit_t = np.where(inside, t1, -np.inf)
+            best = exit_t.argmax(0)
+            further = exit_t[best, np.arange(len(d))] > t_now
+            t_now = np.where(further, exit_t[best, np.arange(len(d))], t_now)
+            hit_e = np.where(further, best, hit_e)
         dist = np.where(hit_e >= 0, t_now, scene.background_distance)
-        # texture coordinates: longitude / latitude on each ellipsoid, in metres of arc
-        u = np.zeros(len(d))
-        v = np.zeros(len(d))
-        for k, e in enumerate(scene.cavities):
-            m = hit_e == k
-            p = e.local(origin + d[m] * t_now[m, None])
-            scale = float(e.semi_axes.mean())
-            u[m] = np.arctan2(p[:, 1], p[:, 0]) * scale + 0.05 * k
-            v[m] = np.arcsin(np.clip(p[:, 2], -1, 1)) * scale
+        # texture coordinates: longitude / latitude on the wall hit, in metres of arc
+        hit = origin + d * t_now[:, None]
+        k = np.maximum(hit_e, 0)
+        p = ((hit - cen[k])[:, None, :] @ rot[k])[:, 0, :] / axes[k]
+        scale = axes[k].mean(-1)
+        u = np.arctan2(p[:, 1], p[:, 0]) * scale + 0.05 * k
+        v = np.arcsin(np.clip(p[:, 2], -1, 1)) * scale
         tex_per_m = 20e3  # 20 px per mm of wall
         s = self.sensor
         half = (s.width // 2, s.height // 2)  # tissue is soft: sample it at half resolution
@@ -245,8 +248,9 @@ class EndoscopeRenderer:
             (s.width, s.height),
             interpolation=cv2.INTER_LINEAR,
         )
-        gain = cv2.multiply(light, self._lens)
-        out = cv2.multiply(img, cv2.merge([gain, gain, gain]), dtype=cv2.CV_32F)
+        # light in 8-bit fixed point (gain * 128, up to 1.99): one saturating multiply
+        gain = cv2.convertScaleAbs(cv2.multiply(light, self._lens), alpha=128.0)
+        out = cv2.multiply(img, cv2.merge([gain, gain, gain]), scale=1.0 / 128.0)
         if motion_px is not None:
             streak = np.asarray(motion_px, float) * st.exposure * s.width / self.output.width
             length = float(np.hypot(*streak))
@@ -254,10 +258,15 @@ class EndoscopeRenderer:
                 out = cv2.filter2D(out, -1, _line_kernel(streak))
         if st.noise_sigma > 0:
             noise = self._noise_bank[int(self._rng.integers(len(self._noise_bank)))]
-            shift = int(self._rng.integers(noise.shape[0]))
-            cv2.add(out[:shift], noise[-shift:] if shift else noise[:0], dst=out[:shift])
-            cv2.add(out[shift:], noise[: noise.shape[0] - shift], dst=out[shift:])
-        sensor = cv2.convertScaleAbs(np.maximum(out, 0.0, out=out))  # saturates at 255
+            shift = int(self._rng.integers(1, noise.shape[0]))
+            noisy = np.empty_like(out)
+            # a circular shift of the bank frame, added with saturation to 0..255
+            cv2.add(out[:shift], noise[-shift:], dst=noisy[:shift], dtype=cv2.CV_8U)
+            cv2.add(
+                out[shift:], noise[: noise.shape[0] - shift], dst=noisy[shift:], dtype=cv2.CV_8U
+            )
+            out = noisy
+        sensor = out
         o = self.output
         if (o.width, o.height) == (s.width, s.height):
             return sensor

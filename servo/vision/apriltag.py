@@ -42,7 +42,7 @@ class TagDetector:
         self,
         camera: CameraModel,
         tag_size: float | None = 3e-3,
-        quad_decimate: float = 1.0,
+        quad_decimate: float = 2.0,  # quads found at half resolution, edges refined at full
         threads: int = 1,
     ) -> None:
         self.camera = camera

@@ -1,0 +1,132 @@
+"""Camera model, interaction matrix, camera files, renderer basics."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from robot import kinematics as K
+from robot.meshes import static_circle_board
+from robot.params import RobotParams
+from servo.camera.model import (
+    default_camera,
+    interaction_matrix,
+    pixel_interaction_matrix,
+    translational_block,
+)
+from servo.camera.rosyaml import CameraFileError, camera_to_dict, load_camera, save_camera
+from servo.camera.sources import SimulatedCamera
+from servo.render.renderer import EndoscopeRenderer, RenderSettings, Scene
+from servo.render.textures import board_texture
+
+
+def _rot(rv: np.ndarray) -> np.ndarray:
+    import cv2
+
+    return cv2.Rodrigues(np.asarray(rv, float))[0]
+
+
+def test_default_intrinsics_match_the_papers_mpe() -> None:
+    cam = default_camera()
+    assert (cam.width, cam.height) == (710, 710)
+    # 2.6 mm seen at 20 mm spans 30 px at the image centre
+    px = cam.project(np.array([[-1.3e-3, 0, 0.02], [1.3e-3, 0, 0.02]]))
+    assert px[1, 0] - px[0, 0] == pytest.approx(30.0, rel=2e-3)
+    native = cam.scaled(400, 400)
+    assert native.fx == pytest.approx(130.01, rel=1e-4)
+
+
+def test_project_unproject_round_trip(rng: np.random.Generator) -> None:
+    cam = default_camera()
+    xy = rng.uniform(-1.0, 1.0, (500, 2))
+    z = rng.uniform(0.005, 0.05, 500)
+    pts = np.column_stack([xy * z[:, None], z])
+    px = cam.project(pts)
+    assert cam.in_field(px).mean() > 0.5
+    np.testing.assert_allclose(cam.unproject(px, z), pts, atol=1e-9)
+
+
+def test_interaction_matrix_against_finite_differences(rng: np.random.Generator) -> None:
+    cam = default_camera()
+    dt = 1e-6
+    for _ in range(20):
+        p = np.append(rng.uniform(-0.6, 0.6, 2) * 0.02, 0.02)
+        twist = rng.normal(size=6) * np.array([0.01, 0.01, 0.01, 0.3, 0.3, 0.3])
+        v, w = twist[:3], twist[3:]
+        # the camera moves by (v, w) dt: the point in the new camera frame
+        p_new = _rot(-w * dt) @ (p - v * dt)
+        fd = (cam.project(p_new[None]) - cam.project(p[None]))[0] / dt
+        px = cam.project(p[None])
+        lo = pixel_interaction_matrix(cam, px, p[2])[0]
+        np.testing.assert_allclose(lo @ twist, fd, rtol=2e-4, atol=1e-3)
+    lm = translational_block(interaction_matrix(np.zeros((1, 2)), 0.02))[0]
+    np.testing.assert_allclose(lm, [[-50, 0, 0], [0, -50, 0]])  # eq. (lo) at the centre
+
+
+def test_camera_file_round_trip(tmp_path: Path) -> None:
+    cam = default_camera("sheath")
+    save_camera(cam, tmp_path / "cam.yaml")
+    back = load_camera(tmp_path / "cam.yaml")
+    assert back.name == "sheath" and back.width == 710
+    np.testing.assert_allclose(back.K, cam.K)
+    np.testing.assert_allclose(back.dist, cam.dist)
+    assert yaml.safe_load((tmp_path / "cam.yaml").read_text())["distortion_model"] == "plumb_bob"
+
+
+@pytest.mark.parametrize(
+    ("change", "named"),
+    [
+        (lambda d: d["camera_matrix"].update(data=[1.0] * 8), "camera_matrix.*expected 9 numbers"),
+        (lambda d: d.pop("image_width"), "image_width: missing"),
+        (lambda d: d.update(distortion_model="fisheye9"), "distortion_model"),
+        (lambda d: d.update(lens="wide"), "lens: unknown"),
+        (lambda d: d["camera_matrix"]["data"].__setitem__(0, -5.0), "focal lengths"),
+    ],
+)
+def test_bad_camera_file_names_the_field(tmp_path: Path, change, named: str) -> None:
+    data = camera_to_dict(default_camera())
+    change(data)
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml.safe_dump(data))
+    with pytest.raises(CameraFileError, match=named):
+        load_camera(path)
+    path.write_text("image_width: [unclosed")
+    with pytest.raises(CameraFileError, match="not valid YAML"):
+        load_camera(path)
+
+
+def test_renderer_follows_pose_light_and_latency(params: RobotParams) -> None:
+    cam = default_camera()
+    scene = Scene(planes=[board_texture(static_circle_board(params))])
+    pose = K.camera_pose(np.zeros(6), params)
+    renderer = EndoscopeRenderer(cam, RenderSettings(noise_sigma=0.0, exposure=0.0))
+    a = renderer.render(pose, scene)
+    assert a.shape == (710, 710, 3) and a.dtype == np.uint8
+    moved = pose.copy()
+    moved[0, 3] += 1e-3
+    b = renderer.render(moved, scene)
+    assert np.abs(a.astype(int) - b).mean() > 1.0
+    dim = renderer.render(pose, scene, illumination=0.3)
+    assert dim.mean() < 0.5 * a.mean()
+    # the circular field: corners are black
+    assert a[:20, :20].max() == 0
+    # one frame of latency delivers the previous pose's image
+    poses = iter([pose, moved, moved])
+    sim = SimulatedCamera(cam, scene, lambda: next(poses), renderer, latency_frames=1)
+    first = sim.grab().image
+    second = sim.grab().image
+    np.testing.assert_array_equal(first, second)  # still the first pose
+    assert np.abs(sim.grab().image.astype(int) - b).max() == 0
+
+
+def test_motion_blur_softens_edges(params: RobotParams) -> None:
+    cam = default_camera()
+    scene = Scene(planes=[board_texture(static_circle_board(params))])
+    pose = K.camera_pose(np.zeros(6), params)
+    r = EndoscopeRenderer(cam, RenderSettings(noise_sigma=0.0))
+    sharp = r.render(pose, scene).astype(float)
+    blurred = r.render(pose, scene, motion_px=np.array([30.0, 0.0])).astype(float)
+    assert np.abs(np.diff(blurred, axis=1)).mean() < 0.8 * np.abs(np.diff(sharp, axis=1)).mean()

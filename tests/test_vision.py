@@ -1,0 +1,178 @@
+"""Vision on rendered frames: tag detection accuracy, markerless tracking, sources, calibration."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from app.cli import main
+from robot import kinematics as K
+from robot.meshes import static_circle_board
+from robot.params import RobotParams
+from servo.calibration import BoardSpec, CalibrationError
+from servo.camera.model import default_camera
+from servo.camera.rosyaml import load_camera
+from servo.camera.sources import CameraError, OpenCVCamera
+from servo.render.renderer import EndoscopeRenderer, RenderSettings, Scene
+from servo.render.textures import (
+    TexturedPlane,
+    board_texture,
+    checkerboard_texture,
+    tissue_texture,
+)
+from servo.vision.apriltag import TagDetector
+from servo.vision.patch_tracker import PatchTracker
+
+
+def _look(rot_vec: np.ndarray, pos: np.ndarray) -> np.ndarray:
+    t = np.eye(4)
+    t[:3, :3] = cv2.Rodrigues(np.asarray(rot_vec, float))[0]
+    t[:3, 3] = pos
+    return t
+
+
+def test_tag_centres_within_half_a_pixel_across_the_field(params: RobotParams) -> None:
+    cam = default_camera()
+    board = static_circle_board(params)
+    scene = Scene(planes=[board_texture(board)])
+    renderer = EndoscopeRenderer(cam, RenderSettings(seed=3))
+    det = TagDetector(cam)
+    straight = K.camera_pose(np.zeros(6), params)
+    errors, depths = [], []
+    for dx, dy, tilt in [
+        (0, 0, 0),
+        (4e-3, 0, 0.1),
+        (-5e-3, 3e-3, -0.15),
+        (2e-3, -6e-3, 0.2),
+        (-3e-3, -3e-3, 0.0),
+        (6e-3, 5e-3, -0.1),
+    ]:
+        pose = straight @ _look([tilt, -tilt / 2, 0.3 * tilt], [dx, dy, 0.0])
+        inv = np.linalg.inv(pose)
+        found = det.detect(renderer.render(pose, scene))
+        assert len(found) >= 5
+        for d in found:
+            marker = next(m for m in board.markers if m.tag_id == d.tag_id)
+            centre = inv[:3, :3] @ board.to_base(marker.centre[None])[0] + inv[:3, 3]
+            errors.append(np.linalg.norm(d.centre_px - cam.project(centre[None])[0]))
+            depths.append((d.depth, centre[2]))
+            # the pose: tag z points away from the camera, into the print (a 3 mm tag seen
+            # nearly frontally leaves IPPE's two planar solutions close: allow ~35 deg)
+            assert d.pose[:3, 2] @ np.array([0, 0, 1.0]) > 0.8
+    assert np.median(errors) <= 0.5
+    est, true = np.array(depths).T
+    np.testing.assert_allclose(est, true, rtol=0.05)
+
+
+def _tissue_plane(distance: float) -> TexturedPlane:
+    pose = np.eye(4)
+    pose[2, 3] = distance
+    tex = tissue_texture(512, seed=2)
+    tex = np.tile(tex, (3, 3, 1))  # 1536 px at 20 px/mm: 77 mm of wall
+    return TexturedPlane("wall", pose, (tex.shape[1] / 20e3, tex.shape[0] / 20e3), tex)
+
+
+def test_patch_tracker_follows_a_50px_motion_then_loses_it() -> None:
+    cam = default_camera()
+    plane = _tissue_plane(0.02)
+    scene = Scene(planes=[plane])
+    renderer = EndoscopeRenderer(cam, RenderSettings(seed=5))
+    tracker = PatchTracker(cam)
+    target = np.array([0.0, 0.0, 0.02])  # the wall point under the clicked pixel
+    pose = np.eye(4)
+    res = tracker.start(renderer.render(pose, scene), cam.project(target[None])[0])
+    assert res.state == "tracking"
+    step = 50.0 / 10 / cam.fx * 0.02  # camera shift per frame for ~5 px of image motion
+    errors = []
+    for k in range(1, 11):
+        pose[0, 3] = k * step
+        res = tracker.update(renderer.render(pose, scene))
+        assert res.state == "tracking" and res.confidence > 0.3
+        truth = cam.project((target - pose[:3, 3])[None])[0]
+        errors.append(np.linalg.norm(res.point_px - truth))
+    moved = np.linalg.norm(cam.project((target - pose[:3, 3])[None])[0] - cam.centre)
+    assert moved >= 49.0
+    assert max(errors) < 2.0
+    # keep moving until the patch leaves the circular field: an explicit, latched "lost"
+    for k in range(11, 200):
+        pose[0, 3] = k * step * 4
+        res = tracker.update(renderer.render(pose, scene))
+        if res.state == "lost":
+            break
+    assert res.state == "lost" and res.point_px is None
+    assert tracker.update(renderer.render(np.eye(4), scene)).state == "lost"
+
+
+def test_opencv_source_reads_a_video_file(tmp_path: Path) -> None:
+    path = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, (400, 400))
+    assert writer.isOpened()
+    for i in range(8):
+        frame = np.full((400, 400, 3), 20 * i, np.uint8)
+        cv2.putText(frame, str(i), (150, 250), cv2.FONT_HERSHEY_SIMPLEX, 4, (255, 255, 255), 8)
+        writer.write(frame)
+    writer.release()
+    cam = default_camera()
+    src = OpenCVCamera(str(path), cam, stale_after_s=0.15)
+    try:
+        import time
+
+        deadline = time.monotonic() + 5.0
+        while src.latest() is None and time.monotonic() < deadline:
+            time.sleep(0.01)
+        frame = src.latest()
+        assert frame is not None and frame.image.shape == (710, 710, 3)
+        while src.state == "ok" and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert src.state == "error" and "stopped" in src.error  # the file ended
+        assert src.latest().seq == 8
+    finally:
+        src.close()
+    assert src.state == "closed"
+    with pytest.raises(CameraError, match="could not be opened"):
+        OpenCVCamera(str(tmp_path / "missing.avi"), cam)
+
+
+def _render_calibration_images(folder: Path, n: int = 12) -> None:
+    cam = default_camera()
+    pose0 = np.eye(4)
+    pose0[2, 3] = 0.018
+    plane = checkerboard_texture(9, 6, 2e-3, pose0)
+    renderer = EndoscopeRenderer(cam, RenderSettings(seed=9, vignetting=0.2))
+    rng = np.random.default_rng(4)
+    for i in range(n):
+        tilt = rng.uniform(-0.35, 0.35, 3) * np.array([1, 1, 0.5])
+        # spread the views over the field: the periphery pins down the distortion
+        shift = [rng.uniform(-5e-3, 5e-3), rng.uniform(-5e-3, 5e-3), rng.uniform(-3e-3, 3e-3)]
+        board_pose = pose0 @ _look(tilt, shift)
+        img = renderer.render(np.eye(4), Scene(planes=[plane.with_pose(board_pose)]))
+        cv2.imwrite(str(folder / f"board_{i}.png"), img)
+
+
+def test_calibration_recovers_the_camera(tmp_path: Path, capsys) -> None:
+    _render_calibration_images(tmp_path)
+    blank = tmp_path / "blank.png"
+    cv2.imwrite(str(blank), np.zeros((710, 710, 3), np.uint8))
+    images = sorted(str(p) for p in tmp_path.glob("*.png"))
+    out = tmp_path / "camera.yaml"
+    assert main(["calibrate", *images, "--board", "checkerboard:9x6:2.0mm", "-o", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "skipped" in printed and "blank.png" in printed
+    cam, truth = load_camera(out), default_camera()
+    assert cam.fx == pytest.approx(truth.fx, rel=0.01)
+    assert cam.fy == pytest.approx(truth.fy, rel=0.01)
+    mean_err = float(printed.split("mean reprojection error ")[1].split(" px")[0])
+    assert mean_err <= 0.3
+
+
+def test_calibration_errors(tmp_path: Path) -> None:
+    with pytest.raises(CalibrationError, match="checkerboard:COLSxROWS"):
+        BoardSpec.parse("chessboard:9x6")
+    _render_calibration_images(tmp_path, n=2)
+    from servo.calibration import calibrate
+
+    with pytest.raises(CalibrationError, match="at least 4"):
+        calibrate(sorted(tmp_path.glob("*.png")), BoardSpec.parse("checkerboard:9x6:2.0mm"))
