@@ -54,42 +54,44 @@ class RigidTubeFile(_Section):
     outer_diameter_mm: _num(0.5, 20)
 
 
-class SheathFile(_Section):
-    bending_length_mm: _num(2, 200)
+class _SegmentFile(_Section):
+    """What both notched segments have: three cables at an offset, notch units, strokes."""
+
     cable_offset_mm: _num(0.05, 10)
-    outer_diameter_mm: _num(0.5, 20)
-    lumen_diameter_mm: _num(0.1, 20)
+    outer_diameter_mm: _num(0.3, 20)
     notch_units: Annotated[int, Field(ge=2, le=64, strict=True)]
-    max_bend_deg: _num(1, 270)
     cable_stroke_mm: _num(0.01, 50)
     cable_speed_mm_s: _num(0.01, 100)
 
     @model_validator(mode="after")
-    def _fits(self) -> SheathFile:
+    def _cables_inside(self) -> _SegmentFile:
         if self.cable_offset_mm >= self.outer_diameter_mm / 2:
             raise ValueError("cable_offset_mm must be inside the outer radius")
+        return self
+
+
+class SheathFile(_SegmentFile):
+    bending_length_mm: _num(2, 200)
+    lumen_diameter_mm: _num(0.1, 20)
+    max_bend_deg: _num(1, 270)
+
+    @model_validator(mode="after")
+    def _lumen_fits(self) -> SheathFile:
         if self.lumen_diameter_mm >= self.outer_diameter_mm:
             raise ValueError("lumen_diameter_mm must be below outer_diameter_mm")
         return self
 
 
-class EndoscopeFile(_Section):
+class EndoscopeFile(_SegmentFile):
     extension_min_mm: _num(0, 200)
     extension_max_mm: _num(0.1, 200)
     extension_speed_mm_s: _num(0.1, 200)
-    cable_offset_mm: _num(0.05, 10)
-    outer_diameter_mm: _num(0.3, 20)
-    notch_units: Annotated[int, Field(ge=2, le=64, strict=True)]
     max_curvature_deg_per_mm: _num(0.01, 90)
-    cable_stroke_mm: _num(0.01, 50)
-    cable_speed_mm_s: _num(0.01, 100)
 
     @model_validator(mode="after")
-    def _fits(self) -> EndoscopeFile:
+    def _ordered(self) -> EndoscopeFile:
         if self.extension_max_mm <= self.extension_min_mm:
             raise ValueError("extension_max_mm must be greater than extension_min_mm")
-        if self.cable_offset_mm >= self.outer_diameter_mm / 2:
-            raise ValueError("cable_offset_mm must be inside the outer radius")
         return self
 
 

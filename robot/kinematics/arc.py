@@ -121,23 +121,19 @@ def arc_derivatives(
         d22 = -(g2 * a * t2 + 2 * f2 * a)  # d/da (1 - f2 t^2)
         return d00, d01, d02, d11, d12, d22
 
-    a00, a01, a02, a11, a12, a22 = d_rot(u, v)
-    dR_du = np.stack(
-        [
-            np.stack([a00, a01, a02], -1),
-            np.stack([a01, a11, a12], -1),
-            np.stack([-a02, -a12, a22], -1),
-        ],
-        -2,
-    )
+    def assemble(d00, d01, d02, d11, d12, d22) -> np.ndarray:
+        # R has R10 = R01, R20 = -R02, R21 = -R12: so do its derivatives
+        return np.stack(
+            [
+                np.stack([d00, d01, d02], -1),
+                np.stack([d01, d11, d12], -1),
+                np.stack([-d02, -d12, d22], -1),
+            ],
+            -2,
+        )
+
+    dR_du = assemble(*d_rot(u, v))
     # with (a, b) = (v, u): d00 is d/dv of R11, d11 of R00, d02 of R12, d12 of R02.
     b11, b01, b12, b00, b02, b22 = d_rot(v, u)
-    dR_dv = np.stack(
-        [
-            np.stack([b00, b01, b02], -1),
-            np.stack([b01, b11, b12], -1),
-            np.stack([-b02, -b12, b22], -1),
-        ],
-        -2,
-    )
+    dR_dv = assemble(b00, b01, b02, b11, b12, b22)
     return dp_du, dp_dv, dp_dl, dR_du, dR_dv
