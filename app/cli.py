@@ -31,6 +31,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(args.handler(args) or 0)
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:  # output piped into head & co.
+        sys.stderr.close()
+        return 0
     except ValueError as err:  # bad files and inputs: a clear message, no traceback
         print(f"microneuro {args.command}: error: {err}", file=sys.stderr)
         return 2

@@ -70,25 +70,38 @@ def shape_functions(
     return f1, f2, g1, g2
 
 
+def _sym3(
+    d00: np.ndarray,
+    d01: np.ndarray,
+    d02: np.ndarray,
+    d11: np.ndarray,
+    d12: np.ndarray,
+    d22: np.ndarray,
+) -> np.ndarray:
+    """(..., 3, 3) with the arc rotation's pattern: [[a, b, c], [b, d, e], [-c, -e, f]]."""
+    out = np.empty((*np.shape(d00), 3, 3))
+    out[..., 0, 0], out[..., 0, 1], out[..., 0, 2] = d00, d01, d02
+    out[..., 1, 0], out[..., 1, 1], out[..., 1, 2] = d01, d11, d12
+    out[..., 2, 0], out[..., 2, 1], out[..., 2, 2] = -d02, -d12, d22
+    return out
+
+
 def arc_rotation(u: np.ndarray, v: np.ndarray, f1: np.ndarray, f2: np.ndarray) -> np.ndarray:
     """Rotation at the end of the arc, shape (..., 3, 3)."""
     uu, vv, uv = u * u, v * v, u * v
-    return np.stack(
-        [
-            np.stack([1 - f2 * uu, -f2 * uv, f1 * u], -1),
-            np.stack([-f2 * uv, 1 - f2 * vv, f1 * v], -1),
-            np.stack([-f1 * u, -f1 * v, 1 - f2 * (uu + vv)], -1),
-        ],
-        -2,
-    )
+    return _sym3(1 - f2 * uu, -f2 * uv, f1 * u, 1 - f2 * vv, f1 * v, 1 - f2 * (uu + vv))
 
 
-def arc_transform(u: np.ndarray, v: np.ndarray, length: np.ndarray) -> np.ndarray:
-    """Homogeneous transform from the arc's base to its end, shape (..., 4, 4)."""
+def arc_transform(
+    u: np.ndarray, v: np.ndarray, length: np.ndarray, shapes: tuple | None = None
+) -> np.ndarray:
+    """Homogeneous transform from the arc's base to its end, shape (..., 4, 4).
+
+    ``shapes`` may pass precomputed ``shape_functions(u, v)`` (f1, f2 first)."""
     u, v, length = np.broadcast_arrays(
         np.asarray(u, float), np.asarray(v, float), np.asarray(length, float)
     )
-    f1, f2 = shape_functions(u, v, derivatives=False)
+    f1, f2 = shapes[:2] if shapes is not None else shape_functions(u, v, derivatives=False)
     t = np.zeros((*u.shape, 4, 4))
     t[..., :3, :3] = arc_rotation(u, v, f1, f2)
     t[..., 0, 3] = length * u * f2
@@ -99,19 +112,23 @@ def arc_transform(u: np.ndarray, v: np.ndarray, length: np.ndarray) -> np.ndarra
 
 
 def arc_derivatives(
-    u: np.ndarray, v: np.ndarray, length: np.ndarray
+    u: np.ndarray, v: np.ndarray, length: np.ndarray, shapes: tuple | None = None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Derivatives of the arc's end position and rotation.
 
     Returns (dp_du, dp_dv, dp_dL) each (..., 3) and (dR_du, dR_dv) each (..., 3, 3).
     """
-    f1, f2, g1, g2 = shape_functions(u, v)
+    f1, f2, g1, g2 = shapes if shapes is not None else shape_functions(u, v)
     uu, vv, uv, t2 = u * u, v * v, u * v, u * u + v * v
-    dp_du = length[..., None] * np.stack([f2 + uu * g2, uv * g2, u * g1], -1)
-    dp_dv = length[..., None] * np.stack([uv * g2, f2 + vv * g2, v * g1], -1)
-    dp_dl = np.stack([u * f2, v * f2, f1], -1)
+    n = np.shape(u)
+    dp_du, dp_dv, dp_dl = np.empty((*n, 3)), np.empty((*n, 3)), np.empty((*n, 3))
+    dp_du[..., 0], dp_du[..., 1], dp_du[..., 2] = f2 + uu * g2, uv * g2, u * g1
+    dp_dv[..., 0], dp_dv[..., 1], dp_dv[..., 2] = uv * g2, f2 + vv * g2, v * g1
+    dp_du *= np.asarray(length)[..., None]
+    dp_dv *= np.asarray(length)[..., None]
+    dp_dl[..., 0], dp_dl[..., 1], dp_dl[..., 2] = u * f2, v * f2, f1
 
-    def d_rot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    def d_rot(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, ...]:
         # derivative w.r.t. a of R written with (a, b) = (u, v); the (v, u) case is its mirror.
         d00 = -(g2 * a**3 + 2 * f2 * a)  # d/da (1 - f2 a^2)
         d01 = -(g2 * a * a * b + f2 * b)  # d/da (-f2 a b)
@@ -121,19 +138,8 @@ def arc_derivatives(
         d22 = -(g2 * a * t2 + 2 * f2 * a)  # d/da (1 - f2 t^2)
         return d00, d01, d02, d11, d12, d22
 
-    def assemble(d00, d01, d02, d11, d12, d22) -> np.ndarray:
-        # R has R10 = R01, R20 = -R02, R21 = -R12: so do its derivatives
-        return np.stack(
-            [
-                np.stack([d00, d01, d02], -1),
-                np.stack([d01, d11, d12], -1),
-                np.stack([-d02, -d12, d22], -1),
-            ],
-            -2,
-        )
-
-    dR_du = assemble(*d_rot(u, v))
+    dR_du = _sym3(*d_rot(u, v))
     # with (a, b) = (v, u): d00 is d/dv of R11, d11 of R00, d02 of R12, d12 of R02.
     b11, b01, b12, b00, b02, b22 = d_rot(v, u)
-    dR_dv = assemble(b00, b01, b02, b11, b12, b22)
+    dR_dv = _sym3(b00, b01, b02, b11, b12, b22)
     return dp_du, dp_dv, dp_dl, dR_du, dR_dv

@@ -23,7 +23,7 @@ from typing import Literal
 
 import numpy as np
 
-from robot.kinematics.arc import arc_derivatives, arc_transform
+from robot.kinematics.arc import arc_derivatives, arc_transform, shape_functions
 from robot.kinematics.maps import dphi_dxi, dxi_dphi, dxi_dq, xi_from_phi, xi_from_q
 from robot.params import RobotParams
 
@@ -87,8 +87,9 @@ def position_jacobian_xi(
     d = _offset(params, camera)
     zero = np.zeros(xi.shape[:-1])
     ls = params.sheath_length + zero
-    ps_u, ps_v, _, Rs_u, Rs_v = arc_derivatives(xi[..., 1], xi[..., 2], ls)
-    rs = arc_transform(xi[..., 1], xi[..., 2], ls)[..., :3, :3]
+    sh_s = shape_functions(xi[..., 1], xi[..., 2])
+    ps_u, ps_v, _, Rs_u, Rs_v = arc_derivatives(xi[..., 1], xi[..., 2], ls, sh_s)
+    rs = arc_transform(xi[..., 1], xi[..., 2], ls, sh_s)[..., :3, :3]
     c = np.stack([zero, zero - d, zero], -1)  # camera offset in its tip frame
     jac = np.zeros((*xi.shape[:-1], 3, 6))
     jac[..., 2, 0] = 1.0
@@ -96,9 +97,10 @@ def position_jacobian_xi(
         jac[..., :, 1] = ps_u + np.einsum("...ij,...j->...i", Rs_u, c)
         jac[..., :, 2] = ps_v + np.einsum("...ij,...j->...i", Rs_v, c)
         return jac
-    te = arc_transform(xi[..., 4], xi[..., 5], xi[..., 3])
+    sh_e = shape_functions(xi[..., 4], xi[..., 5])
+    te = arc_transform(xi[..., 4], xi[..., 5], xi[..., 3], sh_e)
     pe, re = te[..., :3, 3], te[..., :3, :3]
-    pe_u, pe_v, pe_l, Re_u, Re_v = arc_derivatives(xi[..., 4], xi[..., 5], xi[..., 3])
+    pe_u, pe_v, pe_l, Re_u, Re_v = arc_derivatives(xi[..., 4], xi[..., 5], xi[..., 3], sh_e)
     tail = pe + np.einsum("...ij,...j->...i", re, c)  # inner arc + camera, in the sheath tip
     jac[..., :, 1] = ps_u + np.einsum("...ij,...j->...i", Rs_u, tail)
     jac[..., :, 2] = ps_v + np.einsum("...ij,...j->...i", Rs_v, tail)
