@@ -59,7 +59,7 @@ def _backbone_point(params: RobotParams, phi: np.ndarray, body: str, s: float) -
 @pytest.mark.parametrize("phi", CONFIGS[1:])
 def test_centreline_follows_the_kinematics(params: RobotParams, phi: np.ndarray) -> None:
     mesh = RobotMesh(params)
-    topo = mesh.topologies()
+    topo = mesh.topologies
     frames = mesh.ring_frames_phi(phi)
     for body, length in (("sheath", params.sheath_length), ("endoscope", phi[3])):
         verts = topo[body].vertices(frames[body])

@@ -28,7 +28,7 @@ def robot_sections(params: RobotParams, n: int) -> list[Timing]:
         time_call("plant: one 30 Hz frame", lambda: plant.step(q[next(k) % 1000], 1 / 30), n)
     )
     mesh = RobotMesh(params)
-    topo = mesh.topologies()
+    topo = mesh.topologies
 
     def update_mesh() -> None:
         frames = mesh.ring_frames_phi(phis[next(k) % 1000])

@@ -8,6 +8,7 @@ unit's arc). Both give the same number of rings per body, so one skinned mesh se
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import trimesh
@@ -69,7 +70,9 @@ class RobotMesh:
             "sheath_camera": CAMERA_RADIUS,
         }
 
+    @cached_property
     def topologies(self) -> dict[str, TubeTopology]:
+        """Faces and ring polygons of every body, built once."""
         return {b: TubeTopology.build(self.rings[b], self.radii[b], self.sides) for b in BODIES}
 
     # ---- ring frames --------------------------------------------------------------------
@@ -105,7 +108,7 @@ class RobotMesh:
     # ---- vertices -----------------------------------------------------------------------
     def trimesh(self, frames: dict[str, np.ndarray]) -> dict[str, trimesh.Trimesh]:
         """One trimesh per body (each watertight)."""
-        topo = self.topologies()
+        topo = self.topologies
         return {
             b: trimesh.Trimesh(topo[b].vertices(frames[b]), topo[b].faces, process=False)
             for b in BODIES

@@ -69,10 +69,6 @@ class HysteresisLoop:
     area_deg2: float  # area enclosed by the loop
     width_deg: float  # largest gap between the loading and unloading branches
 
-    @property
-    def width(self) -> float:
-        return self.width_deg
-
 
 def hysteresis_loop(
     params: RobotParams,

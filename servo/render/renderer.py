@@ -89,6 +89,7 @@ class EndoscopeRenderer:
         px = np.stack([gx, gy], -1).reshape(-1, 2)
         self._xy = s.normalise(px).astype(np.float32).reshape(-1, 1, 2)  # undistorted rays
         self._coarse_px, self._coarse_rays = _coarse_grid(s)
+        self._coarse_xy = self._coarse_rays[..., :2].reshape(-1, 1, 2).astype(np.float32)
         r = np.hypot(gx - s.cx, gy - s.cy)
         radius = s.field_radius_px or np.inf
         edge = np.clip((radius - r) / 1.5, 0.0, 1.0)  # soft rim of the circular field
@@ -181,7 +182,7 @@ class EndoscopeRenderer:
         denom = ray @ n
         depth = (n @ t) / np.where(np.abs(denom) > 1e-12, denom, np.nan)
         front = depth > 0
-        tex = cv2.perspectiveTransform(self._coarse_xy(), g).reshape(-1, 2)
+        tex = cv2.perspectiveTransform(self._coarse_xy, g).reshape(-1, 2)
         th, tw = plane.texture.shape[:2]
         on = front & (tex[:, 0] >= 0) & (tex[:, 1] >= 0) & (tex[:, 0] < tw) & (tex[:, 1] < th)
         dist[on] = np.minimum(dist[on], (depth * np.linalg.norm(ray, axis=1))[on])
@@ -219,9 +220,6 @@ class EndoscopeRenderer:
             plane.texture, maps, None, cv2.INTER_LINEAR, dst=roi, borderMode=cv2.BORDER_TRANSPARENT
         )
         img[r0:r1, c0:c1] = roi
-
-    def _coarse_xy(self) -> np.ndarray:
-        return self._coarse_rays[..., :2].reshape(-1, 1, 2).astype(np.float32)
 
     # ---- the frame ----------------------------------------------------------------------
     def render(
