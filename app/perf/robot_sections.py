@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 from app.perf.timing import Timing, time_call
 from robot import kinematics as K
 from robot.meshes import RobotMesh
@@ -23,7 +25,7 @@ def robot_sections(params: RobotParams, n: int) -> list[Timing]:
         ),
     ]
     plant = Plant(params, load_plant_config())
-    k = iter(range(10**9))
+    k = itertools.count()
     out.append(
         time_call("plant: one 30 Hz frame", lambda: plant.step(q[next(k) % 1000], 1 / 30), n)
     )

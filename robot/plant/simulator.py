@@ -151,7 +151,7 @@ class Plant:
         return sol, bends
 
     def _solve(self) -> None:
-        tr, _p = self.truth, self.params
+        tr = self.truth
         self._dir_prev = self._direction.copy()
         pull = -self._eff[[1, 2, 3, 5, 6, 7]]
         sol_s, self._bends_s = self._segment(

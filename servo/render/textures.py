@@ -69,29 +69,24 @@ def board_texture(board: Board, px_per_mm: float = 16.0) -> TexturedPlane:
             img, [pts], False, (90, 60, 50), max(1, round(0.25 * px_per_mm)), cv2.LINE_AA, shift
         )
     for m in board.markers:
-        cells_px = max(1, round(m.size * s / TAG_CELLS))
-        tag = tag_image(m.tag_id, cells_px)
-        # exact metric size: resample the crisp tag onto the board's pixel grid
-        side = m.size * s
-        x0, y0 = to_px(np.atleast_2d(m.centre))[0] - side / 2 + 0.5
-        a = np.array(
-            [
-                [side / tag.shape[1], 0, x0 - 0.5 + 0.5 * side / tag.shape[1]],
-                [0, side / tag.shape[0], y0 - 0.5 + 0.5 * side / tag.shape[0]],
-            ]
-        )
-        # one white cell of quiet zone around the tag
-        pad = side / TAG_CELLS
+        tag = tag_image(m.tag_id, max(1, round(m.size * s / TAG_CELLS)))
+        side = m.size * s  # exact metric size, resampled onto the board's pixel grid
+        x0, y0 = to_px(np.atleast_2d(m.centre))[0] - side / 2 + 0.5  # the tag's left/top edge
+        pad = side / TAG_CELLS  # one white cell of quiet zone around the tag
         c0, r0 = max(0, int(x0 - pad)), max(0, int(y0 - pad))
         c1, r1 = min(w, int(np.ceil(x0 + side + pad))), min(h, int(np.ceil(y0 + side + pad)))
-        img[r0:r1, c0:c1] = 250
+        sx, sy = side / tag.shape[1], side / tag.shape[0]
+        # tag pixel centre j lands at edge coordinate x0 + (j + 0.5) sx, i.e. pixel x0 + ... - 0.5
+        a = np.array([[sx, 0, x0 - 0.5 + 0.5 * sx - c0], [0, sy, y0 - 0.5 + 0.5 * sy - r0]])
         warped = cv2.warpAffine(
-            tag, a, (w, h), flags=cv2.INTER_AREA, borderMode=cv2.BORDER_CONSTANT, borderValue=255
+            tag,
+            a,
+            (c1 - c0, r1 - r0),
+            flags=cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=250,
         )
-        mask = np.zeros((h, w), np.uint8)
-        cv2.warpAffine(np.full_like(tag, 255), a, (w, h), dst=mask, flags=cv2.INTER_NEAREST)
-        region = mask > 0
-        img[region] = np.repeat(np.minimum(warped[region], 250)[:, None], 3, axis=1)
+        img[r0:r1, c0:c1] = np.minimum(warped, 250)[..., None]
     img = cv2.GaussianBlur(img, (0, 0), 0.6)  # print and paper, and a little anti-aliasing
     return TexturedPlane(board.name, board.pose, board.size, img)
 
