@@ -7,9 +7,9 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from app.commands import calibrate, demo, params_cmd, perf
+from app.commands import bench, calibrate, demo, params_cmd, perf
 
-COMMANDS = (calibrate, demo, params_cmd, perf)
+COMMANDS = (bench, calibrate, demo, params_cmd, perf)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -27,11 +27,11 @@ def camera_twist_jacobian(
     """(6, 8): the camera's twist in its own frame per unit actuator motion (central
     differences of the pose, all 16 evaluations in one vectorised call)."""
     q = np.asarray(q, float)
-    steps = np.concatenate([np.eye(8), -np.eye(8)]) * h
+    steps = np.concatenate([np.eye(8), -np.eye(8), np.zeros((1, 8))]) * h
     poses = K.camera_pose(K.configuration(q + steps, params), params, camera)
-    rot = K.camera_pose(K.configuration(q, params), params, camera)[:3, :3]
-    dp = (poses[:8, :3, 3] - poses[8:, :3, 3]) / (2 * h)  # (8, 3) base frame
-    dr = (poses[:8, :3, :3] - poses[8:, :3, :3]) / (2 * h)  # (8, 3, 3)
+    rot = poses[16, :3, :3]
+    dp = (poses[:8, :3, 3] - poses[8:16, :3, 3]) / (2 * h)  # (8, 3) base frame
+    dr = (poses[:8, :3, :3] - poses[8:16, :3, :3]) / (2 * h)  # (8, 3, 3)
     w_hat = rot.T @ dr  # skew-symmetric: the angular velocity in the camera frame
     w = np.stack([w_hat[:, 2, 1], w_hat[:, 0, 2], w_hat[:, 1, 0]], -1)
     return np.concatenate([(dp @ rot).T, w.T])

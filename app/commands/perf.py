@@ -7,6 +7,7 @@ import json
 import platform
 
 from app.perf.robot_sections import robot_sections
+from app.perf.servo_sections import servo_sections
 from app.perf.vision_sections import vision_sections
 from robot.params import load
 
@@ -23,7 +24,17 @@ def run(args: argparse.Namespace) -> int:
     if args.cycles < 1:
         raise ValueError("--cycles must be at least 1")
     params = load(args.params)
-    timings = robot_sections(params, args.cycles) + vision_sections(params, args.cycles)
+    timings = (
+        robot_sections(params, args.cycles)
+        + vision_sections(params, args.cycles)
+        + servo_sections(params, args.cycles)
+    )
+    by_name = {t.name: t for t in timings}
+    fast, naive = (
+        by_name["mpc: solve (built once, warm)"],
+        by_name["mpc: naive (Opti rebuilt each step)"],
+    )
+    ratio = naive.median_ms / fast.median_ms
     if args.json:
         print(
             json.dumps(
@@ -35,4 +46,5 @@ def run(args: argparse.Namespace) -> int:
     print(f"{'stage':38s} {'n':>6s} {'median ms':>10s} {'p99 ms':>10s}")
     for t in timings:
         print(t.row())
+    print(f"naive MPC (rebuilt every step) / built once: {ratio:.1f}x (medians, same run)")
     return 0

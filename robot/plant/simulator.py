@@ -23,7 +23,7 @@ from robot.plant.truth import PlantTruth, draw_truth
 
 _CABLES_S = slice(1, 4)
 _CABLES_E = slice(5, 8)
-MAX_SUBSTEP_S = 0.02  # quasi-static mechanics; the lag is integrated exactly
+MAX_SUBSTEP_S = 0.034  # one step per 30 Hz frame: quasi-static mechanics, exact lag
 
 
 def _rz(angle: float) -> np.ndarray:

@@ -16,6 +16,7 @@ Nothing of the scene's truth leaves the renderer but the image.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import cv2
@@ -58,6 +59,29 @@ def _coarse_grid(model: CameraModel) -> tuple[np.ndarray, np.ndarray]:
     return px.reshape(COARSE, COARSE, 2), rays
 
 
+def _sensor_rays(s: CameraModel) -> np.ndarray:
+    key = (s.width, s.height, s.fx, s.fy, s.cx, s.cy, tuple(np.asarray(s.dist, float)))
+    return _sensor_rays_cached(key)
+
+
+@functools.lru_cache(maxsize=4)
+def _sensor_rays_cached(key: tuple) -> np.ndarray:
+    """Undistorted rays of every sensor pixel, computed once per camera (0.3 s each)."""
+    w, h, fx, fy, cx, cy, dist = key
+    cam = CameraModel("rays", w, h, fx, fy, cx, cy, np.array(dist))
+    gx, gy = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h))
+    rays = cam.normalise(np.stack([gx, gy], -1).reshape(-1, 2)).astype(np.float32)
+    rays.flags.writeable = False
+    return rays.reshape(-1, 1, 2)
+
+
+@functools.lru_cache(maxsize=4)
+def _tissue(size: int, seed: int) -> np.ndarray:
+    tex = tissue_texture(size, seed)
+    tex.flags.writeable = False
+    return tex
+
+
 def _line_kernel(streak: np.ndarray) -> np.ndarray:
     """Normalised line kernel along ``streak`` (dx, dy) pixels, at most 31 px long."""
     length = min(float(np.hypot(*streak)), 31.0)
@@ -86,8 +110,7 @@ class EndoscopeRenderer:
         self.settings = settings or RenderSettings()
         s = self.sensor
         gx, gy = np.meshgrid(np.arange(s.width, dtype=np.float64), np.arange(s.height))
-        px = np.stack([gx, gy], -1).reshape(-1, 2)
-        self._xy = s.normalise(px).astype(np.float32).reshape(-1, 1, 2)  # undistorted rays
+        self._xy = _sensor_rays(s)  # undistorted ray of every pixel (N, 1, 2)
         self._coarse_px, self._coarse_rays = _coarse_grid(s)
         self._coarse_xy = self._coarse_rays[..., :2].reshape(-1, 1, 2).astype(np.float32)
         r = np.hypot(gx - s.cx, gy - s.cy)
@@ -95,7 +118,7 @@ class EndoscopeRenderer:
         edge = np.clip((radius - r) / 1.5, 0.0, 1.0)  # soft rim of the circular field
         rel = np.clip(r / (radius if np.isfinite(radius) else s.width / 2), 0, 1)
         self._lens = (edge * (1.0 - self.settings.vignetting * rel**2)).astype(np.float32)
-        self._tissue = tissue_texture(512, self.settings.seed)
+        self._tissue = _tissue(512, self.settings.seed)
         self._rng = np.random.default_rng(self.settings.seed)
         # sensor noise: a bank of pre-drawn frames, picked, flipped and shifted per frame
         # (drawing 480k normals per frame would cost more than the whole render)

@@ -59,16 +59,28 @@ class TagDetector:
         # z into the print: bottom-left, bottom-right, top-right, top-left
         self._object = np.array([[-h, h, 0], [h, h, 0], [h, -h, 0], [-h, -h, 0]], np.float64)
 
-    def detect(self, image: np.ndarray) -> list[Detection]:
+    def detect(
+        self, image: np.ndarray, roi: tuple[int, int, int, int] | None = None
+    ) -> list[Detection]:
+        """Tags in ``image``; ``roi = (x0, y0, x1, y1)`` searches only that window (a tracked
+        tag's neighbourhood: a fraction of the full frame's cost)."""
         grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
         if grey.dtype != np.uint8:
             raise ValueError(f"expected an 8-bit image, got {grey.dtype}")
+        x0 = y0 = 0
+        if roi is not None:
+            h, w = grey.shape
+            x0, y0 = max(0, int(roi[0])), max(0, int(roi[1]))
+            x1, y1 = min(w, int(roi[2])), min(h, int(roi[3]))
+            if x1 - x0 < 16 or y1 - y0 < 16:
+                return []
+            grey = np.ascontiguousarray(grey[y0:y1, x0:x1])
         out = []
         cam = self.camera
         for d in self._det.detect(grey):
             # pupil-apriltags puts pixel centres at +0.5 (the image's corner is 0, 0); ours are
             # at integers, as in OpenCV
-            corners = np.asarray(d.corners, float) - 0.5
+            corners = np.asarray(d.corners, float) - 0.5 + np.array([x0, y0])
             xy = cam.normalise(corners)
             centre = cam.project(np.append(_diagonal_centre(xy), 1.0)[None])[0]
             pose, depth = None, None

@@ -1,0 +1,90 @@
+"""``microneuro bench``: the paper's four experiments in simulation, controllers side by side.
+
+Each scenario runs headless (image pipeline included) for every controller and seed; the table
+gives medians over seeds next to the paper's reported numbers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from robot.params import load
+from servo.scenarios.bench import ScenarioResult, run_scenario
+from servo.scenarios.metrics import PAPER
+from servo.scenarios.schema import load_scenario, shipped
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bench", help="run the paper's experiments in simulation")
+    p.add_argument("scenarios", nargs="*", help=f"names ({', '.join(shipped())}) or TOML files")
+    p.add_argument("--controller", default="mpc,ibvs", help="mpc, ibvs or both (comma list)")
+    p.add_argument(
+        "--jacobian",
+        choices=["analytic", "blend", "broyden"],
+        help="Jacobian update (default: the scenario's)",
+    )
+    p.add_argument("--seeds", type=int, default=1, help="plant seeds per scenario")
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.add_argument("--plots", type=Path, help="write PNG figures here")
+    p.add_argument("--short", type=float, help="cut every trial to this many seconds")
+    p.add_argument("--params", help="device parameter TOML")
+    p.set_defaults(handler=run)
+
+
+def _median(results: list[ScenarioResult]) -> dict[str, float]:
+    """Median over seeds of each metric (NaN where no seed has a value)."""
+    keys = sorted({k for r in results for k in r.metrics})
+    out = {}
+    for k in keys:
+        vals = np.array([r.metrics.get(k, np.nan) for r in results], float)
+        out[k] = float(np.median(vals[np.isfinite(vals)])) if np.isfinite(vals).any() else np.nan
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.seeds < 1:
+        raise ValueError("--seeds must be at least 1")
+    params = load(args.params)
+    names = args.scenarios or shipped()
+    controllers = [c.strip() for c in args.controller.split(",") if c.strip()]
+    for c in controllers:
+        if c not in ("mpc", "ibvs"):
+            raise ValueError(f"--controller: unknown controller {c!r} (mpc or ibvs)")
+    report = []
+    for name in names:
+        sc = load_scenario(name)
+        for ctrl in controllers:
+            results = [
+                run_scenario(sc, params, ctrl, seed, args.jacobian, args.short)
+                for seed in range(args.seeds)
+            ]
+            row = {
+                "scenario": sc.name,
+                "controller": ctrl,
+                "jacobian": results[0].jacobian,
+                "seeds": args.seeds,
+                "median": _median(results),
+                "paper": PAPER.get(sc.name, {}),
+            }
+            report.append(row)
+            if args.plots:
+                from app.commands.bench_plots import plot_result
+
+                plot_result(results[0], sc, args.plots)
+            if not args.json:
+                print(
+                    f"{sc.name:8s} {ctrl:5s} ({row['jacobian']}, median of {args.seeds}): "
+                    + ", ".join(f"{k} {v:.2f}" for k, v in row["median"].items()),
+                    flush=True,
+                )
+                if row["paper"]:
+                    print(
+                        "         paper: " + ", ".join(f"{k} {v}" for k, v in row["paper"].items())
+                    )
+    if args.json:
+        print(json.dumps(report, indent=2))
+    return 0

@@ -1,0 +1,78 @@
+"""Which Jacobian the controller gets each step: analytic, the paper's blend, or measured.
+
+* ``analytic``: J(k) from the kinematics at the measured q, eq. (jacobian).
+* ``blend``: eq. (analyticalJ), J_hat(k) = (1 - w) J(k) + w J_hat(k-1).
+* ``broyden``: the analytic J(k) plus a correction D learnt online by a guarded Broyden rank-one
+  update from the observed feature change and the measured actuator change, so the estimate
+  keeps the model's structure as the configuration changes and learns what the model gets
+  wrong (the plant's stretch, friction, coupling, errors).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from robot.params import RobotParams
+from servo.camera.model import CameraModel
+from servo.jacobian import BlendedJacobian, BroydenJacobian, image_jacobian
+
+UpdateMode = Literal["analytic", "blend", "broyden"]
+
+
+@dataclass
+class JacobianEstimator:
+    params: RobotParams
+    camera_model: CameraModel
+    mode: UpdateMode = "broyden"
+    camera: str = "inner"
+    broyden_alpha: float = 0.1
+    broyden_min_step: float = 1e-5  # [m] of actuator motion between frames
+    max_correction: float = 0.5  # |D| at most this fraction of |J(k)| (Frobenius)
+    forgetting: float = 0.98  # D decays each step: what hysteresis taught it fades
+    weight: float = 0.0  # the blend's w (recorded for the console and sessions)
+    _blend: BlendedJacobian | None = field(default=None, repr=False)
+    _correction: BroydenJacobian | None = field(default=None, repr=False)
+    _last_analytic: np.ndarray | None = field(default=None, repr=False)
+
+    def analytic(self, q: np.ndarray, feature: np.ndarray, depth: float) -> np.ndarray:
+        return image_jacobian(
+            q, self.params, self.camera_model, feature.reshape(-1, 2), depth, self.camera
+        )  # type: ignore[arg-type]
+
+    def estimate(
+        self, q: np.ndarray, feature: np.ndarray, goal: np.ndarray, depth: float
+    ) -> np.ndarray:
+        j = self.analytic(q, feature, depth)
+        self._last_analytic = j
+        if self.mode == "analytic":
+            return j
+        if self.mode == "blend":
+            if self._blend is None:
+                self._blend = BlendedJacobian(self.camera_model.fx)
+            out = self._blend.update(j, feature, goal)
+            self.weight = self._blend.weight
+            return out
+        if self._correction is None:
+            self._correction = BroydenJacobian(
+                np.zeros_like(j), alpha=self.broyden_alpha, min_step=self.broyden_min_step
+            )
+        d = self._correction.estimate * self.forgetting
+        cap = self.max_correction * np.linalg.norm(j)
+        if np.linalg.norm(d) > cap:  # hysteresis and reversals can mislead the update
+            d = d * (cap / np.linalg.norm(d))
+        self._correction.estimate = d
+        return j + d
+
+    def observe(self, dq: np.ndarray, ds: np.ndarray) -> None:
+        """The measured actuator change and the feature change it caused (broyden only)."""
+        if self.mode != "broyden" or self._correction is None or self._last_analytic is None:
+            return
+        ds = np.asarray(ds, float)
+        if np.linalg.norm(ds) < self._correction.min_feature_px:
+            self._correction.rejected += 1  # within the detection noise
+            return
+        residual = ds - self._last_analytic @ np.asarray(dq, float)
+        self._correction.update(dq, residual)  # D dq should explain what J(k) dq did not

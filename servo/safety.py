@@ -1,0 +1,96 @@
+"""The safety layer every actuator command passes on its way to the driver, whatever made it
+(MPC, IBVS, teleoperation): finite values only, zero-sum cables, actuator and bend limits,
+rate limits, and an optional workspace box for the camera.
+
+``SafetyLayer.filter(q_now, q_cmd, dt)`` returns the command that may be sent and what was
+changed, with reasons. A non-finite command is replaced by holding ``q_now``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from robot import kinematics as K
+from robot.kinematics.ik import clamp_xi
+from robot.params import RobotParams
+
+
+@dataclass(frozen=True)
+class SafeCommand:
+    q: np.ndarray  # (8,) the command to send [m]
+    held: bool  # the input was unusable; q is the hold position
+    limited: np.ndarray  # (8,) bool: the actuator was clamped (position, bend or rate)
+    reasons: tuple[str, ...] = field(default=())
+
+
+@dataclass
+class SafetyLayer:
+    params: RobotParams
+    rate_scale: float = 1.0  # fraction of the actuator speed limits allowed
+    workspace_min: np.ndarray | None = None  # (3,) camera position box, base frame [m]
+    workspace_max: np.ndarray | None = None
+
+    def limits_at(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per-actuator box at configuration q: the device limits, with the endoscope's cables
+        limited to what its exposed length can bend (rho_e * max_curvature * z_e)."""
+        lo, hi = self.params.q_min.copy(), self.params.q_max.copy()
+        p = self.params
+        stroke = min(
+            p.endoscope.cable_stroke,
+            p.endoscope.cable_offset * p.endoscope_max_curvature * max(q[4], 0.0),
+        )
+        lo[5:8], hi[5:8] = -stroke, stroke
+        return lo, hi
+
+    def filter(self, q_now: np.ndarray, q_cmd: np.ndarray, dt: float) -> SafeCommand:
+        q_now = np.asarray(q_now, float)
+        q_cmd = np.asarray(q_cmd, float)
+        if q_cmd.shape != (8,) or not np.all(np.isfinite(q_cmd)) or not np.isfinite(dt):
+            return SafeCommand(q_now.copy(), True, np.ones(8, bool), ("non-finite command",))
+        reasons = []
+        # zero-sum cables (inextensible backbone) and the bend limits, via the linear coords
+        xi = K.xi_from_q(q_cmd, self.params)
+        xi_safe = clamp_xi(xi, self.params)
+        q = K.q_from_xi(xi_safe, self.params)
+        limited = np.abs(q - q_cmd) > 1e-12
+        if np.any(np.abs(xi_safe - xi) > 1e-12):
+            reasons.append("bend or range limit")
+        lo, hi = self.limits_at(q)
+        q_box = np.clip(q, lo, hi)
+        if np.any(q_box != q):
+            reasons.append("actuator limit")
+            # keep the cable pattern zero-sum: scale each segment's cables uniformly
+            for sl in (slice(1, 4), slice(5, 8)):
+                peak = np.abs(q[sl]).max()
+                bound = hi[sl].min()
+                if peak > bound:
+                    q_box[sl] = q[sl] * (bound / peak)
+            limited |= q_box != q
+            q = q_box
+        # rate limit: scale the whole step, which keeps its direction and the zero-sum cables
+        step = self.params.qdot_max * self.rate_scale * max(dt, 0.0)
+        delta = q - q_now
+        over = np.abs(delta) / np.maximum(step, 1e-15)
+        if over.max() > 1.0:
+            reasons.append("rate limit")
+            limited |= over > 1.0
+            q = q_now + delta / over.max()
+        if self.workspace_min is not None and self.workspace_max is not None:
+            if (
+                self._box_distance(q) > self._box_distance(q_now) + 1e-9
+                and self._box_distance(q) > 0
+            ):
+                return SafeCommand(
+                    q_now.copy(),
+                    True,
+                    np.ones(8, bool),
+                    (*reasons, "camera would leave the workspace box"),
+                )
+        return SafeCommand(q, False, limited, tuple(reasons))
+
+    def _box_distance(self, q: np.ndarray) -> float:
+        cam = K.camera_pose(K.configuration(q, self.params), self.params)[:3, 3]
+        out = np.maximum(self.workspace_min - cam, 0) + np.maximum(cam - self.workspace_max, 0)
+        return float(np.linalg.norm(out))

@@ -1,0 +1,68 @@
+"""Run a scenario's trials with one controller and one seed, and sum them up."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from robot.params import RobotParams
+from servo.scenarios import metrics as M
+from servo.scenarios.runner import Trace, Trial
+from servo.scenarios.schema import Scenario
+
+
+@dataclass
+class ScenarioResult:
+    scenario: str
+    controller: str
+    jacobian: str
+    seed: int
+    metrics: dict[str, float]
+    traces: dict[str, Trace] = field(default_factory=dict, repr=False)
+
+
+def run_scenario(
+    scenario: Scenario,
+    params: RobotParams,
+    controller: str | None = None,
+    seed: int = 0,
+    jacobian: str | None = None,
+    duration_s: float | None = None,
+    max_trials: int | None = None,
+) -> ScenarioResult:
+    """All trials of ``scenario`` (six markers, four letters, ...); ``duration_s`` and
+    ``max_trials`` shorten it (the test suite's short form)."""
+    ctrl = controller or scenario.controller.kind
+    upd = jacobian or scenario.jacobian.update
+    trials: list[tuple[str, int, str | None]] = []
+    if scenario.trajectory is not None:
+        trials = [(f"letter {x}", scenario.targets[0], x) for x in scenario.trajectory.letters]
+    else:
+        trials = [(f"marker {t}", t, None) for t in scenario.targets]
+    trials = trials[:max_trials] if max_trials else trials
+    traces: dict[str, Trace] = {}
+    per: list[dict[str, float]] = []
+    for i, (label, target, letter) in enumerate(trials):
+        tr = Trial(scenario, params, target, letter, ctrl, seed * 100 + i, upd).run(duration_s)
+        traces[label] = tr
+        if scenario.board == "static_circle":
+            m = M.static_metrics(tr, scenario.capture_px)
+        elif scenario.motion is not None:
+            m = M.dynamic_metrics(tr)
+        elif scenario.trajectory is not None:
+            m = {f"rmse_{letter}_px": M.cair_metrics(tr)["rmse_px"]}
+        else:
+            m = M.biopsy_metrics(tr)
+        per.append({**m, **M.safety_metrics(tr)})
+    keys = sorted({k for m in per for k in m})
+    summary: dict[str, float] = {}
+    for k in keys:
+        vals = np.array([m[k] for m in per if k in m], float)
+        if k in ("limit_violation_mm", "out_of_bounds_frames", "lost_frames"):
+            summary[k] = float(np.max(vals))
+        elif k == "time_s":  # a marker never captured counts as the full duration
+            summary[k] = float(np.mean(np.nan_to_num(vals, nan=duration_s or scenario.duration_s)))
+        else:
+            summary[k] = float(np.nanmean(vals)) if np.isfinite(vals).any() else float("nan")
+    return ScenarioResult(scenario.name, ctrl, upd, seed, summary, traces)

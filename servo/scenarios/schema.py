@@ -1,0 +1,125 @@
+"""Declarative scenario files (TOML), validated: an unknown key or a bad value names itself.
+
+Units are part of the key names (mm, deg, s, px). See servo/scenarios/data/*.toml.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from robot.params import ParamsError, format_validation_error, read_toml
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+NonNeg = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+Pixel2 = Annotated[list[Finite], Field(min_length=2, max_length=2)]
+
+DATA = Path(__file__).with_name("data")
+
+
+class ScenarioError(ParamsError):
+    """A scenario file is missing a key, has an unknown key or a bad value."""
+
+
+class _S(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Start(_S):
+    """Initial configuration Phi, in mm and degrees."""
+
+    insertion_mm: Finite = 0.0
+    sheath_bend_deg: NonNeg = 0.0
+    sheath_direction_deg: Finite = 0.0
+    extension_mm: NonNeg = 0.0
+    endoscope_bend_deg: NonNeg = 0.0
+    endoscope_direction_deg: Finite = 0.0
+
+
+class Motion(_S):
+    """The target board reciprocates along ``axis`` (board frame) at ``speed_mm_s``."""
+
+    axis: Annotated[list[Finite], Field(min_length=3, max_length=3)] = [1.0, 0.0, 0.0]
+    speed_mm_s: Positive
+    stroke_mm: Positive
+    start_offset_mm: Finite = 0.0  # where on the stroke the board starts (0: centre)
+
+
+class Trajectory(_S):
+    """The desired point follows the letters' key points in the image."""
+
+    letters: list[Literal["C", "A", "I", "R"]]
+    px_per_mm: Positive = 14.0  # letter size in the image
+    speed_px_s: Positive = 25.0
+    settle_s: NonNeg = 3.0  # time at the first key point before the path starts
+
+
+class Disturbance(_S):
+    kind: Literal["forceps"]
+    start_s: NonNeg
+    duration_s: Positive
+    push_N: NonNeg = 0.05
+    shake_N: NonNeg = 0.03
+    shake_hz: Positive = 3.0
+
+
+class Controller(_S):
+    kind: Literal["mpc", "ibvs"] = "mpc"
+    horizon: Annotated[int, Field(ge=1, le=40)] = 10
+    q_weight: Pixel2 = [1.0, 1.0]
+    r_weight: Positive = 20.0
+    rate_weight: NonNeg = 50.0
+    insertion_weight: NonNeg = 50.0
+    gain_per_s: Positive = 2.0  # IBVS constant gain, or lambda(inf) when adaptive
+    adaptive_gain: bool = True  # IBVS: ViSP's vpAdaptiveGain
+    gain_at_zero_per_s: Positive = 4.0
+    output_margin_px: NonNeg = 60.0  # eq. (outputconstrain): keep off the distorted rim
+    camera_box: bool = True  # eq. (cameraconstraint), from the scenario's box
+
+
+class JacobianCfg(_S):
+    update: Literal["analytic", "blend", "broyden"] = "broyden"
+    depth: Literal["desired", "current"] = "desired"
+    desired_depth_mm: Positive = 20.0
+
+
+class Scenario(_S):
+    name: str
+    description: str = ""
+    duration_s: Positive
+    seed: Annotated[int, Field(ge=0)] = 0
+    camera: Literal["inner", "sheath"] = "inner"
+    board: Literal["static_circle", "linear_guide", "cair", "pineal"]
+    targets: Annotated[list[Annotated[int, Field(ge=0, le=586)]], Field(min_length=1)]
+    desired_px: Pixel2 = [355.0, 355.0]
+    capture_px: Positive = 10.0  # "done" when the error stays below this
+    start: Start = Start()
+    plant: dict[str, Any] = {}  # overrides of robot/plant.toml
+    camera_box_mm: Annotated[list[Finite], Field(min_length=6, max_length=6)] | None = None
+    motion: Motion | None = None
+    trajectory: Trajectory | None = None
+    disturbances: list[Disturbance] = []
+    controller: Controller = Controller()
+    jacobian: JacobianCfg = JacobianCfg()
+
+
+def scenario_from_dict(data: dict[str, Any], source: str = "<dict>") -> Scenario:
+    try:
+        return Scenario.model_validate(data)
+    except ValidationError as err:
+        raise ScenarioError(f"{source}: {format_validation_error(err)}") from None
+
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    """A shipped scenario by name (``static``) or a TOML file by path."""
+    p = Path(name_or_path)
+    if not p.suffix and not p.exists():
+        p = DATA / f"{name_or_path}.toml"
+    return scenario_from_dict(read_toml(p), str(p))
+
+
+def shipped() -> list[str]:
+    return sorted(p.stem for p in DATA.glob("*.toml"))

@@ -1,0 +1,117 @@
+"""A scenario's world: the target board (and its motion), the phantom, the goal over time."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from robot.meshes import (
+    cair_board,
+    default_phantom,
+    linear_guide_board,
+    pineal_marker_board,
+    static_circle_board,
+)
+from robot.meshes.boards import CAIR_LETTERS_MM, Board
+from robot.params import RobotParams
+from servo.render.renderer import Scene
+from servo.render.textures import TexturedPlane, board_texture
+from servo.scenarios.schema import Scenario
+
+MM = 1e-3
+
+
+def make_board(scenario: Scenario, params: RobotParams) -> Board:
+    if scenario.board == "static_circle":
+        return static_circle_board(params)
+    if scenario.board == "linear_guide":
+        return linear_guide_board(params)
+    if scenario.board == "cair":
+        return cair_board(params)
+    return pineal_marker_board(default_phantom())
+
+
+def guide_offset(scenario: Scenario, t: float) -> float:
+    """Board displacement along the guide at time t [m]: a triangle wave over the stroke."""
+    m = scenario.motion
+    if m is None:
+        return 0.0
+    half = m.stroke_mm / 2
+    # position along an unfolded path of period 2 * stroke, starting at start_offset
+    s = (m.start_offset_mm + half + m.speed_mm_s * t) % (2 * m.stroke_mm)
+    pos = s if s <= m.stroke_mm else 2 * m.stroke_mm - s
+    return (pos - half) * MM
+
+
+def letter_path(scenario: Scenario, letter: str) -> np.ndarray:
+    """Key points of one letter in the image [px], around the desired point."""
+    tr = scenario.trajectory
+    pts = CAIR_LETTERS_MM[letter] * tr.px_per_mm  # one letter at a time, centred
+    return pts + np.asarray(scenario.desired_px)
+
+
+def _sample_path(points: np.ndarray, speed: float, t: float) -> np.ndarray:
+    seg = np.diff(points, axis=0)
+    lengths = np.linalg.norm(seg, axis=1)
+    s = min(speed * max(t, 0.0), lengths.sum())
+    k = int(np.searchsorted(np.cumsum(lengths), s, side="right"))
+    if k >= len(seg):
+        return points[-1].copy()
+    before = lengths[:k].sum()
+    return points[k] + seg[k] * ((s - before) / max(lengths[k], 1e-9))
+
+
+def path_duration(points: np.ndarray, speed: float) -> float:
+    return float(np.linalg.norm(np.diff(points, axis=0), axis=1).sum() / speed)
+
+
+@dataclass
+class World:
+    """Everything outside the robot for one trial."""
+
+    scenario: Scenario
+    board: Board
+    plane: TexturedPlane
+    scene: Scene
+    letter: str | None = None
+
+    @classmethod
+    def build(cls, scenario: Scenario, params: RobotParams, letter: str | None = None) -> World:
+        board = make_board(scenario, params)
+        plane = board_texture(board)
+        cavities = default_phantom().cavities("base") if scenario.board == "pineal" else []
+        return cls(scenario, board, plane, Scene(planes=[plane], cavities=cavities), letter)
+
+    def update(self, t: float) -> None:
+        """Move the board to where the guide has it at time t."""
+        if self.scenario.motion is None:
+            return
+        axis = np.asarray(self.scenario.motion.axis, float)
+        axis /= np.linalg.norm(axis)
+        pose = self.board.pose.copy()
+        pose[:3, 3] += pose[:3, :3] @ axis * guide_offset(self.scenario, t)
+        self.scene.planes[0] = self.plane.with_pose(pose)
+
+    def marker_centre(self, tag_id: int, t: float) -> np.ndarray:
+        """True 3-D centre of a marker at time t (base frame)."""
+        self.update(t)
+        pose = self.scene.planes[0].pose
+        m = next(m for m in self.board.markers if m.tag_id == tag_id)
+        return pose[:3, :3] @ np.append(m.centre, 0.0) + pose[:3, 3]
+
+    def goal(self, t: float) -> np.ndarray:
+        """Desired feature s_G(t) [px]."""
+        tr = self.scenario.trajectory
+        if tr is None or self.letter is None:
+            return np.asarray(self.scenario.desired_px, float)
+        pts = letter_path(self.scenario, self.letter)
+        return _sample_path(pts, tr.speed_px_s, t - tr.settle_s)
+
+    def following(self, t: float) -> bool:
+        """True while the goal runs along a letter (where RMSE is measured)."""
+        tr = self.scenario.trajectory
+        if tr is None or self.letter is None:
+            return False
+        pts = letter_path(self.scenario, self.letter)
+        return tr.settle_s <= t <= tr.settle_s + path_duration(pts, tr.speed_px_s) + 0.5

@@ -1,0 +1,159 @@
+"""Controllers, the safety layer, scenarios and the bench (short forms)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from app.cli import main
+from app.perf.servo_sections import _example_input, naive_opti_step
+from robot import kinematics as K
+from robot.params import RobotParams
+from servo.controllers.base import ServoInput
+from servo.controllers.ibvs import AdaptiveGain, IBVSController
+from servo.controllers.mpc import VisualMPC
+from servo.safety import SafetyLayer
+from servo.scenarios.bench import run_scenario
+from servo.scenarios.schema import ScenarioError, load_scenario, shipped
+
+
+def test_qp_solution_matches_an_independent_solver(params: RobotParams) -> None:
+    inp = _example_input(params)
+    mpc = VisualMPC(2)
+    mpc.reset(inp.features)
+    qp = mpc.qp(inp)
+    out = mpc.step(inp)
+    assert out.status == "ok"
+    u_daqp = np.concatenate([out.dq * 1e3, np.zeros(0)])
+    # the same QP with qpOASES, built independently
+    nv, na = qp["h"].shape[0], qp["a"].shape[0]
+    other = ca.conic(
+        "check",
+        "qpoases",
+        {"h": ca.Sparsity.dense(nv, nv), "a": ca.Sparsity.dense(na, nv)},
+        {"printLevel": "none"},
+    )
+    ref = np.asarray(
+        other(
+            h=qp["h"],
+            g=qp["g"],
+            a=qp["a"],
+            lba=qp["lba"],
+            uba=qp["uba"],
+            lbx=qp["lbx"],
+            ubx=qp["ubx"],
+        )["x"]
+    ).ravel()
+    np.testing.assert_allclose(u_daqp, ref[:8], atol=1e-6 * max(1.0, np.abs(ref).max()))
+    # and the naive rebuilt Opti form gives the same first step
+    np.testing.assert_allclose(naive_opti_step(VisualMPC(2), inp)[:8], ref[:8], atol=1e-5)
+    # constraints hold at the solution
+    au = qp["a"] @ ref
+    assert np.all(au >= qp["lba"] - 1e-6) and np.all(au <= qp["uba"] + 1e-6)
+    assert np.all(np.abs(ref) <= qp["ubx"] + 1e-9)
+
+
+def _offset_loop(controller, params: RobotParams, steps: int = 150) -> float:
+    """A linear plant s(k+1) = s(k) + B_true u(k) + offset, with a 30 % wrong model."""
+    inp0 = _example_input(params)
+    b_model = inp0.jacobian
+    b_true = 0.7 * b_model
+    s = inp0.features.copy()
+    q = inp0.q.copy()
+    controller.reset(s)
+    for _ in range(steps):
+        inp = ServoInput(
+            q=q,
+            features=s,
+            goal=inp0.goal,
+            jacobian=b_model,
+            dt=inp0.dt,
+            q_lo=params.q_min,
+            q_hi=params.q_max,
+            qdot_max=params.qdot_max,
+        )
+        out = controller.step(inp)
+        assert out.status == "ok"
+        q = q + out.dq
+        s = s + b_true @ out.dq + np.array([0.4, -0.3])  # a constant disturbance per step
+    return float(np.linalg.norm(s - inp0.goal))
+
+
+def test_imc_rejects_a_constant_offset(params: RobotParams) -> None:
+    mpc = VisualMPC(2, camera_box=False)
+    assert _offset_loop(mpc, params) < 1.0
+
+
+def test_ibvs_and_adaptive_gain(params: RobotParams) -> None:
+    g = AdaptiveGain(4.0, 1.0, 0.05)
+    assert g(0.0) == pytest.approx(4.0) and g(1e6) == pytest.approx(1.0)
+    err = _offset_loop(IBVSController(gain=g), params)
+    assert np.isfinite(err)
+
+
+def test_mpc_holds_on_a_failed_solve(params: RobotParams) -> None:
+    inp = _example_input(params)
+    bad = ServoInput(**{**inp.__dict__, "jacobian": np.full((2, 8), np.nan)})
+    out = VisualMPC(2).step(bad)
+    assert out.status == "failed" and np.all(out.dq == 0)
+
+
+def test_safety_layer(params: RobotParams) -> None:
+    safety = SafetyLayer(params)
+    q = np.zeros(8)
+    held = safety.filter(q, np.full(8, np.nan), 1 / 30)
+    assert held.held and np.all(held.q == q)
+    big = K.actuators(np.array([1.0, 3.0, 0.5, 0.1, 2.0, 0.0]), params)  # far beyond limits
+    out = safety.filter(q, big, 1 / 30)
+    assert np.all(np.abs(out.q - q) <= params.qdot_max / 30 + 1e-12)  # rate limited
+    far = safety.filter(q, big, 100.0)  # time enough: only the limits bind
+    lo, hi = safety.limits_at(far.q)
+    assert np.all(far.q >= lo - 1e-12) and np.all(far.q <= hi + 1e-12)
+    np.testing.assert_allclose(far.q[1:4].sum(), 0.0, atol=1e-15)  # cables stay zero-sum
+    # retracted endoscope: its cables have no room
+    assert np.all(safety.limits_at(np.zeros(8))[1][5:8] == 0.0)
+
+
+def test_bad_scenario_files(tmp_path: Path) -> None:
+    text = (Path(load_scenario.__code__.co_filename).parent / "data" / "static.toml").read_text()
+    for old, new, named in [
+        ("duration_s = 12.0", "duration_s = -1.0", "duration_s"),
+        ("duration_s = 12.0", "duration_s = 12.0\nspeed = 3", "speed: unknown"),
+        ('kind = "mpc"', 'kind = "pid"', "controller.kind"),
+        ('board = "static_circle"', 'board = "chessboard"', "board"),
+    ]:
+        path = tmp_path / "s.toml"
+        path.write_text(text.replace(old, new, 1))
+        with pytest.raises(ScenarioError, match=named):
+            load_scenario(path)
+
+
+@pytest.mark.parametrize("name", shipped())
+def test_each_scenario_runs_in_short_form(params: RobotParams, name: str) -> None:
+    sc = load_scenario(name)
+    for ctrl in ("mpc", "ibvs"):
+        res = run_scenario(sc, params, ctrl, seed=0, duration_s=4.0, max_trials=1)
+        numeric = {
+            k: v
+            for k, v in res.metrics.items()
+            if k not in ("time_s", "capture_s", "recovery_steps")
+        }
+        assert all(np.isfinite(v) for v in numeric.values()), numeric
+        assert res.metrics["limit_violation_mm"] == 0.0
+
+
+def test_static_marker_reaches_the_centre(params: RobotParams) -> None:
+    sc = load_scenario("static")
+    res = run_scenario(sc, params, "mpc", seed=0, duration_s=6.0, max_trials=1)
+    assert res.metrics["terminal_error_px"] < 5.0
+    assert res.metrics["out_of_bounds_frames"] == 0
+
+
+def test_bench_command_json(capsys) -> None:
+    assert main(["bench", "biopsy", "--controller", "mpc", "--short", "1.0", "--json"]) == 0
+    out = capsys.readouterr().out
+    assert '"scenario": "biopsy"' in out and '"paper"' in out
+    assert main(["bench", "static", "--controller", "pid"]) == 2
