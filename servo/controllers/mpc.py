@@ -33,6 +33,7 @@ import numpy as np
 from servo.controllers.base import ServoInput, ServoOutput
 
 MM = 1e3  # QP inputs in millimetres
+QP_KEYS = ("h", "g", "a", "lba", "uba", "lbx", "ubx")
 
 
 @dataclass(frozen=True)
@@ -79,6 +80,7 @@ class VisualMPC:
         d = np.eye(self.nv) - np.eye(self.nv, k=-nu)  # u(i) - u(i-1)
         self._rate = d
         self._rate_h = d.T @ d
+        self._qp_fn = self._build_qp_function()
         self.reset(np.zeros(n_features))
 
     def reset(self, features: np.ndarray) -> None:
@@ -89,74 +91,121 @@ class VisualMPC:
         self._lam_a = np.zeros(self.na)
         self._u_prev = np.zeros(self.nu)
 
-    def qp(self, inp: ServoInput) -> dict[str, np.ndarray]:
-        """The condensed QP's numbers for this step (also used by tests and the naive solve)."""
+    def _build_qp_function(self) -> ca.Function:
+        """The condensed QP's matrices as one CasADi function of the step's few numbers, so
+        only small vectors cross from numpy each step (converting an 80 x 80 numpy array to
+        a CasADi matrix alone costs ~1 ms)."""
         n, nu, nf = self.s.horizon, self.nu, self.nf
-        b = np.asarray(inp.jacobian, float) / MM  # px per mm
-        e = np.asarray(inp.features, float) - self.model  # predictive error
-        s_ref = np.asarray(inp.goal, float) - e  # eq. (referenceimage)
-        gamma = np.kron(np.tril(np.ones((n, n))), b)  # (nf n, nu n): y = x0 + Gamma U
+        sym = ca.MX.sym  # matrix-valued nodes: dense products evaluate as such
+        b = sym("B", nf, nu)  # px per mm
+        model, feat, goal = sym("s_L", nf), sym("s", nf), sym("s_G", nf)
+        q, q_lo, q_hi, rate = sym("q", nu), sym("q_lo", nu), sym("q_hi", nu), sym("rate", nu)
+        y_lo, y_hi, u_prev = sym("y_lo", nf), sym("y_hi", nf), sym("u_prev", nu)
+        p, jp, p_lo, p_hi = sym("p", 3), sym("Jp", 3, nu), sym("p_lo", 3), sym("p_hi", 3)
+        tril = ca.DM(np.tril(np.ones((n, n))))
+        ones = ca.DM.ones(n, 1)
+        e = feat - model  # predictive error
+        s_ref = goal - e  # eq. (referenceimage)
+        gamma = ca.kron(tril, b)  # y = x0 + Gamma U
         q_w = np.tile(np.resize(np.asarray(self.s.q_weight, float), nf), n)
         r_w = np.full(nu, self.s.r_weight)
         r_w[[0, 4]] += self.s.insertion_weight
-        r_bar = np.tile(r_w, n)
-        x0 = np.tile(self.model, n)
-        sr = np.tile(s_ref, n)
-        d = self._rate
         s_w = self.s.rate_weight
-        u_prev = np.zeros(self.nv)
-        u_prev[:nu] = self._u_prev * MM
-        h = 2 * (gamma.T @ (q_w[:, None] * gamma) + np.diag(r_bar) + s_w * self._rate_h)
-        g = 2 * gamma.T @ (q_w * (x0 - sr)) - 2 * s_w * d.T @ u_prev
-        rate = np.tile(inp.qdot_max * inp.dt * MM, n)
-        a_rows = [self._lower, gamma]
-        q_now = np.tile(inp.q * MM, n)
-        lba = [np.tile(inp.q_lo * MM, n) - q_now, None]
-        uba = [np.tile(inp.q_hi * MM, n) - q_now, None]
-        lo_y = np.full(nf, -1e9) if inp.image_lo is None else np.resize(inp.image_lo, nf)
-        hi_y = np.full(nf, 1e9) if inp.image_hi is None else np.resize(inp.image_hi, nf)
-        # the predicted *measured* feature y + e stays inside; never demand more than now
-        lo_y = np.minimum(lo_y, inp.features) - e - self.model
-        hi_y = np.maximum(hi_y, inp.features) - e - self.model
-        lba[1], uba[1] = np.tile(lo_y, n), np.tile(hi_y, n)
+        d = ca.DM(self._rate)
+        u0 = ca.vertcat(u_prev, ca.DM.zeros(self.nv - nu))
+        # with Q_bar = I (x) Q: Gamma^T Q_bar Gamma = (T^T T) (x) (B^T Q B), and
+        # Gamma^T Q_bar (1 (x) c) = (T^T 1) (x) (B^T Q c): small products, then kron
+        q_blk = ca.diag(q_w[:nf])
+        h = 2 * (
+            ca.kron(tril.T @ tril, ca.mtimes([b.T, q_blk, b]))
+            + ca.diag(np.tile(r_w, n))
+            + s_w * ca.DM(self._rate_h)
+        )
+        g = 2 * ca.kron(tril.T @ ones, ca.mtimes([b.T, q_blk, model - s_ref]))
+        g = g - 2 * s_w * ca.mtimes(d.T, u0)
+        rows = [ca.DM(self._lower), gamma]
+        lba = [ca.kron(ones, q_lo - q), ca.kron(ones, ca.fmin(y_lo, feat) - e - model)]
+        uba = [ca.kron(ones, q_hi - q), ca.kron(ones, ca.fmax(y_hi, feat) - e - model)]
         if self.camera_box:
-            jp = np.asarray(inp.camera_jacobian, float) / MM
-            a_rows.append(np.kron(np.tril(np.ones((n, n))), jp))
-            if inp.camera_lo is None:
-                lba.append(np.full(3 * n, -1e9))
-                uba.append(np.full(3 * n, 1e9))
-            else:
-                lo_p = np.minimum(inp.camera_lo, inp.camera_position) - inp.camera_position
-                hi_p = np.maximum(inp.camera_hi, inp.camera_position) - inp.camera_position
-                lba.append(np.tile(lo_p, n))
-                uba.append(np.tile(hi_p, n))
-        lba_v = np.minimum(np.concatenate(lba), 0.0)  # u = 0 is always feasible
-        uba_v = np.maximum(np.concatenate(uba), 0.0)
+            rows.append(ca.kron(tril, jp))
+            lba.append(ca.kron(ones, ca.fmin(p_lo, p) - p))
+            uba.append(ca.kron(ones, ca.fmax(p_hi, p) - p))
+        outs = [
+            h,
+            g,
+            ca.vertcat(*rows),
+            ca.fmin(ca.vertcat(*lba), 0),
+            ca.fmax(ca.vertcat(*uba), 0),  # u = 0 is feasible
+            -ca.kron(ones, rate),
+            ca.kron(ones, rate),
+        ]
+        ins = [b, model, feat, goal, q, q_lo, q_hi, rate, y_lo, y_hi, u_prev, p, jp, p_lo, p_hi]
+        return ca.Function(
+            "visual_mpc_qp",
+            ins,
+            outs,
+            [
+                "B",
+                "s_L",
+                "s",
+                "s_G",
+                "q",
+                "q_lo",
+                "q_hi",
+                "rate",
+                "y_lo",
+                "y_hi",
+                "u_prev",
+                "p",
+                "Jp",
+                "p_lo",
+                "p_hi",
+            ],
+            list(QP_KEYS),
+        )
+
+    def _qp_args(self, inp: ServoInput) -> list:
+        nf = self.nf
+        big = np.full(3, 1e9)
+        return [
+            np.asarray(inp.jacobian, float) / MM,
+            self.model,
+            inp.features,
+            inp.goal,
+            inp.q * MM,
+            inp.q_lo * MM,
+            inp.q_hi * MM,
+            inp.qdot_max * inp.dt * MM,
+            np.full(nf, -1e9) if inp.image_lo is None else np.resize(inp.image_lo, nf),
+            np.full(nf, 1e9) if inp.image_hi is None else np.resize(inp.image_hi, nf),
+            self._u_prev * MM,
+            np.zeros(3) if inp.camera_position is None else inp.camera_position,
+            np.zeros((3, 8)) if inp.camera_jacobian is None else inp.camera_jacobian / MM,
+            -big if inp.camera_lo is None else inp.camera_lo,
+            big if inp.camera_hi is None else inp.camera_hi,
+        ]
+
+    def qp(self, inp: ServoInput) -> dict[str, np.ndarray]:
+        """The condensed QP's numbers for this step, as numpy (tests, the naive solve)."""
+        out = self._qp_fn(*self._qp_args(inp))
         return {
-            "h": h,
-            "g": g,
-            "a": np.vstack(a_rows),
-            "lba": lba_v,
-            "uba": uba_v,
-            "lbx": -rate,
-            "ubx": rate,
-            "x0_model": x0,
-            "gamma": gamma,
-            "e": e,
+            k: np.asarray(v).squeeze() if k != "a" and k != "h" else np.asarray(v)
+            for k, v in zip(QP_KEYS, out, strict=True)
         }
 
     def step(self, inp: ServoInput) -> ServoOutput:
         t0 = time.perf_counter()
-        qp = self.qp(inp)
+        args = self._qp_args(inp)
         try:
+            h, g, a, lba, uba, lbx, ubx = self._qp_fn(*args)
             sol = self._solver(
-                h=qp["h"],
-                g=qp["g"],
-                a=qp["a"],
-                lba=qp["lba"],
-                uba=qp["uba"],
-                lbx=qp["lbx"],
-                ubx=qp["ubx"],
+                h=h,
+                g=g,
+                a=a,
+                lba=lba,
+                uba=uba,
+                lbx=lbx,
+                ubx=ubx,
                 x0=self._warm,
                 lam_x0=self._lam_x,
                 lam_a0=self._lam_a,
@@ -175,10 +224,16 @@ class VisualMPC:
         self._lam_a = np.asarray(sol["lam_a"]).ravel()
         self._warm = np.concatenate([u[self.nu :], u[-self.nu :]])  # shifted warm start
         dq = u[: self.nu] / MM
-        predicted = (qp["x0_model"] + qp["gamma"] @ u).reshape(self.s.horizon, self.nf) + qp["e"]
-        self.model = self.model + inp.jacobian @ dq  # the internal model advances
-        self._u_prev = dq
-        act = qp["a"] @ u
+        # predictions and active constraints from the cumulative inputs (cheap in numpy)
+        cum = np.cumsum(u.reshape(self.s.horizon, self.nu), axis=0)  # [mm]
+        b_mm = args[0]
+        e = inp.features - self.model
+        predicted = self.model + cum @ b_mm.T + e
+        rows = [cum.ravel(), (cum @ b_mm.T).ravel()]
+        if self.camera_box:
+            rows.append((cum @ args[12].T).ravel())
+        act = np.concatenate(rows)
+        lo, hi = np.asarray(lba).ravel(), np.asarray(uba).ravel()
         tol = 1e-6
         active = []
         groups = (
@@ -188,11 +243,13 @@ class VisualMPC:
         )
         for name, a0, a1 in groups:
             if a1 > a0 and np.any(
-                (act[a0:a1] <= qp["lba"][a0:a1] + tol) | (act[a0:a1] >= qp["uba"][a0:a1] - tol)
+                (act[a0:a1] <= lo[a0:a1] + tol) | (act[a0:a1] >= hi[a0:a1] - tol)
             ):
                 active.append(name)
-        if np.any(np.abs(u) >= qp["ubx"] - tol):
+        if np.any(np.abs(u) >= np.asarray(ubx).ravel() - tol):
             active.append("rate")
+        self.model = self.model + inp.jacobian @ dq  # the internal model advances
+        self._u_prev = dq
         return ServoOutput(dq, "ok", elapsed, predicted, tuple(active))
 
     def applied(self, dq: np.ndarray, jacobian: np.ndarray) -> None:
