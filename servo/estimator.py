@@ -1,6 +1,6 @@
 """Which Jacobian the controller gets each step: analytic, the paper's blend, or measured.
 
-* ``analytic``: J(k) from the kinematics at the measured q, eq. (jacobian).
+* ``analytic``: J(k) from the kinematics at the model's q (the setpoint), eq. (jacobian).
 * ``blend``: eq. (analyticalJ), J_hat(k) = (1 - w) J(k) + w J_hat(k-1).
 * ``broyden``: the analytic J(k) plus a correction D learnt online by a guarded Broyden rank-one
   update from the observed feature change and the measured actuator change, so the estimate
@@ -17,7 +17,13 @@ import numpy as np
 
 from robot.params import RobotParams
 from servo.camera.model import CameraModel
-from servo.jacobian import BlendedJacobian, BroydenJacobian, image_jacobian
+from servo.jacobian import (
+    BlendedJacobian,
+    BroydenJacobian,
+    CameraMotion,
+    camera_motion,
+    image_jacobian,
+)
 
 UpdateMode = Literal["analytic", "blend", "broyden"]
 
@@ -32,15 +38,25 @@ class JacobianEstimator:
     broyden_min_step: float = 1e-5  # [m] of actuator motion between frames
     max_correction: float = 0.5  # |D| at most this fraction of |J(k)| (Frobenius)
     forgetting: float = 0.98  # D decays each step: what hysteresis taught it fades
+    max_innovation: float = 1.0  # skip updates whose residual exceeds this times |J dq|
     weight: float = 0.0  # the blend's w (recorded for the console and sessions)
     _blend: BlendedJacobian | None = field(default=None, repr=False)
     _correction: BroydenJacobian | None = field(default=None, repr=False)
     _last_analytic: np.ndarray | None = field(default=None, repr=False)
+    motion: CameraMotion | None = field(default=None, repr=False)  # the camera at the last q
 
     def analytic(self, q: np.ndarray, feature: np.ndarray, depth: float) -> np.ndarray:
+        """Eq. (jacobian) at q; also keeps the camera's pose and position Jacobian there."""
+        self.motion = camera_motion(q, self.params, self.camera)  # type: ignore[arg-type]
         return image_jacobian(
-            q, self.params, self.camera_model, feature.reshape(-1, 2), depth, self.camera
-        )  # type: ignore[arg-type]
+            q,
+            self.params,
+            self.camera_model,
+            feature.reshape(-1, 2),
+            depth,
+            self.camera,
+            motion=self.motion,  # type: ignore[arg-type]
+        )
 
     def estimate(
         self, q: np.ndarray, feature: np.ndarray, goal: np.ndarray, depth: float
@@ -74,5 +90,11 @@ class JacobianEstimator:
         if np.linalg.norm(ds) < self._correction.min_feature_px:
             self._correction.rejected += 1  # within the detection noise
             return
-        residual = ds - self._last_analytic @ np.asarray(dq, float)
+        predicted = self._last_analytic @ np.asarray(dq, float)
+        residual = ds - predicted
+        if np.linalg.norm(residual) > self.max_innovation * np.linalg.norm(predicted):
+            # more image motion than any plausible Jacobian error explains: an external
+            # disturbance (forceps, a moving target), not something to learn
+            self._correction.rejected += 1
+            return
         self._correction.update(dq, residual)  # D dq should explain what J(k) dq did not

@@ -21,11 +21,19 @@ from robot.params import RobotParams
 from servo.camera.model import CameraModel, pixel_interaction_matrix
 
 
-def camera_twist_jacobian(
+@dataclass(frozen=True)
+class CameraMotion:
+    """The camera at q and how it moves with q, from one vectorised pose evaluation."""
+
+    pose: np.ndarray  # (4, 4) base <- camera
+    position_jacobian: np.ndarray  # (3, 8) d p / d q in the base frame (= jacobian_q)
+    twist_jacobian: np.ndarray  # (6, 8) (v, w) in the camera's own frame per d q
+
+
+def camera_motion(
     q: np.ndarray, params: RobotParams, camera: K.Camera = "inner", h: float = 1e-7
-) -> np.ndarray:
-    """(6, 8): the camera's twist in its own frame per unit actuator motion (central
-    differences of the pose, all 16 evaluations in one vectorised call)."""
+) -> CameraMotion:
+    """Central differences of the camera pose, all 17 evaluations in one call."""
     q = np.asarray(q, float)
     steps = np.concatenate([np.eye(8), -np.eye(8), np.zeros((1, 8))]) * h
     poses = K.camera_pose(K.configuration(q + steps, params), params, camera)
@@ -34,7 +42,14 @@ def camera_twist_jacobian(
     dr = (poses[:8, :3, :3] - poses[8:16, :3, :3]) / (2 * h)  # (8, 3, 3)
     w_hat = rot.T @ dr  # skew-symmetric: the angular velocity in the camera frame
     w = np.stack([w_hat[:, 2, 1], w_hat[:, 0, 2], w_hat[:, 1, 0]], -1)
-    return np.concatenate([(dp @ rot).T, w.T])
+    return CameraMotion(poses[16], dp.T, np.concatenate([(dp @ rot).T, w.T]))
+
+
+def camera_twist_jacobian(
+    q: np.ndarray, params: RobotParams, camera: K.Camera = "inner", h: float = 1e-7
+) -> np.ndarray:
+    """(6, 8): the camera's twist in its own frame per unit actuator motion."""
+    return camera_motion(q, params, camera, h).twist_jacobian
 
 
 def image_jacobian(
@@ -45,10 +60,11 @@ def image_jacobian(
     depth: float | np.ndarray,
     camera: K.Camera = "inner",
     rotation: bool = True,
+    motion: CameraMotion | None = None,
 ) -> np.ndarray:
     """Eq. (jacobian): (2N, 8) pixels per metre of actuator motion for N feature points at
     ``depth`` (the desired depth z*, as in the paper, or the current one)."""
-    twist = camera_twist_jacobian(q, params, camera)
+    twist = (motion or camera_motion(q, params, camera)).twist_jacobian
     lo = pixel_interaction_matrix(camera_model, np.atleast_2d(feature_px), depth)  # (N, 2, 6)
     if not rotation:
         lo = lo.copy()

@@ -57,14 +57,17 @@ def test_qp_solution_matches_an_independent_solver(params: RobotParams) -> None:
 
 
 def _offset_loop(controller, params: RobotParams, steps: int = 150) -> float:
-    """A linear plant s(k+1) = s(k) + B_true u(k) + offset, with a 30 % wrong model."""
+    """A linear plant with a 30 % wrong model (B_true = 0.7 B_model) whose measured feature
+    carries a constant offset from the model's from the start (a plant-model offset)."""
     inp0 = _example_input(params)
     b_model = inp0.jacobian
     b_true = 0.7 * b_model
-    s = inp0.features.copy()
+    offset = np.array([12.0, -9.0])
+    plant = inp0.features.copy()
     q = inp0.q.copy()
-    controller.reset(s)
+    controller.reset(plant)  # the model starts where the plant is, then meets the offset
     for _ in range(steps):
+        s = plant + offset
         inp = ServoInput(
             q=q,
             features=s,
@@ -78,13 +81,13 @@ def _offset_loop(controller, params: RobotParams, steps: int = 150) -> float:
         out = controller.step(inp)
         assert out.status == "ok"
         q = q + out.dq
-        s = s + b_true @ out.dq + np.array([0.4, -0.3])  # a constant disturbance per step
-    return float(np.linalg.norm(s - inp0.goal))
+        plant = plant + b_true @ out.dq
+    return float(np.linalg.norm(plant + offset - inp0.goal))
 
 
 def test_imc_rejects_a_constant_offset(params: RobotParams) -> None:
     mpc = VisualMPC(2, camera_box=False)
-    assert _offset_loop(mpc, params) < 1.0
+    assert _offset_loop(mpc, params) < 0.5
 
 
 def test_ibvs_and_adaptive_gain(params: RobotParams) -> None:

@@ -36,6 +36,7 @@ class RenderSettings:
     noise_sigma: float = 2.0  # sensor noise [grey levels]
     vignetting: float = 0.35  # brightness lost at the rim of the field
     exposure: float = 0.5  # fraction of the frame period the shutter is open (motion blur)
+    grey: bool = False  # one channel (headless runs: the detector reads grey anyway)
     seed: int = 0
 
 
@@ -76,8 +77,10 @@ def _sensor_rays_cached(key: tuple) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=4)
-def _tissue(size: int, seed: int) -> np.ndarray:
+def _tissue(size: int, seed: int, grey: bool = False) -> np.ndarray:
     tex = tissue_texture(size, seed)
+    if grey:
+        tex = cv2.cvtColor(tex, cv2.COLOR_BGR2GRAY)
     tex.flags.writeable = False
     return tex
 
@@ -118,24 +121,43 @@ class EndoscopeRenderer:
         edge = np.clip((radius - r) / 1.5, 0.0, 1.0)  # soft rim of the circular field
         rel = np.clip(r / (radius if np.isfinite(radius) else s.width / 2), 0, 1)
         self._lens = (edge * (1.0 - self.settings.vignetting * rel**2)).astype(np.float32)
-        self._tissue = _tissue(512, self.settings.seed)
+        self._channels = 1 if self.settings.grey else 3
+        self._tissue = _tissue(512, self.settings.seed, self.settings.grey)
         self._rng = np.random.default_rng(self.settings.seed)
         # sensor noise: a bank of pre-drawn frames, picked, flipped and shifted per frame
         # (drawing 480k normals per frame would cost more than the whole render)
         self._noise_bank = [
-            np.round(self._rng.normal(0.0, self.settings.noise_sigma, (s.height, s.width, 3)))
+            np.round(
+                self._rng.normal(0.0, self.settings.noise_sigma, self._shape(s.height, s.width))
+            )
             .clip(-127, 127)
             .astype(np.int16)
             for _ in range(4)
         ]
 
     # ---- layers -------------------------------------------------------------------------
+    def _shape(self, h: int, w: int) -> tuple[int, ...]:
+        return (h, w) if self._channels == 1 else (h, w, 3)
+
+    def _texture(self, plane: TexturedPlane) -> np.ndarray:
+        """The plane's print in this renderer's channels (grey versions cached per texture)."""
+        if self._channels == 3:
+            return plane.texture
+        cache = self.__dict__.setdefault("_grey_textures", {})
+        key = id(plane.texture)
+        if key not in cache or cache[key][0] is not plane.texture:
+            cache[key] = (plane.texture, cv2.cvtColor(plane.texture, cv2.COLOR_BGR2GRAY))
+        return cache[key][1]
+
     def _background(self, bgr: tuple[int, int, int]) -> np.ndarray:
         """A cached full frame of one colour (numpy's broadcast fill of a 3-vector is slow)."""
         if getattr(self, "_bg_key", None) != bgr:
             s = self.sensor
-            self._bg_img = np.empty((s.height, s.width, 3), np.uint8)
-            self._bg_img[:] = np.asarray(bgr, np.uint8)
+            self._bg_img = np.empty(self._shape(s.height, s.width), np.uint8)
+            colour = np.asarray(bgr, np.uint8)
+            self._bg_img[:] = (
+                round(float(colour @ [0.114, 0.587, 0.299])) if self._channels == 1 else colour
+            )
             self._bg_key = bgr
         return self._bg_img
 
@@ -188,7 +210,8 @@ class EndoscopeRenderer:
         no_wall = (hit_e < 0).reshape(COARSE, COARSE).astype(np.uint8)
         if no_wall.any():
             mask = cv2.resize(no_wall, (s.width, s.height), interpolation=cv2.INTER_NEAREST) > 0
-            np.copyto(img, self._background(scene.background_bgr), where=mask[..., None])
+            where = mask if self._channels == 1 else mask[..., None]
+            np.copyto(img, self._background(scene.background_bgr), where=where)
         return dist
 
     def _plane(self, cam: np.ndarray, plane: TexturedPlane, img: np.ndarray, dist: np.ndarray):
@@ -206,7 +229,8 @@ class EndoscopeRenderer:
         depth = (n @ t) / np.where(np.abs(denom) > 1e-12, denom, np.nan)
         front = depth > 0
         tex = cv2.perspectiveTransform(self._coarse_xy, g).reshape(-1, 2)
-        th, tw = plane.texture.shape[:2]
+        texture = self._texture(plane)
+        th, tw = texture.shape[:2]
         on = front & (tex[:, 0] >= 0) & (tex[:, 1] >= 0) & (tex[:, 0] < tw) & (tex[:, 1] < th)
         dist[on] = np.minimum(dist[on], (depth * np.linalg.norm(ray, axis=1))[on])
         # fine pass, only over the print's bounding box (one coarse cell of margin)
@@ -239,9 +263,7 @@ class EndoscopeRenderer:
             )
             maps[bad[r0:r1, c0:c1]] = -1e6
         roi = np.ascontiguousarray(img[r0:r1, c0:c1])
-        cv2.remap(
-            plane.texture, maps, None, cv2.INTER_LINEAR, dst=roi, borderMode=cv2.BORDER_TRANSPARENT
-        )
+        cv2.remap(texture, maps, None, cv2.INTER_LINEAR, dst=roi, borderMode=cv2.BORDER_TRANSPARENT)
         img[r0:r1, c0:c1] = roi
 
     # ---- the frame ----------------------------------------------------------------------
@@ -252,13 +274,13 @@ class EndoscopeRenderer:
         motion_px: np.ndarray | None = None,
         illumination: float | None = None,
     ) -> np.ndarray:
-        """BGR uint8 image (output size) of the camera at ``cam_pose`` (4, 4, base <- camera).
+        """BGR (or grey) uint8 image (output size) of the camera at ``cam_pose`` (base <- cam).
 
         ``motion_px`` (2,) is the image motion over one frame period in output pixels (blurred
         over the exposure); ``illumination`` overrides the LED level.
         """
         st, s = self.settings, self.sensor
-        img = np.empty((s.height, s.width, 3), np.uint8)
+        img = np.empty(self._shape(s.height, s.width), np.uint8)
         dist = self._walls(cam_pose, scene, img)
         for plane in scene.planes:
             self._plane(cam_pose, plane, img, dist)
@@ -271,7 +293,8 @@ class EndoscopeRenderer:
         )
         # light in 8-bit fixed point (gain * 128, up to 1.99): one saturating multiply
         gain = cv2.convertScaleAbs(cv2.multiply(light, self._lens), alpha=128.0)
-        out = cv2.multiply(img, cv2.merge([gain, gain, gain]), scale=1.0 / 128.0)
+        gain_c = gain if self._channels == 1 else cv2.merge([gain, gain, gain])
+        out = cv2.multiply(img, gain_c, scale=1.0 / 128.0)
         if motion_px is not None:
             streak = np.asarray(motion_px, float) * st.exposure * s.width / self.output.width
             length = float(np.hypot(*streak))

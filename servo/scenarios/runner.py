@@ -119,7 +119,8 @@ class Trial:
             )
         world = World.build(sc, p, self.letter)
         cam_key = f"{sc.camera}_camera"
-        renderer = EndoscopeRenderer(self.camera_model, RenderSettings(seed=self.seed))
+        # headless: render grey (what the detector reads); the console renders colour
+        renderer = EndoscopeRenderer(self.camera_model, RenderSettings(seed=self.seed, grey=True))
         camera = SimulatedCamera(
             self.camera_model, world.scene, lambda: robot.plant.state.frames[cam_key], renderer
         )
@@ -164,12 +165,14 @@ class Trial:
                     if sc.jacobian.depth == "desired"
                     else found[0].depth
                 )
-                jac = estimator.estimate(state.q, s, goal, depth)
+                # the model's configuration is the setpoint (the IMC model state); the camera
+                # constraint is linearised there too, from the same pose evaluation
+                jac = estimator.estimate(setpoint, s, goal, depth)
                 if not started:
                     controller.reset(s)
                     started = True
                 lo, hi = safety.limits_at(setpoint)
-                cam_pose = K.camera_pose(K.configuration(setpoint, p), p, sc.camera)
+                motion = estimator.motion
                 out = controller.step(
                     ServoInput(
                         q=setpoint,
@@ -182,8 +185,8 @@ class Trial:
                         qdot_max=p.qdot_max,
                         image_lo=image_lo,
                         image_hi=image_hi,
-                        camera_position=cam_pose[:3, 3],
-                        camera_jacobian=K.jacobian_q(setpoint, p, sc.camera),
+                        camera_position=motion.pose[:3, 3],
+                        camera_jacobian=motion.position_jacobian,
                         camera_lo=None if box is None else box[:3],
                         camera_hi=None if box is None else box[3:],
                     )

@@ -73,6 +73,7 @@ class Controller(_S):
     r_weight: Positive = 20.0
     rate_weight: NonNeg = 50.0
     insertion_weight: NonNeg = 50.0
+    reference_time_s: NonNeg = 0.07  # MPC reference trajectory (0: the paper's step)
     gain_per_s: Positive = 2.0  # IBVS constant gain, or lambda(inf) when adaptive
     adaptive_gain: bool = True  # IBVS: ViSP's vpAdaptiveGain
     gain_at_zero_per_s: Positive = 4.0

@@ -8,6 +8,7 @@ corners with the full distortion model and the known tag size.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import cv2
@@ -26,6 +27,40 @@ class Detection:
     hamming: int
     pose: np.ndarray | None  # (4, 4) camera <- tag, if a tag size was given
     depth: float | None  # z of the tag centre in the camera frame [m]
+
+
+class _Detector(pupil_apriltags.Detector):
+    """pupil-apriltags' detector with its teardown in the right order.
+
+    The binding's ``__del__`` destroys the tag families first and the detector after, whose
+    ``apriltag_detector_destroy`` then clears those already-freed families: a use-after-free
+    that segfaults now and then (pupil-labs/apriltags issues #34 and #46; seen here). We
+    destroy the detector first, then the families."""
+
+    def __del__(self) -> None:
+        ptr = getattr(self, "tag_detector_ptr", None)
+        if ptr is None:
+            return
+        self.libc.apriltag_detector_destroy.restype = None
+        self.libc.apriltag_detector_destroy(ptr)
+        self.tag_detector_ptr = None
+        for tf in self.tag_families.values():
+            self.libc.tag36h11_destroy.restype = None
+            self.libc.tag36h11_destroy(tf)  # only tag36h11 is ever added here
+        self.tag_families = {}
+
+
+@functools.lru_cache(maxsize=8)
+def _shared_detector(quad_decimate: float, threads: int) -> pupil_apriltags.Detector:
+    """One detector per setting, kept for the process's lifetime (building one costs the
+    36h11 decode tables). Use it from one thread at a time."""
+    return _Detector(
+        families="tag36h11",
+        nthreads=threads,
+        quad_decimate=quad_decimate,
+        refine_edges=1,
+        decode_sharpening=0.25,
+    )
 
 
 def _diagonal_centre(c: np.ndarray) -> np.ndarray:
@@ -47,13 +82,7 @@ class TagDetector:
     ) -> None:
         self.camera = camera
         self.tag_size = tag_size
-        self._det = pupil_apriltags.Detector(
-            families="tag36h11",
-            nthreads=threads,
-            quad_decimate=quad_decimate,
-            refine_edges=1,
-            decode_sharpening=0.25,
-        )
+        self._det = _shared_detector(float(quad_decimate), int(threads))
         h = (tag_size or 1.0) / 2
         # IPPE_SQUARE's required object points, in the tag frame x right, y down (as printed),
         # z into the print: bottom-left, bottom-right, top-right, top-left
