@@ -158,5 +158,5 @@ def test_static_marker_reaches_the_centre(params: RobotParams) -> None:
 def test_bench_command_json(capsys) -> None:
     assert main(["bench", "biopsy", "--controller", "mpc", "--short", "1.0", "--json"]) == 0
     out = capsys.readouterr().out
-    assert '"scenario": "biopsy"' in out and '"paper"' in out
+    assert '"scenario": "biopsy"' in out and '"paper"' in out and '"wall_s"' in out
     assert main(["bench", "static", "--controller", "pid"]) == 2

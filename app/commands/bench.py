@@ -8,6 +8,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -32,7 +35,18 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--plots", type=Path, help="write PNG figures here")
     p.add_argument("--short", type=float, help="cut every trial to this many seconds")
     p.add_argument("--params", help="device parameter TOML")
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=min(2, os.cpu_count() or 1),
+        help="worker processes (runs are deterministic per seed either way)",
+    )
     p.set_defaults(handler=run)
+
+
+def _task(args: tuple) -> ScenarioResult:
+    name, ctrl, seed, jacobian, short, params_path = args
+    return run_scenario(load_scenario(name), load(params_path), ctrl, seed, jacobian, short)
 
 
 def _median(results: list[ScenarioResult]) -> dict[str, float]:
@@ -48,33 +62,48 @@ def _median(results: list[ScenarioResult]) -> dict[str, float]:
 def run(args: argparse.Namespace) -> int:
     if args.seeds < 1:
         raise ValueError("--seeds must be at least 1")
-    params = load(args.params)
+    load(args.params)  # a bad parameter file fails before any work starts
     names = args.scenarios or shipped()
     controllers = [c.strip() for c in args.controller.split(",") if c.strip()]
     for c in controllers:
         if c not in ("mpc", "ibvs"):
             raise ValueError(f"--controller: unknown controller {c!r} (mpc or ibvs)")
+    for name in names:
+        load_scenario(name)  # a bad scenario fails before any work starts
+    tasks = [
+        (n, c, seed, args.jacobian, args.short, args.params)
+        for n in names
+        for c in controllers
+        for seed in range(args.seeds)
+    ]
+    if args.jobs < 1:
+        raise ValueError("--jobs must be at least 1")
+    t0 = time.perf_counter()
+    if args.jobs == 1:
+        results = [_task(t) for t in tasks]
+    else:
+        with ProcessPoolExecutor(args.jobs) as pool:
+            results = list(pool.map(_task, tasks))
+    wall = time.perf_counter() - t0
+    simulated = sum(len(tr.t) for r in results for tr in r.traces.values()) / 30.0
     report = []
     for name in names:
         sc = load_scenario(name)
         for ctrl in controllers:
-            results = [
-                run_scenario(sc, params, ctrl, seed, args.jacobian, args.short)
-                for seed in range(args.seeds)
-            ]
+            mine = [r for r, t in zip(results, tasks, strict=True) if t[0] == name and t[1] == ctrl]
             row = {
                 "scenario": sc.name,
                 "controller": ctrl,
-                "jacobian": results[0].jacobian,
+                "jacobian": mine[0].jacobian,
                 "seeds": args.seeds,
-                "median": _median(results),
+                "median": _median(mine),
                 "paper": PAPER.get(sc.name, {}),
             }
             report.append(row)
             if args.plots:
                 from app.commands.bench_plots import plot_result
 
-                plot_result(results[0], sc, args.plots)
+                plot_result(mine[0], sc, args.plots)
             if not args.json:
                 print(
                     f"{sc.name:8s} {ctrl:5s} ({row['jacobian']}, median of {args.seeds}): "
@@ -85,6 +114,16 @@ def run(args: argparse.Namespace) -> int:
                     print(
                         "         paper: " + ", ".join(f"{k} {v}" for k, v in row["paper"].items())
                     )
+    if not args.json:
+        print(
+            f"simulated {simulated:.0f} s in {wall:.0f} s of wall time "
+            f"({simulated / wall:.1f}x real time, {args.jobs} job(s))"
+        )
     if args.json:
-        print(json.dumps(report, indent=2))
+        print(
+            json.dumps(
+                {"simulated_s": simulated, "wall_s": wall, "jobs": args.jobs, "results": report},
+                indent=2,
+            )
+        )
     return 0
