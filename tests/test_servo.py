@@ -160,3 +160,18 @@ def test_bench_command_json(capsys) -> None:
     out = capsys.readouterr().out
     assert '"scenario": "biopsy"' in out and '"paper"' in out and '"wall_s"' in out
     assert main(["bench", "static", "--controller", "pid"]) == 2
+
+
+def test_four_corner_features(params: RobotParams) -> None:
+    from servo.features import goal_vector
+    from servo.vision.apriltag import Detection
+
+    corners = np.array([[110.0, 90.0], [90.0, 90.0], [90.0, 110.0], [110.0, 110.0]])
+    det = Detection(1, corners.mean(0), corners, 50.0, 0, None, None)
+    goal = goal_vector(np.array([355.0, 355.0]), det, "corners", 3e-3, 230.0, 0.02)
+    pts = goal.reshape(4, 2)
+    np.testing.assert_allclose(pts.mean(0), [355.0, 355.0])
+    np.testing.assert_allclose(np.linalg.norm(pts[0] - pts[1]), 230.0 * 3e-3 / 0.02)
+    sc = load_scenario("static").model_copy(update={"features": "corners"})
+    res = run_scenario(sc, params, "mpc", seed=0, duration_s=5.0, max_trials=1)
+    assert res.metrics["terminal_error_px"] < 10.0

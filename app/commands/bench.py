@@ -70,10 +70,21 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--controller: unknown controller {c!r} (mpc or ibvs)")
     for name in names:
         load_scenario(name)  # a bad scenario fails before any work starts
+    updates: list[str | None] = [None]  # None: each scenario's own
+    if args.jacobian:
+        updates = (
+            ["analytic", "blend", "broyden"]
+            if args.jacobian == "all"
+            else [u.strip() for u in args.jacobian.split(",")]
+        )
+        for u in updates:
+            if u not in ("analytic", "blend", "broyden"):
+                raise ValueError(f"--jacobian: unknown update {u!r} (analytic, blend, broyden)")
     tasks = [
-        (n, c, seed, args.jacobian, args.short, args.params)
+        (n, c, seed, u, args.short, args.params)
         for n in names
         for c in controllers
+        for u in updates
         for seed in range(args.seeds)
     ]
     if args.jobs < 1:
@@ -89,8 +100,12 @@ def run(args: argparse.Namespace) -> int:
     report = []
     for name in names:
         sc = load_scenario(name)
-        for ctrl in controllers:
-            mine = [r for r, t in zip(results, tasks, strict=True) if t[0] == name and t[1] == ctrl]
+        for ctrl, upd in [(c, u) for c in controllers for u in updates]:
+            mine = [
+                r
+                for r, t in zip(results, tasks, strict=True)
+                if t[0] == name and t[1] == ctrl and t[3] == upd
+            ]
             row = {
                 "scenario": sc.name,
                 "controller": ctrl,

@@ -23,6 +23,7 @@ from servo.controllers.base import ServoInput
 from servo.controllers.ibvs import AdaptiveGain, IBVSController
 from servo.controllers.mpc import MPCSettings, VisualMPC
 from servo.estimator import JacobianEstimator
+from servo.features import feature_vector, goal_vector
 from servo.render.renderer import EndoscopeRenderer, RenderSettings
 from servo.safety import SafetyLayer
 from servo.scenarios.schema import Scenario
@@ -90,7 +91,8 @@ def make_controller(scenario: Scenario, kind: str | None = None):
             rate_weight=c.rate_weight,
             insertion_weight=c.insertion_weight,
         )
-        return VisualMPC(2, settings, camera_box=c.camera_box)
+        n_features = 2 if scenario.features == "centre" else 8
+        return VisualMPC(n_features, settings, camera_box=c.camera_box)
     raise ValueError(f"unknown controller {kind!r} (mpc or ibvs)")
 
 
@@ -129,6 +131,7 @@ class Trial:
             p, self.camera_model, self.jacobian_update or sc.jacobian.update, sc.camera
         )
         controller = make_controller(sc, self.controller_kind)
+        tag_size = next(m.size for m in world.board.markers if m.tag_id == self.target)
         c = sc.controller
         box = None if sc.camera_box_mm is None else np.asarray(sc.camera_box_mm) * MM
         safety = SafetyLayer(p)
@@ -155,19 +158,23 @@ class Trial:
             status, solve, active = "lost", 0.0, ()
             setpoint = state.setpoint
             if found:
-                s = found[0].centre_px
-                last = s
-                if prev_feature is not None:
-                    estimator.observe(state.q - prev_q, s - prev_feature)
-                prev_feature, prev_q = s, state.q
+                det = found[0]
+                last = det.centre_px
                 depth = (
                     sc.jacobian.desired_depth_mm * MM
                     if sc.jacobian.depth == "desired"
-                    else found[0].depth
+                    else det.depth
                 )
+                s = feature_vector(det, sc.features)
+                goal_s = goal_vector(
+                    goal, det, sc.features, tag_size, cm.fx, sc.jacobian.desired_depth_mm * MM
+                )
+                if prev_feature is not None and len(prev_feature) == len(s):
+                    estimator.observe(state.q - prev_q, s - prev_feature)
+                prev_feature, prev_q = s, state.q
                 # the model's configuration is the setpoint (the IMC model state); the camera
                 # constraint is linearised there too, from the same pose evaluation
-                jac = estimator.estimate(setpoint, s, goal, depth)
+                jac = estimator.estimate(setpoint, s, goal_s, depth)
                 if not started:
                     controller.reset(s)
                     started = True
@@ -177,7 +184,7 @@ class Trial:
                     ServoInput(
                         q=setpoint,
                         features=s,
-                        goal=goal,
+                        goal=goal_s,
                         jacobian=jac,
                         dt=FRAME_S,
                         q_lo=lo,
@@ -196,9 +203,11 @@ class Trial:
                 robot.command(safe.q)
                 if isinstance(controller, VisualMPC):
                     controller.applied(safe.q - setpoint, jac)
-                err = float(np.linalg.norm(s - goal))
-                if np.any(s < image_lo) or np.any(s > image_hi):
+                err = float(np.linalg.norm(det.centre_px - goal))
+                pts = s.reshape(-1, 2)
+                if np.any(pts < image_lo) or np.any(pts > image_hi):
                     trace.out_of_bounds += 1
+                s = det.centre_px
             else:
                 robot.stop()
                 err, s = float("nan"), np.full(2, np.nan)

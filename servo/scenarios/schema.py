@@ -96,6 +96,7 @@ class Scenario(_S):
     board: Literal["static_circle", "linear_guide", "cair", "pineal"]
     targets: Annotated[list[Annotated[int, Field(ge=0, le=586)]], Field(min_length=1)]
     desired_px: Pixel2 = [355.0, 355.0]
+    features: Literal["centre", "corners"] = "centre"  # one point (the paper) or four
     capture_px: Positive = 10.0  # "done" when the error stays below this
     start: Start = Start()
     plant: dict[str, Any] = {}  # overrides of robot/plant.toml
