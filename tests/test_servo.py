@@ -142,7 +142,7 @@ def test_each_scenario_runs_in_short_form(params: RobotParams, name: str) -> Non
         numeric = {
             k: v
             for k, v in res.metrics.items()
-            if k not in ("time_s", "capture_s", "recovery_steps")
+            if k not in ("time_s", "capture_s", "recovery_steps", "rms_disturbed_px")
         }
         assert all(np.isfinite(v) for v in numeric.values()), numeric
         assert res.metrics["limit_violation_mm"] == 0.0

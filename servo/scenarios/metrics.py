@@ -59,7 +59,12 @@ def biopsy_metrics(trace: Trace) -> dict[str, float]:
     err = np.nan_to_num(raw, nan=np.inf)  # a lost target counts as over the MPE
     disturbed = np.asarray(trace.disturbed)
     if not disturbed.any():
-        return {"recovery_steps": float("nan"), "max_error_px": float(np.nanmax(raw))}
+        return {
+            "recovery_steps": float("nan"),
+            "max_error_px": float(np.nanmax(raw)),
+            "rms_disturbed_px": float("nan"),
+            "lost_disturbed_frames": 0.0,
+        }
     start = int(np.argmax(disturbed))
     over = np.nonzero(err[start:] >= MPE_PX)[0]
     if len(over) == 0:
@@ -68,7 +73,13 @@ def biopsy_metrics(trace: Trace) -> dict[str, float]:
         first = start + int(over[0])
         back = np.nonzero(err[first:] < MPE_PX)[0]
         steps = float(back[0]) if len(back) else float("nan")
-    return {"recovery_steps": steps, "max_error_px": float(np.nanmax(raw[start:]))}
+    during = raw[disturbed]
+    return {
+        "recovery_steps": steps,
+        "max_error_px": float(np.nanmax(raw[start:])),
+        "rms_disturbed_px": float(np.sqrt(np.nanmean(during**2))),
+        "lost_disturbed_frames": float(np.isnan(during).sum()),
+    }
 
 
 def safety_metrics(trace: Trace) -> dict[str, float]:
