@@ -13,7 +13,7 @@ from robot.meshes import (
     pineal_marker_board,
     static_circle_board,
 )
-from robot.meshes.boards import CAIR_LETTERS_MM, Board
+from robot.meshes.boards import CAIR_LETTERS_MM, CAIR_OFFSETS_MM, Board
 from robot.params import RobotParams
 from servo.render.renderer import Scene
 from servo.render.textures import TexturedPlane, board_texture
@@ -47,7 +47,8 @@ def guide_offset(scenario: Scenario, t: float) -> float:
 def letter_path(scenario: Scenario, letter: str) -> np.ndarray:
     """Key points of one letter in the image [px], around the desired point."""
     tr = scenario.trajectory
-    pts = CAIR_LETTERS_MM[letter] * tr.px_per_mm  # one letter at a time, centred
+    # each letter at its place in the word, as printed on the board
+    pts = (CAIR_LETTERS_MM[letter] + [CAIR_OFFSETS_MM[letter], 0.0]) * tr.px_per_mm
     return pts + np.asarray(scenario.desired_px)
 
 
