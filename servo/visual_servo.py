@@ -1,0 +1,190 @@
+"""One visual-servoing step, as the bench and the console both run it:
+
+    detect the target (in a window around its last position) -> features and goal ->
+    Jacobian at the setpoint -> controller -> safety layer -> the command to send
+
+``VisualServo.step`` never blocks and never returns an unsafe command: without the target, or
+on a failed solve, the command is the current setpoint (hold).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from robot.params import RobotParams
+from servo.camera.model import CameraModel
+from servo.controllers.base import ServoInput, SolveStatus
+from servo.controllers.ibvs import AdaptiveGain, IBVSController
+from servo.controllers.mpc import MPCSettings, VisualMPC
+from servo.estimator import JacobianEstimator
+from servo.features import feature_vector, goal_vector
+from servo.safety import SafetyLayer
+from servo.scenarios.schema import Scenario
+from servo.vision.apriltag import Detection, TagDetector
+
+ROI_HALF_PX = 90
+MM = 1e-3
+
+
+def make_controller(scenario: Scenario, kind: str | None = None) -> IBVSController | VisualMPC:
+    c = scenario.controller
+    kind = kind or c.kind
+    if kind == "ibvs":
+        gain = (
+            AdaptiveGain(c.gain_at_zero_per_s, c.gain_per_s, 0.05)
+            if c.adaptive_gain
+            else c.gain_per_s
+        )
+        return IBVSController(gain=gain)
+    if kind == "mpc":
+        settings = MPCSettings(
+            horizon=c.horizon,
+            q_weight=tuple(c.q_weight),
+            r_weight=c.r_weight,
+            rate_weight=c.rate_weight,
+            insertion_weight=c.insertion_weight,
+            reference_time_s=c.reference_time_s,
+        )
+        return VisualMPC(
+            2 if scenario.features == "centre" else 8, settings, camera_box=c.camera_box
+        )
+    raise ValueError(f"unknown controller {kind!r} (mpc or ibvs)")
+
+
+@dataclass(frozen=True)
+class ServoStep:
+    command: np.ndarray  # (8,) setpoint to send (the current one when holding)
+    status: SolveStatus | str  # controller status, or "lost" / "idle"
+    detections: list[Detection] = field(default_factory=list)
+    centre_px: np.ndarray | None = None  # the target's centre, if seen
+    features_px: np.ndarray | None = None  # s(k): the centre, or the four corners
+    error_px: float = float("nan")
+    solve_time_s: float = 0.0
+    active: tuple[str, ...] = ()
+    predicted_px: np.ndarray | None = None  # (Np, 2) predicted centre path
+    reasons: tuple[str, ...] = ()  # what the safety layer changed
+
+
+@dataclass
+class VisualServo:
+    params: RobotParams
+    camera_model: CameraModel
+    scenario: Scenario  # controller, Jacobian, features and the camera box come from here
+    controller_kind: str | None = None
+    jacobian_update: str | None = None
+    target: int | None = None
+    tag_sizes: dict[int, float] = field(default_factory=dict)  # [m]; default 3 mm
+
+    def __post_init__(self) -> None:
+        sc, cm = self.scenario, self.camera_model
+        self.detector = TagDetector(cm)
+        self.safety = SafetyLayer(self.params)
+        self.controller = make_controller(sc, self.controller_kind)
+        self.estimator = JacobianEstimator(
+            self.params, cm, self.jacobian_update or sc.jacobian.update, sc.camera
+        )
+        reach = (cm.field_radius_px or cm.width / 2) - sc.controller.output_margin_px
+        self.image_lo = cm.centre - reach / np.sqrt(2)
+        self.image_hi = cm.centre + reach / np.sqrt(2)
+        box = None if sc.camera_box_mm is None else np.asarray(sc.camera_box_mm) * MM
+        self.box = box
+        self.reset()
+
+    def reset(self, target: int | None = None) -> None:
+        """Forget the target's history (a new target or a new servo run)."""
+        if target is not None:
+            self.target = target
+        self._last: np.ndarray | None = None
+        self._prev: tuple[np.ndarray, np.ndarray] | None = None
+        self._started = False
+
+    def detect(self, image: np.ndarray) -> list[Detection]:
+        roi = (
+            None
+            if self._last is None
+            else (*(self._last - ROI_HALF_PX), *(self._last + ROI_HALF_PX))
+        )
+        found = self.detector.detect(image, roi)
+        if roi is not None and not any(d.tag_id == self.target for d in found):
+            found = self.detector.detect(image)
+        return found
+
+    def step(
+        self,
+        image: np.ndarray,
+        q_measured: np.ndarray,
+        setpoint: np.ndarray,
+        goal_px: np.ndarray,
+        dt: float,
+    ) -> ServoStep:
+        sc = self.scenario
+        detections = self.detect(image)
+        hold = np.asarray(setpoint, float).copy()
+        det = next((d for d in detections if d.tag_id == self.target), None)
+        if det is None:
+            return ServoStep(hold, "lost" if self.target is not None else "idle", detections)
+        self._last = det.centre_px
+        z_star = sc.jacobian.desired_depth_mm * MM
+        depth = z_star if sc.jacobian.depth == "desired" or det.depth is None else det.depth
+        s = feature_vector(det, sc.features)
+        goal_s = goal_vector(
+            goal_px,
+            det,
+            sc.features,
+            self.tag_sizes.get(det.tag_id, 3e-3),
+            self.camera_model.fx,
+            z_star,
+        )
+        if self._prev is not None and len(self._prev[0]) == len(s):
+            self.estimator.observe(q_measured - self._prev[1], s - self._prev[0])
+        self._prev = (s, np.asarray(q_measured, float).copy())
+        # the model's configuration is the setpoint (the IMC model state); the camera
+        # constraint is linearised there too, from the same pose evaluation
+        jac = self.estimator.estimate(hold, s, goal_s, depth)
+        if not self._started:
+            self.controller.reset(s)
+            self._started = True
+        lo, hi = self.safety.limits_at(hold)
+        motion = self.estimator.motion
+        out = self.controller.step(
+            ServoInput(
+                q=hold,
+                features=s,
+                goal=goal_s,
+                jacobian=jac,
+                dt=dt,
+                q_lo=lo,
+                q_hi=hi,
+                qdot_max=self.params.qdot_max,
+                image_lo=self.image_lo,
+                image_hi=self.image_hi,
+                camera_position=motion.pose[:3, 3],
+                camera_jacobian=motion.position_jacobian,
+                camera_lo=None if self.box is None else self.box[:3],
+                camera_hi=None if self.box is None else self.box[3:],
+            )
+        )
+        safe = self.safety.filter(hold, hold + out.dq, dt)
+        if isinstance(self.controller, VisualMPC):
+            self.controller.applied(safe.q - hold, jac)
+        predicted = None
+        if out.predicted is not None:
+            predicted = out.predicted.reshape(len(out.predicted), -1, 2).mean(axis=1)
+        return ServoStep(
+            safe.q,
+            out.status,
+            detections,
+            det.centre_px,
+            s,
+            float(np.linalg.norm(det.centre_px - np.asarray(goal_px, float))),
+            out.solve_time_s,
+            out.active,
+            predicted,
+            safe.reasons,
+        )
+
+    def in_output_box(self, image_points: np.ndarray) -> bool:
+        pts = np.asarray(image_points, float).reshape(-1, 2)
+        return bool(np.all(pts >= self.image_lo) and np.all(pts <= self.image_hi))
