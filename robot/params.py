@@ -167,12 +167,17 @@ class RobotParams:
         return np.array([self.sheath.cable_offset, self.endoscope.cable_offset])
 
 
-def format_validation_error(err: ValidationError) -> str:
+def format_validation_error(
+    err: ValidationError,
+    root: str = "(file)",
+    unknown: str = "unknown key (units are part of key names, e.g. *_mm, *_deg)",
+) -> str:
+    """Pydantic's errors as one line each, naming the key (or field) at fault."""
     lines = []
     for e in err.errors():
-        loc = ".".join(str(p) for p in e["loc"]) or "(file)"
+        loc = ".".join(str(p) for p in e["loc"]) or root
         if e["type"] == "extra_forbidden":
-            lines.append(f"{loc}: unknown key (units are part of key names, e.g. *_mm, *_deg)")
+            lines.append(f"{loc}: {unknown}")
         elif e["type"] == "missing":
             lines.append(f"{loc}: missing key")
         else:

@@ -52,7 +52,7 @@ def letter_path(scenario: Scenario, letter: str) -> np.ndarray:
     return pts + np.asarray(scenario.desired_px)
 
 
-def _sample_path(points: np.ndarray, speed: float, t: float) -> np.ndarray:
+def sample_path(points: np.ndarray, speed: float, t: float) -> np.ndarray:
     seg = np.diff(points, axis=0)
     lengths = np.linalg.norm(seg, axis=1)
     s = min(speed * max(t, 0.0), lengths.sum())
@@ -107,7 +107,7 @@ class World:
         if tr is None or self.letter is None:
             return np.asarray(self.scenario.desired_px, float)
         pts = letter_path(self.scenario, self.letter)
-        return _sample_path(pts, tr.speed_px_s, t - tr.settle_s)
+        return sample_path(pts, tr.speed_px_s, t - tr.settle_s)
 
     def following(self, t: float) -> bool:
         """True while the goal runs along a letter (where RMSE is measured)."""

@@ -1,0 +1,1 @@
+"""The console: control loop, backend API, 3-D scene."""
