@@ -1,0 +1,68 @@
+"""``microneuro serve``: the console in one process (loop, backend, 3-D scene)."""
+
+from __future__ import annotations
+
+import argparse
+
+from robot.params import load
+from servo.scenarios.schema import load_scenario
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("serve", help="start the console (simulated robot by default)")
+    p.add_argument("--scenario", default="biopsy", help="scenario name or TOML (the world)")
+    p.add_argument("--params", help="device parameter TOML")
+    p.add_argument("--robot", default="sim", help="sim (the bridge to a real robot: planned)")
+    p.add_argument(
+        "--camera",
+        action="append",
+        default=[],
+        metavar="NAME=SOURCE",
+        help="inner=sim|INDEX|FILE|URL, sheath=... (default sim)",
+    )
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--viser-port", type=int, default=8080)
+    p.add_argument("--seed", type=int, default=0, help="plant seed of the simulated robot")
+    p.set_defaults(handler=run)
+
+
+def _cameras(specs: list[str]) -> dict[str, str]:
+    out = {}
+    for spec in specs:
+        name, _, src = spec.partition("=")
+        if name not in ("inner", "sheath") or not src:
+            raise ValueError(f"--camera {spec!r}: expected inner=SOURCE or sheath=SOURCE")
+        out[name] = src
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from app.console.factory import build_console
+    from app.console.scene3d import Scene3D
+    from app.console.server import create_app
+
+    if args.robot != "sim":
+        raise ValueError("--robot: only 'sim' is available yet (the TCP bridge is planned)")
+    params = load(args.params)
+    scenario = load_scenario(args.scenario)
+    console = build_console(params, scenario, _cameras(args.camera), args.seed)
+    scene = Scene3D(
+        console.loop, params, console.robot.plant, console.world, args.host, args.viser_port
+    )
+    viser_url = f"http://{args.host}:{scene.port}"
+    app = create_app(console.loop, viser_url)
+    console.loop.start()
+    scene.start()
+    print(
+        f"MicroNeuro Console: open http://{args.host}:{args.port}/  (3-D scene {viser_url})",
+        flush=True,
+    )
+    try:
+        uvicorn.run(app, host=args.host, port=args.port, log_level="warning")
+    finally:  # Ctrl-C: uvicorn returns, then the loop holds the robot and everything stops
+        console.loop.stop()
+        scene.stop()
+    return 0

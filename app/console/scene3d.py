@@ -1,0 +1,164 @@
+"""The 3-D scene in viser: the phantom, the robot following the plant's true shape, camera
+frustums with their live images, the targets and the camera-position box. View-only: nothing
+in it commands the robot.
+
+The robot is one skinned mesh per body (one bone per ring); each update only moves bones,
+inside ``server.atomic()``, never re-sending the mesh.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import cv2
+import numpy as np
+import viser
+import viser.transforms as vtf
+
+from app.console.loop import ControlLoop
+from robot.meshes import RobotMesh, default_phantom
+from robot.params import RobotParams
+from robot.plant import Plant
+from servo.scenarios.world import World
+
+PHANTOM_COLOURS = {
+    "brain": ((230, 190, 190), 0.12),
+    "lateral_ventricle_right": ((120, 170, 240), 0.35),
+    "lateral_ventricle_left": ((120, 170, 240), 0.35),
+    "third_ventricle": ((120, 170, 240), 0.35),
+    "foramen_of_monro": ((250, 220, 90), 0.6),
+    "pineal_region": ((240, 120, 80), 0.7),
+    "burr_hole": ((200, 200, 200), 0.5),
+}
+
+
+def _wxyz(rot: np.ndarray) -> np.ndarray:
+    return vtf.SO3.from_matrix(rot).wxyz
+
+
+class Scene3D:
+    def __init__(
+        self,
+        loop: ControlLoop,
+        params: RobotParams,
+        plant: Plant | None,
+        world: World,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        rate_hz: float = 15.0,
+    ) -> None:
+        self.loop, self.plant, self.world = loop, plant, world
+        self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        self.port = self.server.get_port()  # viser moves to the next free port silently
+        self.mesh = RobotMesh(params)
+        self.period = 1.0 / rate_hz
+        self._stop = threading.Event()
+        self._build()
+        self._thread = threading.Thread(target=self._run, name="scene3d", daemon=True)
+
+    def _build(self) -> None:
+        s = self.server.scene
+        if self.world.scenario.board == "pineal":
+            for name, mesh in default_phantom().meshes("base").items():
+                colour, opacity = PHANTOM_COLOURS[name]
+                s.add_mesh_simple(
+                    f"/phantom/{name}",
+                    mesh.vertices,
+                    mesh.faces,
+                    color=colour,
+                    opacity=opacity,
+                    side="double",
+                )
+        board = self.world.board.mesh()
+        s.add_mesh_simple("/targets/board", board.vertices, board.faces, color=(240, 240, 240))
+        box = self.world.scenario.camera_box_mm
+        if box is not None:
+            lo, hi = np.array(box[:3]) * 1e-3, np.array(box[3:]) * 1e-3
+            s.add_box(
+                "/constraints/camera_box",
+                (80, 200, 120),
+                tuple(hi - lo),
+                wireframe=True,
+                position=tuple((lo + hi) / 2),
+            )
+        self.bones = {}
+        topo = self.mesh.topologies
+        frames = self._frames()
+        colours = {
+            "rigid_tube": (160, 160, 170),
+            "sheath": (90, 160, 230),
+            "endoscope": (240, 200, 90),
+            "tip_housing": (60, 60, 60),
+            "inner_camera": (20, 20, 20),
+            "sheath_camera": (20, 20, 20),
+        }
+        for body, t in topo.items():
+            rest = frames[body]
+            weights = np.zeros((t.n_vertices, t.rings))
+            weights[np.arange(t.n_vertices), t.skin_indices()] = 1.0
+            handle = s.add_mesh_skinned(
+                f"/robot/{body}",
+                t.vertices(rest),
+                t.faces,
+                bone_wxyzs=np.array([_wxyz(f[:3, :3]) for f in rest]),
+                bone_positions=rest[:, :3, 3],
+                skin_weights=weights,
+                color=colours[body],
+            )
+            self.bones[body] = (handle, rest)
+        self.frustums = {
+            name: s.add_camera_frustum(
+                f"/cameras/{name}",
+                fov=np.deg2rad(113),
+                aspect=1.0,
+                scale=0.004,
+                color=(255, 80, 80),
+            )
+            for name in ("inner", "sheath")
+        }
+
+    def _frames(self) -> dict[str, np.ndarray]:
+        if self.plant is not None:
+            return self.mesh.ring_frames_plant(self.plant.state)
+        from robot import kinematics as K
+
+        q = self.loop.driver.read_state().q
+        return self.mesh.ring_frames_phi(K.configuration(q, self.loop.params))
+
+    def update(self, with_images: bool) -> None:
+        frames = self._frames()
+        snap = self.loop.snapshot()
+        with self.server.atomic():
+            for body, (handle, _) in self.bones.items():
+                f = frames[body]
+                for i, bone in enumerate(handle.bones):
+                    bone.wxyz = _wxyz(f[i, :3, :3])
+                    bone.position = f[i, :3, 3]
+            if self.plant is not None:
+                for name, fr in self.frustums.items():
+                    pose = self.plant.state.frames[f"{name}_camera"]
+                    fr.wxyz, fr.position = _wxyz(pose[:3, :3]), pose[:3, 3]
+                    jpeg = snap.jpeg.get(name)
+                    if with_images and jpeg:
+                        img = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+                        fr.image = cv2.resize(img, (160, 160))[..., ::-1]
+
+    def _run(self) -> None:
+        k = 0
+        while not self._stop.is_set():
+            t0 = time.monotonic()
+            try:
+                self.update(with_images=k % 5 == 0)  # images at a few Hz
+            except Exception:  # the scene is only a view: it must never stop the console
+                pass
+            k += 1
+            self._stop.wait(max(0.0, self.period - (time.monotonic() - t0)))
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        self.server.stop()

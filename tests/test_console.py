@@ -1,0 +1,163 @@
+"""The console's control loop, command validation and backend (in-process, and one real
+server on a free loopback port)."""
+
+from __future__ import annotations
+
+import json
+import socket
+import threading
+import time
+import urllib.request
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from app.console.factory import build_console
+from app.console.messages import CommandError, parse_command
+from app.console.server import create_app
+from robot.params import RobotParams
+from servo.scenarios.schema import load_scenario
+
+
+@pytest.fixture()
+def console(params: RobotParams):
+    return build_console(params, load_scenario("static"))
+
+
+def _tick(loop, n: int = 1) -> None:
+    for _ in range(n):
+        loop.tick()
+
+
+def test_commands_are_validated() -> None:
+    assert parse_command({"type": "click", "x": 10, "y": 20}).type == "click"
+    for bad, named in [
+        ({"type": "click", "x": 10}, "click.y: missing"),
+        ({"type": "teleop", "x": 3.0}, "teleop.x"),
+        ({"type": "estop", "please": 1}, "estop.please: unknown field"),
+        ({"type": "fly"}, "does not match"),
+        ('{"type": "teleop", "x": NaN}', "teleop.x"),
+        ("not json", "Invalid JSON"),
+        ("x" * 70_000, "too large"),
+    ]:
+        with pytest.raises(CommandError, match=named):
+            parse_command(bad)
+
+
+def test_modes_click_to_servo_estop_and_reset(console) -> None:
+    loop = console.loop
+    _tick(loop, 3)
+    assert loop.mode == "HOLD"  # start-up: never moving until armed
+    tags = loop.snapshot().telemetry["detections"]
+    assert len(tags) == 6
+    first = tags[0]
+    loop.submit(
+        parse_command({"type": "click", "x": first["centre"][0] + 4, "y": first["centre"][1] - 3})
+    )
+    _tick(loop, 45)
+    tel = loop.snapshot().telemetry
+    assert loop.mode == "SERVO" and tel["target"] == first["id"]
+    assert tel["error_px"] < 30.0  # under the MPE in simulation
+    loop.submit(parse_command({"type": "estop"}))
+    _tick(loop)
+    q = loop.driver.read_state().setpoint.copy()
+    loop.submit(parse_command({"type": "click", "x": 355, "y": 355}))
+    _tick(loop, 10)
+    assert loop.mode == "ESTOP"  # latched
+    assert np.array_equal(loop.driver.read_state().setpoint, q)  # nothing moves
+    texts = [e["text"] for e in loop.snapshot().telemetry["events"]]
+    assert any("E-STOP latched" in t for t in texts)
+    loop.submit(parse_command({"type": "reset"}))
+    _tick(loop)
+    assert loop.mode == "HOLD"
+
+
+def test_click_away_from_tags_is_refused(console) -> None:
+    loop = console.loop
+    _tick(loop, 3)
+    loop.submit(parse_command({"type": "click", "x": 355, "y": 355}))  # between the tags
+    _tick(loop)
+    assert loop.mode == "HOLD"
+    assert any("no tag near" in e["text"] for e in loop.snapshot().telemetry["events"])
+
+
+def test_teleop_needs_the_deadman(console) -> None:
+    loop = console.loop
+    _tick(loop)
+    q0 = loop.driver.read_state().setpoint.copy()
+    for _ in range(10):
+        loop.submit(parse_command({"type": "teleop", "x": 1.0, "deadman": False}))
+        _tick(loop)
+    assert np.array_equal(loop.driver.read_state().setpoint, q0) and loop.mode == "HOLD"
+    for _ in range(10):
+        loop.submit(
+            parse_command({"type": "teleop", "x": 1.0, "y": 0.5, "deadman": True, "speed": 1.0})
+        )
+        _tick(loop)
+    assert loop.mode == "TELEOP"
+    assert np.abs(loop.driver.read_state().setpoint - q0).max() > 1e-5
+    # stale input (no fresh message for more than 250 ms): no motion
+    q1 = loop.driver.read_state().setpoint.copy()
+    time.sleep(0.3)
+    _tick(loop, 3)
+    assert np.array_equal(loop.driver.read_state().setpoint, q1)
+
+
+def test_rest_and_websocket(console) -> None:
+    client = TestClient(create_app(console.loop))
+    console.loop.tick()
+    assert client.get("/").status_code == 200
+    assert "MicroNeuro" in client.get("/").text
+    assert client.get("/api/state").json()["mode"] == "HOLD"
+    bad = client.post("/api/command", json={"type": "teleop", "x": 9})
+    assert bad.status_code == 422 and "teleop.x" in bad.json()["detail"]
+    assert client.post("/api/command", json={"type": "estop"}).json()["accepted"]
+    console.loop.tick()
+    assert client.get("/api/state").json()["mode"] == "ESTOP"
+    assert "/api/command" in client.get("/openapi.json").json()["paths"]
+    with client.websocket_connect("/ws") as ws:
+        ws.send_text('{"type": "click"}')
+        while True:
+            msg = ws.receive()
+            if msg.get("text") and json.loads(msg["text"]).get("type") == "error":
+                assert "click.x: missing" in json.loads(msg["text"])["error"]
+                break
+        ws.send_text('{"type": "reset"}')
+        got_frame = False
+        for _ in range(50):
+            console.loop.tick()
+            msg = ws.receive()
+            if msg.get("bytes"):
+                assert msg["bytes"][0] in (0, 1) and msg["bytes"][1:3] == b"\xff\xd8"  # JPEG
+                got_frame = True
+                break
+        assert got_frame
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_real_server_on_loopback(console) -> None:
+    import uvicorn
+
+    port = _free_port()
+    server = uvicorn.Server(
+        uvicorn.Config(create_app(console.loop), host="127.0.0.1", port=port, log_level="warning")
+    )
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    try:
+        for _ in range(100):
+            if server.started:
+                break
+            time.sleep(0.05)
+        console.loop.tick()
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/state", timeout=5) as r:
+            assert json.loads(r.read())["mode"] == "HOLD"
+    finally:
+        server.should_exit = True
+        thread.join(timeout=5)

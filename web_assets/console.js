@@ -1,0 +1,184 @@
+// MicroNeuro Console page: camera views with overlays, click to servo, teleoperation.
+// Plain JS, no build step. Talks to the backend over one WebSocket (/ws).
+"use strict";
+
+const state = { tel: null, images: {}, cfg: null, ws: null, deadmanButton: false, keys: new Set(),
+                drawing: null, lastTeleopSent: 0 };
+const $ = (id) => document.getElementById(id);
+const CAMS = ["inner", "sheath"];
+
+function send(msg) {
+  if (state.ws && state.ws.readyState === WebSocket.OPEN) state.ws.send(JSON.stringify(msg));
+}
+
+function connect() {
+  const ws = new WebSocket(`${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/ws`);
+  ws.binaryType = "arraybuffer";
+  ws.onopen = () => { $("conn").textContent = "connected"; };
+  ws.onclose = () => { $("conn").textContent = "disconnected: retrying"; setTimeout(connect, 1000); };
+  ws.onmessage = async (ev) => {
+    if (typeof ev.data === "string") {
+      const msg = JSON.parse(ev.data);
+      if (msg.type === "telemetry") { state.tel = msg; renderStatus(); }
+      else if (msg.type === "error") { addEvent(`error: ${msg.error}`); }
+      return;
+    }
+    const bytes = new Uint8Array(ev.data);
+    const cam = CAMS[bytes[0]];
+    const bitmap = await createImageBitmap(new Blob([bytes.subarray(1)], { type: "image/jpeg" }));
+    if (state.images[cam]) state.images[cam].close();
+    state.images[cam] = bitmap;
+    state.frames = (state.frames || 0) + 1;
+  };
+  state.ws = ws;
+}
+
+function drawCamera(cam) {
+  const canvas = $(`cam-${cam}`), ctx = canvas.getContext("2d");
+  const img = state.images[cam];
+  if (img) ctx.drawImage(img, 0, 0, canvas.width, canvas.height);
+  const tel = state.tel;
+  if (!tel || cam !== "inner") return;
+  ctx.lineWidth = 2;
+  for (const d of tel.detections || []) {
+    ctx.strokeStyle = d.id === tel.target ? "#ff0" : "#0f0";
+    ctx.beginPath();
+    d.corners.forEach(([x, y], i) => (i ? ctx.lineTo(x, y) : ctx.moveTo(x, y)));
+    ctx.closePath(); ctx.stroke();
+    ctx.fillStyle = ctx.strokeStyle; ctx.fillText(`#${d.id}`, d.centre[0] + 8, d.centre[1] - 8);
+  }
+  const [gx, gy] = tel.desired;
+  ctx.strokeStyle = "#f0f";
+  ctx.beginPath(); ctx.arc(gx, gy, (state.cfg && state.cfg.mpe_px) || 30, 0, 2 * Math.PI); ctx.stroke();
+  ctx.beginPath(); ctx.moveTo(gx - 10, gy); ctx.lineTo(gx + 10, gy); ctx.moveTo(gx, gy - 10);
+  ctx.lineTo(gx, gy + 10); ctx.stroke();
+  const path = state.drawing || tel.path;
+  if (path) {
+    ctx.strokeStyle = "#0ff"; ctx.beginPath();
+    path.forEach(([x, y], i) => (i ? ctx.lineTo(x, y) : ctx.moveTo(x, y))); ctx.stroke();
+  }
+  if (tel.predicted) {
+    ctx.strokeStyle = "#fa0"; ctx.beginPath();
+    tel.predicted.forEach(([x, y], i) => (i ? ctx.lineTo(x, y) : ctx.moveTo(x, y))); ctx.stroke();
+  }
+}
+
+function renderStatus() {
+  const t = state.tel;
+  const m = $("mode"); m.textContent = t.mode; m.className = `mode ${t.mode}`;
+  const fmt = (v, d = 1) => (v === null || v === undefined ? "-" : Number(v).toFixed(d));
+  const rows = [
+    ["tracking error", `${fmt(t.error_px)} px / ${fmt(t.error_mm, 2)} mm`],
+    ["loop rate", `${fmt(t.loop_hz)} Hz (missed ${t.missed})`],
+    ["solve time", `${fmt(t.solve_ms, 2)} ms (${t.status || "-"})`],
+    ["image latency", `${fmt(t.image_age_ms)} ms`],
+    ["active constraints", (t.active || []).join(", ") || "-"],
+    ["illumination", fmt(t.aux.illumination, 2)],
+    ["irrigation / suction", `${t.aux.irrigation ? "on" : "off"} / ${t.aux.suction ? "on" : "off"}`],
+  ];
+  $("status").innerHTML = rows.map(([k, v]) => `<tr><td>${k}</td><td>${v}</td></tr>`).join("");
+  $("events").innerHTML = (t.events || []).slice().reverse()
+    .map((e) => `<li class="${e.kind}">${e.t.toFixed(1)} s ${e.kind}: ${e.text}</li>`).join("");
+  drawPlot(t.errors || []);
+}
+
+function drawPlot(errors) {
+  const c = $("plot"), ctx = c.getContext("2d");
+  ctx.fillStyle = "#000"; ctx.fillRect(0, 0, c.width, c.height);
+  const top = 120, y = (v) => c.height - (Math.min(v, top) / top) * c.height;
+  ctx.strokeStyle = "#f33"; ctx.beginPath(); ctx.moveTo(0, y(30)); ctx.lineTo(c.width, y(30)); ctx.stroke();
+  ctx.strokeStyle = "#0f0"; ctx.beginPath();
+  errors.forEach((v, i) => { const x = (i / 150) * c.width; i ? ctx.lineTo(x, y(v)) : ctx.moveTo(x, y(v)); });
+  ctx.stroke();
+}
+
+function addEvent(text) {
+  const li = document.createElement("li"); li.textContent = text; $("events").prepend(li);
+}
+
+function imagePoint(canvas, ev) {
+  const r = canvas.getBoundingClientRect();
+  return [(ev.clientX - r.left) * (canvas.width / r.width), (ev.clientY - r.top) * (canvas.height / r.height)];
+}
+
+function setupImage() {
+  const c = $("cam-inner");
+  c.addEventListener("mousedown", (ev) => {
+    if (ev.shiftKey) state.drawing = [imagePoint(c, ev)];
+  });
+  c.addEventListener("mousemove", (ev) => {
+    if (state.drawing) state.drawing.push(imagePoint(c, ev));
+  });
+  c.addEventListener("mouseup", (ev) => {
+    const [x, y] = imagePoint(c, ev);
+    if (state.drawing) {
+      const pts = state.drawing.filter((_, i) => i % 3 === 0).slice(0, 500);
+      state.drawing = null;
+      if (pts.length >= 2) send({ type: "path", points: pts });
+      return;
+    }
+    send({ type: "click", camera: "inner", x, y });
+  });
+}
+
+function readGamepad() {
+  const pads = navigator.getGamepads ? Array.from(navigator.getGamepads()).filter(Boolean) : [];
+  if (!pads.length) { $("gamepad").textContent = "No gamepad"; return null; }
+  const p = pads[0], dz = Number($("deadzone").value);
+  const axis = (i) => { const v = p.axes[i] || 0; return Math.abs(v) < dz ? 0 : v; };
+  const dmButton = p.buttons[Number($("map-dm").value)];
+  $("gamepad").textContent = `${p.id}`;
+  return { x: axis(Number($("map-x").value)), y: -axis(Number($("map-y").value)),
+           insertion: -axis(Number($("map-ins").value)), deadman: !!(dmButton && dmButton.pressed) };
+}
+
+function teleopInput() {
+  const k = state.keys, pad = readGamepad();
+  const key = { x: (k.has("ArrowRight") ? 1 : 0) - (k.has("ArrowLeft") ? 1 : 0),
+                y: (k.has("ArrowUp") ? 1 : 0) - (k.has("ArrowDown") ? 1 : 0),
+                insertion: (k.has("w") ? 1 : 0) - (k.has("s") ? 1 : 0),
+                extension: (k.has("e") ? 1 : 0) - (k.has("d") ? 1 : 0),
+                deadman: k.has("Control") || state.deadmanButton };
+  const src = pad && (pad.deadman || Math.abs(pad.x) + Math.abs(pad.y) + Math.abs(pad.insertion) > 0) ? pad : key;
+  const clamp = (v) => Math.max(-1, Math.min(1, v || 0));
+  return { type: "teleop", x: clamp(src.x), y: clamp(src.y), insertion: clamp(src.insertion),
+           extension: clamp(src.extension || 0), deadman: !!src.deadman,
+           speed: Number($("speed").value), steering_mode: Number($("steer").value) };
+}
+
+function frame(now) {
+  CAMS.forEach(drawCamera);
+  const input = teleopInput();
+  const moving = input.deadman && (input.x || input.y || input.insertion || input.extension);
+  // fresh input while moving (the backend's deadman watchdog wants it at least every 250 ms)
+  if ((moving || state.wasMoving) && now - state.lastTeleopSent > 40) {
+    send(input); state.lastTeleopSent = now;
+  }
+  state.wasMoving = moving;
+  requestAnimationFrame(frame);
+}
+
+function setupControls() {
+  $("estop").onclick = () => send({ type: "estop" });
+  $("reset").onclick = () => send({ type: "reset" });
+  $("hold").onclick = () => send({ type: "hold" });
+  const dm = $("deadman");
+  dm.onmousedown = () => { state.deadmanButton = true; };
+  dm.onmouseup = dm.onmouseleave = () => { state.deadmanButton = false; };
+  $("light").oninput = (e) => send({ type: "aux", illumination: Number(e.target.value) });
+  $("irrigation").onchange = (e) => send({ type: "aux", irrigation: e.target.checked });
+  $("suction").onchange = (e) => send({ type: "aux", suction: e.target.checked });
+  window.addEventListener("keydown", (ev) => {
+    if (ev.key === " ") { ev.preventDefault(); send({ type: "estop" }); return; }
+    state.keys.add(ev.key.length === 1 ? ev.key.toLowerCase() : ev.key);
+  });
+  window.addEventListener("keyup", (ev) => state.keys.delete(ev.key.length === 1 ? ev.key.toLowerCase() : ev.key));
+  window.addEventListener("blur", () => state.keys.clear());
+}
+
+async function main() {
+  state.cfg = await (await fetch("/api/config")).json();
+  if (state.cfg.viser_url) $("scene").src = state.cfg.viser_url;
+  setupControls(); setupImage(); connect(); requestAnimationFrame(frame);
+}
+main();
