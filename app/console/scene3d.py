@@ -58,6 +58,13 @@ class Scene3D:
         self._thread = threading.Thread(target=self._run, name="scene3d", daemon=True)
 
     def _build(self) -> None:
+        # the robot is millimetres across: start the view near its tip, not a metre away
+        tip = self._frames()["sheath"][-1, :3, 3]
+        cam = self.server.initial_camera
+        cam.look_at = tuple(tip)
+        cam.position = tuple(tip + np.array([0.06, -0.05, -0.04]))
+        cam.up = (0.0, -1.0, 0.0)
+        cam.near = 0.001
         s = self.server.scene
         if self.world.scenario.board == "pineal":
             for name, mesh in default_phantom().meshes("base").items():
