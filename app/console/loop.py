@@ -307,7 +307,7 @@ class ControlLoop:
                 {"id": d.tag_id, "centre": d.centre_px.tolist(), "corners": d.corners_px.tolist()}
                 for d in step.detections
             ]
-        elif "inner" in frames and self._ticks % 3 == 0:
+        elif "inner" in frames and self._ticks % 6 == 0:  # outside SERVO: tags at 5 Hz
             detections = [
                 {"id": d.tag_id, "centre": d.centre_px.tolist(), "corners": d.corners_px.tolist()}
                 for d in self.servo.detector.detect(frames["inner"].image)

@@ -46,7 +46,7 @@ class Scene3D:
         world: World,
         host: str = "127.0.0.1",
         port: int = 8080,
-        rate_hz: float = 15.0,
+        rate_hz: float = 10.0,
     ) -> None:
         self.loop, self.plant, self.world = loop, plant, world
         self.server = viser.ViserServer(host=host, port=port, verbose=False)
@@ -139,8 +139,9 @@ class Scene3D:
         with self.server.atomic():
             for body, (handle, _) in self.bones.items():
                 f = frames[body]
+                quats = vtf.SO3.from_matrix(f[:, :3, :3]).wxyz  # all bones in one call
                 for i, bone in enumerate(handle.bones):
-                    bone.wxyz = _wxyz(f[i, :3, :3])
+                    bone.wxyz = quats[i]
                     bone.position = f[i, :3, 3]
             if self.plant is not None:
                 for name, fr in self.frustums.items():
