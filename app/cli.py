@@ -7,9 +7,9 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from app.commands import bench, calibrate, demo, params_cmd, perf, serve
+from app.commands import bench, calibrate, demo, params_cmd, perf, serve, virtual_robot
 
-COMMANDS = (bench, calibrate, demo, params_cmd, perf, serve)
+COMMANDS = (bench, calibrate, demo, params_cmd, perf, serve, virtual_robot)
 
 
 def build_parser() -> argparse.ArgumentParser:

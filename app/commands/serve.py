@@ -12,7 +12,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("serve", help="start the console (simulated robot by default)")
     p.add_argument("--scenario", default="biopsy", help="scenario name or TOML (the world)")
     p.add_argument("--params", help="device parameter TOML")
-    p.add_argument("--robot", default="sim", help="sim (the bridge to a real robot: planned)")
+    p.add_argument("--robot", default="sim", help="sim, or tcp://HOST:PORT (the robot bridge)")
     p.add_argument(
         "--camera",
         action="append",
@@ -44,8 +44,6 @@ def run(args: argparse.Namespace) -> int:
     from app.console.scene3d import Scene3D
     from app.console.server import create_app
 
-    if args.robot != "sim":
-        raise ValueError("--robot: only 'sim' is available yet (the TCP bridge is planned)")
     params = load(args.params)
     scenario = load_scenario(args.scenario)
     console = build_console(params, scenario, _cameras(args.camera), args.seed)

@@ -4,8 +4,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 from app.console.loop import ControlLoop
-from robot.driver import SimulatedRobot
+from robot import kinematics as K
+from robot.bridge import TcpRobotDriver
+from robot.driver import RobotDriver, SimulatedRobot
 from robot.params import RobotParams
 from robot.plant import load_plant_config
 from servo.camera.model import default_camera
@@ -28,28 +32,48 @@ def build_console(
     scenario: Scenario,
     cameras: dict[str, str] | None = None,
     seed: int = 0,
+    robot_url: str = "sim",
 ) -> Console:
     """The default console: the simulated robot at the scenario's start, in its world; each
-    camera simulated, or an OpenCV source (index, file or URL) when given."""
-    cfg = load_plant_config().with_overrides(scenario.plant).with_overrides({"seed": seed})
-    robot = SimulatedRobot(params, cfg, start_q(scenario, params))
+    camera simulated, or an OpenCV source (index, file or URL) when given. With
+    ``robot_url = "tcp://HOST:PORT"`` the robot is behind the bridge protocol; simulated
+    cameras are then posed by the nominal kinematics of the measured q (no plant truth)."""
+    driver: RobotDriver
+    if robot_url == "sim":
+        cfg = load_plant_config().with_overrides(scenario.plant).with_overrides({"seed": seed})
+        robot: SimulatedRobot | None = SimulatedRobot(params, cfg, start_q(scenario, params))
+        driver = robot
+    elif robot_url.startswith("tcp://"):
+        host, _, port = robot_url[len("tcp://") :].rpartition(":")
+        if not host or not port.isdigit():
+            raise ValueError(f"--robot {robot_url!r}: expected tcp://HOST:PORT")
+        robot = None
+        driver = TcpRobotDriver(host, int(port))
+    else:
+        raise ValueError(f"--robot {robot_url!r}: expected sim or tcp://HOST:PORT")
     world = World.build(scenario, params)
     model = default_camera()
     sources = {}
     for name in ("inner", "sheath"):
         spec = (cameras or {}).get(name, "sim")
         if spec == "sim":
-            key = f"{name}_camera"
+
+            def pose(cam: str = name) -> np.ndarray:
+                if robot is not None:  # the plant's true camera
+                    return robot.plant.state.frames[f"{cam}_camera"]
+                q = driver.read_state().q  # a bridged robot: the model's camera
+                return K.camera_pose(K.configuration(q, params), params, cam)
+
             sources[name] = SimulatedCamera(
                 default_camera(name),
                 world.scene,
-                lambda key=key: robot.plant.state.frames[key],
+                pose,
                 EndoscopeRenderer(model, RenderSettings(seed=seed)),
             )
         else:
             sources[name] = OpenCVCamera(parse_source(spec), default_camera(name))
     tag_sizes = {m.tag_id: m.size for m in world.board.markers}
     loop = ControlLoop(
-        params, robot, sources, scenario, model, tag_sizes=tag_sizes, on_tick=world.update
+        params, driver, sources, scenario, model, tag_sizes=tag_sizes, on_tick=world.update
     )  # moving targets follow the loop's clock
     return Console(loop, world, robot)

@@ -146,6 +146,11 @@ class ControlLoop:
             self.on_tick(t)
         if isinstance(self.driver, SimulatedRobot):
             self.driver.advance(self.dt)
+        health = self.driver.health()
+        if not health.ok and self.mode != "ESTOP":
+            self._enter("ESTOP", f"robot fault: {health.reason}")
+            self._event("alarm", health.reason)
+            self.driver.stop()
         state = self.driver.read_state()
         frames = {}
         for name, cam in self.cameras.items():

@@ -1,0 +1,33 @@
+"""``microneuro virtual-robot``: the plant simulator behind the robot bridge protocol."""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+from robot.params import load
+from robot.plant import load_plant_config
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("virtual-robot", help="serve the simulated robot over the TCP bridge")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=9100)
+    p.add_argument("--rate", type=float, default=100.0, help="state messages per second")
+    p.add_argument("--params", help="device parameter TOML")
+    p.add_argument("--plant", help="plant-effect TOML")
+    p.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from robot.virtual_robot import VirtualRobot
+
+    vr = VirtualRobot(
+        load(args.params), load_plant_config(args.plant), args.host, args.port, args.rate
+    ).start()
+    print(f"virtual robot on tcp://{args.host}:{vr.port} (Ctrl-C stops it)", flush=True)
+    try:
+        while True:
+            time.sleep(1.0)
+    finally:
+        vr.stop()

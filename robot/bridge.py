@@ -1,0 +1,206 @@
+"""The robot bridge protocol: line-delimited JSON over TCP, and the console's client driver.
+
+A real robot's controller implements the server side (``microneuro virtual-robot`` is one,
+over the plant simulator). Every message is one JSON object on one line:
+
+robot -> console
+    {"type": "hello", "version": 1, "q_min": [8], "q_max": [8], "qdot_max": [8], "rate_hz": f}
+    {"type": "state", "t": f, "q": [8], "setpoint": [8]}         at the device rate
+console -> robot
+    {"type": "setpoint", "q": [8]}                                actuator setpoint [m]
+    {"type": "stop"}                                              hold the measured position
+    {"type": "heartbeat", "t": f}                                 at least every 100 ms
+
+The robot holds when it hears nothing from the console for 200 ms; the console treats a robot
+that sends no state for 100 ms, or sends something that does not parse, as a fault (ESTOP).
+"""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from typing import Annotated, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
+
+from robot.driver import ActuatorLimits, DriverHealth, RobotState
+from robot.params import format_validation_error
+
+PROTOCOL_VERSION = 1
+Vec8 = Annotated[
+    list[Annotated[float, Field(allow_inf_nan=False)]], Field(min_length=8, max_length=8)
+]
+STATE_TIMEOUT_S = 0.1
+CONSOLE_TIMEOUT_S = 0.2
+HEARTBEAT_S = 0.05
+
+
+class _M(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Hello(_M):
+    type: Literal["hello"]
+    version: Literal[1]
+    q_min: Vec8
+    q_max: Vec8
+    qdot_max: Vec8
+    rate_hz: Annotated[float, Field(gt=0, le=10_000, allow_inf_nan=False)]
+
+
+class State(_M):
+    type: Literal["state"]
+    t: Annotated[float, Field(allow_inf_nan=False)]
+    q: Vec8
+    setpoint: Vec8
+
+
+class Setpoint(_M):
+    type: Literal["setpoint"]
+    q: Vec8
+
+
+class Stop(_M):
+    type: Literal["stop"]
+
+
+class Heartbeat(_M):
+    type: Literal["heartbeat"]
+    t: Annotated[float, Field(allow_inf_nan=False)] = 0.0
+
+
+RobotMessage = Annotated[Hello | State, Field(discriminator="type")]
+ConsoleMessage = Annotated[Setpoint | Stop | Heartbeat, Field(discriminator="type")]
+_ROBOT = TypeAdapter(RobotMessage)
+_CONSOLE = TypeAdapter(ConsoleMessage)
+MAX_LINE = 64 * 1024
+
+
+class BridgeError(RuntimeError):
+    pass
+
+
+def encode(msg: BaseModel) -> bytes:
+    return (msg.model_dump_json() + "\n").encode()
+
+
+def decode(line: bytes, side: Literal["robot", "console"]) -> BaseModel:
+    """Parse one line from the robot or from the console; ``BridgeError`` names the problem."""
+    if len(line) > MAX_LINE:
+        raise BridgeError(f"line of {len(line)} bytes is too long")
+    try:
+        return (_ROBOT if side == "robot" else _CONSOLE).validate_json(line)
+    except ValidationError as err:
+        raise BridgeError(format_validation_error(err, "(message)", "unknown field")) from None
+
+
+class TcpRobotDriver:
+    """A ``RobotDriver`` for a robot behind the bridge protocol (``tcp://HOST:PORT``)."""
+
+    def __init__(self, host: str, port: int, connect_timeout_s: float = 3.0) -> None:
+        try:
+            self._sock = socket.create_connection((host, port), timeout=connect_timeout_s)
+        except OSError as err:
+            raise BridgeError(f"robot bridge tcp://{host}:{port}: cannot connect ({err})") from None
+        self._sock.settimeout(connect_timeout_s)
+        self._file = self._sock.makefile("rb")
+        try:
+            hello = decode(self._file.readline(MAX_LINE + 1), "robot")
+        except (OSError, BridgeError) as err:
+            self._sock.close()
+            raise BridgeError(f"robot bridge: no valid hello ({err})") from None
+        if not isinstance(hello, Hello):
+            self._sock.close()
+            raise BridgeError("robot bridge: the first message must be hello")
+        self._limits = ActuatorLimits(
+            np.array(hello.q_min), np.array(hello.q_max), np.array(hello.qdot_max)
+        )
+        self._lock = threading.Lock()
+        self._state: RobotState | None = None
+        self._last_rx = time.monotonic()
+        self._fault = ""
+        self._setpoint: np.ndarray | None = None
+        self._stop_flag = threading.Event()
+        self._send_lock = threading.Lock()
+        self._sock.settimeout(None)
+        self._reader = threading.Thread(target=self._read, name="bridge-rx", daemon=True)
+        self._writer = threading.Thread(target=self._heartbeat, name="bridge-tx", daemon=True)
+        self._reader.start()
+        self._writer.start()
+
+    @property
+    def limits(self) -> ActuatorLimits:
+        return self._limits
+
+    def _read(self) -> None:
+        while not self._stop_flag.is_set():
+            try:
+                line = self._file.readline(MAX_LINE + 1)
+            except OSError as err:
+                self._set_fault(f"bridge connection failed: {err}")
+                return
+            if not line:
+                self._set_fault("bridge closed the connection")
+                return
+            try:
+                msg = decode(line, "robot")
+            except BridgeError as err:
+                self._set_fault(f"bridge sent nonsense: {err}")
+                continue
+            if isinstance(msg, State):
+                with self._lock:
+                    self._state = RobotState(msg.t, np.array(msg.q), np.array(msg.setpoint))
+                    self._last_rx = time.monotonic()
+
+    def _set_fault(self, text: str) -> None:
+        with self._lock:
+            if not self._fault:
+                self._fault = text
+
+    def _send(self, msg: BaseModel) -> None:
+        try:
+            with self._send_lock:
+                self._sock.sendall(encode(msg))
+        except OSError as err:
+            self._set_fault(f"bridge send failed: {err}")
+
+    def _heartbeat(self) -> None:
+        while not self._stop_flag.wait(HEARTBEAT_S):
+            self._send(Heartbeat(type="heartbeat", t=time.monotonic()))
+
+    def read_state(self) -> RobotState:
+        with self._lock:
+            if self._state is None:
+                q = np.clip(np.zeros(8), self._limits.q_min, self._limits.q_max)
+                return RobotState(0.0, q, q.copy())
+            return self._state
+
+    def command(self, q: np.ndarray) -> None:
+        q = np.asarray(q, float)
+        if q.shape != (8,) or not np.all(np.isfinite(q)):
+            raise ValueError(f"setpoint must be 8 finite numbers, got {q!r}")
+        q = np.clip(q, self._limits.q_min, self._limits.q_max)
+        self._send(Setpoint(type="setpoint", q=q.tolist()))
+
+    def stop(self) -> None:
+        self._send(Stop(type="stop"))
+
+    def health(self) -> DriverHealth:
+        with self._lock:
+            age = time.monotonic() - self._last_rx
+            fault = self._fault
+        if fault:
+            return DriverHealth(False, fault, age)
+        if age > STATE_TIMEOUT_S:
+            return DriverHealth(False, f"bridge silent for {age * 1e3:.0f} ms", age)
+        return DriverHealth(True, "", age)
+
+    def close(self) -> None:
+        self._stop_flag.set()
+        try:
+            self._sock.shutdown(socket.SHUT_RDWR)
+        except OSError:
+            pass
+        self._sock.close()

@@ -1,0 +1,97 @@
+"""The robot bridge: the virtual robot over TCP on loopback, a silent and a babbling bridge."""
+
+from __future__ import annotations
+
+import socket
+import time
+
+import numpy as np
+import pytest
+
+from app.console.factory import build_console
+from robot import kinematics as K
+from robot.bridge import BridgeError, TcpRobotDriver, decode
+from robot.params import RobotParams
+from robot.plant import PlantConfig
+from robot.virtual_robot import VirtualRobot
+from servo.scenarios.schema import load_scenario
+
+
+@pytest.fixture()
+def virtual(params: RobotParams, plant_config: PlantConfig):
+    vr = VirtualRobot(params, plant_config, port=0, rate_hz=100.0).start()
+    yield vr
+    vr.stop()
+
+
+def _wait(pred, timeout: float = 3.0) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(0.01)
+    return False
+
+
+def test_protocol_messages_are_validated() -> None:
+    assert decode(b'{"type": "stop"}\n', "console").type == "stop"
+    for bad, named in [
+        (b'{"type": "setpoint", "q": [1, 2]}', "setpoint.q"),
+        (b'{"type": "state", "t": 0, "q": [0,0,0,0,0,0,0,0]}', "state.setpoint"),
+        (b"nonsense", "Invalid JSON"),
+    ]:
+        with pytest.raises(BridgeError, match=named):
+            decode(bad, "robot" if b"state" in bad or bad == b"nonsense" else "console")
+
+
+def test_virtual_robot_over_tcp(virtual: VirtualRobot, params: RobotParams) -> None:
+    drv = TcpRobotDriver("127.0.0.1", virtual.port)
+    try:
+        assert np.allclose(drv.limits.q_max, params.q_max)
+        assert _wait(lambda: drv.health().ok)
+        target = K.actuators(np.array([0.005, 0.3, 1.0, 0.0, 0.0, 0.0]), params)
+        drv.command(target)
+        assert _wait(lambda: np.abs(drv.read_state().q - target).max() < 5e-5, 5.0)
+        with pytest.raises(ValueError):
+            drv.command(np.full(8, np.nan))
+    finally:
+        drv.close()
+
+
+def test_silent_bridge_is_a_fault(virtual: VirtualRobot) -> None:
+    drv = TcpRobotDriver("127.0.0.1", virtual.port)
+    try:
+        assert _wait(lambda: drv.health().ok)
+        virtual.silent.set()
+        t0 = time.monotonic()
+        assert _wait(lambda: not drv.health().ok, 1.0)
+        assert time.monotonic() - t0 < 0.3
+        assert "silent" in drv.health().reason
+    finally:
+        drv.close()
+
+
+def test_nonsense_from_the_bridge_estops_the_console(virtual, params: RobotParams) -> None:
+    console = build_console(
+        params, load_scenario("static"), robot_url=f"tcp://127.0.0.1:{virtual.port}"
+    )
+    loop = console.loop
+    try:
+        assert _wait(lambda: loop.driver.health().ok)
+        loop.tick()
+        assert loop.mode == "HOLD"
+        virtual.garbage.set()
+        assert _wait(lambda: not loop.driver.health().ok, 1.0)
+        loop.tick()
+        assert loop.mode == "ESTOP"
+        assert any("nonsense" in e["text"] for e in loop.snapshot().telemetry["events"])
+    finally:
+        loop.driver.close()
+
+
+def test_unreachable_bridge() -> None:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]  # nothing listens here once closed
+    with pytest.raises(BridgeError, match="cannot connect"):
+        TcpRobotDriver("127.0.0.1", port, connect_timeout_s=1.0)
