@@ -51,7 +51,8 @@ class Scene3D:
         self.loop, self.plant, self.world = loop, plant, world
         self.server = viser.ViserServer(host=host, port=port, verbose=False)
         self.port = self.server.get_port()  # viser moves to the next free port silently
-        self.mesh = RobotMesh(params)
+        # one ring per notch unit is smooth enough on screen and keeps bone updates cheap
+        self.mesh = RobotMesh(params, subdivisions=1)
         self.period = 1.0 / rate_hz
         self._stop = threading.Event()
         self._build()
@@ -149,15 +150,16 @@ class Scene3D:
                     fr.wxyz, fr.position = _wxyz(pose[:3, :3]), pose[:3, 3]
                     jpeg = snap.jpeg.get(name)
                     if with_images and jpeg:
-                        img = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
-                        fr.image = cv2.resize(img, (160, 160))[..., ::-1]
+                        img = cv2.imdecode(np.frombuffer(jpeg, np.uint8),
+                                           cv2.IMREAD_REDUCED_COLOR_4)  # decoded at 1/4 size
+                        fr.image = img[..., ::-1]
 
     def _run(self) -> None:
         k = 0
         while not self._stop.is_set():
             t0 = time.monotonic()
             try:
-                self.update(with_images=k % 5 == 0)  # images at a few Hz
+                self.update(with_images=k % 10 == 0)  # images at 1 Hz
             except Exception:  # the scene is only a view: it must never stop the console
                 pass
             k += 1
