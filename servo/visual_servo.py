@@ -23,6 +23,7 @@ from servo.features import feature_vector, goal_vector
 from servo.safety import SafetyLayer
 from servo.scenarios.schema import Scenario
 from servo.vision.apriltag import Detection, TagDetector
+from servo.vision.patch_tracker import PatchTracker
 
 ROI_HALF_PX = 90
 MM = 1e-3
@@ -96,9 +97,21 @@ class VisualServo:
         """Forget the target's history (a new target or a new servo run)."""
         if target is not None:
             self.target = target
+        self.patch: PatchTracker | None = None
         self._last: np.ndarray | None = None
         self._prev: tuple[np.ndarray, np.ndarray] | None = None
         self._started = False
+
+    def start_patch(self, image: np.ndarray, point_px: np.ndarray) -> bool:
+        """Servo a markerless point: track the textured patch under it (Lucas-Kanade)."""
+        if self.scenario.features != "centre":
+            raise ValueError("markerless servoing tracks one point: use features = 'centre'")
+        self.reset()
+        tracker = PatchTracker(self.camera_model)
+        if tracker.start(image, point_px).state != "tracking":
+            return False
+        self.patch, self.target = tracker, None
+        return True
 
     def detect(self, image: np.ndarray) -> list[Detection]:
         roi = (
@@ -120,23 +133,30 @@ class VisualServo:
         dt: float,
     ) -> ServoStep:
         sc = self.scenario
-        detections = self.detect(image)
         hold = np.asarray(setpoint, float).copy()
-        det = next((d for d in detections if d.tag_id == self.target), None)
-        if det is None:
-            return ServoStep(hold, "lost" if self.target is not None else "idle", detections)
-        self._last = det.centre_px
         z_star = sc.jacobian.desired_depth_mm * MM
-        depth = z_star if sc.jacobian.depth == "desired" or det.depth is None else det.depth
-        s = feature_vector(det, sc.features)
-        goal_s = goal_vector(
-            goal_px,
-            det,
-            sc.features,
-            self.tag_sizes.get(det.tag_id, 3e-3),
-            self.camera_model.fx,
-            z_star,
-        )
+        if self.patch is not None:  # a markerless point clicked on the image
+            detections: list[Detection] = []
+            track = self.patch.update(image)
+            if track.point_px is None:
+                return ServoStep(hold, "lost", detections)
+            centre, s, goal_s, depth = track.point_px, track.point_px, np.asarray(goal_px), z_star
+        else:
+            detections = self.detect(image)
+            det = next((d for d in detections if d.tag_id == self.target), None)
+            if det is None:
+                return ServoStep(hold, "lost" if self.target is not None else "idle", detections)
+            self._last = centre = det.centre_px
+            depth = z_star if sc.jacobian.depth == "desired" or det.depth is None else det.depth
+            s = feature_vector(det, sc.features)
+            goal_s = goal_vector(
+                goal_px,
+                det,
+                sc.features,
+                self.tag_sizes.get(det.tag_id, 3e-3),
+                self.camera_model.fx,
+                z_star,
+            )
         if self._prev is not None and len(self._prev[0]) == len(s):
             self.estimator.observe(q_measured - self._prev[1], s - self._prev[0])
         self._prev = (s, np.asarray(q_measured, float).copy())
@@ -176,9 +196,9 @@ class VisualServo:
             safe.q,
             out.status,
             detections,
-            det.centre_px,
+            centre,
             s,
-            float(np.linalg.norm(det.centre_px - np.asarray(goal_px, float))),
+            float(np.linalg.norm(centre - np.asarray(goal_px, float))),
             out.solve_time_s,
             out.active,
             predicted,

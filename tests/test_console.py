@@ -79,7 +79,20 @@ def test_click_away_from_tags_is_refused(console) -> None:
     loop.submit(parse_command({"type": "click", "x": 355, "y": 355}))  # between the tags
     _tick(loop)
     assert loop.mode == "HOLD"
-    assert any("no tag near" in e["text"] for e in loop.snapshot().telemetry["events"])
+    assert any("no target in view" in e["text"] for e in loop.snapshot().telemetry["events"])
+
+
+def test_click_on_tissue_servos_the_patch(params: RobotParams) -> None:
+    loop = build_console(params, load_scenario("biopsy")).loop
+    _tick(loop, 3)
+    tag = loop.snapshot().telemetry["detections"][0]["centre"]
+    click = {"type": "click", "x": 355.0 + 110.0, "y": 355.0 - 60.0}  # tissue, away from the tag
+    assert np.hypot(click["x"] - tag[0], click["y"] - tag[1]) > 80
+    loop.submit(parse_command(click))
+    _tick(loop, 60)
+    tel = loop.snapshot().telemetry
+    assert loop.mode == "SERVO", [e["text"] for e in tel["events"]]
+    assert tel["error_px"] < 30.0
 
 
 def test_teleop_needs_the_deadman(console) -> None:

@@ -249,13 +249,10 @@ class ControlLoop:
             return
         snap = self.snapshot()
         tags = snap.telemetry.get("detections", [])
-        if not tags:
-            self._event("refused", "no target in view")
-            return
         click = np.array([c.x, c.y])
-        best = min(tags, key=lambda d: np.hypot(*(np.array(d["centre"]) - click)))
-        if np.hypot(*(np.array(best["centre"]) - click)) > CLICK_RADIUS_PX:
-            self._event("refused", "no tag near the click (markerless ROI servoing: not yet)")
+        best = min(tags, key=lambda d: np.hypot(*(np.array(d["centre"]) - click))) if tags else None
+        if best is None or np.hypot(*(np.array(best["centre"]) - click)) > CLICK_RADIUS_PX:
+            self._servo_patch(click)
             return
         self.servo.reset(int(best["id"]))
         self._errors.clear()
@@ -263,6 +260,24 @@ class ControlLoop:
         self._enter(
             "SERVO", f"servo tag {best['id']} to ({self.desired[0]:.0f}, {self.desired[1]:.0f}) px"
         )
+
+    def _servo_patch(self, click: np.ndarray) -> None:
+        """No tag near the click: servo the textured patch under it, if it can be tracked."""
+        frame = self.cameras["inner"].latest() if "inner" in self.cameras else None
+        if frame is None:
+            self._event("refused", "no camera image")
+            return
+        if not self.model.in_field(click[None], 20.0)[0]:
+            self._event("refused", "click outside the camera's field")
+            return
+        if not self.servo.start_patch(frame.image, click):
+            self._event(
+                "refused", "no target in view: no tag near the click and no texture to track there"
+            )
+            return
+        self._errors.clear()
+        self._lost = 0
+        self._enter("SERVO", f"servo the patch at ({click[0]:.0f}, {click[1]:.0f}) px")
 
     def _teleop_step(self, t: float, setpoint: np.ndarray) -> None:
         if self._teleop is None:

@@ -150,8 +150,9 @@ class Scene3D:
                     fr.wxyz, fr.position = _wxyz(pose[:3, :3]), pose[:3, 3]
                     jpeg = snap.jpeg.get(name)
                     if with_images and jpeg:
-                        img = cv2.imdecode(np.frombuffer(jpeg, np.uint8),
-                                           cv2.IMREAD_REDUCED_COLOR_4)  # decoded at 1/4 size
+                        img = cv2.imdecode(
+                            np.frombuffer(jpeg, np.uint8), cv2.IMREAD_REDUCED_COLOR_4
+                        )  # decoded at 1/4 size
                         fr.image = img[..., ::-1]
 
     def _run(self) -> None:

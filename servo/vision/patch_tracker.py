@@ -19,9 +19,11 @@ from servo.camera.model import CameraModel
 
 TrackState = Literal["tracking", "lost", "idle"]
 
+# a 4-level pyramid and a 31 px window follow a servoed patch through ~100 px of motion in a
+# frame, with motion blur (a 3-level, 21 px tracker lost it in the console)
 _LK = dict(
-    winSize=(21, 21),
-    maxLevel=3,
+    winSize=(31, 31),
+    maxLevel=4,
     criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01),
 )
 
@@ -44,14 +46,16 @@ class PatchTracker:
         camera: CameraModel,
         patch_radius_px: float = 30.0,
         min_features: int = 8,
-        max_fb_error_px: float = 1.0,
+        max_fb_error_px: float = 2.0,
         field_margin_px: float = 10.0,
+        min_contrast: float = 6.0,  # grey-level SD a patch needs to be trackable
     ) -> None:
         self.camera = camera
         self.radius = patch_radius_px
         self.min_features = min_features
         self.max_fb = max_fb_error_px
         self.margin = field_margin_px
+        self.min_contrast = min_contrast
         self._state: TrackState = "idle"
         self._prev: np.ndarray | None = None
         self._pts: np.ndarray | None = None
@@ -71,6 +75,13 @@ class PatchTracker:
     def start(self, image: np.ndarray, point_px: np.ndarray) -> TrackResult:
         grey = _grey(image)
         point = np.asarray(point_px, float).reshape(2)
+        r = round(self.radius)
+        x, y = round(point[0]), round(point[1])
+        window = grey[max(0, y - r) : y + r, max(0, x - r) : x + r]
+        if window.size == 0 or float(window.std()) < self.min_contrast:
+            # blank paper or a dark rim: the features would be sensor noise
+            self._state = "lost"
+            return TrackResult("lost", None, 0.0, 0)
         pts = self._features(grey, point)
         if len(pts) < self.min_features:
             self._state = "lost"
