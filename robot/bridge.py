@@ -10,6 +10,7 @@ console -> robot
     {"type": "setpoint", "q": [8]}                                actuator setpoint [m]
     {"type": "stop"}                                              hold the measured position
     {"type": "heartbeat", "t": f}                                 at least every 100 ms
+    {"type": "aux", "illumination": f, "irrigation": b, "suction": b}
 
 The robot holds when it hears nothing from the console for 200 ms; the console treats a robot
 that sends no state for 100 ms, or sends something that does not parse, as a fault (ESTOP).
@@ -25,7 +26,7 @@ from typing import Annotated, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
-from robot.driver import ActuatorLimits, DriverHealth, RobotState
+from robot.driver import ActuatorLimits, AuxState, DriverHealth, RobotState
 from robot.params import format_validation_error
 
 PROTOCOL_VERSION = 1
@@ -66,13 +67,20 @@ class Stop(_M):
     type: Literal["stop"]
 
 
+class Aux(_M):
+    type: Literal["aux"]
+    illumination: Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)]
+    irrigation: bool
+    suction: bool
+
+
 class Heartbeat(_M):
     type: Literal["heartbeat"]
     t: Annotated[float, Field(allow_inf_nan=False)] = 0.0
 
 
 RobotMessage = Annotated[Hello | State, Field(discriminator="type")]
-ConsoleMessage = Annotated[Setpoint | Stop | Heartbeat, Field(discriminator="type")]
+ConsoleMessage = Annotated[Setpoint | Stop | Heartbeat | Aux, Field(discriminator="type")]
 _ROBOT = TypeAdapter(RobotMessage)
 _CONSOLE = TypeAdapter(ConsoleMessage)
 MAX_LINE = 64 * 1024
@@ -186,6 +194,16 @@ class TcpRobotDriver:
 
     def stop(self) -> None:
         self._send(Stop(type="stop"))
+
+    def set_aux(self, aux: AuxState) -> None:
+        self._send(
+            Aux(
+                type="aux",
+                illumination=aux.illumination,
+                irrigation=aux.irrigation,
+                suction=aux.suction,
+            )
+        )
 
     def health(self) -> DriverHealth:
         with self._lock:

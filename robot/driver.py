@@ -60,6 +60,17 @@ class RobotDriver(Protocol):
 
     def health(self) -> DriverHealth: ...
 
+    def set_aux(self, aux: AuxState) -> None:
+        """The endoscope's auxiliary functions: illumination, irrigation, suction."""
+        ...
+
+
+@dataclass(frozen=True)
+class AuxState:
+    illumination: float = 1.0  # LED level 0..1
+    irrigation: bool = False
+    suction: bool = False
+
 
 class SimulatedRobot:
     """A ``RobotDriver`` over the plant simulator, advanced explicitly with ``advance(dt)``.
@@ -74,6 +85,7 @@ class SimulatedRobot:
         self._limits = ActuatorLimits.from_params(params)
         self._setpoint = self.plant.state.motor_q.copy()
         self._lock = threading.Lock()
+        self.aux = AuxState()
 
     @property
     def limits(self) -> ActuatorLimits:
@@ -97,6 +109,9 @@ class SimulatedRobot:
 
     def health(self) -> DriverHealth:
         return DriverHealth(ok=True)
+
+    def set_aux(self, aux: AuxState) -> None:
+        self.aux = aux
 
     def advance(self, dt: float) -> PlantState:
         with self._lock:

@@ -17,6 +17,7 @@ import numpy as np
 from robot.bridge import (
     CONSOLE_TIMEOUT_S,
     MAX_LINE,
+    Aux,
     BridgeError,
     Hello,
     Setpoint,
@@ -25,7 +26,7 @@ from robot.bridge import (
     decode,
     encode,
 )
-from robot.driver import SimulatedRobot
+from robot.driver import AuxState, SimulatedRobot
 from robot.params import RobotParams
 from robot.plant import PlantConfig
 
@@ -103,6 +104,8 @@ class VirtualRobot:
                     self.robot.command(np.array(msg.q))
                 elif isinstance(msg, Stop):
                     self.robot.stop()
+                elif isinstance(msg, Aux):
+                    self.robot.set_aux(AuxState(msg.illumination, msg.irrigation, msg.suction))
             done.set()
 
         threading.Thread(target=reader, daemon=True).start()

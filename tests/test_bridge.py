@@ -95,3 +95,14 @@ def test_unreachable_bridge() -> None:
         port = s.getsockname()[1]  # nothing listens here once closed
     with pytest.raises(BridgeError, match="cannot connect"):
         TcpRobotDriver("127.0.0.1", port, connect_timeout_s=1.0)
+
+
+def test_aux_functions_reach_the_robot(virtual: VirtualRobot) -> None:
+    from robot.driver import AuxState
+
+    drv = TcpRobotDriver("127.0.0.1", virtual.port)
+    try:
+        drv.set_aux(AuxState(0.4, True, False))
+        assert _wait(lambda: virtual.robot.aux == AuxState(0.4, True, False))
+    finally:
+        drv.close()

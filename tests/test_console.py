@@ -222,3 +222,16 @@ def test_serve_prints_the_url_and_stops_on_ctrl_c() -> None:
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+def test_aux_commands_reach_the_driver_and_the_image(console) -> None:
+    from robot.driver import AuxState
+
+    loop = console.loop
+    _tick(loop, 2)
+    bright = loop.cameras["inner"].latest().image.mean()
+    loop.submit(parse_command({"type": "aux", "illumination": 0.3, "suction": True}))
+    _tick(loop, 2)
+    assert console.robot.aux == AuxState(0.3, False, True)
+    assert loop.cameras["inner"].latest().image.mean() < 0.6 * bright
+    assert loop.snapshot().telemetry["aux"]["suction"] is True

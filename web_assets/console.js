@@ -139,6 +139,9 @@ function teleopInput() {
                 insertion: (k.has("w") ? 1 : 0) - (k.has("s") ? 1 : 0),
                 extension: (k.has("e") ? 1 : 0) - (k.has("d") ? 1 : 0),
                 deadman: k.has("Control") || state.deadmanButton };
+  if (state.jog) return { type: "teleop", x: 0, y: 0, insertion: 0, extension: 0, ...state.jog,
+                          deadman: true, speed: Number($("speed").value),
+                          steering_mode: Number($("steer").value) };
   const src = pad && (pad.deadman || Math.abs(pad.x) + Math.abs(pad.y) + Math.abs(pad.insertion) > 0) ? pad : key;
   const clamp = (v) => Math.max(-1, Math.min(1, v || 0));
   return { type: "teleop", x: clamp(src.x), y: clamp(src.y), insertion: clamp(src.insertion),
@@ -165,6 +168,11 @@ function setupControls() {
   const dm = $("deadman");
   dm.onmousedown = () => { state.deadmanButton = true; };
   dm.onmouseup = dm.onmouseleave = () => { state.deadmanButton = false; };
+  document.querySelectorAll("[data-jog]").forEach((b) => {
+    const [axis, v] = b.dataset.jog.split(":");
+    b.onmousedown = () => { state.jog = { [axis]: Number(v) }; };
+    b.onmouseup = b.onmouseleave = () => { state.jog = null; };
+  });
   $("light").oninput = (e) => send({ type: "aux", illumination: Number(e.target.value) });
   $("irrigation").onchange = (e) => send({ type: "aux", irrigation: e.target.checked });
   $("suction").onchange = (e) => send({ type: "aux", suction: e.target.checked });

@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 
 from app.console.messages import Aux, Click, Command, Desired, EStop, Hold, Path, Reset, Teleop
-from robot.driver import RobotDriver, SimulatedRobot
+from robot.driver import AuxState, RobotDriver, SimulatedRobot
 from robot.params import RobotParams
 from servo.camera.model import CameraModel, default_camera
 from servo.camera.sources import CameraSource
@@ -218,6 +218,7 @@ class ControlLoop:
                 self.irrigation = c.irrigation
             if c.suction is not None:
                 self.suction = c.suction
+            self.driver.set_aux(AuxState(self.illumination, self.irrigation, self.suction))
             return
         if isinstance(c, Desired):
             self.desired = np.array([c.x, c.y])
