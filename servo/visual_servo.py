@@ -66,6 +66,7 @@ class ServoStep:
     active: tuple[str, ...] = ()
     predicted_px: np.ndarray | None = None  # (Np, 2) predicted centre path
     reasons: tuple[str, ...] = ()  # what the safety layer changed
+    predicted_q: np.ndarray | None = None  # (Np, 8) the controller's planned setpoints
 
 
 @dataclass
@@ -203,6 +204,7 @@ class VisualServo:
             out.active,
             predicted,
             safe.reasons,
+            None if out.predicted_dq is None else hold + out.predicted_dq,
         )
 
     def in_output_box(self, image_points: np.ndarray) -> bool:

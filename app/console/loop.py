@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 
 from app.console.messages import Aux, Click, Command, Desired, EStop, Hold, Path, Reset, Teleop
+from robot import kinematics as K
 from robot.driver import AuxState, RobotDriver, SimulatedRobot
 from robot.params import RobotParams
 from servo.camera.model import CameraModel, default_camera
@@ -315,6 +316,13 @@ class ControlLoop:
             self._event("mode", f"{self.mode} -> {mode}: {reason}")
         self.mode = mode
 
+    def _predicted_tip(self, step) -> list | None:
+        """The MPC's planned path of the inner camera, base frame [m] (for the 3-D scene)."""
+        if step is None or step.predicted_q is None:
+            return None
+        phi = K.configuration(step.predicted_q, self.params)
+        return K.camera_pose(phi, self.params, "inner")[:, :3, 3].tolist()
+
     def _publish(self, t: float, state, frames: dict, step) -> None:
         jpeg, jseq = dict(self._snapshot.jpeg), dict(self._snapshot.jpeg_seq)
         for name, frame in frames.items():
@@ -353,6 +361,7 @@ class ControlLoop:
             "predicted": None
             if step is None or step.predicted_px is None
             else step.predicted_px.tolist(),
+            "predicted_tip": self._predicted_tip(step),
             "solve_ms": None if step is None else step.solve_time_s * 1e3,
             "status": None if step is None else step.status,
             "active": [] if step is None else list(step.active),

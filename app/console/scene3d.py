@@ -115,6 +115,7 @@ class Scene3D:
                 color=colours[body],
             )
             self.bones[body] = (handle, rest)
+        self.predicted = None  # the MPC's planned camera path, drawn when servoing
         self.frustums = {
             name: s.add_camera_frustum(
                 f"/cameras/{name}",
@@ -144,6 +145,20 @@ class Scene3D:
                 for i, bone in enumerate(handle.bones):
                     bone.wxyz = quats[i]
                     bone.position = f[i, :3, 3]
+            path = snap.telemetry.get("predicted_tip")
+            if path and len(path) >= 2:
+                if self.predicted is None:
+                    self.predicted = self.server.scene.add_spline_catmull_rom(
+                        "/mpc/predicted_camera_path",
+                        np.array(path),
+                        color=(255, 160, 0),
+                        thickness=0.0003,
+                    )
+                else:
+                    self.predicted.positions = np.array(path)
+                self.predicted.visible = True
+            elif self.predicted is not None:
+                self.predicted.visible = False
             if self.plant is not None:
                 for name, fr in self.frustums.items():
                     pose = self.plant.state.frames[f"{name}_camera"]

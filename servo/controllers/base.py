@@ -36,6 +36,7 @@ class ServoOutput:
     status: SolveStatus
     solve_time_s: float
     predicted: np.ndarray | None = None  # (Np, 2N) predicted features [px]
+    predicted_dq: np.ndarray | None = None  # (Np, 8) cumulative actuator motion [m]
     active: tuple[str, ...] = field(default=())  # active constraint groups
 
 

@@ -64,4 +64,6 @@ class IBVSController:
         if not np.all(np.isfinite(dq)):
             return ServoOutput(np.zeros(8), "failed", time.perf_counter() - t0)
         predicted = (inp.features + j @ dq)[None, :]
-        return ServoOutput(dq, "ok", time.perf_counter() - t0, predicted, active)
+        return ServoOutput(
+            dq, "ok", time.perf_counter() - t0, predicted, predicted_dq=dq[None, :], active=active
+        )

@@ -265,7 +265,9 @@ class VisualMPC:
             active.append("rate")
         self.model = self.model + inp.jacobian @ dq  # the internal model advances
         self._u_prev = dq
-        return ServoOutput(dq, "ok", elapsed, predicted, tuple(active))
+        return ServoOutput(
+            dq, "ok", elapsed, predicted, predicted_dq=cum / MM, active=tuple(active)
+        )
 
     def applied(self, dq: np.ndarray, jacobian: np.ndarray) -> None:
         """Tell the internal model what was actually applied when the safety layer changed
