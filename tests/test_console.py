@@ -142,7 +142,7 @@ def test_rest_and_websocket(console) -> None:
             console.loop.tick()
             msg = ws.receive()
             if msg.get("bytes"):
-                assert msg["bytes"][0] in (0, 1) and msg["bytes"][1:3] == b"\xff\xd8"  # JPEG
+                assert msg["bytes"][0] in (0, 1) and msg["bytes"][9:11] == b"\xff\xd8"  # JPEG
                 got_frame = True
                 break
         assert got_frame

@@ -25,7 +25,10 @@ function connect() {
     }
     const bytes = new Uint8Array(ev.data);
     const cam = CAMS[bytes[0]];
-    const bitmap = await createImageBitmap(new Blob([bytes.subarray(1)], { type: "image/jpeg" }));
+    const captured = new DataView(ev.data, 1, 8).getFloat64(0, true);
+    (state.latency = state.latency || []).push(Date.now() / 1000 - captured);
+    if (state.latency.length > 300) state.latency.shift();
+    const bitmap = await createImageBitmap(new Blob([bytes.subarray(9)], { type: "image/jpeg" }));
     if (state.images[cam]) state.images[cam].close();
     state.images[cam] = bitmap;
     state.frames = (state.frames || 0) + 1;

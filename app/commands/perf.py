@@ -17,6 +17,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--cycles", type=int, default=1000, help="timed cycles per stage")
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.add_argument("--params", help="device parameter TOML")
+    p.add_argument(
+        "--serve",
+        action="store_true",
+        help="instead: the console with 3 browser clients (chromium + Playwright)",
+    )
+    p.add_argument("--seconds", type=float, default=20.0, help="--serve: measured duration")
     p.set_defaults(handler=run)
 
 
@@ -24,6 +30,16 @@ def run(args: argparse.Namespace) -> int:
     if args.cycles < 1:
         raise ValueError("--cycles must be at least 1")
     params = load(args.params)
+    if args.serve:
+        from app.perf.serve_section import serve_benchmark
+
+        res = serve_benchmark(params, args.seconds)
+        if args.json:
+            print(json.dumps(res, indent=2))
+        else:
+            for k, v in res.items():
+                print(f"{k:20s} {v:.2f}" if isinstance(v, float) else f"{k:20s} {v}")
+        return 0
     timings = (
         robot_sections(params, args.cycles)
         + vision_sections(params, args.cycles)

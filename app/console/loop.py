@@ -54,6 +54,7 @@ class Snapshot:
     telemetry: dict = field(default_factory=dict)
     jpeg: dict[str, bytes] = field(default_factory=dict)
     jpeg_seq: dict[str, int] = field(default_factory=dict)
+    jpeg_time: dict[str, float] = field(default_factory=dict)  # capture, wall clock [s]
 
 
 class ControlLoop:
@@ -103,6 +104,15 @@ class ControlLoop:
             self._inbox.put_nowait(command)
         except queue.Full:
             self._event("refused", "command queue full: command dropped")
+
+    @property
+    def ticks(self) -> int:
+        return self._ticks
+
+    @property
+    def missed(self) -> int:
+        """Ticks that started later than their 30 Hz deadline."""
+        return self._missed
 
     def snapshot(self) -> Snapshot:
         with self._lock:
@@ -325,11 +335,14 @@ class ControlLoop:
 
     def _publish(self, t: float, state, frames: dict, step) -> None:
         jpeg, jseq = dict(self._snapshot.jpeg), dict(self._snapshot.jpeg_seq)
+        jtime = dict(self._snapshot.jpeg_time)
         for name, frame in frames.items():
             if jseq.get(name) != frame.seq:
                 ok, buf = cv2.imencode(".jpg", frame.image, [cv2.IMWRITE_JPEG_QUALITY, 80])
                 if ok:
                     jpeg[name], jseq[name] = buf.tobytes(), frame.seq
+                    # wall-clock capture time, for image-to-browser latency on this machine
+                    jtime[name] = time.time() - (time.monotonic() - frame.t_capture)
         detections = []
         if step is not None:
             detections = [
@@ -377,4 +390,4 @@ class ControlLoop:
             "events": [e.__dict__ for e in self.events[-12:]],
         }
         with self._lock:
-            self._snapshot = Snapshot(self._snapshot.seq + 1, telemetry, jpeg, jseq)
+            self._snapshot = Snapshot(self._snapshot.seq + 1, telemetry, jpeg, jseq, jtime)

@@ -6,7 +6,7 @@ snapshot; a slow client only misses frames, it never slows the loop.
 
 WebSocket ``/ws``: text messages from the client are commands (JSON); the server sends
 telemetry as JSON text (about 30 Hz) and camera frames as binary messages: one byte for the
-camera (0 inner, 1 sheath) followed by the JPEG.
+camera (0 inner, 1 sheath), the capture time (float64, little-endian, Unix seconds), the JPEG.
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ from __future__ import annotations
 import asyncio
 import json
 import math
+import struct
 from pathlib import Path
 from typing import Any
 
@@ -109,7 +110,8 @@ async def _send(socket: WebSocket, loop: ControlLoop) -> None:
                 for name, data in snap.jpeg.items():
                     if jseq.get(name) != snap.jpeg_seq.get(name):
                         jseq[name] = snap.jpeg_seq.get(name)
-                        await socket.send_bytes(bytes([CAMERA_BYTE[name]]) + data)
+                        stamp = struct.pack("<d", snap.jpeg_time.get(name, 0.0))
+                        await socket.send_bytes(bytes([CAMERA_BYTE[name]]) + stamp + data)
             await asyncio.sleep(SEND_PERIOD_S / 2)
     except (WebSocketDisconnect, RuntimeError, asyncio.CancelledError):
         return
