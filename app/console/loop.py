@@ -10,6 +10,7 @@ to the driver passes the safety layer, whatever the mode.
 
 from __future__ import annotations
 
+import os
 import queue
 import threading
 import time
@@ -130,6 +131,10 @@ class ControlLoop:
         self.driver.stop()
 
     def _run(self) -> None:
+        try:  # the control loop should win the CPU over browsers and the 3-D scene
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), -10)
+        except (OSError, AttributeError):
+            self._event("info", "could not raise the control loop's priority (not root)")
         next_t = time.monotonic()
         last = next_t
         while not self._stop.is_set():
