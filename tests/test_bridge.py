@@ -7,6 +7,7 @@ import time
 
 import numpy as np
 import pytest
+from helpers import wait_for
 
 from app.console.factory import build_console
 from robot import kinematics as K
@@ -24,15 +25,6 @@ def virtual(params: RobotParams, plant_config: PlantConfig):
     vr.stop()
 
 
-def _wait(pred, timeout: float = 3.0) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.01)
-    return False
-
-
 def test_protocol_messages_are_validated() -> None:
     assert decode(b'{"type": "stop"}\n', "console").type == "stop"
     for bad, named in [
@@ -48,10 +40,10 @@ def test_virtual_robot_over_tcp(virtual: VirtualRobot, params: RobotParams) -> N
     drv = TcpRobotDriver("127.0.0.1", virtual.port)
     try:
         assert np.allclose(drv.limits.q_max, params.q_max)
-        assert _wait(lambda: drv.health().ok)
+        assert wait_for(lambda: drv.health().ok)
         target = K.actuators(np.array([0.005, 0.3, 1.0, 0.0, 0.0, 0.0]), params)
         drv.command(target)
-        assert _wait(lambda: np.abs(drv.read_state().q - target).max() < 5e-5, 5.0)
+        assert wait_for(lambda: np.abs(drv.read_state().q - target).max() < 5e-5, 5.0)
         with pytest.raises(ValueError):
             drv.command(np.full(8, np.nan))
     finally:
@@ -61,10 +53,10 @@ def test_virtual_robot_over_tcp(virtual: VirtualRobot, params: RobotParams) -> N
 def test_silent_bridge_is_a_fault(virtual: VirtualRobot) -> None:
     drv = TcpRobotDriver("127.0.0.1", virtual.port)
     try:
-        assert _wait(lambda: drv.health().ok)
+        assert wait_for(lambda: drv.health().ok)
         virtual.silent.set()
         t0 = time.monotonic()
-        assert _wait(lambda: not drv.health().ok, 1.0)
+        assert wait_for(lambda: not drv.health().ok, 1.0)
         assert time.monotonic() - t0 < 0.3
         assert "silent" in drv.health().reason
     finally:
@@ -77,11 +69,11 @@ def test_nonsense_from_the_bridge_estops_the_console(virtual, params: RobotParam
     )
     loop = console.loop
     try:
-        assert _wait(lambda: loop.driver.health().ok)
+        assert wait_for(lambda: loop.driver.health().ok)
         loop.tick()
         assert loop.mode == "HOLD"
         virtual.garbage.set()
-        assert _wait(lambda: not loop.driver.health().ok, 1.0)
+        assert wait_for(lambda: not loop.driver.health().ok, 1.0)
         loop.tick()
         assert loop.mode == "ESTOP"
         assert any("nonsense" in e["text"] for e in loop.snapshot().telemetry["events"])
@@ -103,6 +95,6 @@ def test_aux_functions_reach_the_robot(virtual: VirtualRobot) -> None:
     drv = TcpRobotDriver("127.0.0.1", virtual.port)
     try:
         drv.set_aux(AuxState(0.4, True, False))
-        assert _wait(lambda: virtual.robot.aux == AuxState(0.4, True, False))
+        assert wait_for(lambda: virtual.robot.aux == AuxState(0.4, True, False))
     finally:
         drv.close()

@@ -4,8 +4,6 @@ server on a free loopback port)."""
 from __future__ import annotations
 
 import json
-import socket
-import threading
 import time
 import urllib.request
 
@@ -14,6 +12,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from app.console.factory import build_console
+from app.console.harness import free_port, serving
 from app.console.messages import CommandError, parse_command
 from app.console.server import create_app
 from robot.params import RobotParams
@@ -148,32 +147,11 @@ def test_rest_and_websocket(console) -> None:
         assert got_frame
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def test_real_server_on_loopback(console) -> None:
-    import uvicorn
-
-    port = _free_port()
-    server = uvicorn.Server(
-        uvicorn.Config(create_app(console.loop), host="127.0.0.1", port=port, log_level="warning")
-    )
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    try:
-        for _ in range(100):
-            if server.started:
-                break
-            time.sleep(0.05)
+    with serving(console.loop, start_loop=False) as url:
         console.loop.tick()
-        with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/state", timeout=5) as r:
+        with urllib.request.urlopen(f"{url}api/state", timeout=5) as r:
             assert json.loads(r.read())["mode"] == "HOLD"
-    finally:
-        server.should_exit = True
-        thread.join(timeout=5)
 
 
 def test_serve_prints_the_url_and_stops_on_ctrl_c() -> None:
@@ -183,7 +161,7 @@ def test_serve_prints_the_url_and_stops_on_ctrl_c() -> None:
     import sys
     from pathlib import Path
 
-    port, viser_port = _free_port(), _free_port()
+    port, viser_port = free_port(), free_port()
     root = Path(__file__).resolve().parent.parent
     env = {**os.environ, "PYTHONPATH": str(root)}
     proc = subprocess.Popen(

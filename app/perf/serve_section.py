@@ -3,9 +3,6 @@
 
 from __future__ import annotations
 
-import shutil
-import socket
-import threading
 import time
 
 import numpy as np
@@ -13,67 +10,30 @@ import numpy as np
 from robot.params import RobotParams
 from servo.scenarios.schema import load_scenario
 
-ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
 
 def serve_benchmark(params: RobotParams, seconds: float = 20.0, clients: int = 3) -> dict:
-    import uvicorn
     from playwright.sync_api import sync_playwright
 
     from app.console.factory import build_console
-    from app.console.server import create_app
+    from app.console.harness import CHROMIUM_ARGS, chromium_path, serving
 
-    console = build_console(params, load_scenario("biopsy"))
-    loop = console.loop
-    port = _free_port()
-    server = uvicorn.Server(
-        uvicorn.Config(create_app(loop), host="127.0.0.1", port=port, log_level="warning")
-    )
-    web = threading.Thread(target=server.run, daemon=True)
-    loop.start()
-    web.start()
-    while not server.started:
-        time.sleep(0.05)
-    try:
-        with sync_playwright() as p:
-            browser = p.chromium.launch(
-                executable_path=shutil.which("chromium") or "/usr/bin/chromium", args=ARGS
-            )
-            pages = [browser.new_page() for _ in range(clients)]
-            for pg in pages:
-                pg.goto(f"http://127.0.0.1:{port}/")
-            time.sleep(3.0)  # warm-up
-            ticks0, missed0 = loop.ticks, loop.missed
-            t0 = time.monotonic()
-            time.sleep(seconds)
-            elapsed = time.monotonic() - t0
-            ticks, missed = loop.ticks - ticks0, loop.missed - missed0
-            lat = (
-                np.concatenate(
-                    [np.array(pg.evaluate("state.latency || []"), float) for pg in pages]
-                )
-                * 1e3
-            )
-            browser.close()
-    finally:
-        server.should_exit = True
-        web.join(timeout=5)
-        loop.stop()
+    loop = build_console(params, load_scenario("biopsy")).loop
+    with serving(loop) as url, sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=chromium_path(), args=CHROMIUM_ARGS)
+        pages = [browser.new_page() for _ in range(clients)]
+        for pg in pages:
+            pg.goto(url)
+        time.sleep(3.0)  # warm-up
+        ticks0, missed0 = loop.ticks, loop.missed
+        t0 = time.monotonic()
+        time.sleep(seconds)
+        elapsed = time.monotonic() - t0
+        ticks, missed = loop.ticks - ticks0, loop.missed - missed0
+        lat = (
+            np.concatenate([np.array(pg.evaluate("state.latency || []"), float) for pg in pages])
+            * 1e3
+        )
+        browser.close()
     return {
         "clients": clients,
         "seconds": elapsed,
