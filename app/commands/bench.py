@@ -59,6 +59,34 @@ def _median(results: list[ScenarioResult]) -> dict[str, float]:
     return out
 
 
+# the paper's figure that each of our metrics compares with
+PAPER_KEY = {
+    "rmse_C_px": "rmse_px",
+    "rmse_A_px": "rmse_px",
+    "rmse_I_px": "rmse_px",
+    "rmse_R_px": "rmse_px",
+}
+
+
+def print_table(report: list[dict]) -> None:
+    """One row per metric, the controllers (and Jacobian updates) side by side, the paper's
+    reported number last."""
+    columns = [(r["controller"], r["jacobian"]) for r in report]
+    columns = list(dict.fromkeys(columns))
+    head = "".join(f"{c + ' (' + j + ')':>22s}" for c, j in columns)
+    print(f"{'scenario':9s}{'metric (median over seeds)':30s}{head}{'paper':>10s}")
+    for name in dict.fromkeys(r["scenario"] for r in report):
+        rows = {(r["controller"], r["jacobian"]): r for r in report if r["scenario"] == name}
+        keys = sorted({k for r in rows.values() for k in r["median"]})
+        for k in keys:
+            cells = "".join(
+                f"{rows[c]['median'].get(k, float('nan')) if c in rows else float('nan'):22.2f}"
+                for c in columns
+            )
+            paper = next(iter(rows.values()))["paper"].get(PAPER_KEY.get(k, k))
+            print(f"{name:9s}{k:30s}{cells}{'' if paper is None else f'{paper:10.2f}'}")
+
+
 def run(args: argparse.Namespace) -> int:
     if args.seeds < 1:
         raise ValueError("--seeds must be at least 1")
@@ -119,17 +147,8 @@ def run(args: argparse.Namespace) -> int:
                 from app.commands.bench_plots import plot_result
 
                 plot_result(mine[0], sc, args.plots)
-            if not args.json:
-                print(
-                    f"{sc.name:8s} {ctrl:5s} ({row['jacobian']}, median of {args.seeds}): "
-                    + ", ".join(f"{k} {v:.2f}" for k, v in row["median"].items()),
-                    flush=True,
-                )
-                if row["paper"]:
-                    print(
-                        "         paper: " + ", ".join(f"{k} {v}" for k, v in row["paper"].items())
-                    )
     if not args.json:
+        print_table(report)
         print(
             f"simulated {simulated:.0f} s in {wall:.0f} s of wall time "
             f"({simulated / wall:.1f}x real time, {args.jobs} job(s))"
