@@ -7,9 +7,18 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from app.commands import bench, calibrate, demo, params_cmd, perf, serve, virtual_robot
+from app.commands import (
+    bench,
+    calibrate,
+    demo,
+    params_cmd,
+    perf,
+    serve,
+    sessions_cmd,
+    virtual_robot,
+)
 
-COMMANDS = (bench, calibrate, demo, params_cmd, perf, serve, virtual_robot)
+COMMANDS = (bench, calibrate, demo, params_cmd, perf, serve, sessions_cmd, virtual_robot)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -67,6 +67,8 @@ class ServoStep:
     predicted_px: np.ndarray | None = None  # (Np, 2) predicted centre path
     reasons: tuple[str, ...] = ()  # what the safety layer changed
     predicted_q: np.ndarray | None = None  # (Np, 8) the controller's planned setpoints
+    requested: np.ndarray | None = None  # (8,) the controller's setpoint before the safety layer
+    jacobian_weight: float | None = None  # w of eq. (jhat) when blending, else None
 
 
 @dataclass
@@ -205,6 +207,8 @@ class VisualServo:
             predicted,
             safe.reasons,
             None if out.predicted_dq is None else hold + out.predicted_dq,
+            hold + out.dq,
+            self.estimator.weight if self.estimator.mode == "blend" else None,
         )
 
     def in_output_box(self, image_points: np.ndarray) -> bool:

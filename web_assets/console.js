@@ -7,27 +7,34 @@ const state = { tel: null, images: {}, cfg: null, ws: null, deadmanButton: false
 const $ = (id) => document.getElementById(id);
 const CAMS = ["inner", "sheath"];
 
+// the access token from the page's URL goes with every request (see docs/console.md)
+const TOKEN = new URLSearchParams(location.search).get("token") || "";
+function withToken(url) { return TOKEN ? `${url}${url.includes("?") ? "&" : "?"}token=${encodeURIComponent(TOKEN)}` : url; }
+
 function send(msg) {
   if (state.ws && state.ws.readyState === WebSocket.OPEN) state.ws.send(JSON.stringify(msg));
 }
 
 function connect() {
-  const ws = new WebSocket(`${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/ws`);
+  const ws = new WebSocket(withToken(`${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/ws`));
   ws.binaryType = "arraybuffer";
   ws.onopen = () => { $("conn").textContent = "connected"; };
   ws.onclose = () => { $("conn").textContent = "disconnected: retrying"; setTimeout(connect, 1000); };
   ws.onmessage = async (ev) => {
     if (typeof ev.data === "string") {
       const msg = JSON.parse(ev.data);
-      if (msg.type === "telemetry") { state.tel = msg; renderStatus(); }
+      if (msg.type === "telemetry") { state.tel = msg; renderStatus(); onTelemetry(msg); }
       else if (msg.type === "error") { addEvent(`error: ${msg.error}`); }
+      else onReply(msg);
       return;
     }
     const bytes = new Uint8Array(ev.data);
     const cam = CAMS[bytes[0]];
     const captured = new DataView(ev.data, 1, 8).getFloat64(0, true);
-    (state.latency = state.latency || []).push(Date.now() / 1000 - captured);
-    if (state.latency.length > 300) state.latency.shift();
+    if (!replaying()) {  // image-to-browser latency, live only
+      (state.latency = state.latency || []).push(Date.now() / 1000 - captured);
+      if (state.latency.length > 300) state.latency.shift();
+    }
     const bitmap = await createImageBitmap(new Blob([bytes.subarray(9)], { type: "image/jpeg" }));
     if (state.images[cam]) state.images[cam].close();
     state.images[cam] = bitmap;
@@ -113,6 +120,7 @@ function setupImage() {
     if (state.drawing) state.drawing.push(imagePoint(c, ev));
   });
   c.addEventListener("mouseup", (ev) => {
+    if (replaying()) { state.drawing = null; return; }  // a replay is read-only
     const [x, y] = imagePoint(c, ev);
     if (state.drawing) {
       const pts = state.drawing.filter((_, i) => i % 3 === 0).slice(0, 500);
@@ -157,7 +165,7 @@ function frame(now) {
   const input = teleopInput();
   const moving = input.deadman && (input.x || input.y || input.insertion || input.extension);
   // fresh input while moving (the backend's deadman watchdog wants it at least every 250 ms)
-  if ((moving || state.wasMoving) && now - state.lastTeleopSent > 40) {
+  if (!replaying() && (moving || state.wasMoving) && now - state.lastTeleopSent > 40) {
     send(input); state.lastTeleopSent = now;
   }
   state.wasMoving = moving;
@@ -188,7 +196,7 @@ function setupControls() {
 }
 
 async function main() {
-  state.cfg = await (await fetch("/api/config")).json();
+  state.cfg = await (await fetch(withToken("/api/config"))).json();
   if (state.cfg.viser_url) $("scene").src = state.cfg.viser_url;
   setupControls(); setupImage(); connect(); requestAnimationFrame(frame);
 }

@@ -36,6 +36,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--short", type=float, help="cut every trial to this many seconds")
     p.add_argument("--params", help="device parameter TOML")
     p.add_argument(
+        "--record",
+        type=Path,
+        metavar="DIR",
+        help="record each trial as a session file in DIR (replay it with 'serve --sessions-dir')",
+    )
+    p.add_argument(
         "--jobs",
         type=int,
         default=min(2, os.cpu_count() or 1),
@@ -45,8 +51,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def _task(args: tuple) -> ScenarioResult:
-    name, ctrl, seed, jacobian, short, params_path = args
-    return run_scenario(load_scenario(name), load(params_path), ctrl, seed, jacobian, short)
+    name, ctrl, seed, jacobian, short, params_path, record = args
+    return run_scenario(
+        load_scenario(name), load(params_path), ctrl, seed, jacobian, short, record_dir=record
+    )
 
 
 def _median(results: list[ScenarioResult]) -> dict[str, float]:
@@ -109,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
             if u not in ("analytic", "blend", "broyden"):
                 raise ValueError(f"--jacobian: unknown update {u!r} (analytic, blend, broyden)")
     tasks = [
-        (n, c, seed, u, args.short, args.params)
+        (n, c, seed, u, args.short, args.params, args.record)
         for n in names
         for c in controllers
         for u in updates

@@ -6,6 +6,7 @@ import argparse
 
 from robot.params import load
 from servo.scenarios.schema import load_scenario
+from sessions.library import DEFAULT_DIR
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -24,6 +25,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--port", type=int, default=8000)
     p.add_argument("--viser-port", type=int, default=8080)
     p.add_argument("--seed", type=int, default=0, help="plant seed of the simulated robot")
+    p.add_argument(
+        "--sessions-dir",
+        default=str(DEFAULT_DIR),
+        help="where session recordings go (default: ./recordings)",
+    )
+    p.add_argument("--record", action="store_true", help="record a session from start-up")
     p.set_defaults(handler=run)
 
 
@@ -38,22 +45,38 @@ def _cameras(specs: list[str]) -> dict[str, str]:
 
 
 def run(args: argparse.Namespace) -> int:
+    import signal
+    from pathlib import Path
+
     import uvicorn
 
     from app.console.factory import build_console
     from app.console.scene3d import Scene3D
     from app.console.server import create_app
+    from app.console.sessions_api import SessionControl
+    from sessions.library import SessionLibrary, session_metadata
 
     params = load(args.params)
     scenario = load_scenario(args.scenario)
-    console = build_console(params, scenario, _cameras(args.camera), args.seed)
-    scene = Scene3D(
-        console.loop, params, console.robot.plant, console.world, args.host, args.viser_port
+    console = build_console(params, scenario, _cameras(args.camera), args.seed, args.robot)
+    models = {name: cam.model for name, cam in console.loop.cameras.items()}
+    sessions = SessionControl(
+        console.loop,
+        SessionLibrary(Path(args.sessions_dir)),
+        lambda note: session_metadata(params, scenario, models, f"console {args.robot}", note),
+        label=scenario.name,
     )
+    plant = console.robot.plant if console.robot is not None else None
+    scene = Scene3D(console.loop, params, plant, console.world, args.host, args.viser_port)
+    scene.replay_source = sessions.active_replay
     viser_url = f"http://{args.host}:{scene.port}"
-    app = create_app(console.loop, viser_url)
+    app = create_app(console.loop, viser_url, sessions)
     console.loop.start()
     scene.start()
+    if args.record:
+        print(f"recording to {sessions.start()}", flush=True)
+    # SIGTERM closes the session file properly, as Ctrl-C does
+    signal.signal(signal.SIGTERM, lambda *_: signal.raise_signal(signal.SIGINT))
     print(
         f"MicroNeuro Console: open http://{args.host}:{args.port}/  (3-D scene {viser_url})",
         flush=True,
@@ -62,5 +85,6 @@ def run(args: argparse.Namespace) -> int:
         uvicorn.run(app, host=args.host, port=args.port, log_level="warning")
     finally:  # Ctrl-C: uvicorn returns, then the loop holds the robot and everything stops
         console.loop.stop()
+        sessions.close()
         scene.stop()
     return 0

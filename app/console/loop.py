@@ -15,47 +15,31 @@ import queue
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from typing import Literal
 
-import cv2
 import numpy as np
 
 from app.console.messages import Aux, Click, Command, Desired, EStop, Hold, Path, Reset, Teleop
-from robot import kinematics as K
+from app.console.snapshot import Event, Mode, Recorder, Snapshot
+from app.console.telemetry import (
+    MM_PER_PX,
+    detection_dicts,
+    encode_new_frames,
+    predicted_camera_path,
+)
+from app.console.teleop import teleop_increment
 from robot.driver import AuxState, RobotDriver, SimulatedRobot
 from robot.params import RobotParams
 from servo.camera.model import CameraModel, default_camera
 from servo.camera.sources import CameraSource
-from servo.jacobian import image_jacobian
 from servo.safety import SafetyLayer
 from servo.scenarios.schema import Scenario
 from servo.scenarios.world import sample_path
 from servo.visual_servo import VisualServo
+from sessions.tap import TickRecord
 
-Mode = Literal["HOLD", "TELEOP", "SERVO", "ESTOP"]
 CLICK_RADIUS_PX = 60.0  # a tag within this distance of the click is "the tag under it"
-TELEOP_VIEW_PX_S = 120.0  # view motion at full stick and speed 1
 TELEOP_TIMEOUT_S = 0.25  # stale operator input: zero velocity
 LOST_FRAMES_MAX = 5  # frames without the target before SERVO drops to HOLD
-
-
-@dataclass
-class Event:
-    t: float
-    kind: str  # "mode", "refused", "alarm", "info"
-    text: str
-
-
-@dataclass
-class Snapshot:
-    """What the loop produced in its latest tick (read-only for everyone else)."""
-
-    seq: int = 0
-    telemetry: dict = field(default_factory=dict)
-    jpeg: dict[str, bytes] = field(default_factory=dict)
-    jpeg_seq: dict[str, int] = field(default_factory=dict)
-    jpeg_time: dict[str, float] = field(default_factory=dict)  # capture, wall clock [s]
 
 
 class ControlLoop:
@@ -96,6 +80,9 @@ class ControlLoop:
         self._errors: list[float] = []
         self._rate = 0.0
         self._lost = 0
+        self.recorder: Recorder | None = None  # set by the server; read once per tick
+        self._command_log: dict | None = None  # this tick's command, for the recorder
+        self._operator: dict | None = None  # this tick's fresh operator input
 
     # ---- the one way in ------------------------------------------------------------------
     def submit(self, command: Command) -> None:
@@ -193,10 +180,17 @@ class ControlLoop:
             else:
                 self._lost = 0
                 self.driver.command(step.command)
+                self._command_log = {
+                    "source": "servo",
+                    "requested": None if step.requested is None else step.requested.tolist(),
+                    "commanded": step.command.tolist(),
+                    "reasons": list(step.reasons),
+                }
         elif self.mode == "TELEOP":
             self._teleop_step(t, state.setpoint)
         # HOLD and ESTOP: the driver holds its last setpoint (ESTOP stopped it on entry)
         self._publish(t, state, frames, step)
+        self._command_log = self._operator = None
         self._ticks += 1
 
     def _goal(self, t: float) -> np.ndarray:
@@ -254,6 +248,7 @@ class ControlLoop:
                 self._event("info", "path set: click a target to follow it")
         elif isinstance(c, Teleop):
             self._teleop = (c, t)
+            self._operator = c.model_dump(exclude={"type"})
             moving = c.deadman and (abs(c.x) + abs(c.y) + abs(c.insertion) + abs(c.extension) > 0)
             if moving and self.mode in ("HOLD", "SERVO"):
                 self._enter(
@@ -302,70 +297,48 @@ class ControlLoop:
         cmd, t_in = self._teleop
         if not cmd.deadman or t - t_in > TELEOP_TIMEOUT_S:
             return  # deadman released or stale input: no motion
-        # view motion in the camera frame: stick up moves the view up, so scene content moves
-        # down in the image (+v); the image Jacobian of the centre point maps it to actuators
-        view = np.array([-cmd.x, cmd.y]) * TELEOP_VIEW_PX_S * cmd.speed * self.dt
-        jac = image_jacobian(
-            setpoint,
-            self.params,
-            self.model,
-            self.model.centre,
-            self.servo.scenario.jacobian.desired_depth_mm * 1e-3,
-        )
-        jac[:, [0, 4]] = 0.0  # insertion and extension have their own axes
-        if cmd.steering_mode == 1:
-            jac[:, 5:8] = 0.0
-        dq = jac.T @ np.linalg.solve(jac @ jac.T + 1e2 * np.eye(2), view)
-        dq[0] += cmd.insertion * cmd.speed * self.params.insertion_speed * self.dt
-        dq[4] += cmd.extension * cmd.speed * self.params.extension_speed * self.dt
+        depth = self.servo.scenario.jacobian.desired_depth_mm * 1e-3
+        dq = teleop_increment(cmd, setpoint, self.params, self.model, depth, self.dt)
         safe = self.safety.filter(setpoint, setpoint + dq, self.dt)
         self.driver.command(safe.q)
+        self._command_log = {
+            "source": "teleop",
+            "requested": (setpoint + dq).tolist(),
+            "commanded": safe.q.tolist(),
+            "reasons": list(safe.reasons),
+        }
 
     # ---- events and telemetry ---------------------------------------------------------------
     def _event(self, kind: str, text: str) -> None:
         self.events.append(Event(time.monotonic() - self._t0, kind, text))
         del self.events[:-200]
+        recorder = self.recorder
+        if recorder is not None:
+            recorder.event(kind, text)
 
     def _enter(self, mode: Mode, reason: str) -> None:
         if mode != self.mode:
             self._event("mode", f"{self.mode} -> {mode}: {reason}")
         self.mode = mode
 
-    def _predicted_tip(self, step) -> list | None:
-        """The MPC's planned path of the inner camera, base frame [m] (for the 3-D scene)."""
-        if step is None or step.predicted_q is None:
-            return None
-        phi = K.configuration(step.predicted_q, self.params)
-        return K.camera_pose(phi, self.params, "inner")[:, :3, 3].tolist()
-
     def _publish(self, t: float, state, frames: dict, step) -> None:
-        jpeg, jseq = dict(self._snapshot.jpeg), dict(self._snapshot.jpeg_seq)
-        jtime = dict(self._snapshot.jpeg_time)
-        for name, frame in frames.items():
-            if jseq.get(name) != frame.seq:
-                ok, buf = cv2.imencode(".jpg", frame.image, [cv2.IMWRITE_JPEG_QUALITY, 80])
-                if ok:
-                    jpeg[name], jseq[name] = buf.tobytes(), frame.seq
-                    # wall-clock capture time, for image-to-browser latency on this machine
-                    jtime[name] = time.time() - (time.monotonic() - frame.t_capture)
-        detections = []
+        prev = self._snapshot
+        jpeg, jseq, jtime = dict(prev.jpeg), dict(prev.jpeg_seq), dict(prev.jpeg_time)
+        new = encode_new_frames(frames, jseq)
+        for name, (seq, data, t_wall) in new.items():
+            jpeg[name], jseq[name], jtime[name] = data, seq, t_wall
         if step is not None:
-            detections = [
-                {"id": d.tag_id, "centre": d.centre_px.tolist(), "corners": d.corners_px.tolist()}
-                for d in step.detections
-            ]
+            detections = detection_dicts(step.detections)
         elif "inner" in frames and self._ticks % 6 == 0:  # outside SERVO: tags at 5 Hz
-            detections = [
-                {"id": d.tag_id, "centre": d.centre_px.tolist(), "corners": d.corners_px.tolist()}
-                for d in self.servo.detector.detect(frames["inner"].image)
-            ]
-        elif self._snapshot.telemetry:
-            detections = self._snapshot.telemetry.get("detections", [])
+            detections = detection_dicts(self.servo.detector.detect(frames["inner"].image))
+        else:
+            detections = prev.telemetry.get("detections", [])
         err = float("nan") if step is None else step.error_px
         if np.isfinite(err):
             self._errors.append(err)
             del self._errors[:-300]
         frame_t = frames["inner"].t_capture if "inner" in frames else None
+        ok = np.isfinite(err)
         telemetry = {
             "t": t,
             "mode": self.mode,
@@ -373,13 +346,14 @@ class ControlLoop:
             "desired": self.desired.tolist(),
             "path": None if self.path is None else self.path[0].tolist(),
             "target": self.servo.target if self.mode == "SERVO" else None,
-            "error_px": None if not np.isfinite(err) else err,
-            "error_mm": None if not np.isfinite(err) else err * 2.6 / 30.0,
-            "errors": self._errors[-150:],
+            "error_px": err if ok else None,
+            "error_mm": err * MM_PER_PX if ok else None,
             "predicted": None
             if step is None or step.predicted_px is None
             else step.predicted_px.tolist(),
-            "predicted_tip": self._predicted_tip(step),
+            "predicted_tip": None
+            if step is None
+            else predicted_camera_path(step.predicted_q, self.params),
             "solve_ms": None if step is None else step.solve_time_s * 1e3,
             "status": None if step is None else step.status,
             "active": [] if step is None else list(step.active),
@@ -392,7 +366,31 @@ class ControlLoop:
                 "irrigation": self.irrigation,
                 "suction": self.suction,
             },
-            "events": [e.__dict__ for e in self.events[-12:]],
         }
+        self._record(t, state, new, step, telemetry)
+        telemetry["errors"] = self._errors[-150:]
+        telemetry["events"] = [e.__dict__ for e in self.events[-12:]]
         with self._lock:
-            self._snapshot = Snapshot(self._snapshot.seq + 1, telemetry, jpeg, jseq, jtime)
+            self._snapshot = Snapshot(prev.seq + 1, telemetry, jpeg, jseq, jtime)
+
+    def _record(self, t: float, state, new: dict, step, telemetry: dict) -> None:
+        """Hand this tick to the session recorder, if one is attached (a non-blocking put)."""
+        recorder = self.recorder
+        if recorder is None:
+            return
+        truth = state.truth.frames if state.truth is not None else None
+        recorder.tap(
+            TickRecord(
+                wall_ns=time.time_ns(),
+                t=t,
+                q=state.q,
+                setpoint=state.setpoint,
+                telemetry=telemetry,
+                truth_frames=None if truth is None else dict(truth),
+                images={n: (int(tw * 1e9), data) for n, (_, data, tw) in new.items()},
+                command=self._command_log,
+                operator=self._operator,
+                features_px=None if step is None else step.features_px,
+                jacobian_weight=None if step is None else step.jacobian_weight,
+            )
+        )

@@ -91,16 +91,67 @@ class CommandError(ValueError):
     pass
 
 
-def parse_command(data: str | bytes | dict) -> Command:
-    """Validate one command; ``CommandError`` names what is wrong."""
+def _parse(adapter: TypeAdapter[Any], data: str | bytes | dict) -> Any:
     if isinstance(data, str | bytes):
         if len(data) > MAX_MESSAGE_BYTES:
             raise CommandError(f"message too large ({len(data)} bytes > {MAX_MESSAGE_BYTES})")
         try:
-            return _ADAPTER.validate_json(data)
+            return adapter.validate_json(data)
         except ValidationError as err:
             raise CommandError(format_validation_error(err, "(message)", "unknown field")) from None
     try:
-        return _ADAPTER.validate_python(data)
+        return adapter.validate_python(data)
     except ValidationError as err:
         raise CommandError(format_validation_error(err, "(message)", "unknown field")) from None
+
+
+def parse_command(data: str | bytes | dict) -> Command:
+    """Validate one robot command; ``CommandError`` names what is wrong."""
+    return _parse(_ADAPTER, data)
+
+
+# ---- console-level messages: sessions and replay (they never reach the control loop) -------
+Text = Annotated[str, Field(max_length=2000)]
+FileName = Annotated[str, Field(min_length=1, max_length=200)]
+
+
+class RecordStart(_Msg):
+    type: Literal["record_start"]
+    note: Text = ""
+
+
+class RecordStop(_Msg):
+    type: Literal["record_stop"]
+
+
+class RecordNote(_Msg):
+    """The surgeon's free-text note on the session being recorded."""
+
+    type: Literal["record_note"]
+    text: Text
+
+
+class ReplayOpen(_Msg):
+    type: Literal["replay_open"]
+    file: FileName
+
+
+class ReplayControl(_Msg):
+    type: Literal["replay_control"]
+    play: bool | None = None
+    speed: Annotated[float, Field(ge=0.25, le=4.0, allow_inf_nan=False)] | None = None
+    seek_s: Annotated[float, Field(ge=0.0, le=1e6, allow_inf_nan=False)] | None = None
+
+
+class ReplayClose(_Msg):
+    type: Literal["replay_close"]
+
+
+SessionMessage = RecordStart | RecordStop | RecordNote | ReplayOpen | ReplayControl | ReplayClose
+Message = Annotated[Command | SessionMessage, Field(discriminator="type")]
+_MESSAGE_ADAPTER: TypeAdapter[Any] = TypeAdapter(Message)
+
+
+def parse_message(data: str | bytes | dict) -> Command | SessionMessage:
+    """Validate any client message (a robot command or a session/replay message)."""
+    return _parse(_MESSAGE_ADAPTER, data)

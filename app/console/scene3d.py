@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 
 import cv2
 import numpy as np
@@ -17,10 +18,12 @@ import viser
 import viser.transforms as vtf
 
 from app.console.loop import ControlLoop
+from robot import kinematics as K
 from robot.meshes import RobotMesh, default_phantom
 from robot.params import RobotParams
 from robot.plant import Plant
 from servo.scenarios.world import World
+from sessions.replay import Replay
 
 PHANTOM_COLOURS = {
     "brain": ((230, 190, 190), 0.12),
@@ -54,6 +57,9 @@ class Scene3D:
         # one ring per notch unit is smooth enough on screen and keeps bone updates cheap
         self.mesh = RobotMesh(params, subdivisions=1)
         self.period = 1.0 / rate_hz
+        # while a session is replayed the scene follows it: () -> the newest open Replay
+        self.replay_source: Callable[[], Replay | None] = lambda: None
+        self.shown_q: np.ndarray | None = None  # the actuators the robot mesh shows
         self._stop = threading.Event()
         self._build()
         self._thread = threading.Thread(target=self._run, name="scene3d", daemon=True)
@@ -127,17 +133,29 @@ class Scene3D:
             for name in ("inner", "sheath")
         }
 
-    def _frames(self) -> dict[str, np.ndarray]:
-        if self.plant is not None:
+    def _frames(self, replay: Replay | None = None) -> dict[str, np.ndarray]:
+        """Ring frames: the plant's true shape live in simulation; the model's shape at the
+        measured (or, in replay, recorded) actuators otherwise."""
+        if replay is not None:
+            q = np.asarray(replay.snapshot().telemetry["q"], float)
+        elif self.plant is not None:
+            self.shown_q = self.plant.state.measured_q
             return self.mesh.ring_frames_plant(self.plant.state)
-        from robot import kinematics as K
-
-        q = self.loop.driver.read_state().q
+        else:
+            q = self.loop.driver.read_state().q
+        self.shown_q = q
         return self.mesh.ring_frames_phi(K.configuration(q, self.loop.params))
 
+    def _camera_pose(self, name: str, replay: Replay | None) -> np.ndarray:
+        if replay is None and self.plant is not None:
+            return self.plant.state.frames[f"{name}_camera"]
+        phi = K.configuration(self.shown_q, self.loop.params)
+        return K.camera_pose(phi, self.loop.params, name)
+
     def update(self, with_images: bool) -> None:
-        frames = self._frames()
-        snap = self.loop.snapshot()
+        replay = self.replay_source()
+        frames = self._frames(replay)
+        snap = self.loop.snapshot() if replay is None else replay.snapshot()
         with self.server.atomic():
             for body, (handle, _) in self.bones.items():
                 f = frames[body]
@@ -159,16 +177,15 @@ class Scene3D:
                 self.predicted.visible = True
             elif self.predicted is not None:
                 self.predicted.visible = False
-            if self.plant is not None:
-                for name, fr in self.frustums.items():
-                    pose = self.plant.state.frames[f"{name}_camera"]
-                    fr.wxyz, fr.position = _wxyz(pose[:3, :3]), pose[:3, 3]
-                    jpeg = snap.jpeg.get(name)
-                    if with_images and jpeg:
-                        img = cv2.imdecode(
-                            np.frombuffer(jpeg, np.uint8), cv2.IMREAD_REDUCED_COLOR_4
-                        )  # decoded at 1/4 size
-                        fr.image = img[..., ::-1]
+            for name, fr in self.frustums.items():
+                pose = self._camera_pose(name, replay)
+                fr.wxyz, fr.position = _wxyz(pose[:3, :3]), pose[:3, 3]
+                jpeg = snap.jpeg.get(name)
+                if with_images and jpeg:
+                    img = cv2.imdecode(
+                        np.frombuffer(jpeg, np.uint8), cv2.IMREAD_REDUCED_COLOR_4
+                    )  # decoded at 1/4 size
+                    fr.image = img[..., ::-1]
 
     def _run(self) -> None:
         k = 0

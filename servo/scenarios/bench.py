@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -30,9 +31,11 @@ def run_scenario(
     jacobian: str | None = None,
     duration_s: float | None = None,
     max_trials: int | None = None,
+    record_dir: Path | None = None,
 ) -> ScenarioResult:
     """All trials of ``scenario`` (six markers, four letters, ...); ``duration_s`` and
-    ``max_trials`` shorten it (the test suite's short form)."""
+    ``max_trials`` shorten it (the test suite's short form). With ``record_dir`` each trial
+    is recorded there as a session (replayable in the console)."""
     ctrl = controller or scenario.controller.kind
     upd = jacobian or scenario.jacobian.update
     trials: list[tuple[str, int, str | None]] = []
@@ -44,7 +47,26 @@ def run_scenario(
     traces: dict[str, Trace] = {}
     per: list[dict[str, float]] = []
     for i, (label, target, letter) in enumerate(trials):
-        tr = Trial(scenario, params, target, letter, ctrl, seed * 100 + i, upd).run(duration_s)
+        trial = Trial(scenario, params, target, letter, ctrl, seed * 100 + i, upd)
+        recorder = None
+        if record_dir is not None:
+            from sessions.bench_record import TrialRecorder  # only when recording
+            from sessions.library import SessionLibrary
+
+            name = f"{scenario.name}_{ctrl}-{upd}_{label.replace(' ', '-')}_seed{seed}"
+            recorder = TrialRecorder(
+                SessionLibrary(record_dir).new_path(name),
+                params,
+                scenario,
+                trial.camera_model,
+                f"{name} ({upd} Jacobian)",
+            )
+            trial.observer = recorder
+        try:
+            tr = trial.run(duration_s)
+        finally:
+            if recorder is not None:
+                recorder.close()
         traces[label] = tr
         if scenario.board == "static_circle":
             m = M.static_metrics(tr, scenario.capture_px)

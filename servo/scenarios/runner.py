@@ -9,6 +9,7 @@ It runs as fast as the machine allows (simulated time), and records a ``Trace``.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -78,6 +79,8 @@ class Trial:
     seed: int = 0
     jacobian_update: str | None = None
     camera_model: CameraModel = field(default_factory=default_camera)
+    # called each frame with (t, state, image, step, goal, target): e.g. a session recorder
+    observer: Callable[..., None] | None = None
 
     def run(self, duration_s: float | None = None) -> Trace:
         sc, p = self.scenario, self.params
@@ -117,6 +120,8 @@ class Trial:
             frame = camera.grab()
             goal = world.goal(t)
             step = servo.step(frame.image, state.q, state.setpoint, goal, FRAME_S)
+            if self.observer is not None:
+                self.observer(t, state, frame.image, step, goal, self.target)
             if step.centre_px is None:
                 robot.stop()
             else:

@@ -1,0 +1,36 @@
+"""The loop's outputs: its latest snapshot and events, and the recorder it can feed."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal, Protocol
+
+from sessions.tap import TickRecord
+
+Mode = Literal["HOLD", "TELEOP", "SERVO", "ESTOP"]
+
+
+@dataclass
+class Event:
+    t: float
+    kind: str  # "mode", "refused", "alarm", "info"
+    text: str
+
+
+@dataclass
+class Snapshot:
+    """What the loop produced in its latest tick (read-only for everyone else)."""
+
+    seq: int = 0
+    telemetry: dict = field(default_factory=dict)
+    jpeg: dict[str, bytes] = field(default_factory=dict)
+    jpeg_seq: dict[str, int] = field(default_factory=dict)
+    jpeg_time: dict[str, float] = field(default_factory=dict)  # capture, wall clock [s]
+
+
+class Recorder(Protocol):
+    """Where the loop's ticks and events go when a session is being recorded."""
+
+    def tap(self, record: TickRecord) -> None: ...  # must not block
+
+    def event(self, kind: str, text: str, wall_ns: int | None = None) -> None: ...

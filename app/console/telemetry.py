@@ -1,0 +1,51 @@
+"""What the loop publishes each tick: camera JPEGs, detections and the telemetry message."""
+
+from __future__ import annotations
+
+import time
+
+import cv2
+import numpy as np
+
+from robot import kinematics as K
+from robot.params import RobotParams
+from servo.camera.sources import Frame
+from servo.vision.apriltag import Detection
+
+JPEG_QUALITY = 80
+MM_PER_PX = 2.6 / 30.0  # the paper's scale at the working distance (30 px MPE ~ 2.6 mm)
+
+
+def detection_dicts(detections: list[Detection]) -> list[dict]:
+    return [
+        {"id": d.tag_id, "centre": d.centre_px.tolist(), "corners": d.corners_px.tolist()}
+        for d in detections
+    ]
+
+
+def jpeg(image: np.ndarray) -> bytes | None:
+    ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+    return buf.tobytes() if ok else None
+
+
+def encode_new_frames(
+    frames: dict[str, Frame], seqs: dict[str, int]
+) -> dict[str, tuple[int, bytes, float]]:
+    """JPEG-encode the frames not yet published: name -> (seq, JPEG, capture wall time [s])."""
+    out = {}
+    for name, frame in frames.items():
+        if seqs.get(name) == frame.seq:
+            continue
+        data = jpeg(frame.image)
+        if data is not None:  # wall-clock capture time: image latency, the session's stamps
+            t_wall = time.time() - (time.monotonic() - frame.t_capture)
+            out[name] = (frame.seq, data, t_wall)
+    return out
+
+
+def predicted_camera_path(predicted_q: np.ndarray | None, params: RobotParams) -> list | None:
+    """The MPC's planned path of the inner camera, base frame [m] (for the 3-D scene)."""
+    if predicted_q is None:
+        return None
+    phi = K.configuration(predicted_q, params)
+    return K.camera_pose(phi, params, "inner")[:, :3, 3].tolist()
