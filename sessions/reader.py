@@ -118,7 +118,9 @@ def iter_messages(
     """(topic, log_time ns, JSON bytes) in log-time order, from a complete file."""
     f, reader, _ = _reader(check_file(path))
     try:
-        for _, channel, msg in reader.iter_messages(topics, start_ns, end_ns):
+        for _, channel, msg in reader.iter_messages(
+            topics, starting_at=start_ns, ending_before=end_ns
+        ):
             yield channel.topic, msg.log_time, msg.data
     except READ_ERRORS as err:
         raise SessionError(f"{path}: damaged data ({type(err).__name__}: {err})") from None

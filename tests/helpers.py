@@ -2,8 +2,14 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 import time
-from collections.abc import Callable
+import urllib.request
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
 
 
 def wait_for(pred: Callable[[], bool], timeout: float = 3.0, poll: float = 0.01) -> bool:
@@ -14,3 +20,41 @@ def wait_for(pred: Callable[[], bool], timeout: float = 3.0, poll: float = 0.01)
             return True
         time.sleep(poll)
     return bool(pred())
+
+
+@contextmanager
+def serve_process(*extra: str) -> Iterator[tuple[subprocess.Popen, str]]:
+    """``microneuro serve`` as its own process on free loopback ports; yields (process, base
+    URL) once the backend answers, and kills it afterwards if the test did not stop it."""
+    from app.console.harness import free_port
+
+    port, viser_port = free_port(), free_port()
+    root = Path(__file__).resolve().parent.parent
+    cmd = [sys.executable, "-m", "app.cli", "serve", "--port", str(port)]
+    cmd += ["--viser-port", str(viser_port), *extra]
+    proc = subprocess.Popen(
+        cmd,
+        cwd=root,
+        env={**os.environ, "PYTHONPATH": str(root)},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    url = f"http://127.0.0.1:{port}/"
+    try:
+        up = wait_for(lambda: _answers(f"{url}api/config") or proc.poll() is not None, 60, 0.25)
+        if not up or proc.poll() is not None:
+            raise AssertionError(f"the console did not come up: {proc.stdout.read()}")
+        yield proc, url
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+
+
+def _answers(url: str) -> bool:
+    try:
+        with urllib.request.urlopen(url, timeout=1):
+            return True
+    except OSError:
+        return False

@@ -10,6 +10,7 @@ from helpers import wait_for
 
 from app.console.factory import build_console
 from app.console.harness import CHROMIUM_ARGS, chromium_path, serving
+from app.console.messages import parse_command
 from robot.params import load
 from servo.scenarios.schema import load_scenario
 
@@ -107,3 +108,66 @@ def test_gamepad_without_deadman_moves_nothing(console_url, page) -> None:
     page.evaluate("window.__pad.buttons[0] = { pressed: true, value: 1 }")  # deadman held
     assert wait_for(lambda: loop.mode == "TELEOP", 3)
     assert wait_for(lambda: np.abs(loop.driver.read_state().setpoint - q0).max() > 1e-5, 3)
+
+
+def test_replay_seek_changes_the_image_and_the_3d_pose(page, tmp_path) -> None:
+    from app.console.harness import free_port
+    from app.console.scene3d import Scene3D
+    from app.console.sessions_api import SessionControl
+    from sessions.library import SessionLibrary
+
+    params, scenario = load(), load_scenario("static")
+    console = build_console(params, scenario)
+    loop = console.loop
+    sessions = SessionControl(loop, SessionLibrary(tmp_path), lambda note: {"scenario": "static"})
+    scene = Scene3D(loop, params, console.robot.plant, console.world, port=free_port())
+    scene.replay_source = sessions.active_replay
+    try:
+        with serving(loop, sessions=sessions) as url:
+            assert wait_for(lambda: len(_telemetry(loop).get("detections", [])) == 6, 10)
+            sessions.start("replay test")
+            tag = _telemetry(loop)["detections"][0]
+            loop.submit(
+                parse_command({"type": "click", "x": tag["centre"][0], "y": tag["centre"][1]})
+            )
+            time.sleep(2.5)  # the robot servos: the image and the pose change
+            sessions.stop()
+            loop.submit(parse_command({"type": "hold"}))
+            assert wait_for(lambda: loop.mode == "HOLD", 3)
+            page.goto(url)
+            page.click("#sessions-refresh")
+            page.locator("[data-open]").first.click()
+            page.wait_for_selector("#replay-bar:not([hidden])")
+            assert "REPLAY" in page.inner_text("#replay-banner")
+
+            def seek(frac: float) -> tuple[np.ndarray, str, np.ndarray]:
+                page.evaluate(
+                    """(f) => { const s = document.getElementById('replay-seek');
+                    s.value = (Number(s.max) * f).toFixed(2);
+                    s.dispatchEvent(new Event('change')); }""",
+                    frac,
+                )
+                want = f"{frac * float(page.get_attribute('#replay-seek', 'max')):.1f}"
+                page.wait_for_function(
+                    "(w) => document.getElementById('replay-time').textContent.startsWith(w)",
+                    arg=want,
+                )
+                time.sleep(0.4)  # the frame at that time arrives and is drawn
+                scene.update(with_images=False)
+                return _canvas(page), page.inner_text("#replay-pose"), scene.shown_q.copy()
+
+            img0, pose0, q0 = seek(0.0)
+            img1, pose1, q1 = seek(1.0)
+            assert np.abs(img0 - img1).mean() > 1.0
+            assert pose0 != pose1 and np.abs(q0 - q1).max() > 1e-5
+            # a replay is read-only: a click on a tag in it does not servo the live robot
+            box = page.locator("#cam-inner").bounding_box()
+            scale = box["width"] / 710
+            tag = _telemetry(loop)["detections"][0]["centre"]
+            page.mouse.click(box["x"] + tag[0] * scale, box["y"] + tag[1] * scale)
+            time.sleep(0.3)
+            assert loop.mode == "HOLD"
+            page.click("#replay-close")
+            page.wait_for_selector("#replay-bar", state="hidden")
+    finally:
+        scene.server.stop()

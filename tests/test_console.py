@@ -10,9 +10,10 @@ import urllib.request
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
+from helpers import serve_process
 
 from app.console.factory import build_console
-from app.console.harness import free_port, serving
+from app.console.harness import serving
 from app.console.messages import CommandError, parse_command
 from app.console.server import create_app
 from robot.params import RobotParams
@@ -155,51 +156,15 @@ def test_real_server_on_loopback(console) -> None:
 
 
 def test_serve_prints_the_url_and_stops_on_ctrl_c() -> None:
-    import os
     import signal
-    import subprocess
-    import sys
-    from pathlib import Path
 
-    port, viser_port = free_port(), free_port()
-    root = Path(__file__).resolve().parent.parent
-    env = {**os.environ, "PYTHONPATH": str(root)}
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "app.cli",
-            "serve",
-            "--port",
-            str(port),
-            "--viser-port",
-            str(viser_port),
-            "--scenario",
-            "static",
-        ],
-        cwd=root,
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
-    try:
-        for _ in range(120):
-            try:
-                with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/config", timeout=1) as r:
-                    cfg = json.loads(r.read())
-                break
-            except OSError:
-                time.sleep(0.25)
-        else:
-            raise AssertionError("the console did not come up")
+    with serve_process("--scenario", "static") as (proc, url):
+        with urllib.request.urlopen(f"{url}api/config", timeout=5) as r:
+            cfg = json.loads(r.read())
         assert cfg["image_size"] == [710, 710] and cfg["viser_url"].startswith("http://127.0.0.1")
         proc.send_signal(signal.SIGINT)
         assert proc.wait(timeout=15) == 0
-        assert f"http://127.0.0.1:{port}/" in proc.stdout.read()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+        assert url in proc.stdout.read()
 
 
 def test_aux_commands_reach_the_driver_and_the_image(console) -> None:

@@ -12,6 +12,7 @@ from contextlib import contextmanager
 
 from app.console.loop import ControlLoop
 from app.console.server import create_app
+from app.console.sessions_api import SessionControl
 
 # headless, as root and offline (the machine notes: background networking must be off)
 CHROMIUM_ARGS = [
@@ -37,13 +38,17 @@ def free_port() -> int:
 
 
 @contextmanager
-def serving(loop: ControlLoop, start_loop: bool = True) -> Iterator[str]:
+def serving(
+    loop: ControlLoop, start_loop: bool = True, sessions: SessionControl | None = None
+) -> Iterator[str]:
     """The backend for ``loop`` on 127.0.0.1:<free port>; yields the page's URL."""
     import uvicorn
 
     port = free_port()
     server = uvicorn.Server(
-        uvicorn.Config(create_app(loop), host="127.0.0.1", port=port, log_level="warning")
+        uvicorn.Config(
+            create_app(loop, sessions=sessions), host="127.0.0.1", port=port, log_level="warning"
+        )
     )
     thread = threading.Thread(target=server.run, daemon=True)
     if start_loop:

@@ -1,0 +1,297 @@
+"""Sessions: recording the loop to MCAP, reading it back, damage, recovery, replay, the CLI."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import signal
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+from helpers import serve_process
+from mcap.reader import make_reader
+
+from app.cli import main as cli
+from app.console.factory import build_console
+from app.console.messages import parse_command
+from app.console.server import ClientView, Dispatcher
+from app.console.sessions_api import SessionControl
+from robot.params import RobotParams
+from servo.scenarios.schema import load_scenario
+from sessions.library import SessionLibrary, session_metadata
+from sessions.reader import SessionError, info, iter_messages, load, recover, verify
+from sessions.replay import Replay
+from sessions.schemas import CHANNELS
+from sessions.tap import TickRecord
+from sessions.writer import SessionWriter
+
+
+class Spy:
+    """Passes everything to the real writer and keeps what the loop handed over."""
+
+    def __init__(self, writer: SessionWriter) -> None:
+        self.writer, self.ticks, self.events = writer, [], []
+
+    def tap(self, record: TickRecord) -> None:
+        self.ticks.append(record)
+        self.writer.tap(record)
+
+    def event(self, kind: str, text: str, wall_ns: int | None = None) -> None:
+        self.events.append((kind, text))
+        self.writer.event(kind, text, wall_ns)
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory, params: RobotParams) -> tuple[Path, Spy]:
+    """A short simulated run: HOLD, a click on a tag (SERVO), an E-STOP; ticked by hand."""
+    scenario = load_scenario("static")
+    console = build_console(params, scenario)
+    loop = console.loop
+    cams = {n: c.model for n, c in loop.cameras.items()}
+    path = tmp_path_factory.mktemp("rec") / "run.mcap"
+    spy = Spy(SessionWriter(path, params, session_metadata(params, scenario, cams, "test")))
+    loop.recorder = spy
+    for _ in range(3):
+        loop.tick()
+    tag = loop.snapshot().telemetry["detections"][0]
+    loop.submit(parse_command({"type": "click", "x": tag["centre"][0], "y": tag["centre"][1]}))
+    for _ in range(40):
+        loop.tick()
+    loop.submit(parse_command({"type": "estop"}))
+    for _ in range(5):
+        loop.tick()
+    loop.recorder = None
+    spy.writer.close()
+    return path, spy
+
+
+def test_recording_holds_what_the_loop_produced(recorded) -> None:
+    path, spy = recorded
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics.chunk_count >= 1
+    assert {s.name for s in summary.schemas.values()} >= {
+        "foxglove.CompressedImage",
+        "foxglove.FrameTransform",
+        "foxglove.Log",
+    }
+    n = len(spy.ticks)
+    counts = info(path).counts
+    assert counts["/console/telemetry"] == counts["/robot/state"] == n == 48
+    images = sum(len(t.images) for t in spy.ticks)
+    assert counts["/camera/inner/image/compressed"] + counts["/camera/sheath/image/compressed"] == (
+        images
+    )
+    assert counts["/tf"] == 5 * n
+    assert counts["/robot/command"] == sum(t.command is not None for t in spy.ticks) > 20
+    states = load(path, "/robot/state")
+    for (ns, msg), rec in zip(states, spy.ticks, strict=True):
+        assert ns == rec.wall_ns
+        np.testing.assert_allclose(msg["q"], rec.q, atol=0)
+        np.testing.assert_allclose(
+            np.array(msg["true_tip_pose"]), rec.truth_frames["inner_tip"], atol=1e-12
+        )
+    jpeg = next(iter_messages(path, ["/camera/inner/image/compressed"]))
+    first = next(t for t in spy.ticks if "inner" in t.images)
+    assert jpeg[1] == first.images["inner"][0]  # stamped at capture
+    assert json.loads(jpeg[2])["format"] == "jpeg"
+    logs = [m["message"] for _, m in load(path, "/events")]
+    assert any("HOLD -> SERVO" in m for m in logs) and any("SERVO -> ESTOP" in m for m in logs)
+    assert len(logs) == len(spy.events)
+    meta = info(path).metadata
+    assert meta["scenario"] == "static" and json.loads(meta["cameras_json"])["inner"]
+    assert verify(path) == []
+
+
+def test_every_message_matches_its_schema_and_verify_says_what_is_wrong(recorded, tmp_path) -> None:
+    path, _ = recorded
+    for topic, _, data in iter_messages(path):
+        CHANNELS[topic][1].model_validate_json(data)
+    # a message that breaks its schema, written through the plain mcap writer
+    from mcap.writer import Writer
+
+    bad = tmp_path / "bad.mcap"
+    with open(bad, "wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema("microneuro.RobotState", "jsonschema", b"{}")
+        cid = w.register_channel("/robot/state", "json", sid)
+        w.add_message(cid, 2, b'{"t": 0, "q": "eight"}', 2, 0)
+        w.add_message(cid, 1, b'{"t": 0, "q": [], "setpoint": [], "phi": [], "tip_pose": []}', 1, 1)
+        w.finish()
+    problems = verify(bad)
+    assert any("q: Input should be a valid" in p for p in problems), problems
+    assert any("log time goes backwards" in p for p in problems), problems
+
+
+def test_damaged_files_get_clear_errors_and_harm_nothing_else(recorded, tmp_path) -> None:
+    path, _ = recorded
+    lib = SessionLibrary(tmp_path)
+    good = tmp_path / "good.mcap"
+    good.write_bytes(path.read_bytes())
+    data = path.read_bytes()
+    (tmp_path / "truncated.mcap").write_bytes(data[: len(data) // 2])
+    flipped = bytearray(data)
+    mid = len(data) // 3
+    flipped[mid : mid + 64] = bytes(64)  # zeros inside a chunk: its CRC no longer matches
+    (tmp_path / "corrupt.mcap").write_bytes(bytes(flipped))
+    (tmp_path / "foreign.mcap").write_text("just some text, not MCAP\n")
+    before = {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in tmp_path.iterdir()}
+
+    rows = {r["file"]: r for r in lib.list()}
+    assert rows["good.mcap"]["complete"] and rows["good.mcap"]["error"] is None
+    assert not rows["truncated.mcap"]["complete"]
+    assert "not an MCAP" in rows["foreign.mcap"]["error"]
+    assert verify(tmp_path / "truncated.mcap")[0].startswith("damaged or truncated")
+    assert any("CRC" in p or "rror" in p for p in verify(tmp_path / "corrupt.mcap"))
+    with pytest.raises(SessionError, match="not an MCAP"):
+        info(tmp_path / "foreign.mcap")
+    with pytest.raises(SessionError, match="recover"):
+        Replay(tmp_path / "truncated.mcap")
+    with pytest.raises(SessionError, match="not a session file name"):
+        lib.resolve("../good.mcap")
+    out, found = recover(tmp_path / "truncated.mcap")
+    assert found.messages > 0 and verify(out) == []
+    counts = info(out).counts  # whole chunks up to the cut: the first ticks and the first event
+    assert counts["/robot/state"] >= 3 and counts["/events"] >= 1
+    with pytest.raises(SessionError, match="not overwriting"):
+        recover(tmp_path / "truncated.mcap")
+    after = {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in tmp_path.iterdir()}
+    assert {k: after[k] for k in before} == before  # the originals are untouched
+
+
+def test_a_writer_that_falls_behind_counts_what_it_dropped(
+    recorded, tmp_path, params, monkeypatch
+) -> None:
+    import sessions.writer as writer_module
+
+    _, spy = recorded
+    real = writer_module.tick_messages
+
+    def slow(rec, p):  # a disk that takes 20 ms per tick
+        time.sleep(0.02)
+        return real(rec, p)
+
+    monkeypatch.setattr(writer_module, "tick_messages", slow)
+    w = SessionWriter(tmp_path / "slow.mcap", params, {"scenario": "x"}, queue_size=2)
+    for rec in spy.ticks[:30]:
+        w.tap(rec)
+    w.close()
+    assert w.stats.dropped > 0
+    stats = load(tmp_path / "slow.mcap", "/recorder/stats")
+    assert stats[-1][1]["dropped"] == w.stats.dropped
+    written = info(tmp_path / "slow.mcap").counts["/console/telemetry"]
+    assert written + w.stats.dropped == 30
+
+
+def test_replay_seeks_plays_and_is_read_only(recorded, params) -> None:
+    path, _ = recorded
+    replay = Replay(path)
+    assert replay.duration_s > 0
+    a = replay.snapshot()
+    replay.control(seek_s=replay.duration_s)
+    b = replay.snapshot()
+    assert a.jpeg["inner"] != b.jpeg["inner"] and a.telemetry["q"] != b.telemetry["q"]
+    assert b.telemetry["mode"] == "ESTOP" and b.telemetry["replay"]["position_s"] > 0
+    assert b.telemetry["errors"] and any("ESTOP" in e["text"] for e in b.telemetry["events"])
+    replay.control(play=True, speed=4.0)  # play at the end starts over
+    assert replay.position_s() < replay.duration_s
+    with pytest.raises(ValueError, match="speed"):
+        replay.control(speed=10.0)
+    # the console: a client watching a replay cannot command the robot (E-STOP still works)
+    console = build_console(params, load_scenario("static"))
+    control = SessionControl(console.loop, SessionLibrary(path.parent), lambda n: {})
+    d, view = Dispatcher(console.loop, control), ClientView()
+    assert d.handle({"type": "replay_open", "file": path.name}, view)["type"] == "ack"
+    reply = d.handle({"type": "hold"}, view)
+    assert reply["type"] == "error" and "read-only" in reply["error"]
+    assert d.handle({"type": "replay_control", "seek_s": 0.5}, view)["replay"]["position_s"] >= 0
+    assert d.handle({"type": "estop"}, view)["type"] == "ack"
+    assert d.handle({"type": "replay_open", "file": "../x.mcap"}, view)["type"] == "error"
+    assert d.handle({"type": "replay_close"}, view)["type"] == "ack" and view.replay is None
+
+
+def test_record_start_stop_note_through_the_dispatcher(tmp_path, params) -> None:
+    console = build_console(params, load_scenario("static"))
+    loop = console.loop
+    control = SessionControl(
+        loop, SessionLibrary(tmp_path), lambda note: {"scenario": "static", "note": note}
+    )
+    d, view = Dispatcher(loop, control), ClientView()
+    started = d.handle({"type": "record_start", "note": "case 12"}, view)
+    assert started["type"] == "ack" and loop.recorder is not None
+    assert d.handle({"type": "record_start"}, view)["type"] == "error"  # already recording
+    for _ in range(5):
+        loop.tick()
+    assert d.handle({"type": "record_note", "text": "bleeding at 3 o'clock"}, view)["type"] == "ack"
+    stopped = d.handle({"type": "record_stop"}, view)
+    assert stopped["file"] == started["file"] and loop.recorder is None
+    i = info(tmp_path / stopped["file"])
+    assert i.complete and i.note == "bleeding at 3 o'clock" and i.counts["/robot/state"] == 5
+
+
+def test_sessions_cli(recorded, tmp_path, capsys) -> None:
+    path, _ = recorded
+    assert cli(["sessions", "list", "--sessions-dir", str(path.parent)]) == 0
+    assert path.name in capsys.readouterr().out
+    assert cli(["sessions", "info", str(path)]) == 0
+    assert "/camera/inner/image/compressed" in capsys.readouterr().out
+    assert cli(["sessions", "verify", str(path)]) == 0
+    out = tmp_path / "csv"
+    assert cli(["sessions", "export-csv", str(path), "-o", str(out)]) == 0
+    rows = (out / "robot_state.csv").read_text().splitlines()
+    assert rows[0].startswith("log_time_ns,t,q.0") and len(rows) == 49
+    assert len(list((out / "camera_inner_image_compressed").glob("*.jpg"))) > 10
+    (tmp_path / "junk.mcap").write_text("junk")
+    assert cli(["sessions", "verify", str(tmp_path / "junk.mcap")]) == 2
+    assert "not an MCAP" in capsys.readouterr().err
+
+
+def _post(url: str, body: dict) -> dict:
+    req = urllib.request.Request(
+        f"{url}api/command", json.dumps(body).encode(), {"Content-Type": "application/json"}
+    )
+    with urllib.request.urlopen(req, timeout=5) as r:
+        return json.loads(r.read())
+
+
+def test_kill_9_while_recording_loses_at_most_the_last_second(tmp_path) -> None:
+    with serve_process("--scenario", "static", "--record", "--sessions-dir", str(tmp_path)) as (
+        proc,
+        url,
+    ):
+        time.sleep(2.0)
+        _post(url, {"type": "estop"})  # a mode change: it must survive
+        time.sleep(2.0)
+        killed_ns = time.time_ns()
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+    (path,) = tmp_path.glob("*.mcap")
+    assert (
+        verify(path)[0] in ("no footer: the recording was interrupted",)
+        or "damaged" in (verify(path)[0])
+    )
+    out, found = recover(path)
+    assert found.messages > 0 and verify(out) == []
+    last = max(ns for _, ns, _ in iter_messages(out, ["/camera/inner/image/compressed"]))
+    assert killed_ns - last <= 1.0e9, f"lost {(killed_ns - last) * 1e-9:.2f} s of stream data"
+    logs = [m["message"] for _, m in load(out, "/events")]
+    assert any("-> ESTOP: E-STOP pressed" in m for m in logs), logs
+    assert info(out).counts["/robot/state"] >= 60
+
+
+def test_sigterm_closes_the_session_file(tmp_path) -> None:
+    with serve_process("--scenario", "static", "--record", "--sessions-dir", str(tmp_path)) as (
+        proc,
+        _,
+    ):
+        time.sleep(1.5)
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=20)
+    (path,) = tmp_path.glob("*.mcap")
+    assert info(path).complete and verify(path) == []
+    logs = [m["message"] for _, m in load(path, "/events")]
+    assert logs[0].startswith("info: recording started") and logs[-1] == "info: recording stopped"
