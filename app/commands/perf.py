@@ -8,6 +8,7 @@ import platform
 
 from app.perf.robot_sections import robot_sections
 from app.perf.servo_sections import servo_sections
+from app.perf.session_section import session_section
 from app.perf.vision_sections import vision_sections
 from robot.params import load
 
@@ -40,10 +41,12 @@ def run(args: argparse.Namespace) -> int:
             for k, v in res.items():
                 print(f"{k:20s} {v:.2f}" if isinstance(v, float) else f"{k:20s} {v}")
         return 0
+    recording, recording_figures = session_section(params, args.cycles)
     timings = (
         robot_sections(params, args.cycles)
         + vision_sections(params, args.cycles)
         + servo_sections(params, args.cycles)
+        + recording
     )
     by_name = {t.name: t for t in timings}
     fast, naive = (
@@ -54,7 +57,11 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(
             json.dumps(
-                {"machine": platform.platform(), "timings": [t.as_dict() for t in timings]},
+                {
+                    "machine": platform.platform(),
+                    "timings": [t.as_dict() for t in timings],
+                    "recording": recording_figures,
+                },
                 indent=2,
             )
         )
@@ -63,4 +70,6 @@ def run(args: argparse.Namespace) -> int:
     for t in timings:
         print(t.row())
     print(f"naive MPC (rebuilt every step) / built once: {ratio:.1f}x (medians, same run)")
+    for k, v in recording_figures.items():
+        print(f"{k}: {v:.3f}")
     return 0
