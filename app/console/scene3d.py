@@ -173,7 +173,7 @@ class Scene3D:
                         thickness=0.0003,
                     )
                 else:
-                    self.predicted.positions = np.array(path)
+                    self.predicted.points = np.array(path)
                 self.predicted.visible = True
             elif self.predicted is not None:
                 self.predicted.visible = False
