@@ -15,6 +15,7 @@ import numpy as np
 from app.console.telemetry import MM_PER_PX, detection_dicts, jpeg, predicted_camera_path
 from robot.driver import RobotState
 from robot.params import RobotParams
+from servo.camera.model import CameraModel
 from servo.scenarios.schema import Scenario
 from servo.visual_servo import ServoStep
 from sessions.library import session_metadata
@@ -26,14 +27,20 @@ class TrialRecorder:
     """Called once per simulated frame by ``Trial.run``; ``close`` finishes the file."""
 
     def __init__(
-        self, path: Path, params: RobotParams, scenario: Scenario, camera, label: str
+        self,
+        path: Path,
+        params: RobotParams,
+        scenario: Scenario,
+        camera: CameraModel,
+        source: str,  # "bench ...", "rerun of ..."
+        seed: int = 0,
     ) -> None:
-        meta = session_metadata(params, scenario, {"inner": camera}, f"bench {label}")
+        meta = session_metadata(params, scenario, {"inner": camera}, source, seed=seed)
         self.writer = SessionWriter(path, params, meta, block_when_full=True)
         self.params = params
         self.t0_ns = time.time_ns()
         self.camera = scenario.camera
-        self.writer.event("info", f"bench trial {label}", self.t0_ns)
+        self.writer.event("info", source, self.t0_ns)
 
     def __call__(
         self,

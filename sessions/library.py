@@ -35,6 +35,7 @@ def session_metadata(
     cameras: dict[str, CameraModel],
     source: str,
     note: str = "",
+    seed: int = 0,
 ) -> dict[str, str]:
     """The metadata record: everything needed to interpret the session (MCAP wants strings)."""
     return {
@@ -46,6 +47,7 @@ def session_metadata(
         "cameras_json": json.dumps({n: camera_to_dict(m) for n, m in cameras.items()}),
         "source": source,  # "console sim", "console tcp://...", "bench"
         "note": note,
+        "plant_seed": str(seed),
     }
 
 

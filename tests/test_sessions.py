@@ -295,3 +295,19 @@ def test_sigterm_closes_the_session_file(tmp_path) -> None:
     assert info(path).complete and verify(path) == []
     logs = [m["message"] for _, m in load(path, "/events")]
     assert logs[0].startswith("info: recording started") and logs[-1] == "info: recording stopped"
+
+
+def test_rerun_with_another_controller_side_by_side(recorded, tmp_path, params, capsys) -> None:
+    from sessions.rerun import rerun
+
+    path, _ = recorded
+    same = rerun(path, params, "mpc", tmp_path)  # the same controller: the same outcome
+    assert same.segment.t[-1] > 1.0  # the SERVO stretch before the E-STOP
+    assert same.rerun["final_error_px"] < 30 and same.recorded["final_error_px"] < 30
+    assert abs(same.rerun["time_to_mpe_s"] - same.recorded["time_to_mpe_s"]) < 0.35
+    assert verify(same.output) == [] and "rerun of" in info(same.output).metadata["source"]
+    plot = tmp_path / "both.png"
+    args = ["sessions", "rerun", str(path), "--controller", "ibvs", "-o", str(tmp_path)]
+    assert cli([*args, "--plot", str(plot)]) == 0
+    out = capsys.readouterr().out
+    assert "recorded (mpc)" in out and "re-run (ibvs)" in out and plot.stat().st_size > 1000

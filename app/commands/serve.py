@@ -63,7 +63,9 @@ def run(args: argparse.Namespace) -> int:
     sessions = SessionControl(
         console.loop,
         SessionLibrary(Path(args.sessions_dir)),
-        lambda note: session_metadata(params, scenario, models, f"console {args.robot}", note),
+        lambda note: session_metadata(
+            params, scenario, models, f"console {args.robot}", note, args.seed
+        ),
         label=scenario.name,
     )
     plant = console.robot.plant if console.robot is not None else None

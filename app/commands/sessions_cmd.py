@@ -26,6 +26,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         ("verify", "check chunk CRCs, schemas and time order; exit 1 if anything is wrong"),
         ("recover", "copy what is readable from an interrupted file into a complete one"),
         ("export-csv", "one CSV per channel (and the JPEGs) in a directory"),
+        ("rerun", "re-run the session's servoing with another controller and compare"),
     ):
         v = verbs.add_parser(name, help=text)
         v.add_argument("file", type=Path)
@@ -33,6 +34,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
             v.add_argument("-o", "--out", type=Path, required=True, help="output directory")
         if name == "recover":
             v.add_argument("-o", "--out", type=Path, help="default: FILE.recovered.mcap")
+        if name == "rerun":
+            v.add_argument("--controller", choices=["mpc", "ibvs"], required=True)
+            v.add_argument("-o", "--out", type=Path, help="directory (default: FILE's)")
+            v.add_argument("--plot", type=Path, help="PNG of both error curves")
+            v.add_argument("--params", help="device parameter TOML")
     p.set_defaults(handler=run)
 
 
@@ -131,10 +137,40 @@ def _export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _rerun(args: argparse.Namespace) -> int:
+    from robot.params import load
+    from sessions.rerun import rerun
+
+    c = rerun(args.file, load(args.params), args.controller, args.out)
+    head = f"recorded ({c.recorded_controller})"
+    print(f"{'figure':18s}{head:>20s}{'re-run (' + c.rerun_controller + ')':>20s}")
+    for k in c.recorded:
+        print(f"{k:18s}{c.recorded[k]:20.2f}{c.rerun[k]:20.2f}")
+    print(f"re-run session: {c.output}")
+    if args.plot:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(7, 3.5))
+        ax.plot(c.segment.t, c.segment.error_px, label=head)
+        ax.plot(c.trace.t, c.trace.error_px, label=f"re-run ({c.rerun_controller})")
+        ax.axhline(30.0, color="r", ls="--", lw=0.8, label="MPE 30 px")
+        ax.set_xlabel("time since SERVO started [s]")
+        ax.set_ylabel("tracking error [px]")
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(args.plot, dpi=120)
+        print(f"plot: {args.plot}")
+    return 0
+
+
 VERBS = {
     "list": _list,
     "info": _info,
     "verify": _verify,
     "recover": _recover,
     "export-csv": _export,
+    "rerun": _rerun,
 }

@@ -59,7 +59,8 @@ def run_scenario(
                 params,
                 scenario,
                 trial.camera_model,
-                f"{name} ({upd} Jacobian)",
+                f"bench {name} ({upd} Jacobian)",
+                trial.seed,
             )
             trial.observer = recorder
         try:

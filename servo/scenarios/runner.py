@@ -81,11 +81,16 @@ class Trial:
     camera_model: CameraModel = field(default_factory=default_camera)
     # called each frame with (t, state, image, step, goal, target): e.g. a session recorder
     observer: Callable[..., None] | None = None
+    # a re-run of a recorded session: its start configuration, its goal over time, and the
+    # session time at which this trial starts (moving boards are where they were then)
+    q0: np.ndarray | None = None
+    goal_fn: Callable[[float], np.ndarray] | None = None
+    t_offset_s: float = 0.0
 
     def run(self, duration_s: float | None = None) -> Trace:
         sc, p = self.scenario, self.params
         cfg = load_plant_config().with_overrides(sc.plant).with_overrides({"seed": self.seed})
-        robot = SimulatedRobot(p, cfg, start_q(sc, p))
+        robot = SimulatedRobot(p, cfg, start_q(sc, p) if self.q0 is None else self.q0)
         for d in sc.disturbances:
             robot.plant.disturbances.append(
                 ForcepsDisturbance(
@@ -115,10 +120,10 @@ class Trial:
         for k in range(n):
             tf = time.perf_counter()
             t = k * FRAME_S
-            world.update(t)
+            world.update(t + self.t_offset_s)
             state = robot.read_state()
             frame = camera.grab()
-            goal = world.goal(t)
+            goal = world.goal(t) if self.goal_fn is None else self.goal_fn(t)
             step = servo.step(frame.image, state.q, state.setpoint, goal, FRAME_S)
             if self.observer is not None:
                 self.observer(t, state, frame.image, step, goal, self.target)
