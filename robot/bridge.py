@@ -107,7 +107,14 @@ def decode(line: bytes, side: Literal["robot", "console"]) -> BaseModel:
 class TcpRobotDriver:
     """A ``RobotDriver`` for a robot behind the bridge protocol (``tcp://HOST:PORT``)."""
 
-    def __init__(self, host: str, port: int, connect_timeout_s: float = 3.0) -> None:
+    def __init__(
+        self,
+        host: str,
+        port: int,
+        connect_timeout_s: float = 3.0,
+        state_timeout_s: float = STATE_TIMEOUT_S,
+    ) -> None:
+        self.state_timeout_s = state_timeout_s
         try:
             self._sock = socket.create_connection((host, port), timeout=connect_timeout_s)
         except OSError as err:
@@ -211,7 +218,7 @@ class TcpRobotDriver:
             fault = self._fault
         if fault:
             return DriverHealth(False, fault, age)
-        if age > STATE_TIMEOUT_S:
+        if age > self.state_timeout_s:
             return DriverHealth(False, f"bridge silent for {age * 1e3:.0f} ms", age)
         return DriverHealth(True, "", age)
 

@@ -139,6 +139,17 @@ class OperatorInputMsg(_Model):
     steering_mode: int
 
 
+class AuditMsg(_Model):
+    """One entry of the audit trail: who did what under which lease, in order."""
+
+    seq: Annotated[int, Field(ge=0)]
+    t_monotonic: float  # the console's monotonic clock [s]
+    client: str  # "loop" for the loop's own decisions (watchdogs)
+    lease: int | None
+    kind: str  # accepted, refused, lease, mode, alarm, info
+    text: str
+
+
 class RecorderStatsMsg(_Model):
     """What the recorder could not keep: never silent."""
 
@@ -171,9 +182,9 @@ CHANNELS: dict[str, Channel] = {
     "/operator/input": ("microneuro.OperatorInput", OperatorInputMsg),
     "/console/telemetry": ("microneuro.Telemetry", TelemetryMsg),
     "/events": ("foxglove.Log", Log),
+    "/audit": ("microneuro.Audit", AuditMsg),
     "/recorder/stats": ("microneuro.RecorderStats", RecorderStatsMsg),
 }
-EVENT_TOPICS = ("/events", "/recorder/stats")  # flushed to disk as soon as written
 
 
 def json_schema(model: type[BaseModel]) -> dict[str, Any]:

@@ -11,7 +11,7 @@ from __future__ import annotations
 import base64
 from collections.abc import Iterator
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -20,6 +20,9 @@ from robot import kinematics as K
 from robot.params import RobotParams
 from sessions.schemas import stamp
 
+if TYPE_CHECKING:
+    from app.console.access import AuditEntry
+
 FRAME_PARENTS = {  # child -> parent for /tf (the robot's chain, base frame "base")
     "sheath_base": "base",
     "sheath_tip": "base",
@@ -27,7 +30,7 @@ FRAME_PARENTS = {  # child -> parent for /tf (the robot's chain, base frame "bas
     "inner_camera": "base",
     "sheath_camera": "base",
 }
-LEVELS = {"mode": 2, "info": 2, "refused": 3, "alarm": 4}
+LEVELS = {"accepted": 1, "lease": 2, "mode": 2, "info": 2, "refused": 3, "alarm": 4}
 Message = tuple[str, int, dict[str, Any]]  # topic, log_time [ns], JSON-able payload
 
 
@@ -82,6 +85,21 @@ def event_message(ns: int, kind: str, text: str) -> Message:
             "line": 0,
         },
     )
+
+
+def audit_messages(ns: int, entry: AuditEntry) -> list[Message]:
+    """An audit entry as a Log line (Foxglove's log panel) and as a structured record."""
+    who = f"{entry.client}, lease {entry.lease}" if entry.lease is not None else entry.client
+    log = event_message(ns, entry.kind, f"#{entry.seq} [{who}] {entry.text}")
+    record = {
+        "seq": entry.seq,
+        "t_monotonic": entry.t,
+        "client": entry.client,
+        "lease": entry.lease,
+        "kind": entry.kind,
+        "text": entry.text,
+    }
+    return [log, ("/audit", ns, record)]
 
 
 def tick_messages(rec: TickRecord, params: RobotParams) -> Iterator[Message]:

@@ -15,15 +15,18 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
 from robot.params import RobotParams
+
+if TYPE_CHECKING:
+    from app.console.access import AuditEntry
 from sessions.jsonio import dumps
 from sessions.schemas import CHANNELS, json_schema, stamp
-from sessions.tap import Message, TickRecord, event_message, tick_messages
+from sessions.tap import Message, TickRecord, audit_messages, event_message, tick_messages
 
 PROFILE = ""  # plain JSON channels (no ROS profile)
 FLUSH_PERIOD_S = 1.0
@@ -56,7 +59,7 @@ class SessionWriter:
         self._lock = threading.Lock()
         self._room = threading.Condition(self._lock)
         self._pending_note: str | None = None
-        self._events: collections.deque[Message] = collections.deque()
+        self._events: collections.deque[tuple[Message, bool]] = collections.deque()  # urgent?
         self._wake = threading.Event()
         self._stop = threading.Event()
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -92,8 +95,15 @@ class SessionWriter:
         self._wake.set()
 
     def event(self, kind: str, text: str, wall_ns: int | None = None) -> None:
-        """A mode change, alarm, refusal or operator event: never dropped, flushed at once."""
-        self._events.append(event_message(wall_ns or time.time_ns(), kind, text))
+        """The recorder's own events (start, stop, notes): never dropped, flushed at once."""
+        self._events.append((event_message(wall_ns or time.time_ns(), kind, text), True))
+        self._wake.set()
+
+    def audit(self, entry: AuditEntry) -> None:
+        """An audit entry: never dropped; mode changes, alarms, refusals and lease changes
+        are flushed at once (accepted commands with the next flush)."""
+        for msg in audit_messages(time.time_ns(), entry):
+            self._events.append((msg, entry.kind != "accepted"))
         self._wake.set()
 
     def note(self, text: str) -> None:
@@ -122,8 +132,9 @@ class SessionWriter:
     def _drain(self) -> None:
         flush = False
         while self._events:
-            self._write(*self._events.popleft())
-            flush = True
+            msg, urgent = self._events.popleft()
+            self._write(*msg)
+            flush = flush or urgent
         while True:
             with self._lock:
                 if not self._queue:

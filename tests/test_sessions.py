@@ -39,9 +39,9 @@ class Spy:
         self.ticks.append(record)
         self.writer.tap(record)
 
-    def event(self, kind: str, text: str, wall_ns: int | None = None) -> None:
-        self.events.append((kind, text))
-        self.writer.event(kind, text, wall_ns)
+    def audit(self, entry) -> None:
+        self.events.append(entry)
+        self.writer.audit(entry)
 
 
 @pytest.fixture(scope="module")

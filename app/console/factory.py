@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from app.console.config import ConsoleConfig, load_console_config
 from app.console.loop import ControlLoop
 from robot import kinematics as K
 from robot.bridge import TcpRobotDriver
@@ -33,11 +34,13 @@ def build_console(
     cameras: dict[str, str] | None = None,
     seed: int = 0,
     robot_url: str = "sim",
+    config: ConsoleConfig | None = None,
 ) -> Console:
     """The default console: the simulated robot at the scenario's start, in its world; each
     camera simulated, or an OpenCV source (index, file or URL) when given. With
     ``robot_url = "tcp://HOST:PORT"`` the robot is behind the bridge protocol; simulated
     cameras are then posed by the nominal kinematics of the measured q (no plant truth)."""
+    config = config or load_console_config()
     driver: RobotDriver
     if robot_url == "sim":
         cfg = load_plant_config().with_overrides(scenario.plant).with_overrides({"seed": seed})
@@ -48,7 +51,7 @@ def build_console(
         if not host or not port.isdigit():
             raise ValueError(f"--robot {robot_url!r}: expected tcp://HOST:PORT")
         robot = None
-        driver = TcpRobotDriver(host, int(port))
+        driver = TcpRobotDriver(host, int(port), state_timeout_s=config.watchdogs.bridge_silence_s)
     else:
         raise ValueError(f"--robot {robot_url!r}: expected sim or tcp://HOST:PORT")
     world = World.build(scenario, params)
@@ -74,6 +77,13 @@ def build_console(
             sources[name] = OpenCVCamera(parse_source(spec), default_camera(name))
     tag_sizes = {m.tag_id: m.size for m in world.board.markers}
     loop = ControlLoop(
-        params, driver, sources, scenario, model, tag_sizes=tag_sizes, on_tick=world.update
-    )  # moving targets follow the loop's clock
+        params,
+        driver,
+        sources,
+        scenario,
+        model,
+        tag_sizes=tag_sizes,
+        on_tick=world.update,  # moving targets follow the loop's clock
+        config=config,
+    )
     return Console(loop, world, robot)

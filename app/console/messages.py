@@ -31,6 +31,7 @@ class Reset(_Msg):
 
 class Hold(_Msg):
     type: Literal["hold"]
+    reason: Annotated[str, Field(max_length=200)] | None = None
 
 
 class Click(_Msg):

@@ -1,20 +1,16 @@
-"""The loop's outputs: its latest snapshot and events, and the recorder it can feed."""
+"""The loop's outputs: its latest snapshot, and the recorder it can feed."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal, Protocol
+from typing import TYPE_CHECKING, Literal, Protocol
 
 from sessions.tap import TickRecord
 
+if TYPE_CHECKING:
+    from app.console.access import AuditEntry
+
 Mode = Literal["HOLD", "TELEOP", "SERVO", "ESTOP"]
-
-
-@dataclass
-class Event:
-    t: float
-    kind: str  # "mode", "refused", "alarm", "info"
-    text: str
 
 
 @dataclass
@@ -33,4 +29,4 @@ class Recorder(Protocol):
 
     def tap(self, record: TickRecord) -> None: ...  # must not block
 
-    def event(self, kind: str, text: str, wall_ns: int | None = None) -> None: ...
+    def audit(self, entry: AuditEntry) -> None: ...  # an audit entry: never dropped

@@ -3,14 +3,20 @@
 from __future__ import annotations
 
 import time
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
 from robot import kinematics as K
+from robot.driver import RobotState
 from robot.params import RobotParams
 from servo.camera.sources import Frame
 from servo.vision.apriltag import Detection
+
+if TYPE_CHECKING:
+    from app.console.loop import ControlLoop
+    from servo.visual_servo import ServoStep
 
 JPEG_QUALITY = 80
 MM_PER_PX = 2.6 / 30.0  # the paper's scale at the working distance (30 px MPE ~ 2.6 mm)
@@ -49,3 +55,48 @@ def predicted_camera_path(predicted_q: np.ndarray | None, params: RobotParams) -
         return None
     phi = K.configuration(predicted_q, params)
     return K.camera_pose(phi, params, "inner")[:, :3, 3].tolist()
+
+
+def build_telemetry(
+    loop: ControlLoop,
+    t: float,
+    state: RobotState,
+    frames: dict[str, Frame],
+    step: ServoStep | None,
+    detections: list[Detection] | None,
+    previous: dict,
+) -> dict:
+    """The telemetry message of one tick (``detections`` None: the previous tick's)."""
+    err = float("nan") if step is None else step.error_px
+    ok = bool(np.isfinite(err))
+    inner = frames.get("inner")
+    return {
+        "t": t,
+        "mode": loop.mode,
+        "q": state.q.tolist(),
+        "desired": loop.desired.tolist(),
+        "path": None if loop.path is None else loop.path[0].tolist(),
+        "target": loop.servo.target if loop.mode == "SERVO" else None,
+        "error_px": err if ok else None,
+        "error_mm": err * MM_PER_PX if ok else None,
+        "predicted": None
+        if step is None or step.predicted_px is None
+        else step.predicted_px.tolist(),
+        "predicted_tip": None
+        if step is None
+        else predicted_camera_path(step.predicted_q, loop.params),
+        "solve_ms": None if step is None else step.solve_time_s * 1e3,
+        "status": None if step is None else str(step.status),
+        "active": [] if step is None else list(step.active),
+        "loop_hz": loop.rate_hz,
+        "missed": loop.missed,
+        "image_age_ms": None if inner is None else (time.monotonic() - inner.t_capture) * 1e3,
+        "detections": previous.get("detections", [])
+        if detections is None
+        else detection_dicts(detections),
+        "aux": {
+            "illumination": loop.illumination,
+            "irrigation": loop.irrigation,
+            "suction": loop.suction,
+        },
+    }

@@ -1,0 +1,169 @@
+"""Who may do what: the access token, the Origin allow-list, the single-operator control
+lease, per-client rate limits and the audit trail.
+
+- Token: random at start (or given); every REST route but the page shell, its static files
+  and the API reference, and the WebSocket handshake, need it (``?token=`` or
+  ``Authorization: Bearer``). Compared in constant time.
+- Origin: a browser's WebSocket handshake must come from an allowed origin (the console's
+  own by default): cross-site WebSocket hijacking is the attack, and loopback binding is no
+  defence against a page in the surgeon's own browser.
+- Lease: one client commands at a time, others observe. Claiming a held lease is refused
+  unless it is an explicit takeover, which is announced to the previous holder. The holder's
+  disconnect makes the lease stale and the robot HOLDs until someone claims it (re-arms).
+  E-STOP is accepted from any authenticated client; everything else needs the lease.
+- Audit: every accepted command, refusal, lease change, mode change and alarm gets a sequence
+  number, a monotonic time, the client and lease ids, and goes to the session recorder.
+"""
+
+from __future__ import annotations
+
+import collections
+import hmac
+import itertools
+import secrets
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+
+def make_token(nbytes: int) -> str:
+    return secrets.token_urlsafe(nbytes)
+
+
+def token_ok(given: str | None, token: str) -> bool:
+    return given is not None and hmac.compare_digest(given.encode(), token.encode())
+
+
+def default_origins(host: str, port: int) -> set[str]:
+    """The console's own origins (the page's, as a browser names it)."""
+    hosts = {host, "127.0.0.1", "localhost"} if host in ("127.0.0.1", "localhost") else {host}
+    return {f"http://{h}:{port}" for h in hosts} | {f"https://{h}:{port}" for h in hosts}
+
+
+@dataclass(frozen=True)
+class AuditEntry:
+    seq: int
+    t: float  # time.monotonic() [s]
+    client: str  # "loop" for the loop's own decisions (watchdogs)
+    lease: int | None  # the lease id in force
+    kind: str  # accepted, refused, lease, mode, alarm, info
+    text: str
+
+
+@dataclass
+class AuditLog:
+    """Thread-safe, bounded in memory; each entry also goes to ``sink`` (the recorder)."""
+
+    keep: int = 2000
+    sink: Callable[[AuditEntry], None] | None = None
+    _entries: collections.deque = field(default_factory=collections.deque)
+    _seq: itertools.count = field(default_factory=itertools.count)
+    _lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def log(self, kind: str, text: str, client: str = "loop", lease: int | None = None) -> None:
+        with self._lock:
+            entry = AuditEntry(next(self._seq), time.monotonic(), client, lease, kind, text)
+            self._entries.append(entry)
+            while len(self._entries) > self.keep:
+                self._entries.popleft()
+            sink = self.sink
+        if sink is not None:
+            sink(entry)
+
+    def entries(self) -> list[AuditEntry]:
+        with self._lock:
+            return list(self._entries)
+
+
+@dataclass
+class RateLimiter:
+    """Token bucket per client: ``rate`` per second sustained, ``burst`` at once."""
+
+    rate: float
+    burst: int
+    _buckets: dict[str, tuple[float, float]] = field(default_factory=dict)
+    _lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def allow(self, client: str, now: float | None = None) -> bool:
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            level, last = self._buckets.get(client, (float(self.burst), now))
+            level = min(float(self.burst), level + (now - last) * self.rate)
+            ok = level >= 1.0
+            self._buckets[client] = (level - 1.0 if ok else level, now)
+            return ok
+
+    def forget(self, client: str) -> None:
+        with self._lock:
+            self._buckets.pop(client, None)
+
+
+class LeaseError(PermissionError):
+    pass
+
+
+@dataclass
+class Lease:
+    """The single-operator control lease."""
+
+    audit: AuditLog
+    notify: Callable[[str, dict], None] = lambda client, msg: None  # -> one client's socket
+    holder: str | None = None
+    lease_id: int = 0
+    stale: bool = False  # the holder went away: the robot holds until someone claims it
+    _lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def claim(self, client: str, takeover: bool = False) -> int:
+        with self._lock:
+            previous = self.holder
+            if previous == client and not self.stale:
+                return self.lease_id
+            if previous is not None and not self.stale and not takeover:
+                raise LeaseError(
+                    f"the lease is held by {previous}: take over explicitly to command"
+                )
+            self.lease_id += 1
+            self.holder, self.stale = client, False
+            lease = self.lease_id
+        how = "took over from " + previous if previous and previous != client else "claimed"
+        self.audit.log("lease", f"{client} {how} the lease", client, lease)
+        if previous is not None and previous != client:
+            self.notify(previous, {"type": "lease_lost", "by": client, "lease": lease})
+        return lease
+
+    def release(self, client: str) -> None:
+        with self._lock:
+            if self.holder != client:
+                raise LeaseError("you do not hold the lease")
+            self.holder, lease = None, self.lease_id
+        self.audit.log("lease", f"{client} released the lease", client, lease)
+
+    def disconnected(self, client: str) -> bool:
+        """The client went away; True if it held the lease (which is now stale)."""
+        with self._lock:
+            if self.holder != client or self.stale:
+                return False
+            self.stale, lease = True, self.lease_id
+        self.audit.log("lease", f"{client} disconnected: the lease is stale", client, lease)
+        return True
+
+    def check(self, client: str) -> int:
+        """The lease id if ``client`` may command now, else ``LeaseError`` with the reason."""
+        with self._lock:
+            if self.holder == client and not self.stale:
+                return self.lease_id
+            if self.stale:
+                raise LeaseError("the lease is stale (its holder disconnected): claim it to re-arm")
+            if self.holder is None:
+                raise LeaseError("no lease: claim the lease to command the robot")
+            raise LeaseError(f"observer: {self.holder} holds the lease")
+
+    def status(self, client: str) -> dict:
+        with self._lock:
+            return {
+                "holder": self.holder,
+                "lease": self.lease_id,
+                "stale": self.stale,
+                "you": self.holder == client and not self.stale,
+            }

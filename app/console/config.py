@@ -1,0 +1,71 @@
+"""The console's safety and access bounds: ``console.toml`` (the documented defaults, the one
+place they are written) validated by pydantic, with an optional override file merged over it;
+an unknown key or a bad value names itself."""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Annotated
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from robot.params import format_validation_error
+
+DEFAULTS = Path(__file__).with_name("console.toml")
+Pos = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+
+
+class _C(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class LoopConfig(_C):
+    rate_hz: Annotated[float, Field(gt=0, le=1000)]
+
+
+class WatchdogConfig(_C):
+    teleop_timeout_s: Pos
+    camera_max_age_periods: Pos
+    target_lost_frames: Annotated[int, Field(ge=0)]
+    solver_failures_max: Annotated[int, Field(ge=1)]
+    bridge_silence_s: Pos
+    tracking_error_max_m: Pos
+    tracking_error_time_s: Pos
+    limit_hold_s: Pos
+
+
+class AccessConfig(_C):
+    token_bytes: Annotated[int, Field(ge=16, le=128)]
+    rate_limit_per_s: Pos
+    rate_burst: Annotated[int, Field(ge=1)]
+    max_message_bytes: Annotated[int, Field(ge=1024, le=2**24)]
+
+
+class ConsoleConfig(_C):
+    loop: LoopConfig
+    watchdogs: WatchdogConfig
+    access: AccessConfig
+
+
+def _merge(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(base[k], v) if isinstance(v, dict) and isinstance(base.get(k), dict) else v
+    return out
+
+
+def load_console_config(path: str | Path | None = None) -> ConsoleConfig:
+    data = tomllib.loads(DEFAULTS.read_text())
+    source = str(DEFAULTS)
+    if path is not None:
+        p = Path(path)
+        try:
+            data = _merge(data, tomllib.loads(p.read_text()))
+        except (OSError, tomllib.TOMLDecodeError) as err:
+            raise ValueError(f"{p}: {err}") from None
+        source = str(p)
+    try:
+        return ConsoleConfig.model_validate(data)
+    except ValidationError as err:
+        raise ValueError(f"{source}: {format_validation_error(err)}") from None

@@ -1,0 +1,130 @@
+"""What each operator command does to the loop (called by the loop, in its own thread, at the
+start of a tick). Mode transitions and refusals carry their reason into the audit trail."""
+
+from __future__ import annotations
+
+import time
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from app.console.messages import Aux, Click, Command, Desired, EStop, Hold, Path, Reset, Teleop
+from app.console.teleop import teleop_increment
+from robot.driver import AuxState
+
+if TYPE_CHECKING:
+    from app.console.loop import ControlLoop
+
+CLICK_RADIUS_PX = 60.0  # a tag within this distance of the click is "the tag under it"
+
+
+class CommandHandler:
+    def __init__(self, loop: ControlLoop) -> None:
+        self.loop = loop
+
+    def apply(self, c: Command, t: float) -> None:
+        lp = self.loop
+        if isinstance(c, EStop):
+            lp.enter("ESTOP", "E-STOP pressed")
+            lp.driver.stop()
+            return
+        if isinstance(c, Reset):
+            if lp.mode != "ESTOP":
+                lp.event("refused", "reset: not in ESTOP")
+                return
+            lp.enter("HOLD", "reset after E-STOP (the robot holds until armed)")
+            return
+        if isinstance(c, Aux):
+            if c.illumination is not None:
+                lp.illumination = c.illumination
+            if c.irrigation is not None:
+                lp.irrigation = c.irrigation
+            if c.suction is not None:
+                lp.suction = c.suction
+            lp.driver.set_aux(AuxState(lp.illumination, lp.irrigation, lp.suction))
+            return
+        if isinstance(c, Desired):
+            lp.desired = np.array([c.x, c.y])
+            lp.path = None
+            return
+        if lp.mode == "ESTOP":
+            lp.event("refused", f"{c.type}: E-STOP latched (reset first)")
+            return
+        if isinstance(c, Hold):
+            lp.enter("HOLD", f"operator HOLD{': ' + c.reason if c.reason else ''}")
+            lp.driver.stop()
+        elif isinstance(c, Click):
+            self._click(c)
+        elif isinstance(c, Path):
+            lp.path = (np.asarray(c.points, float), c.speed_px_s, t)
+            if lp.mode != "SERVO":
+                lp.event("info", "path set: click a target to follow it")
+        elif isinstance(c, Teleop):
+            lp.teleop_input = (c, t)
+            lp.operator_log = c.model_dump(exclude={"type"})
+            moving = c.deadman and (abs(c.x) + abs(c.y) + abs(c.insertion) + abs(c.extension) > 0)
+            if moving and lp.mode in ("HOLD", "SERVO"):
+                lp.enter(
+                    "TELEOP", "operator input" + (" aborted SERVO" if lp.mode == "SERVO" else "")
+                )
+
+    def _fresh_frame(self):
+        """The inner camera's latest frame if fresh enough to servo on, else None (refused)."""
+        lp = self.loop
+        frame = lp.cameras["inner"].latest() if "inner" in lp.cameras else None
+        age = None if frame is None else time.monotonic() - frame.t_capture
+        problem = lp.watchdogs.camera.update(age)
+        if problem is not None:
+            lp.event("refused", f"cannot servo: {problem}")
+            return None
+        return frame
+
+    def _click(self, c: Click) -> None:
+        lp = self.loop
+        if c.camera != "inner":
+            lp.event("refused", "servoing uses the inner camera: click its image")
+            return
+        frame = self._fresh_frame()
+        if frame is None:
+            return
+        tags = lp.snapshot().telemetry.get("detections", [])
+        click = np.array([c.x, c.y])
+        best = min(tags, key=lambda d: np.hypot(*(np.array(d["centre"]) - click))) if tags else None
+        if best is None or np.hypot(*(np.array(best["centre"]) - click)) > CLICK_RADIUS_PX:
+            self._servo_patch(frame, click)
+            return
+        lp.servo.reset(int(best["id"]))
+        lp.start_servo(f"servo tag {best['id']} to ({lp.desired[0]:.0f}, {lp.desired[1]:.0f}) px")
+
+    def _servo_patch(self, frame, click: np.ndarray) -> None:
+        """No tag near the click: servo the textured patch under it, if it can be tracked."""
+        lp = self.loop
+        if not lp.model.in_field(click[None], 20.0)[0]:
+            lp.event("refused", "click outside the camera's field")
+            return
+        if not lp.servo.start_patch(frame.image, click):
+            lp.event(
+                "refused", "no target in view: no tag near the click and no texture to track there"
+            )
+            return
+        lp.start_servo(f"servo the patch at ({click[0]:.0f}, {click[1]:.0f}) px")
+
+    def teleop_step(self, t: float, setpoint: np.ndarray) -> None:
+        """One tick of TELEOP: motion only with the deadman held and input fresher than the
+        timeout; otherwise nothing is sent and the driver holds (zero velocity)."""
+        lp = self.loop
+        if lp.teleop_input is None:
+            return
+        cmd, t_in = lp.teleop_input
+        if not cmd.deadman or t - t_in > lp.watchdogs.teleop_timeout_s:
+            return
+        depth = lp.servo.scenario.jacobian.desired_depth_mm * 1e-3
+        dq = teleop_increment(cmd, setpoint, lp.params, lp.model, depth, lp.dt)
+        safe = lp.safety.filter(setpoint, setpoint + dq, lp.dt)
+        lp.driver.command(safe.q)
+        lp.command_log = {
+            "source": "teleop",
+            "requested": (setpoint + dq).tolist(),
+            "commanded": safe.q.tolist(),
+            "reasons": list(safe.reasons),
+        }
