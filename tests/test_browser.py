@@ -64,7 +64,7 @@ def test_click_on_a_tag_servos_it_then_estop_latches(console_url, page) -> None:
     box = page.locator("#cam-inner").bounding_box()
     scale = box["width"] / 710
     page.mouse.click(box["x"] + tag["centre"][0] * scale, box["y"] + tag["centre"][1] * scale)
-    assert wait_for(lambda: loop.mode == "SERVO", 5)
+    assert wait_for(lambda: loop.mode == "SERVO", 5), _telemetry(loop)["events"]
     assert wait_for(lambda: (_telemetry(loop).get("error_px") or 1e9) < 30.0, 15)
     page.keyboard.press(" ")  # the E-STOP key
     assert wait_for(lambda: loop.mode == "ESTOP", 3)

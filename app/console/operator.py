@@ -72,7 +72,8 @@ class CommandHandler:
         """The inner camera's latest frame if fresh enough to servo on, else None (refused)."""
         lp = self.loop
         frame = lp.cameras["inner"].latest() if "inner" in lp.cameras else None
-        age = None if frame is None else time.monotonic() - frame.t_capture
+        # the latest frame was grabbed in the previous tick: one period older than in SERVO
+        age = None if frame is None else time.monotonic() - frame.t_capture - lp.dt
         problem = lp.watchdogs.camera.update(age)
         if problem is not None:
             lp.event("refused", f"cannot servo: {problem}")
