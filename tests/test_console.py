@@ -13,7 +13,7 @@ from fastapi.testclient import TestClient
 from helpers import serve_process
 
 from app.console.factory import build_console
-from app.console.harness import serving
+from app.console.harness import api_url, serving
 from app.console.messages import CommandError, parse_command
 from app.console.server import create_app
 from robot.params import RobotParams
@@ -118,7 +118,7 @@ def test_teleop_needs_the_deadman(console) -> None:
 
 
 def test_rest_and_websocket(console) -> None:
-    client = TestClient(create_app(console.loop))
+    client = TestClient(create_app(console.loop, "secret"), headers={"X-Token": "secret"})
     console.loop.tick()
     assert client.get("/").status_code == 200
     assert "MicroNeuro" in client.get("/").text
@@ -129,13 +129,14 @@ def test_rest_and_websocket(console) -> None:
     console.loop.tick()
     assert client.get("/api/state").json()["mode"] == "ESTOP"
     assert "/api/command" in client.get("/openapi.json").json()["paths"]
-    with client.websocket_connect("/ws") as ws:
+    with client.websocket_connect("/ws?token=secret") as ws:
         ws.send_text('{"type": "click"}')
         while True:
             msg = ws.receive()
             if msg.get("text") and json.loads(msg["text"]).get("type") == "error":
                 assert "click.x: missing" in json.loads(msg["text"])["error"]
                 break
+        ws.send_text('{"type": "lease_claim"}')
         ws.send_text('{"type": "reset"}')
         got_frame = False
         for _ in range(50):
@@ -151,7 +152,7 @@ def test_rest_and_websocket(console) -> None:
 def test_real_server_on_loopback(console) -> None:
     with serving(console.loop, start_loop=False) as url:
         console.loop.tick()
-        with urllib.request.urlopen(f"{url}api/state", timeout=5) as r:
+        with urllib.request.urlopen(api_url(url, "state"), timeout=5) as r:
             assert json.loads(r.read())["mode"] == "HOLD"
 
 
@@ -159,7 +160,7 @@ def test_serve_prints_the_url_and_stops_on_ctrl_c() -> None:
     import signal
 
     with serve_process("--scenario", "static") as (proc, url):
-        with urllib.request.urlopen(f"{url}api/config", timeout=5) as r:
+        with urllib.request.urlopen(api_url(url, "config"), timeout=5) as r:
             cfg = json.loads(r.read())
         assert cfg["image_size"] == [710, 710] and cfg["viser_url"].startswith("http://127.0.0.1")
         proc.send_signal(signal.SIGINT)

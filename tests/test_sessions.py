@@ -15,9 +15,11 @@ from helpers import serve_process
 from mcap.reader import make_reader
 
 from app.cli import main as cli
+from app.console.config import load_console_config
+from app.console.dispatch import Dispatcher
 from app.console.factory import build_console
+from app.console.harness import api_url
 from app.console.messages import parse_command
-from app.console.server import ClientView, Dispatcher
 from app.console.sessions_api import SessionControl
 from robot.params import RobotParams
 from servo.scenarios.schema import load_scenario
@@ -204,7 +206,8 @@ def test_replay_seeks_plays_and_is_read_only(recorded, params) -> None:
     # the console: a client watching a replay cannot command the robot (E-STOP still works)
     console = build_console(params, load_scenario("static"))
     control = SessionControl(console.loop, SessionLibrary(path.parent), lambda n: {})
-    d, view = Dispatcher(console.loop, control), ClientView()
+    d = Dispatcher(console.loop, control, load_console_config().access)
+    view = d.connect()
     assert d.handle({"type": "replay_open", "file": path.name}, view)["type"] == "ack"
     reply = d.handle({"type": "hold"}, view)
     assert reply["type"] == "error" and "read-only" in reply["error"]
@@ -220,7 +223,9 @@ def test_record_start_stop_note_through_the_dispatcher(tmp_path, params) -> None
     control = SessionControl(
         loop, SessionLibrary(tmp_path), lambda note: {"scenario": "static", "note": note}
     )
-    d, view = Dispatcher(loop, control), ClientView()
+    d = Dispatcher(loop, control, load_console_config().access)
+    view = d.connect()
+    assert d.handle({"type": "lease_claim"}, view)["type"] == "ack"
     started = d.handle({"type": "record_start", "note": "case 12"}, view)
     assert started["type"] == "ack" and loop.recorder is not None
     assert d.handle({"type": "record_start"}, view)["type"] == "error"  # already recording
@@ -252,7 +257,7 @@ def test_sessions_cli(recorded, tmp_path, capsys) -> None:
 
 def _post(url: str, body: dict) -> dict:
     req = urllib.request.Request(
-        f"{url}api/command", json.dumps(body).encode(), {"Content-Type": "application/json"}
+        api_url(url, "command"), json.dumps(body).encode(), {"Content-Type": "application/json"}
     )
     with urllib.request.urlopen(req, timeout=5) as r:
         return json.loads(r.read())

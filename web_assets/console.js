@@ -5,6 +5,8 @@
 const state = { tel: null, images: {}, cfg: null, ws: null, deadmanButton: false, keys: new Set(),
                 drawing: null, lastTeleopSent: 0 };
 const $ = (id) => document.getElementById(id);
+// text from the server (event texts quote what clients sent) is never markup
+const esc = (v) => String(v ?? "").replace(/[&<>"']/g, (c) => `&#${c.charCodeAt(0)};`);
 const CAMS = ["inner", "sheath"];
 
 // the access token from the page's URL goes with every request (see docs/console.md)
@@ -23,8 +25,9 @@ function connect() {
   ws.onmessage = async (ev) => {
     if (typeof ev.data === "string") {
       const msg = JSON.parse(ev.data);
-      if (msg.type === "telemetry") { state.tel = msg; renderStatus(); onTelemetry(msg); }
+      if (msg.type === "telemetry") { state.tel = msg; renderStatus(); onTelemetry(msg); renderLease(msg.lease); }
       else if (msg.type === "error") { addEvent(`error: ${msg.error}`); }
+      else if (msg.type === "lease_lost") { alert(`${msg.by} took over control of the robot`); }
       else onReply(msg);
       return;
     }
@@ -86,10 +89,23 @@ function renderStatus() {
     ["illumination", fmt(t.aux.illumination, 2)],
     ["irrigation / suction", `${t.aux.irrigation ? "on" : "off"} / ${t.aux.suction ? "on" : "off"}`],
   ];
-  $("status").innerHTML = rows.map(([k, v]) => `<tr><td>${k}</td><td>${v}</td></tr>`).join("");
+  $("status").innerHTML = rows.map(([k, v]) => `<tr><td>${esc(k)}</td><td>${esc(v)}</td></tr>`).join("");
   $("events").innerHTML = (t.events || []).slice().reverse()
-    .map((e) => `<li class="${e.kind}">${e.t.toFixed(1)} s ${e.kind}: ${e.text}</li>`).join("");
+    .map((e) => `<li class="${esc(e.kind)}">${e.t.toFixed(1)} s ${esc(e.kind)}: ${esc(e.text)}</li>`).join("");
   drawPlot(t.errors || []);
+}
+
+// the control lease: one operator commands, others observe. A free lease is claimed on
+// connect; a held one only by an explicit take-over; a stale one (its holder left) by a click.
+function renderLease(lease) {
+  if (!lease) return;
+  state.lease = lease;
+  const el = $("lease");
+  el.textContent = lease.you ? "you have control" : lease.stale ? "lease stale: take control to re-arm"
+    : lease.holder ? `observer (${lease.holder} has control)` : "no one has control";
+  el.className = `lease ${lease.you ? "you" : "other"}`;
+  $("claim").hidden = lease.you;
+  if (!lease.holder && !lease.stale && !state.autoClaimed) { state.autoClaimed = true; send({ type: "lease_claim" }); }
 }
 
 function drawPlot(errors) {
@@ -187,6 +203,13 @@ function setupControls() {
   $("light").oninput = (e) => send({ type: "aux", illumination: Number(e.target.value) });
   $("irrigation").onchange = (e) => send({ type: "aux", irrigation: e.target.checked });
   $("suction").onchange = (e) => send({ type: "aux", suction: e.target.checked });
+  $("scene-images").onchange = (e) => send({ type: "scene_images", on: e.target.checked });
+  $("claim").onclick = () => {
+    const l = state.lease || {};
+    const held = l.holder && !l.stale && !l.you;
+    if (held && !confirm(`${l.holder} has control. Take it over?`)) return;
+    send({ type: "lease_claim", takeover: !!held });
+  };
   window.addEventListener("keydown", (ev) => {
     if (ev.key === " ") { ev.preventDefault(); send({ type: "estop" }); return; }
     state.keys.add(ev.key.length === 1 ? ev.key.toLowerCase() : ev.key);

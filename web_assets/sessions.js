@@ -43,9 +43,9 @@ async function refreshSessions() {
   $("record").textContent = rec.recording ? "\u25A0 Stop recording" : "\u25CF Record";
   $("record").dataset.recording = rec.recording ? "1" : "";
   $("sessions").innerHTML = r.sessions.map((s) =>
-    `<tr><td>${s.start || "?"}</td><td>${s.duration_s ?? "-"} s</td><td>${s.size_mb ?? "-"} MB</td>` +
-    `<td>${s.scenario || ""}</td><td>${s.note || (s.error ? "damaged: " + s.error : "")}</td>` +
-    `<td><button data-open="${s.file}" ${s.complete ? "" : "disabled"}>Open</button></td></tr>`).join("");
+    `<tr><td>${esc(s.start || "?")}</td><td>${esc(s.duration_s ?? "-")} s</td><td>${esc(s.size_mb ?? "-")} MB</td>` +
+    `<td>${esc(s.scenario)}</td><td>${esc(s.note || (s.error ? "damaged: " + s.error : ""))}</td>` +
+    `<td><button data-open="${esc(s.file)}" ${s.complete ? "" : "disabled"}>Open</button></td></tr>`).join("");
   document.querySelectorAll("[data-open]").forEach((b) => {
     b.onclick = () => send({ type: "replay_open", file: b.dataset.open });
   });

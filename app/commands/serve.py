@@ -31,6 +31,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="where session recordings go (default: ./recordings)",
     )
     p.add_argument("--record", action="store_true", help="record a session from start-up")
+    p.add_argument("--token", help="the access token (default: a random one, printed)")
+    p.add_argument(
+        "--allow-origin",
+        action="append",
+        default=[],
+        metavar="ORIGIN",
+        help="another browser origin allowed to open the WebSocket (e.g. https://host:port)",
+    )
+    p.add_argument("--console-config", help="TOML overriding console.toml (watchdogs, access)")
     p.set_defaults(handler=run)
 
 
@@ -50,6 +59,8 @@ def run(args: argparse.Namespace) -> int:
 
     import uvicorn
 
+    from app.console.access import default_origins, make_token
+    from app.console.config import load_console_config
     from app.console.factory import build_console
     from app.console.scene3d import Scene3D
     from app.console.server import create_app
@@ -58,7 +69,9 @@ def run(args: argparse.Namespace) -> int:
 
     params = load(args.params)
     scenario = load_scenario(args.scenario)
-    console = build_console(params, scenario, _cameras(args.camera), args.seed, args.robot)
+    config = load_console_config(args.console_config)
+    cameras = _cameras(args.camera)
+    console = build_console(params, scenario, cameras, args.seed, args.robot, config)
     models = {name: cam.model for name, cam in console.loop.cameras.items()}
     sessions = SessionControl(
         console.loop,
@@ -72,7 +85,14 @@ def run(args: argparse.Namespace) -> int:
     scene = Scene3D(console.loop, params, plant, console.world, args.host, args.viser_port)
     scene.replay_source = sessions.active_replay
     viser_url = f"http://{args.host}:{scene.port}"
-    app = create_app(console.loop, viser_url, sessions)
+    token = args.token or make_token(config.access.token_bytes)
+    origins = default_origins(args.host, args.port) | set(args.allow_origin)
+    app = create_app(console.loop, token, viser_url, sessions, origins)
+    dispatcher = app.state.dispatcher
+    # patient images stay out of the unauthenticated 3-D scene with a real camera, unless
+    # the operator turns them on
+    dispatcher.scene_images["on"] = all(v == "sim" for v in cameras.values())
+    scene.images_on = lambda: dispatcher.scene_images["on"]
     console.loop.start()
     scene.start()
     if args.record:
@@ -80,11 +100,12 @@ def run(args: argparse.Namespace) -> int:
     # SIGTERM closes the session file properly, as Ctrl-C does
     signal.signal(signal.SIGTERM, lambda *_: signal.raise_signal(signal.SIGINT))
     print(
-        f"MicroNeuro Console: open http://{args.host}:{args.port}/  (3-D scene {viser_url})",
+        f"MicroNeuro Console: open http://{args.host}:{args.port}/?token={token}  "
+        f"(3-D scene {viser_url})",
         flush=True,
     )
     try:
-        uvicorn.run(app, host=args.host, port=args.port, log_level="warning")
+        uvicorn.run(app, host=args.host, port=args.port, log_level="warning", ws_max_size=2**16)
     finally:  # Ctrl-C: uvicorn returns, then the loop holds the robot and everything stops
         console.loop.stop()
         sessions.close()

@@ -39,7 +39,6 @@ class AccessConfig(_C):
     token_bytes: Annotated[int, Field(ge=16, le=128)]
     rate_limit_per_s: Pos
     rate_burst: Annotated[int, Field(ge=1)]
-    max_message_bytes: Annotated[int, Field(ge=1024, le=2**24)]
 
 
 class ConsoleConfig(_C):

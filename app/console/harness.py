@@ -10,6 +10,7 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 
+from app.console.access import default_origins, make_token
 from app.console.loop import ControlLoop
 from app.console.server import create_app
 from app.console.sessions_api import SessionControl
@@ -37,18 +38,25 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def api_url(page_url: str, route: str) -> str:
+    """``http://host:port/api/<route>?token=...`` from the page's URL."""
+    base, _, query = page_url.partition("?")
+    return f"{base}api/{route}?{query}"
+
+
 @contextmanager
 def serving(
     loop: ControlLoop, start_loop: bool = True, sessions: SessionControl | None = None
 ) -> Iterator[str]:
-    """The backend for ``loop`` on 127.0.0.1:<free port>; yields the page's URL."""
+    """The backend for ``loop`` on 127.0.0.1:<free port>; yields the page's URL (with the
+    access token: ``api_url(url, "state")`` builds the others)."""
     import uvicorn
 
     port = free_port()
+    token = make_token(16)
+    app = create_app(loop, token, sessions=sessions, origins=default_origins("127.0.0.1", port))
     server = uvicorn.Server(
-        uvicorn.Config(
-            create_app(loop, sessions=sessions), host="127.0.0.1", port=port, log_level="warning"
-        )
+        uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", ws_max_size=2**16)
     )
     thread = threading.Thread(target=server.run, daemon=True)
     if start_loop:
@@ -59,7 +67,7 @@ def serving(
             break
         time.sleep(0.05)
     try:
-        yield f"http://127.0.0.1:{port}/"
+        yield f"http://127.0.0.1:{port}/?token={token}"
     finally:
         server.should_exit = True
         thread.join(timeout=5)

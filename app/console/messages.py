@@ -148,11 +148,30 @@ class ReplayClose(_Msg):
     type: Literal["replay_close"]
 
 
+class LeaseClaim(_Msg):
+    """Ask for the control lease; ``takeover`` takes it from its holder (who is told)."""
+
+    type: Literal["lease_claim"]
+    takeover: bool = False
+
+
+class LeaseRelease(_Msg):
+    type: Literal["lease_release"]
+
+
+class SceneImages(_Msg):
+    """Show the camera images in the 3-D scene (off by default with a real camera)."""
+
+    type: Literal["scene_images"]
+    on: bool
+
+
 SessionMessage = RecordStart | RecordStop | RecordNote | ReplayOpen | ReplayControl | ReplayClose
-Message = Annotated[Command | SessionMessage, Field(discriminator="type")]
+ConsoleMessage = LeaseClaim | LeaseRelease | SceneImages
+Message = Annotated[Command | SessionMessage | ConsoleMessage, Field(discriminator="type")]
 _MESSAGE_ADAPTER: TypeAdapter[Any] = TypeAdapter(Message)
 
 
-def parse_message(data: str | bytes | dict) -> Command | SessionMessage:
+def parse_message(data: str | bytes | dict) -> Command | SessionMessage | ConsoleMessage:
     """Validate any client message (a robot command or a session/replay message)."""
     return _parse(_MESSAGE_ADAPTER, data)

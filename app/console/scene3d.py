@@ -60,6 +60,7 @@ class Scene3D:
         # while a session is replayed the scene follows it: () -> the newest open Replay
         self.replay_source: Callable[[], Replay | None] = lambda: None
         self.shown_q: np.ndarray | None = None  # the actuators the robot mesh shows
+        self.images_on: Callable[[], bool] = lambda: True  # camera images on the frustums
         self._stop = threading.Event()
         self._build()
         self._thread = threading.Thread(target=self._run, name="scene3d", daemon=True)
@@ -181,7 +182,7 @@ class Scene3D:
                 pose = self._camera_pose(name, replay)
                 fr.wxyz, fr.position = _wxyz(pose[:3, :3]), pose[:3, 3]
                 jpeg = snap.jpeg.get(name)
-                if with_images and jpeg:
+                if with_images and jpeg and self.images_on():
                     img = cv2.imdecode(
                         np.frombuffer(jpeg, np.uint8), cv2.IMREAD_REDUCED_COLOR_4
                     )  # decoded at 1/4 size

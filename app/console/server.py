@@ -1,14 +1,18 @@
 """The console's backend: FastAPI (REST + one WebSocket), serving the surgeon's page.
 
-Every client message, from REST and WebSocket alike, is validated by ``parse_message`` and
-handled by ``Dispatcher.handle`` (the one place messages enter): robot commands go to
-``ControlLoop.submit``, session and replay messages to ``SessionControl`` and the client's own
-view. Telemetry and camera frames come from the loop's latest snapshot, or from the client's
-replay; a slow client only misses frames, it never slows the loop.
+Access (access.py): every route but the page shell, its static files and the API reference
+needs the token (``?token=``, ``Authorization: Bearer`` or ``X-Token``); the WebSocket
+handshake is checked before ``accept()`` (token, and the Origin against the allow-list) and
+refused with close code 1008. Every message then goes through ``Dispatcher.handle`` (the one
+place messages enter: validation, rate limit, lease, audit) to the loop. Telemetry and camera
+frames come from the loop's latest snapshot, or from the client's replay; a slow client only
+misses frames, it never slows the loop.
 
 WebSocket ``/ws``: text messages from the client are JSON messages; the server sends
-telemetry as JSON text (about 30 Hz) and camera frames as binary messages: one byte for the
-camera (0 inner, 1 sheath), the capture time (float64, little-endian, Unix seconds), the JPEG.
+telemetry as JSON text (about 30 Hz, with the client's ``lease`` status), replies and
+notifications (``lease_lost``) as JSON text, and camera frames as binary messages: one byte for
+the camera (0 inner, 1 sheath), the capture time (float64, little-endian, Unix seconds), the
+JPEG.
 """
 
 from __future__ import annotations
@@ -16,117 +20,94 @@ from __future__ import annotations
 import asyncio
 import json
 import struct
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
-from fastapi import Body, FastAPI, HTTPException, WebSocket, WebSocketDisconnect
-from fastapi.responses import FileResponse
+from fastapi import (
+    APIRouter,
+    Depends,
+    FastAPI,
+    Header,
+    HTTPException,
+    Query,
+    Request,
+    WebSocket,
+    WebSocketDisconnect,
+    status,
+)
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 
+from app.console.access import token_ok
+from app.console.dispatch import Client, Dispatcher
 from app.console.loop import ControlLoop
-from app.console.messages import (
-    CommandError,
-    EStop,
-    RecordNote,
-    RecordStart,
-    RecordStop,
-    ReplayClose,
-    ReplayControl,
-    ReplayOpen,
-    parse_message,
-)
+from app.console.messages import Message
 from app.console.sessions_api import SessionControl
 from sessions.jsonio import finite
-from sessions.reader import SessionError
-from sessions.replay import Replay
 
 ASSETS = Path(__file__).resolve().parent.parent.parent / "web_assets"
 CAMERA_BYTE = {"inner": 0, "sheath": 1}
 SEND_PERIOD_S = 1 / 30
 
 
-@dataclass
-class ClientView:
-    """One connected page: it watches the live loop, or its own replay."""
-
-    replay: Replay | None = None
-
-
-@dataclass
-class Dispatcher:
-    loop: ControlLoop
-    sessions: SessionControl | None
-
-    def handle(self, data: str | bytes | dict, view: ClientView) -> dict[str, Any]:
-        """Validate and act on one message; the reply names what happened or what was wrong."""
-        try:
-            msg = parse_message(data)
-        except CommandError as err:
-            return {"type": "error", "error": str(err)}
-        try:
-            reply = self._act(msg, view)
-        except (SessionError, ValueError) as err:
-            return {"type": "error", "command": msg.type, "error": str(err)}
-        return {"type": "ack", "command": msg.type, **reply}
-
-    def _act(self, msg: Any, view: ClientView) -> dict[str, Any]:
-        if isinstance(msg, ReplayOpen | ReplayControl | ReplayClose):
-            return self._replay(msg, view)
-        if isinstance(msg, RecordStart | RecordStop | RecordNote):
-            if self.sessions is None:
-                raise SessionError("this console has no sessions directory")
-            if isinstance(msg, RecordStart):
-                return {"file": self.sessions.start(msg.note).name}
-            if isinstance(msg, RecordStop):
-                return {"file": self.sessions.stop().name}
-            self.sessions.note(msg.text)
-            return {}
-        if view.replay is not None and not isinstance(msg, EStop):
-            raise SessionError("replay is read-only: close the replay to command the robot")
-        self.loop.submit(msg)
-        return {}
-
-    def _replay(self, msg: Any, view: ClientView) -> dict[str, Any]:
-        if self.sessions is None:
-            raise SessionError("this console has no sessions directory")
-        if isinstance(msg, ReplayOpen):
-            if view.replay is not None:
-                self.sessions.close_replay(view.replay)
-            view.replay = self.sessions.open_replay(msg.file)
-            return {"replay": view.replay.status()}
-        if view.replay is None:
-            raise SessionError("no replay open")
-        if isinstance(msg, ReplayClose):
-            self.sessions.close_replay(view.replay)
-            view.replay = None
-            return {}
-        view.replay.control(msg.play, msg.speed, msg.seek_s)
-        return {"replay": view.replay.status()}
+def _given_token(token: str | None, authorization: str | None, x_token: str | None) -> str | None:
+    if token:
+        return token
+    if authorization and authorization.lower().startswith("bearer "):
+        return authorization[7:].strip()
+    return x_token
 
 
 def create_app(
-    loop: ControlLoop, viser_url: str | None = None, sessions: SessionControl | None = None
+    loop: ControlLoop,
+    token: str,
+    viser_url: str | None = None,
+    sessions: SessionControl | None = None,
+    origins: set[str] | None = None,
 ) -> FastAPI:
+    """``origins``: the allowed Origins of a browser's WebSocket handshake (the console's own
+    by default); a handshake without an Origin (not a browser) needs only the token."""
     app = FastAPI(
         title="MicroNeuro Console",
-        description="Teleoperation and visual servoing of the MicroNeuro endoscope. "
-        "Commands: POST /api/command or text messages on /ws.",
+        description="Teleoperation and visual servoing of the MicroNeuro endoscope. Every route "
+        "needs the access token (?token=, Authorization: Bearer, or X-Token). Messages: "
+        "POST /api/command or text messages on /ws (the same JSON).",
         version="0.1.0",
     )
     app.mount("/static", StaticFiles(directory=ASSETS), name="static")
-    dispatcher = Dispatcher(loop, sessions)
-    rest_view = ClientView()  # REST clients watch the live loop
+    dispatcher = Dispatcher(loop, sessions, loop.config.access)
+
+    @app.exception_handler(RequestValidationError)
+    async def invalid(_: Request, err: RequestValidationError) -> JSONResponse:
+        """A malformed request: 422 naming each problem (the same words as on /ws)."""
+        problems = [
+            f"{'.'.join(str(x) for x in e['loc'][1:]) or e['loc'][0]}: {e['msg']}"
+            for e in err.errors()[:10]
+        ]
+        loop.audit.log("refused", f"invalid request: {'; '.join(problems)[:300]}", "rest", None)
+        return JSONResponse({"detail": "; ".join(problems)}, status_code=422)
+
+    app.state.dispatcher = dispatcher
+
+    def authorised(
+        token_q: str | None = Query(None, alias="token"),
+        authorization: str | None = Header(None),
+        x_token: str | None = Header(None),
+    ) -> None:
+        if not token_ok(_given_token(token_q, authorization, x_token), token):
+            raise HTTPException(status.HTTP_401_UNAUTHORIZED, "missing or wrong access token")
+
+    api = APIRouter(prefix="/api", dependencies=[Depends(authorised)])
 
     @app.get("/", include_in_schema=False)
     def page() -> FileResponse:
         return FileResponse(ASSETS / "index.html")
 
-    @app.get("/api/state", summary="latest telemetry")
+    @api.get("/state", summary="latest telemetry")
     def state() -> dict:
         return finite(loop.snapshot().telemetry)
 
-    @app.get("/api/config", summary="what the page needs to know")
+    @api.get("/config", summary="what the page needs to know")
     def config() -> dict:
         m = loop.model
         return {
@@ -136,50 +117,78 @@ def create_app(
             "centre": m.centre.tolist(),
         }
 
-    @app.post("/api/command", summary="send one message (the same JSON as on /ws)")
-    def command(body: dict = Body(...)) -> dict:  # noqa: B008 - FastAPI's idiom
-        reply = dispatcher.handle(body, rest_view)
+    @api.post("/command", summary="send one message (the same JSON as on /ws)")
+    def command(msg: Message, x_client_id: str | None = Header(None, max_length=64)) -> dict:
+        name = f"rest:{x_client_id or 'default'}"  # never the id of a WebSocket client
+        client = dispatcher.clients.get(name) or dispatcher.connect(name)
+        reply = dispatcher.handle(msg.model_dump(), client)
         if reply["type"] == "error":
-            raise HTTPException(status_code=422, detail=reply["error"])
+            code = 409 if "lease" in reply["error"] or "observer" in reply["error"] else 422
+            raise HTTPException(status_code=code, detail=reply["error"])
         return {"accepted": True, **reply}
 
-    @app.get("/api/sessions", summary="the sessions directory, newest first")
+    @api.get("/lease", summary="who holds the control lease")
+    def lease(x_client_id: str | None = Header(None, max_length=64)) -> dict:
+        return dispatcher.lease.status(f"rest:{x_client_id or 'default'}")
+
+    @api.get("/sessions", summary="the sessions directory, newest first")
     def list_sessions() -> dict:
         if sessions is None:
             return {"sessions": [], "recording": {"recording": False}}
         return {"sessions": sessions.library.list(), "recording": sessions.status()}
 
+    @api.get("/audit", summary="the latest audit entries")
+    def audit(n: int = Query(100, ge=1, le=2000)) -> list[dict]:
+        return [e.__dict__ for e in loop.audit.entries()[-n:]]
+
+    app.include_router(api)
+
     @app.websocket("/ws")
     async def ws(socket: WebSocket) -> None:
+        given = _given_token(
+            socket.query_params.get("token"),
+            socket.headers.get("authorization"),
+            socket.headers.get("x-token"),
+        )
+        origin = socket.headers.get("origin")
+        allowed = origins if origins is not None else set()
+        if not token_ok(given, token) or (origin is not None and origin not in allowed):
+            why = "bad token" if not token_ok(given, token) else f"origin {origin} not allowed"
+            loop.audit.log("refused", f"WebSocket handshake: {why}", "?", None)
+            await socket.close(code=status.WS_1008_POLICY_VIOLATION)  # before accept()
+            return
         await socket.accept()
-        view = ClientView()
-        sender = asyncio.create_task(_send(socket, loop, view))
+        client = dispatcher.connect()
+        sender = asyncio.create_task(_send(socket, loop, dispatcher, client))
         try:
             while True:
                 text = await socket.receive_text()
-                reply = await asyncio.to_thread(dispatcher.handle, text, view)
+                reply = await asyncio.to_thread(dispatcher.handle, text, client)
                 await socket.send_text(json.dumps(finite(reply)))
         except (WebSocketDisconnect, RuntimeError):
             pass
         finally:
             sender.cancel()
-            if view.replay is not None and sessions is not None:
-                sessions.close_replay(view.replay)
+            dispatcher.disconnect(client)
 
     return app
 
 
-async def _send(socket: WebSocket, loop: ControlLoop, view: ClientView) -> None:
+async def _send(socket: WebSocket, loop: ControlLoop, dispatcher: Dispatcher, client: Client):
     seq, jseq, source = -1, {}, None
     try:
         while True:
-            replay = view.replay
+            while client.outbox:
+                await socket.send_text(json.dumps(client.outbox.popleft()))
+            replay = client.replay
             snap = loop.snapshot() if replay is None else replay.snapshot()
             if replay is not source:  # switched between live and replay: send everything
                 source, seq, jseq = replay, -1, {}
             if snap.seq != seq:
                 seq = snap.seq
-                await socket.send_text(json.dumps({"type": "telemetry", **finite(snap.telemetry)}))
+                lease = dispatcher.lease.status(client.id)
+                text = json.dumps({"type": "telemetry", **finite(snap.telemetry), "lease": lease})
+                await socket.send_text(text)
                 for name, data in snap.jpeg.items():
                     if jseq.get(name) != snap.jpeg_seq.get(name):
                         jseq[name] = snap.jpeg_seq.get(name)
