@@ -126,8 +126,11 @@ class Lease:
             self.lease_id += 1
             self.holder, self.stale = client, False
             lease = self.lease_id
-        how = "took over from " + previous if previous and previous != client else "claimed"
-        self.audit.log("lease", f"{client} {how} the lease", client, lease)
+        if previous is not None and previous != client:
+            text = f"{client} took the lease over from {previous}"
+        else:
+            text = f"{client} claimed the lease"
+        self.audit.log("lease", text, client, lease)
         if previous is not None and previous != client:
             self.notify(previous, {"type": "lease_lost", "by": client, "lease": lease})
         return lease

@@ -78,8 +78,10 @@ class Dispatcher:
         if client.replay is not None and self.sessions is not None:
             self.sessions.close_replay(client.replay)
         if self.lease.disconnected(client.id):  # the holder left: hold until re-armed
-            reason = f"lease holder {client.id} disconnected"
-            self.loop.submit(Hold(type="hold", reason=reason), client.id, self.lease.lease_id)
+            self._hold(f"lease holder {client.id} disconnected", client.id)
+
+    def _hold(self, reason: str, client_id: str) -> None:
+        self.loop.submit(Hold(type="hold", reason=reason), client_id, self.lease.lease_id)
 
     def _notify(self, client_id: str, msg: dict) -> None:
         with self._lock:
@@ -95,22 +97,32 @@ class Dispatcher:
             msg = parse_message(data)
         except CommandError as err:
             audit.log("refused", f"invalid message: {str(err)[:300]}", client.id, None)
-            return {"type": "error", "error": str(err)}
+            return {"type": "error", "kind": "invalid", "error": str(err)}
         if not isinstance(msg, EStop) and not self.limiter.allow(client.id):
             audit.log("refused", f"{msg.type}: rate limit", client.id, None)
-            return {"type": "error", "command": msg.type, "error": "rate limit: slow down"}
+            return {
+                "type": "error",
+                "kind": "rate_limited",
+                "command": msg.type,
+                "error": "rate limit: slow down",
+            }
         try:
             reply = self._act(msg, client)
         except (LeaseError, SessionError, ValueError) as err:
             audit.log("refused", f"{msg.type}: {err}", client.id, self.lease.lease_id)
-            return {"type": "error", "command": msg.type, "error": str(err)}
+            return {"type": "error", "kind": "refused", "command": msg.type, "error": str(err)}
         return {"type": "ack", "command": msg.type, **reply}
 
     def _act(self, msg: Any, client: Client) -> dict[str, Any]:
         if isinstance(msg, LeaseClaim):
-            return {"lease": self.lease.claim(client.id, msg.takeover)}
+            previous = self.lease.holder
+            lease = self.lease.claim(client.id, msg.takeover)
+            if previous not in (None, client.id):  # whatever the old holder started stops
+                self._hold(f"{client.id} took over control from {previous}", client.id)
+            return {"lease": lease}
         if isinstance(msg, LeaseRelease):
             self.lease.release(client.id)
+            self._hold(f"{client.id} released control", client.id)  # no motion without a lease
             return {}
         if isinstance(msg, ReplayOpen | ReplayControl | ReplayClose):
             return self._replay(msg, client)

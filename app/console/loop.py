@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import os
 import queue
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -38,6 +39,7 @@ from servo.visual_servo import ServoStep, VisualServo
 from sessions.tap import TickRecord
 
 Actor = tuple[str, int | None]  # client id, lease id
+GIL_SWITCH_S = 0.0005
 
 
 class ControlLoop:
@@ -112,6 +114,9 @@ class ControlLoop:
 
     # ---- thread ---------------------------------------------------------------------------
     def start(self) -> None:
+        # the loop shares the interpreter with the web server: a shorter GIL switch interval
+        # (5 ms by default) lets it take the GIL back within a fraction of its period
+        sys.setswitchinterval(min(sys.getswitchinterval(), GIL_SWITCH_S))
         self._thread = threading.Thread(target=self._run, name="control-loop", daemon=True)
         self._thread.start()
 
@@ -282,7 +287,7 @@ class ControlLoop:
         new = encode_new_frames(frames, jseq)
         for name, (seq, data, t_wall) in new.items():
             jpeg[name], jseq[name], jtime[name] = data, seq, t_wall
-        if step is None and "inner" in frames and self._ticks % 6 == 0:
+        if step is None and "inner" in frames and self._ticks % 6 == 1:  # not with the sheath
             detections = self.servo.detector.detect(frames["inner"].image)  # tags at 5 Hz
         elif step is not None:
             detections = step.detections

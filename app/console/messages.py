@@ -15,10 +15,12 @@ from robot.params import format_validation_error
 Unit = Annotated[float, Field(ge=-1.0, le=1.0, allow_inf_nan=False)]
 Pixel = Annotated[float, Field(ge=-10_000, le=10_000, allow_inf_nan=False)]
 Camera = Literal["inner", "sheath"]
+Point = Annotated[list[Pixel], Field(min_length=2, max_length=2)]  # (u, v) [px]
 
 
 class _Msg(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # strict: no coercion (0 is not False, "1" is not 1); JSON numbers still fill floats
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
 
 
 class EStop(_Msg):
@@ -55,7 +57,7 @@ class Path(_Msg):
     """A path drawn on the image: SERVO follows it (the trajectory experiment)."""
 
     type: Literal["path"]
-    points: Annotated[list[tuple[Pixel, Pixel]], Field(min_length=2, max_length=500)]
+    points: Annotated[list[Point], Field(min_length=2, max_length=500)]
     speed_px_s: Annotated[float, Field(gt=0, le=500, allow_inf_nan=False)] = 25.0
 
 

@@ -37,6 +37,7 @@ from fastapi import (
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
+from pydantic import BaseModel
 
 from app.console.access import token_ok
 from app.console.dispatch import Client, Dispatcher
@@ -48,6 +49,11 @@ from sessions.jsonio import finite
 ASSETS = Path(__file__).resolve().parent.parent.parent / "web_assets"
 CAMERA_BYTE = {"inner": 0, "sheath": 1}
 SEND_PERIOD_S = 1 / 30
+SLOW_MESSAGES = ('"replay_', '"record_')  # open files: handled in a worker thread
+
+
+class ErrorReply(BaseModel):
+    detail: str  # what was wrong, in words
 
 
 def _given_token(token: str | None, authorization: str | None, x_token: str | None) -> str | None:
@@ -97,7 +103,15 @@ def create_app(
         if not token_ok(_given_token(token_q, authorization, x_token), token):
             raise HTTPException(status.HTTP_401_UNAUTHORIZED, "missing or wrong access token")
 
-    api = APIRouter(prefix="/api", dependencies=[Depends(authorised)])
+    api = APIRouter(
+        prefix="/api",
+        dependencies=[Depends(authorised)],
+        responses={
+            400: {"model": ErrorReply, "description": "the body is not JSON"},
+            401: {"model": ErrorReply, "description": "missing or wrong access token"},
+            422: {"model": ErrorReply, "description": "malformed request: what is wrong"},
+        },
+    )
 
     @app.get("/", include_in_schema=False)
     def page() -> FileResponse:
@@ -117,13 +131,20 @@ def create_app(
             "centre": m.centre.tolist(),
         }
 
-    @api.post("/command", summary="send one message (the same JSON as on /ws)")
+    @api.post(
+        "/command",
+        summary="send one message (the same JSON as on /ws)",
+        responses={
+            409: {"model": ErrorReply, "description": "refused in this state (lease, mode...)"},
+            429: {"model": ErrorReply, "description": "rate limit"},
+        },
+    )
     def command(msg: Message, x_client_id: str | None = Header(None, max_length=64)) -> dict:
         name = f"rest:{x_client_id or 'default'}"  # never the id of a WebSocket client
         client = dispatcher.clients.get(name) or dispatcher.connect(name)
         reply = dispatcher.handle(msg.model_dump(), client)
-        if reply["type"] == "error":
-            code = 409 if "lease" in reply["error"] or "observer" in reply["error"] else 422
+        if reply["type"] == "error":  # valid but refused in this state: 409; too fast: 429
+            code = {"invalid": 422, "rate_limited": 429}.get(reply["kind"], 409)
             raise HTTPException(status_code=code, detail=reply["error"])
         return {"accepted": True, **reply}
 
@@ -163,7 +184,10 @@ def create_app(
         try:
             while True:
                 text = await socket.receive_text()
-                reply = await asyncio.to_thread(dispatcher.handle, text, client)
+                if any(k in text for k in SLOW_MESSAGES):  # file I/O: off the event loop
+                    reply = await asyncio.to_thread(dispatcher.handle, text, client)
+                else:  # ~25 us: inline (a thread hand-off would cost more than the work)
+                    reply = dispatcher.handle(text, client)
                 await socket.send_text(json.dumps(finite(reply)))
         except (WebSocketDisconnect, RuntimeError):
             pass

@@ -1,0 +1,95 @@
+"""Fuzzing the REST API from its OpenAPI schema (schemathesis), and 10,000 random messages
+over the WebSocket with the loop running at rate."""
+
+from __future__ import annotations
+
+import json
+import random
+import time
+
+import schemathesis
+from hypothesis import HealthCheck, settings
+
+from app.console.factory import build_console
+from app.console.server import create_app
+from robot.params import load
+from servo.scenarios.schema import load_scenario
+
+TOKEN = "fuzz-token"
+CONSOLE = build_console(load(), load_scenario("static"))
+APP = create_app(CONSOLE.loop, TOKEN, origins=set())
+schema = schemathesis.openapi.from_asgi("/openapi.json", APP)
+
+
+@schema.parametrize()
+@settings(max_examples=40, deadline=None, suppress_health_check=list(HealthCheck))
+def test_api_conforms_to_its_schema_and_never_errors(case) -> None:
+    case.call_and_validate(headers={"X-Token": TOKEN})
+    CONSOLE.loop.tick()  # what was accepted is applied; the loop survives it
+    assert CONSOLE.loop.mode in ("HOLD", "TELEOP", "SERVO", "ESTOP")
+
+
+def _random_message(rng: random.Random) -> str:
+    """Valid commands, near misses and junk, in roughly equal parts."""
+    kind = rng.random()
+    types = [
+        "estop",
+        "reset",
+        "hold",
+        "click",
+        "desired",
+        "path",
+        "teleop",
+        "aux",
+        "lease_claim",
+        "lease_release",
+        "replay_open",
+        "record_note",
+        "fly",
+        "",
+    ]
+    if kind < 0.35:
+        msg = {"type": rng.choice(types[:9])}
+        for key in ("x", "y", "insertion", "extension", "speed", "illumination"):
+            if rng.random() < 0.4:
+                msg[key] = rng.choice([rng.uniform(-2, 2), rng.uniform(-1e4, 1e4), 0, 1])
+        if rng.random() < 0.3:
+            msg["deadman"] = rng.choice([True, False, 0, "yes"])
+        return json.dumps(msg)
+    if kind < 0.7:
+        junk = rng.choice([float("nan"), float("inf"), None, [], {}, "x" * rng.randint(0, 300)])
+        msg = {"type": rng.choice(types), rng.choice(["x", "points", "zz", "type"]): junk}
+        return json.dumps(msg)
+    raw = bytes(rng.getrandbits(8) for _ in range(rng.randint(0, 200)))
+    return raw.decode("latin-1")
+
+
+def test_ten_thousand_random_messages_with_the_loop_at_rate() -> None:
+    from websockets.sync.client import connect
+
+    from app.console.harness import serving
+
+    console = build_console(load(), load_scenario("static"))
+    loop = console.loop
+    rng = random.Random(7)
+    with serving(loop) as url:
+        base, _, query = url.partition("?")
+        ws_url = base.replace("http://", "ws://") + "ws?" + query
+        time.sleep(1.0)
+        ticks0, missed0 = loop.ticks, loop.missed
+        replies = 0
+        with connect(ws_url, origin=base.rstrip("/"), max_size=2**22) as ws:
+            t0 = time.monotonic()
+            for k in range(10_000):  # 1,000 a second: 33 per loop tick
+                ws.send(_random_message(rng))
+                time.sleep(max(0.0, t0 + k * 1e-3 - time.monotonic()))
+            deadline = time.monotonic() + 60
+            while replies < 10_000 and time.monotonic() < deadline:
+                msg = ws.recv(timeout=10)
+                if isinstance(msg, str) and json.loads(msg)["type"] in ("ack", "error"):
+                    replies += 1
+        ticks, missed = loop.ticks - ticks0, loop.missed - missed0
+    assert replies == 10_000  # every message answered
+    assert missed <= 0.01 * ticks, f"{missed} of {ticks} ticks late"
+    internal = [e for e in loop.audit.entries() if "internal error" in e.text]
+    assert not internal
