@@ -147,9 +147,10 @@ def test_replay_seek_changes_the_image_and_the_3d_pose(page, tmp_path) -> None:
                     s.dispatchEvent(new Event('change')); }""",
                     frac,
                 )
-                want = f"{frac * float(page.get_attribute('#replay-seek', 'max')):.1f}"
+                want = frac * float(page.get_attribute("#replay-seek", "max"))
                 page.wait_for_function(
-                    "(w) => document.getElementById('replay-time').textContent.startsWith(w)",
+                    """(w) => Math.abs(parseFloat(
+                        document.getElementById('replay-time').textContent) - w) < 0.11""",
                     arg=want,
                 )
                 time.sleep(0.4)  # the frame at that time arrives and is drawn
