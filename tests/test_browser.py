@@ -37,6 +37,11 @@ def _telemetry(loop) -> dict:
     return loop.snapshot().telemetry
 
 
+def _has_control(page) -> None:
+    """The page claimed the free lease on connect: it may command."""
+    page.wait_for_function("document.getElementById('lease').textContent === 'you have control'")
+
+
 def _canvas(page, sel: str = "#cam-inner") -> np.ndarray:
     data = page.evaluate(f"""() => {{ const c = document.querySelector('{sel}');
         return Array.from(c.getContext('2d').getImageData(0, 0, c.width, c.height).data
@@ -59,6 +64,7 @@ def test_page_loads_and_the_image_changes(console_url, page) -> None:
 def test_click_on_a_tag_servos_it_then_estop_latches(console_url, page) -> None:
     url, loop = console_url
     page.goto(url)
+    _has_control(page)
     assert wait_for(lambda: len(_telemetry(loop).get("detections", [])) == 6, 10)
     tag = _telemetry(loop)["detections"][0]
     box = page.locator("#cam-inner").bounding_box()
@@ -80,6 +86,7 @@ def test_click_on_a_tag_servos_it_then_estop_latches(console_url, page) -> None:
 def test_keyboard_teleop_moves_the_robot(console_url, page) -> None:
     url, loop = console_url
     page.goto(url)
+    _has_control(page)
     page.wait_for_function("document.getElementById('conn').textContent === 'connected'")
     q0 = loop.driver.read_state().setpoint.copy()
     page.keyboard.down("Control")
@@ -100,6 +107,7 @@ def test_gamepad_without_deadman_moves_nothing(console_url, page) -> None:
         window.__pad = pad;
     """)
     page.goto(url)
+    _has_control(page)
     page.wait_for_function("document.getElementById('gamepad').textContent === 'emulated stick'")
     q0 = loop.driver.read_state().setpoint.copy()
     time.sleep(1.0)
