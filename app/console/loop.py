@@ -215,8 +215,9 @@ class ControlLoop:
                 self._pause(f"target lost for more than {wd.target_lost_frames} frames")
             return step
         self._lost = 0
-        problem = wd.solver.update(str(step.status), step.command)
-        if wd.solver.bad(str(step.status), step.command):
+        asked = step.command if step.requested is None else step.requested  # NaN shows here
+        problem = wd.solver.update(str(step.status), asked)
+        if wd.solver.bad(str(step.status), asked):
             if problem is not None:
                 self._pause(problem)
             return step  # no command is sent

@@ -1,0 +1,208 @@
+"""Fault injection: one test per watchdog, each asserting the safe state within its bound,
+counted in loop cycles (the loop is ticked by hand at its real period)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+
+import numpy as np
+import pytest
+
+from app.console.factory import build_console
+from app.console.messages import parse_command
+from robot.driver import RobotState
+from robot.params import RobotParams
+from robot.plant import PlantConfig
+from robot.virtual_robot import VirtualRobot
+from servo.controllers.base import ServoOutput
+from servo.scenarios.schema import load_scenario
+
+
+class Counter:
+    """Counts the setpoints the loop sends to its driver."""
+
+    def __init__(self, driver) -> None:
+        self.sent = 0
+        self._command = driver.command
+        driver.command = self
+
+    def __call__(self, q) -> None:
+        self.sent += 1
+        self._command(q)
+
+
+@pytest.fixture()
+def console(params: RobotParams):
+    return build_console(params, load_scenario("static"))
+
+
+def paced(loop, n: int) -> None:
+    """n ticks at the loop's real period (the watchdogs use the monotonic clock)."""
+    for _ in range(n):
+        t0 = time.monotonic()
+        loop.tick()
+        time.sleep(max(0.0, loop.dt - (time.monotonic() - t0)))
+
+
+def ticks_until(loop, cond, limit: int) -> int:
+    """Ticks (paced) until ``cond()`` holds; ``limit + 1`` if it never did."""
+    for k in range(1, limit + 1):
+        paced(loop, 1)
+        if cond():
+            return k
+    return limit + 1
+
+
+def within(bound_s: float, dt: float) -> int:
+    """The last tick allowed: the k-th tick after a fault runs (k - 1) dt after it, and the
+    safe state is due in the first tick after the bound has passed."""
+    return math.floor(bound_s / dt) + 2
+
+
+def servo_a_tag(loop) -> None:
+    paced(loop, 3)
+    tag = loop.snapshot().telemetry["detections"][0]
+    loop.submit(parse_command({"type": "click", "x": tag["centre"][0], "y": tag["centre"][1]}))
+    paced(loop, 3)
+    assert loop.mode == "SERVO"
+
+
+def alarms(loop) -> list[str]:
+    return [e.text for e in loop.audit.entries() if e.kind == "alarm"]
+
+
+def test_startup_holds_and_never_moves_until_armed(console) -> None:
+    count = Counter(console.loop.driver)
+    paced(console.loop, 10)
+    assert console.loop.mode == "HOLD" and count.sent == 0
+
+
+def test_teleop_deadman_released_or_stale_input_zero_velocity_within_one_cycle(console) -> None:
+    loop = console.loop
+    count = Counter(loop.driver)
+    move = {"type": "teleop", "x": 1.0, "deadman": True, "speed": 1.0}
+    loop.submit(parse_command(move))
+    paced(loop, 1)
+    assert loop.mode == "TELEOP" and count.sent == 1
+    loop.submit(parse_command({**move, "deadman": False}))  # released
+    sent = count.sent
+    paced(loop, 1)
+    assert count.sent == sent  # the very next cycle sends nothing
+    loop.submit(parse_command(move))
+    paced(loop, 1)
+    sent = count.sent
+    bound = loop.watchdogs.teleop_timeout_s
+    n = math.ceil(bound / loop.dt)  # no fresh input from here on
+    paced(loop, n - 1)
+    moving = count.sent
+    paced(loop, 2)  # the cycle after the bound passed, and one more
+    assert moving > sent and count.sent <= moving + 1  # at most one cycle late
+    paced(loop, 3)
+    assert count.sent <= moving + 1
+
+
+def test_stale_camera_frame_holds_within_one_cycle(console) -> None:
+    loop = console.loop
+    servo_a_tag(loop)
+    cam = loop.cameras["inner"]
+    grab = cam.grab
+    old = grab()
+    cam.grab = lambda: dataclasses.replace(old, t_capture=time.monotonic() - 0.2)  # frozen
+    count = Counter(loop.driver)
+    assert ticks_until(loop, lambda: loop.mode == "HOLD", 3) == 1
+    assert count.sent == 0 and any("camera frame" in a for a in alarms(loop))
+    cam.grab = grab  # fresh frames again: still HOLD until the operator acts
+    paced(loop, 5)
+    assert loop.mode == "HOLD" and count.sent == 0
+
+
+def test_target_lost_for_more_than_5_frames_holds_with_an_alarm(console) -> None:
+    loop = console.loop
+    servo_a_tag(loop)
+    loop.servo.detect = lambda image: []  # the tag leaves the view
+    count = Counter(loop.driver)
+    bound = loop.watchdogs.target_lost_frames
+    lost_before = loop._lost  # frames already lost in a row (0 while the tag was seen)
+    k = ticks_until(loop, lambda: loop.mode == "HOLD", bound + 3)
+    assert lost_before + k == bound + 1  # held (no motion) meanwhile; HOLD on the sixth
+    assert count.sent == 0 and "target lost for more than 5 frames" in alarms(loop)[-1]
+
+
+@pytest.mark.parametrize("fault", ["failed", "late", "nan"])
+def test_bad_solves_send_nothing_and_three_in_a_row_hold(console, fault) -> None:
+    loop = console.loop
+    servo_a_tag(loop)
+    ctrl = loop.servo.controller
+
+    def broken(inp):
+        if fault == "nan":
+            return ServoOutput(np.full(8, np.nan), "ok", 1e-3)
+        return ServoOutput(np.zeros(8), fault, 0.03 if fault == "late" else 1e-3)
+
+    ctrl.step = broken
+    count = Counter(loop.driver)
+    k = ticks_until(loop, lambda: loop.mode == "HOLD", 6)
+    assert k == loop.watchdogs.solver.max_in_a_row == 3
+    assert count.sent == 0 and "bad solves in a row" in alarms(loop)[-1]
+
+
+def test_tracking_error_over_the_bound_for_200_ms_estops(console) -> None:
+    loop = console.loop
+    paced(loop, 2)
+    real = loop.driver.read_state
+    stuck = real().q.copy()  # a motor that no longer follows (stalled, encoder frozen)
+
+    def read_state() -> RobotState:
+        st = real()
+        q = stuck.copy()
+        q[0] -= 3e-3  # 3 mm behind its setpoint
+        return dataclasses.replace(st, q=q)
+
+    loop.driver.read_state = read_state
+    bound = loop.config.watchdogs.tracking_error_time_s
+    k = ticks_until(loop, lambda: loop.mode == "ESTOP", 20)
+    assert math.floor(bound / loop.dt) <= k <= within(bound, loop.dt)
+    assert "tracking error" in alarms(loop)[-1]
+
+
+def test_normal_motion_stays_within_the_tracking_bound(console) -> None:
+    loop = console.loop
+    servo_a_tag(loop)
+    paced(loop, 30)
+    loop.submit(parse_command({"type": "teleop", "x": 1, "insertion": 1, "deadman": True}))
+    paced(loop, 5)
+    assert loop.mode in ("SERVO", "TELEOP") and not alarms(loop)
+
+
+def test_actuator_held_at_its_limit_for_1_s_pauses_servo(console) -> None:
+    loop = console.loop
+    servo_a_tag(loop)
+    step = loop.servo.step
+
+    def pinned(*args, **kwargs):
+        return dataclasses.replace(step(*args, **kwargs), reasons=("actuator limit",))
+
+    loop.servo.step = pinned
+    bound = loop.config.watchdogs.limit_hold_s
+    k = ticks_until(loop, lambda: loop.mode == "HOLD", 60)
+    assert math.floor(bound / loop.dt) <= k <= within(bound, loop.dt)
+    assert "held at its limit" in alarms(loop)[-1]
+
+
+def test_silent_bridge_estops_within_100_ms(params: RobotParams, plant_config: PlantConfig):
+    vr = VirtualRobot(params, plant_config, port=0, rate_hz=100.0).start()
+    console = build_console(params, load_scenario("static"), robot_url=f"tcp://127.0.0.1:{vr.port}")
+    loop = console.loop
+    try:
+        paced(loop, 5)
+        assert loop.mode == "HOLD"
+        vr.silent.set()
+        bound = loop.config.watchdogs.bridge_silence_s
+        k = ticks_until(loop, lambda: loop.mode == "ESTOP", 10)
+        assert k <= within(bound, loop.dt)
+        assert "bridge silent" in alarms(loop)[-1]
+    finally:
+        loop.driver.close()
+        vr.stop()
