@@ -24,6 +24,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="instead: the console with 3 browser clients (chromium + Playwright)",
     )
     p.add_argument("--seconds", type=float, default=20.0, help="--serve: measured duration")
+    p.add_argument(
+        "--soak",
+        action="store_true",
+        help="instead: minutes of mixed teleop and servo, 3 clients, injected faults",
+    )
+    p.add_argument("--minutes", type=float, default=10.0, help="--soak: duration")
     p.set_defaults(handler=run)
 
 
@@ -31,6 +37,16 @@ def run(args: argparse.Namespace) -> int:
     if args.cycles < 1:
         raise ValueError("--cycles must be at least 1")
     params = load(args.params)
+    if args.soak:
+        from app.perf.soak import soak_benchmark
+
+        res = soak_benchmark(params, args.minutes)
+        if args.json:
+            print(json.dumps(res, indent=2))
+        else:
+            for k, v in res.items():
+                print(f"{k:28s} {v:.3f}" if isinstance(v, float) else f"{k:28s} {v}")
+        return 0
     if args.serve:
         from app.perf.serve_section import serve_benchmark
 

@@ -84,6 +84,7 @@ class ControlLoop:
         self._ticks = self._missed = self._lost = 0
         self._errors: list[float] = []
         self._rate = 0.0
+        self.internal_errors = 0  # exceptions the loop caught (each one ESTOPs)
 
     # ---- the one way in ------------------------------------------------------------------
     def submit(self, command: Command, client: str = "local", lease: int | None = None) -> None:
@@ -139,6 +140,7 @@ class ControlLoop:
             try:
                 self.tick()
             except Exception as err:  # the loop must survive to hold the robot
+                self.internal_errors += 1
                 self.enter("ESTOP", f"internal error in the control loop: {err!r}")
                 self.driver.stop()
             next_t += self.dt
