@@ -266,3 +266,59 @@ TestLeaseProtocol.settings = settings(
     deadline=None,
     suppress_health_check=[HealthCheck.too_slow],
 )
+
+
+def test_viser_through_the_authenticated_proxy(console) -> None:
+    """The 3-D scene reached through the backend (a real server on loopback): token, then
+    cookie, and Origin checked; viser's messages relayed."""
+    import threading
+    import urllib.error
+    import urllib.request
+
+    import uvicorn
+    import viser
+    from helpers import wait_for
+    from websockets.exceptions import InvalidStatus
+    from websockets.sync.client import connect
+
+    from app.console.harness import free_port
+    from app.console.scene3d import Scene3D
+
+    loop = console.loop
+    scene = Scene3D(loop, loop.params, console.robot.plant, console.world, port=free_port())
+    port = free_port()
+    origin = f"http://127.0.0.1:{port}"
+    app = create_app(loop, TOKEN, origins={origin}, viser_proxy_port=scene.port)
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    try:
+        assert wait_for(lambda: server.started, 10)
+        with pytest.raises(urllib.error.HTTPError) as err:
+            urllib.request.urlopen(f"{origin}/viser/", timeout=5)
+        assert err.value.code == 401
+        with urllib.request.urlopen(f"{origin}/viser/?token={TOKEN}", timeout=5) as r:
+            assert r.status == 200 and "<html" in r.read().decode().lower()
+            assert "microneuro_token" in r.headers["set-cookie"]
+            assert "HttpOnly" in r.headers["set-cookie"]
+        ws_url, cookie = f"ws://127.0.0.1:{port}/viser", {"Cookie": f"microneuro_token={TOKEN}"}
+        proto = [f"viser-v{viser.__version__}"]  # what viser's own client asks for
+        kw = {"origin": origin, "open_timeout": 5, "subprotocols": proto}
+        with connect(ws_url, additional_headers=cookie, **kw) as ws:
+            assert len(ws.recv(timeout=10)) > 0  # viser's scene, relayed
+        for headers, org in ((None, origin), (cookie, "http://evil.example")):
+            with pytest.raises(InvalidStatus):  # refused before accept()
+                connect(ws_url, additional_headers=headers, origin=org, open_timeout=5)
+    finally:
+        server.should_exit = True
+        thread.join(timeout=5)
+        scene.server.stop()
+
+
+def test_scene_images_toggle_needs_the_lease(console) -> None:
+    d = Dispatcher(console.loop, None, load_console_config().access)
+    a, b = d.connect(), d.connect()
+    d.handle({"type": "lease_claim"}, a)
+    assert d.handle({"type": "scene_images", "on": False}, b)["type"] == "error"
+    assert d.handle({"type": "scene_images", "on": False}, a)["type"] == "ack"
+    assert d.scene_images["on"] is False

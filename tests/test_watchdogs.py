@@ -206,3 +206,12 @@ def test_silent_bridge_estops_within_100_ms(params: RobotParams, plant_config: P
     finally:
         loop.driver.close()
         vr.stop()
+
+
+def test_a_short_soak_survives_the_rotating_faults(params: RobotParams) -> None:
+    from app.perf.soak import soak_benchmark
+
+    res = soak_benchmark(params, minutes=0.3)
+    assert res["unhandled_exceptions"] == 0, res["exceptions"]
+    assert res["operator_cycles"] >= 1 and res["frames_to_observers"] > 100
+    assert res["loop_hz"] > 25

@@ -220,7 +220,8 @@ function setupControls() {
 
 async function main() {
   state.cfg = await (await fetch(withToken("/api/config"))).json();
-  if (state.cfg.viser_url) $("scene").src = state.cfg.viser_url;
+  const scene = state.cfg.viser_url;  // viser itself on loopback, or /viser/ through the backend
+  if (scene) $("scene").src = scene.startsWith("/") ? withToken(scene) : scene;
   setupControls(); setupImage(); connect(); requestAnimationFrame(frame);
 }
 main();

@@ -40,6 +40,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="another browser origin allowed to open the WebSocket (e.g. https://host:port)",
     )
     p.add_argument("--console-config", help="TOML overriding console.toml (watchdogs, access)")
+    p.add_argument(
+        "--viser-proxy",
+        action="store_true",
+        help="serve the 3-D scene through the backend under /viser (on by default when "
+        "--host is not loopback; viser itself always binds to 127.0.0.1)",
+    )
     p.set_defaults(handler=run)
 
 
@@ -82,12 +88,15 @@ def run(args: argparse.Namespace) -> int:
         label=scenario.name,
     )
     plant = console.robot.plant if console.robot is not None else None
-    scene = Scene3D(console.loop, params, plant, console.world, args.host, args.viser_port)
+    scene = Scene3D(console.loop, params, plant, console.world, "127.0.0.1", args.viser_port)
     scene.replay_source = sessions.active_replay
-    viser_url = f"http://{args.host}:{scene.port}"
+    viser_url = f"http://127.0.0.1:{scene.port}"
+    proxied = args.viser_proxy or args.host not in ("127.0.0.1", "localhost")
     token = args.token or make_token(config.access.token_bytes)
     origins = default_origins(args.host, args.port) | set(args.allow_origin)
-    app = create_app(console.loop, token, viser_url, sessions, origins)
+    app = create_app(
+        console.loop, token, viser_url, sessions, origins, scene.port if proxied else None
+    )
     dispatcher = app.state.dispatcher
     # patient images stay out of the unauthenticated 3-D scene with a real camera, unless
     # the operator turns them on
@@ -101,7 +110,7 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, lambda *_: signal.raise_signal(signal.SIGINT))
     print(
         f"MicroNeuro Console: open http://{args.host}:{args.port}/?token={token}  "
-        f"(3-D scene {viser_url})",
+        f"(3-D scene {'/viser/ through the backend' if proxied else viser_url})",
         flush=True,
     )
     try:

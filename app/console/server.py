@@ -44,6 +44,7 @@ from app.console.dispatch import Client, Dispatcher
 from app.console.loop import ControlLoop
 from app.console.messages import Message
 from app.console.sessions_api import SessionControl
+from app.console.viser_proxy import mount_viser_proxy
 from sessions.jsonio import finite
 
 ASSETS = Path(__file__).resolve().parent.parent.parent / "web_assets"
@@ -70,9 +71,12 @@ def create_app(
     viser_url: str | None = None,
     sessions: SessionControl | None = None,
     origins: set[str] | None = None,
+    viser_proxy_port: int | None = None,
 ) -> FastAPI:
     """``origins``: the allowed Origins of a browser's WebSocket handshake (the console's own
-    by default); a handshake without an Origin (not a browser) needs only the token."""
+    by default); a handshake without an Origin (not a browser) needs only the token.
+    ``viser_proxy_port``: serve the 3-D scene on that loopback port through ``/viser``
+    (authenticated), and point the page there instead of ``viser_url``."""
     app = FastAPI(
         title="MicroNeuro Console",
         description="Teleoperation and visual servoing of the MicroNeuro endoscope. Every route "
@@ -163,6 +167,9 @@ def create_app(
         return [e.__dict__ for e in loop.audit.entries()[-n:]]
 
     app.include_router(api)
+    if viser_proxy_port is not None:
+        mount_viser_proxy(app, viser_proxy_port, token, origins or set(), loop.audit.log)
+        viser_url = "/viser/"  # the page adds its token
 
     @app.websocket("/ws")
     async def ws(socket: WebSocket) -> None:

@@ -91,9 +91,11 @@ def _operator(url: str, origin: str, loop, stop: threading.Event, counts: dict) 
                     break
                 send({"type": "teleop", "x": np.sin(k / 8), "y": 0.5, "deadman": True})
                 _drain(ws, 0.04, stop)
-            if fault == "disconnect":
+            if fault == "disconnect":  # the holder vanishes mid-teleop: lease stale, robot holds
                 counts["disconnects"] = counts.get("disconnects", 0) + 1
-                continue  # the holder vanishes mid-teleop: the lease goes stale, the robot holds
+                cycle += 1
+                counts["cycles"] = cycle
+                continue
             send({"type": "estop"})
             _drain(ws, 0.5, stop)
             send({"type": "reset"})
@@ -158,17 +160,20 @@ def soak_benchmark(params: RobotParams, minutes: float = 10.0) -> dict:
     finally:
         threading.excepthook = hook
     half = len(samples) // 2
-    drift = (np.mean(samples[half:]) - np.mean(samples[:half])) if half else 0.0
+    tail = np.asarray(samples[half:], float) / 2**20
+    # memory trend over the second half (after warm-up and the allocator's first growth)
+    slope = float(np.polyfit(np.arange(len(tail)) * 5.0 / 60, tail, 1)[0]) if len(tail) > 2 else 0.0
     return {
         "minutes": elapsed / 60,
         "clients": 3,
         "operator_cycles": counts.get("cycles", 0),
+        "lease_holder_disconnects": counts.get("disconnects", 0),
         "frames_to_observers": counts.get("obs0", 0) + counts.get("obs1", 0),
         "loop_hz": ticks / elapsed,
         "missed_pct": 100.0 * missed / max(ticks, 1),
         "rss_start_mb": mem0 / 2**20,
         "rss_end_mb": mem1 / 2**20,
-        "rss_drift_second_half_mb": float(drift) / 2**20,
+        "rss_trend_second_half_mb_per_min": slope,
         "unhandled_exceptions": len(errors) + loop.internal_errors,
         "exceptions": errors[:5],
     }
