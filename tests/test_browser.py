@@ -180,3 +180,15 @@ def test_replay_seek_changes_the_image_and_the_3d_pose(page, tmp_path) -> None:
             page.wait_for_selector("#replay-bar", state="hidden")
     finally:
         scene.server.stop()
+
+
+def test_the_scene_is_embedded_under_the_other_loopback_name(page) -> None:
+    """127.0.0.1 <-> localhost: another site, so the scene's WebGL runs in its own renderer
+    process and never stalls the camera views; the page still gets its frames."""
+    console = build_console(load(), load_scenario("static"))
+    port = 9  # nothing listens there: only the iframe's address is checked
+    with serving(console.loop, viser_url=f"http://127.0.0.1:{port}") as url:
+        page.goto(url)
+        page.wait_for_function("document.getElementById('scene').src !== ''")
+        assert page.evaluate("document.getElementById('scene').src") == f"http://localhost:{port}/"
+        page.wait_for_function("(state.frames || 0) > 5")

@@ -179,3 +179,46 @@ def test_aux_commands_reach_the_driver_and_the_image(console) -> None:
     assert console.robot.aux == AuxState(0.3, False, True)
     assert loop.cameras["inner"].latest().image.mean() < 0.6 * bright
     assert loop.snapshot().telemetry["aux"]["suction"] is True
+
+
+def test_a_page_that_acks_frames_has_at_most_the_window_in_flight(console) -> None:
+    from app.console.dispatch import FRAME_WINDOW
+
+    client = TestClient(create_app(console.loop, "secret"))
+    with client.websocket_connect("/ws?token=secret") as ws:
+
+        def frames_until_reply() -> list[bytes]:
+            time.sleep(0.3)  # the sender has caught up with the ticks
+            ws.send_text('{"type": "no such message"}')  # answered with an error: a marker
+            got = []
+            while True:
+                msg = ws.receive()
+                if msg.get("bytes"):
+                    got.append(msg["bytes"])
+                elif json.loads(msg["text"]).get("type") == "error":
+                    return got
+
+        ws.send_text('{"type": "frames_ack", "received": 0}')  # no reply: flow control on
+        time.sleep(0.1)
+        _tick(console.loop, 8)  # 8 new inner frames (and sheath ones) published
+        first = frames_until_reply()
+        assert len(first) == FRAME_WINDOW  # the rest skipped, not queued
+        ws.send_text(json.dumps({"type": "frames_ack", "received": len(first)}))
+        time.sleep(0.1)
+        second = frames_until_reply()
+        # the next frames are the newest ones, not the ones that were skipped
+        assert 1 <= len(second) <= FRAME_WINDOW
+        assert second[0] != first[-1]
+    kinds = [e.text for e in console.loop.audit.entries()]
+    assert not any("frames_ack" in k for k in kinds)  # not a command: not in the audit trail
+
+
+def test_the_loop_thread_asks_for_real_time_scheduling(console) -> None:
+    console.loop.start()
+    try:
+        time.sleep(0.2)
+    finally:
+        console.loop.stop()
+    assert console.loop.scheduling.startswith(("SCHED_FIFO", "nice", "normal"))
+    texts = [e.text for e in console.loop.audit.entries()]
+    assert f"control loop scheduling: {console.loop.scheduling}" in texts

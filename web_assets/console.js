@@ -3,7 +3,8 @@
 "use strict";
 
 const state = { tel: null, images: {}, cfg: null, ws: null, deadmanButton: false, keys: new Set(),
-                drawing: null, lastTeleopSent: 0 };
+                drawing: null, lastTeleopSent: 0, dirty: new Set(), statusDrawn: 0, received: 0 };
+const STATUS_PERIOD_MS = 100;  // the status table and plot: 10 Hz is as fast as anyone reads
 const $ = (id) => document.getElementById(id);
 // text from the server (event texts quote what clients sent) is never markup
 const esc = (v) => String(v ?? "").replace(/[&<>"']/g, (c) => `&#${c.charCodeAt(0)};`);
@@ -20,12 +21,18 @@ function send(msg) {
 function connect() {
   const ws = new WebSocket(withToken(`${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/ws`));
   ws.binaryType = "arraybuffer";
-  ws.onopen = () => { $("conn").textContent = "connected"; };
+  ws.onopen = () => {
+    $("conn").textContent = "connected";
+    state.received = 0;
+    send({ type: "frames_ack", received: 0 });  // flow control: a few frames in flight, no queue
+  };
   ws.onclose = () => { $("conn").textContent = "disconnected: retrying"; setTimeout(connect, 1000); };
   ws.onmessage = async (ev) => {
     if (typeof ev.data === "string") {
       const msg = JSON.parse(ev.data);
-      if (msg.type === "telemetry") { state.tel = msg; renderStatus(); onTelemetry(msg); renderLease(msg.lease); }
+      if (msg.type === "telemetry") {
+        state.tel = msg; CAMS.forEach((c) => state.dirty.add(c)); onTelemetry(msg); renderLease(msg.lease);
+      }
       else if (msg.type === "error") { addEvent(`error: ${msg.error}`); }
       else if (msg.type === "lease_lost") { alert(`${msg.by} took over control of the robot`); }
       else onReply(msg);
@@ -38,9 +45,15 @@ function connect() {
       (state.latency = state.latency || []).push(Date.now() / 1000 - captured);
       if (state.latency.length > 300) state.latency.shift();
     }
-    const bitmap = await createImageBitmap(new Blob([bytes.subarray(9)], { type: "image/jpeg" }));
+    let bitmap = null;
+    try {
+      bitmap = await createImageBitmap(new Blob([bytes.subarray(9)], { type: "image/jpeg" }));
+    } finally {  // decoded (or not decodable): the server may send the next one
+      send({ type: "frames_ack", received: ++state.received });
+    }
     if (state.images[cam]) state.images[cam].close();
     state.images[cam] = bitmap;
+    state.dirty.add(cam);
     state.frames = (state.frames || 0) + 1;
   };
   state.ws = ws;
@@ -99,6 +112,9 @@ function renderStatus() {
 // connect; a held one only by an explicit take-over; a stale one (its holder left) by a click.
 function renderLease(lease) {
   if (!lease) return;
+  const key = JSON.stringify(lease);
+  if (key === state.leaseKey) return;  // unchanged: no DOM work at the telemetry rate
+  state.leaseKey = key;
   state.lease = lease;
   const el = $("lease");
   el.textContent = lease.you ? "you have control" : lease.stale ? "lease stale: take control to re-arm"
@@ -133,7 +149,7 @@ function setupImage() {
     if (ev.shiftKey) state.drawing = [imagePoint(c, ev)];
   });
   c.addEventListener("mousemove", (ev) => {
-    if (state.drawing) state.drawing.push(imagePoint(c, ev));
+    if (state.drawing) { state.drawing.push(imagePoint(c, ev)); state.dirty.add("inner"); }
   });
   c.addEventListener("mouseup", (ev) => {
     if (replaying()) { state.drawing = null; return; }  // a replay is read-only
@@ -177,7 +193,11 @@ function teleopInput() {
 }
 
 function frame(now) {
-  CAMS.forEach(drawCamera);
+  for (const cam of state.dirty) drawCamera(cam);  // only what changed since the last frame
+  state.dirty.clear();
+  if (state.tel && state.tel !== state.statusOf && now - state.statusDrawn >= STATUS_PERIOD_MS) {
+    renderStatus(); state.statusOf = state.tel; state.statusDrawn = now;
+  }
   const input = teleopInput();
   const moving = input.deadman && (input.x || input.y || input.insertion || input.extension);
   // fresh input while moving (the backend's deadman watchdog wants it at least every 250 ms)
@@ -218,10 +238,21 @@ function setupControls() {
   window.addEventListener("blur", () => state.keys.clear());
 }
 
+// The scene on loopback under the page's other loopback name (127.0.0.1 <-> localhost) is
+// another site, so the browser renders it in its own process: its WebGL never stalls the
+// camera views. Through the backend (/viser/) it shares the page's process.
+function sceneUrl(url) {
+  if (url.startsWith("/")) return withToken(url);
+  const u = new URL(url);
+  const twin = { "127.0.0.1": "localhost", localhost: "127.0.0.1" }[u.hostname];
+  if (twin && u.hostname === location.hostname) u.hostname = twin;
+  return u.href;
+}
+
 async function main() {
   state.cfg = await (await fetch(withToken("/api/config"))).json();
   const scene = state.cfg.viser_url;  // viser itself on loopback, or /viser/ through the backend
-  if (scene) $("scene").src = scene.startsWith("/") ? withToken(scene) : scene;
+  if (scene) $("scene").src = sceneUrl(scene);
   setupControls(); setupImage(); connect(); requestAnimationFrame(frame);
 }
 main();

@@ -24,6 +24,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="instead: the console with 3 browser clients (chromium + Playwright)",
     )
     p.add_argument("--seconds", type=float, default=20.0, help="--serve: measured duration")
+    p.add_argument("--no-scene", action="store_true", help="--serve: without the 3-D scene (viser)")
     p.add_argument(
         "--soak",
         action="store_true",
@@ -50,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
     if args.serve:
         from app.perf.serve_section import serve_benchmark
 
-        res = serve_benchmark(params, args.seconds)
+        res = serve_benchmark(params, args.seconds, scene=not args.no_scene)
         if args.json:
             print(json.dumps(res, indent=2))
         else:

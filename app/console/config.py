@@ -22,6 +22,9 @@ class _C(BaseModel):
 
 class LoopConfig(_C):
     rate_hz: Annotated[float, Field(gt=0, le=1000)]
+    realtime_priority: Annotated[int, Field(ge=0, le=99)]
+    fallback_nice: Annotated[int, Field(ge=-20, le=19)]
+    overrun_sleep_s: Annotated[float, Field(ge=0, le=0.1)]
 
 
 class WatchdogConfig(_C):

@@ -21,6 +21,7 @@ from app.console.loop import ControlLoop
 from app.console.messages import (
     CommandError,
     EStop,
+    FramesAck,
     Hold,
     LeaseClaim,
     LeaseRelease,
@@ -38,6 +39,7 @@ from sessions.reader import SessionError
 from sessions.replay import Replay
 
 OUTBOX_MAX = 32
+FRAME_WINDOW = 2  # camera frames in flight to a page that acks them
 
 
 @dataclass
@@ -47,6 +49,11 @@ class Client:
     id: str
     replay: Replay | None = None
     outbox: collections.deque = field(default_factory=lambda: collections.deque(maxlen=OUTBOX_MAX))
+    frames_sent: int = 0
+    frames_acked: int | None = None  # None: the client does no flow control
+
+    def may_send_frame(self) -> bool:
+        return self.frames_acked is None or self.frames_sent - self.frames_acked < FRAME_WINDOW
 
 
 @dataclass
@@ -90,14 +97,18 @@ class Dispatcher:
             client.outbox.append(msg)
 
     # ---- messages ----------------------------------------------------------------------------
-    def handle(self, data: str | bytes | dict, client: Client) -> dict[str, Any]:
-        """Validate and act on one message; the reply names what happened or what was wrong."""
+    def handle(self, data: str | bytes | dict, client: Client) -> dict[str, Any] | None:
+        """Validate and act on one message; the reply names what happened or what was wrong
+        (None: nothing to answer, a stream's flow-control ack)."""
         audit = self.loop.audit
         try:
             msg = parse_message(data)
         except CommandError as err:
             audit.log("refused", f"invalid message: {str(err)[:300]}", client.id, None)
             return {"type": "error", "kind": "invalid", "error": str(err)}
+        if isinstance(msg, FramesAck):  # flow control, not a command: no audit, no reply
+            client.frames_acked = min(int(msg.received), client.frames_sent)
+            return None
         if not isinstance(msg, EStop) and not self.limiter.allow(client.id):
             audit.log("refused", f"{msg.type}: rate limit", client.id, None)
             return {

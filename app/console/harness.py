@@ -46,15 +46,21 @@ def api_url(page_url: str, route: str) -> str:
 
 @contextmanager
 def serving(
-    loop: ControlLoop, start_loop: bool = True, sessions: SessionControl | None = None
+    loop: ControlLoop,
+    start_loop: bool = True,
+    sessions: SessionControl | None = None,
+    viser_url: str | None = None,
 ) -> Iterator[str]:
     """The backend for ``loop`` on 127.0.0.1:<free port>; yields the page's URL (with the
-    access token: ``api_url(url, "state")`` builds the others)."""
+    access token: ``api_url(url, "state")`` builds the others). ``viser_url``: the 3-D scene
+    the page embeds."""
     import uvicorn
 
     port = free_port()
     token = make_token(16)
-    app = create_app(loop, token, sessions=sessions, origins=default_origins("127.0.0.1", port))
+    app = create_app(
+        loop, token, viser_url, sessions=sessions, origins=default_origins("127.0.0.1", port)
+    )
     server = uvicorn.Server(
         uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", ws_max_size=2**16)
     )

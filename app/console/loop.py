@@ -12,7 +12,6 @@ in console.toml) move the loop to its safe state.
 
 from __future__ import annotations
 
-import os
 import queue
 import sys
 import threading
@@ -25,6 +24,7 @@ from app.console.access import AuditEntry, AuditLog
 from app.console.config import ConsoleConfig, load_console_config
 from app.console.messages import Command, EStop, Teleop
 from app.console.operator import CommandHandler
+from app.console.realtime import prioritise_this_thread
 from app.console.snapshot import Mode, Recorder, Snapshot
 from app.console.telemetry import build_telemetry, encode_new_frames
 from app.console.watchdogs import Watchdogs
@@ -85,6 +85,9 @@ class ControlLoop:
         self._errors: list[float] = []
         self._rate = 0.0
         self.internal_errors = 0  # exceptions the loop caught (each one ESTOPs)
+        self.scheduling = "not started"  # the loop thread's priority, in words
+        # called after each new snapshot (e.g. to wake the WebSocket senders); must not block
+        self.on_publish: list[Callable[[], None]] = []
 
     # ---- the one way in ------------------------------------------------------------------
     def submit(self, command: Command, client: str = "local", lease: int | None = None) -> None:
@@ -128,10 +131,9 @@ class ControlLoop:
         self.driver.stop()
 
     def _run(self) -> None:
-        try:  # the control loop should win the CPU over browsers and the 3-D scene
-            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), -10)
-        except (OSError, AttributeError):
-            self.event("info", "could not raise the control loop's priority (not root)")
+        cfg = self.config.loop  # the loop should win the CPU over browsers and the 3-D scene
+        self.scheduling = prioritise_this_thread(cfg.realtime_priority, cfg.fallback_nice)
+        self.event("info", f"control loop scheduling: {self.scheduling}")
         next_t = last = time.monotonic()
         while not self._stop.is_set():
             now = time.monotonic()
@@ -147,7 +149,8 @@ class ControlLoop:
             delay = next_t - time.monotonic()
             if delay < 0:
                 self._missed += 1
-                next_t = time.monotonic()
+                next_t = time.monotonic() + cfg.overrun_sleep_s
+                time.sleep(cfg.overrun_sleep_s)  # never a busy loop at real-time priority
             else:
                 time.sleep(delay)
 
@@ -308,6 +311,8 @@ class ControlLoop:
         ]
         with self._lock:
             self._snapshot = Snapshot(prev.seq + 1, telemetry, jpeg, jseq, jtime)
+        for notify in self.on_publish:
+            notify()
 
     def _record(self, t: float, state, new: dict, step: ServoStep | None, telemetry: dict) -> None:
         """Hand this tick to the session recorder, if one is attached (a non-blocking put)."""

@@ -168,8 +168,18 @@ class SceneImages(_Msg):
     on: bool
 
 
+class FramesAck(_Msg):
+    """Flow control of the camera stream: how many binary frames this page has decoded so far.
+    A page that acks gets at most a few frames in flight (a slow page skips frames instead of
+    queueing them); one that never acks gets every frame. Not a command: not audited."""
+
+    type: Literal["frames_ack"]
+    # a count, as a JSON number (JSON Schema's integers include 3.0; it is truncated)
+    received: Annotated[float, Field(ge=0, le=2**53, allow_inf_nan=False)]
+
+
 SessionMessage = RecordStart | RecordStop | RecordNote | ReplayOpen | ReplayControl | ReplayClose
-ConsoleMessage = LeaseClaim | LeaseRelease | SceneImages
+ConsoleMessage = LeaseClaim | LeaseRelease | SceneImages | FramesAck
 Message = Annotated[Command | SessionMessage | ConsoleMessage, Field(discriminator="type")]
 _MESSAGE_ADAPTER: TypeAdapter[Any] = TypeAdapter(Message)
 

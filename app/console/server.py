@@ -9,17 +9,15 @@ frames come from the loop's latest snapshot, or from the client's replay; a slow
 misses frames, it never slows the loop.
 
 WebSocket ``/ws``: text messages from the client are JSON messages; the server sends
-telemetry as JSON text (about 30 Hz, with the client's ``lease`` status), replies and
-notifications (``lease_lost``) as JSON text, and camera frames as binary messages: one byte for
-the camera (0 inner, 1 sheath), the capture time (float64, little-endian, Unix seconds), the
-JPEG.
+telemetry as JSON text (each loop tick, with the client's ``lease`` status), replies and
+notifications (``lease_lost``) as JSON text, and camera frames as binary messages
+(streams.py: the format, and the flow control a page can ask for with ``frames_ack``).
 """
 
 from __future__ import annotations
 
 import asyncio
 import json
-import struct
 from pathlib import Path
 
 from fastapi import (
@@ -40,16 +38,15 @@ from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel
 
 from app.console.access import token_ok
-from app.console.dispatch import Client, Dispatcher
+from app.console.dispatch import Dispatcher
 from app.console.loop import ControlLoop
 from app.console.messages import Message
 from app.console.sessions_api import SessionControl
+from app.console.streams import Wakeups, send_stream
 from app.console.viser_proxy import mount_viser_proxy
 from sessions.jsonio import finite
 
 ASSETS = Path(__file__).resolve().parent.parent.parent / "web_assets"
-CAMERA_BYTE = {"inner": 0, "sheath": 1}
-SEND_PERIOD_S = 1 / 30
 SLOW_MESSAGES = ('"replay_', '"record_')  # open files: handled in a worker thread
 
 
@@ -86,6 +83,8 @@ def create_app(
     )
     app.mount("/static", StaticFiles(directory=ASSETS), name="static")
     dispatcher = Dispatcher(loop, sessions, loop.config.access)
+    wakeups = Wakeups()
+    loop.on_publish.append(wakeups.from_loop_thread)
 
     @app.exception_handler(RequestValidationError)
     async def invalid(_: Request, err: RequestValidationError) -> JSONResponse:
@@ -146,7 +145,7 @@ def create_app(
     def command(msg: Message, x_client_id: str | None = Header(None, max_length=64)) -> dict:
         name = f"rest:{x_client_id or 'default'}"  # never the id of a WebSocket client
         client = dispatcher.clients.get(name) or dispatcher.connect(name)
-        reply = dispatcher.handle(msg.model_dump(), client)
+        reply = dispatcher.handle(msg.model_dump(), client) or {"type": "ack"}
         if reply["type"] == "error":  # valid but refused in this state: 409; too fast: 429
             code = {"invalid": 422, "rate_limited": 429}.get(reply["kind"], 409)
             raise HTTPException(status_code=code, detail=reply["error"])
@@ -187,7 +186,8 @@ def create_app(
             return
         await socket.accept()
         client = dispatcher.connect()
-        sender = asyncio.create_task(_send(socket, loop, dispatcher, client))
+        wake = wakeups.add()
+        sender = asyncio.create_task(send_stream(socket, loop, dispatcher, client, wake))
         try:
             while True:
                 text = await socket.receive_text()
@@ -195,36 +195,15 @@ def create_app(
                     reply = await asyncio.to_thread(dispatcher.handle, text, client)
                 else:  # ~25 us: inline (a thread hand-off would cost more than the work)
                     reply = dispatcher.handle(text, client)
-                await socket.send_text(json.dumps(finite(reply)))
+                if reply is None:  # a frame ack: the sender may send the next frame
+                    wake.set()
+                else:
+                    await socket.send_text(json.dumps(finite(reply)))
         except (WebSocketDisconnect, RuntimeError):
             pass
         finally:
             sender.cancel()
+            wakeups.remove(wake)
             dispatcher.disconnect(client)
 
     return app
-
-
-async def _send(socket: WebSocket, loop: ControlLoop, dispatcher: Dispatcher, client: Client):
-    seq, jseq, source = -1, {}, None
-    try:
-        while True:
-            while client.outbox:
-                await socket.send_text(json.dumps(client.outbox.popleft()))
-            replay = client.replay
-            snap = loop.snapshot() if replay is None else replay.snapshot()
-            if replay is not source:  # switched between live and replay: send everything
-                source, seq, jseq = replay, -1, {}
-            if snap.seq != seq:
-                seq = snap.seq
-                lease = dispatcher.lease.status(client.id)
-                text = json.dumps({"type": "telemetry", **finite(snap.telemetry), "lease": lease})
-                await socket.send_text(text)
-                for name, data in snap.jpeg.items():
-                    if jseq.get(name) != snap.jpeg_seq.get(name):
-                        jseq[name] = snap.jpeg_seq.get(name)
-                        stamp = struct.pack("<d", snap.jpeg_time.get(name, 0.0))
-                        await socket.send_bytes(bytes([CAMERA_BYTE[name]]) + stamp + data)
-            await asyncio.sleep(SEND_PERIOD_S / 2)
-    except (WebSocketDisconnect, RuntimeError, asyncio.CancelledError):
-        return

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Literal, Protocol
 
+from sessions.jsonio import finite
 from sessions.tap import TickRecord
 
 if TYPE_CHECKING:
@@ -22,6 +24,13 @@ class Snapshot:
     jpeg: dict[str, bytes] = field(default_factory=dict)
     jpeg_seq: dict[str, int] = field(default_factory=dict)
     jpeg_time: dict[str, float] = field(default_factory=dict)  # capture, wall clock [s]
+    _json: str | None = field(default=None, repr=False, compare=False)
+
+    def telemetry_json(self) -> str:
+        """The telemetry message as JSON text, encoded once for all the clients."""
+        if self._json is None:  # a race only encodes it twice
+            self._json = json.dumps({"type": "telemetry", **finite(self.telemetry)})
+        return self._json
 
 
 class Recorder(Protocol):

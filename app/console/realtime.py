@@ -1,0 +1,28 @@
+"""Scheduling the control loop's thread ahead of everything else on the machine.
+
+Nice values alone do not do it: Linux's autogroup scheduler shares the CPU fairly between
+sessions first, and a browser (its own session) then takes its share whatever the loop's nice
+value. So, as ros2_control does for its controller thread, the loop asks for a real-time
+policy (``SCHED_FIFO``) and falls back to a raised nice value when it may not (not root, no
+CAP_SYS_NICE, not Linux). The kernel's real-time throttling (95 % by default) and the loop's
+sleep after an overrun keep a runaway loop from starving the machine.
+"""
+
+from __future__ import annotations
+
+import os
+
+
+def prioritise_this_thread(fifo_priority: int, nice: int) -> str:
+    """Raise the calling thread's priority; returns what was applied, in words."""
+    if fifo_priority > 0 and hasattr(os, "sched_setscheduler"):
+        try:  # pid 0: the calling thread on Linux
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo_priority))
+            return f"SCHED_FIFO priority {fifo_priority}"
+        except (OSError, PermissionError):
+            pass
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, nice)
+        return f"nice {nice} (no real-time scheduling allowed)"
+    except (OSError, AttributeError):
+        return "normal priority (neither real-time scheduling nor a raised nice value allowed)"

@@ -1,0 +1,86 @@
+"""What leaves the console for each page: telemetry and camera frames over its WebSocket.
+
+Each page's sender sleeps until something is new: the loop published a snapshot (the loop
+calls ``Wakeups.from_loop_thread``, which only schedules a wake-up on the event loop and never
+waits), the page acked a frame, or a replay's clock moved (polled). A page that acks frames
+(``frames_ack``) has at most ``FRAME_WINDOW`` of them in flight and skips to the newest when it
+is slow; a slow page never slows the loop.
+
+Binary frame: one byte for the camera (0 inner, 1 sheath), the capture time (float64,
+little-endian, Unix seconds), the JPEG.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import struct
+
+from fastapi import WebSocket, WebSocketDisconnect
+
+from app.console.dispatch import Client, Dispatcher
+from app.console.loop import ControlLoop
+
+CAMERA_BYTE = {"inner": 0, "sheath": 1}
+POLL_S = 1 / 60  # replay clocks and outboxes without a wake-up
+
+
+class Wakeups:
+    """Wakes every sender on the event loop when the control loop has published."""
+
+    def __init__(self) -> None:
+        self.events: set[asyncio.Event] = set()
+        self._aio: asyncio.AbstractEventLoop | None = None
+
+    def add(self) -> asyncio.Event:
+        self._aio = asyncio.get_running_loop()
+        event = asyncio.Event()
+        self.events.add(event)
+        return event
+
+    def remove(self, event: asyncio.Event) -> None:
+        self.events.discard(event)
+
+    def from_loop_thread(self) -> None:
+        aio = self._aio
+        if aio is not None and self.events:
+            with contextlib.suppress(RuntimeError):  # the event loop has closed
+                aio.call_soon_threadsafe(self._set_all)
+
+    def _set_all(self) -> None:
+        for event in self.events:
+            event.set()
+
+
+async def send_stream(
+    socket: WebSocket,
+    loop: ControlLoop,
+    dispatcher: Dispatcher,
+    client: Client,
+    wake: asyncio.Event,
+) -> None:
+    seq, jseq, source = -1, {}, None
+    try:
+        while True:
+            while client.outbox:
+                await socket.send_text(json.dumps(client.outbox.popleft()))
+            replay = client.replay
+            snap = loop.snapshot() if replay is None else replay.snapshot()
+            if replay is not source:  # switched between live and replay: send everything
+                source, seq, jseq = replay, -1, {}
+            if snap.seq != seq:
+                seq = snap.seq
+                lease = json.dumps(dispatcher.lease.status(client.id))
+                await socket.send_text(f'{snap.telemetry_json()[:-1]}, "lease": {lease}}}')
+            for name, data in snap.jpeg.items():  # the newest frame; a slow page skips some
+                if jseq.get(name) != snap.jpeg_seq.get(name) and client.may_send_frame():
+                    jseq[name] = snap.jpeg_seq.get(name)
+                    stamp = struct.pack("<d", snap.jpeg_time.get(name, 0.0))
+                    client.frames_sent += 1
+                    await socket.send_bytes(bytes([CAMERA_BYTE[name]]) + stamp + data)
+            wake.clear()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(wake.wait(), POLL_S)
+    except (WebSocketDisconnect, RuntimeError, asyncio.CancelledError):
+        return
