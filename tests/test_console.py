@@ -222,3 +222,36 @@ def test_the_loop_thread_asks_for_real_time_scheduling(console) -> None:
     assert console.loop.scheduling.startswith(("SCHED_FIFO", "nice", "normal"))
     texts = [e.text for e in console.loop.audit.entries()]
     assert f"control loop scheduling: {console.loop.scheduling}" in texts
+
+
+def test_the_scene_yields_when_pages_fall_behind_the_camera_stream(console) -> None:
+    """StreamMonitor: the slowest page that acks frames must get 90 % of the new ones."""
+    from app.console.dispatch import Dispatcher
+    from app.console.streams import StreamMonitor
+
+    loop = console.loop
+    dispatcher = Dispatcher(loop, None, loop.config.access)
+    monitor = StreamMonitor(loop, dispatcher)
+    fast, slow = dispatcher.connect(), dispatcher.connect()
+    dispatcher.connect()  # a page without flow control (it gets every frame): not counted
+    fast.frames_acked = slow.frames_acked = 0
+    assert monitor.keeping_up()  # first poll: nothing to compare yet
+    _tick(loop, 12)
+    new = sum(loop.snapshot().jpeg_seq.values()) - monitor._published
+    fast.frames_sent, slow.frames_sent = new, new // 2
+    assert not monitor.keeping_up() and monitor.delivered_share == pytest.approx(0.5, abs=0.1)
+    _tick(loop, 12)
+    new = sum(loop.snapshot().jpeg_seq.values()) - monitor._published
+    fast.frames_sent += new
+    slow.frames_sent += new
+    assert monitor.keeping_up()
+
+
+def test_health_reports_the_loop(console) -> None:
+    client = TestClient(
+        create_app(console.loop, "secret", scene_rate=lambda: 30.0), headers={"X-Token": "s"}
+    )
+    assert client.get("/api/health").status_code == 401
+    _tick(console.loop, 3)
+    h = client.get("/api/health", headers={"X-Token": "secret"}).json()
+    assert h["ticks"] == 3 and h["missed"] == 0 and h["scene_hz"] == 30.0

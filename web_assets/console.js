@@ -252,7 +252,8 @@ function sceneUrl(url) {
 async function main() {
   state.cfg = await (await fetch(withToken("/api/config"))).json();
   const scene = state.cfg.viser_url;  // viser itself on loopback, or /viser/ through the backend
-  if (scene) $("scene").src = sceneUrl(scene);
+  const noScene = new URLSearchParams(location.search).has("noscene");  // ?noscene: images only
+  if (scene && !noScene) $("scene").src = sceneUrl(scene);
   setupControls(); setupImage(); connect(); requestAnimationFrame(frame);
 }
 main();

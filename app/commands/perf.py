@@ -51,7 +51,8 @@ def run(args: argparse.Namespace) -> int:
     if args.serve:
         from app.perf.serve_section import serve_benchmark
 
-        res = serve_benchmark(params, args.seconds, scene=not args.no_scene)
+        extra = ("--params", args.params) if args.params else ()
+        res = serve_benchmark(args.seconds, scene=not args.no_scene, serve_args=extra)
         if args.json:
             print(json.dumps(res, indent=2))
         else:

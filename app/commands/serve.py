@@ -71,6 +71,7 @@ def run(args: argparse.Namespace) -> int:
     from app.console.scene3d import Scene3D
     from app.console.server import create_app
     from app.console.sessions_api import SessionControl
+    from app.console.streams import StreamMonitor
     from sessions.library import SessionLibrary, session_metadata
 
     params = load(args.params)
@@ -95,9 +96,16 @@ def run(args: argparse.Namespace) -> int:
     token = args.token or make_token(config.access.token_bytes)
     origins = default_origins(args.host, args.port) | set(args.allow_origin)
     app = create_app(
-        console.loop, token, viser_url, sessions, origins, scene.port if proxied else None
+        console.loop,
+        token,
+        viser_url,
+        sessions,
+        origins,
+        scene.port if proxied else None,
+        scene_rate=lambda: scene.rate_hz,
     )
     dispatcher = app.state.dispatcher
+    scene.keeping_up = StreamMonitor(console.loop, dispatcher).keeping_up
     # patient images stay out of the unauthenticated 3-D scene with a real camera, unless
     # the operator turns them on
     dispatcher.scene_images["on"] = all(v == "sim" for v in cameras.values())

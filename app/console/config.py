@@ -24,7 +24,14 @@ class LoopConfig(_C):
     rate_hz: Annotated[float, Field(gt=0, le=1000)]
     realtime_priority: Annotated[int, Field(ge=0, le=99)]
     fallback_nice: Annotated[int, Field(ge=-20, le=19)]
+    process_nice: Annotated[int, Field(ge=-20, le=19)]
     overrun_sleep_s: Annotated[float, Field(ge=0, le=0.1)]
+
+
+class SceneConfig(_C):
+    rate_hz: Annotated[float, Field(gt=0, le=240)]
+    congested_rate_hz: Annotated[float, Field(gt=0, le=240)]
+    image_rate_hz: Annotated[float, Field(gt=0, le=30)]
 
 
 class WatchdogConfig(_C):
@@ -46,6 +53,7 @@ class AccessConfig(_C):
 
 class ConsoleConfig(_C):
     loop: LoopConfig
+    scene: SceneConfig
     watchdogs: WatchdogConfig
     access: AccessConfig
 

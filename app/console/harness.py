@@ -3,12 +3,18 @@ chromium headless: shared by the browser tests and ``microneuro perf --serve``."
 
 from __future__ import annotations
 
+import os
+import secrets
 import shutil
 import socket
+import subprocess
+import sys
 import threading
 import time
-from collections.abc import Iterator
+import urllib.request
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from pathlib import Path
 
 from app.console.access import default_origins, make_token
 from app.console.loop import ControlLoop
@@ -36,6 +42,54 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def wait_for(pred: Callable[[], bool], timeout: float = 3.0, poll: float = 0.01) -> bool:
+    """Poll ``pred`` until it holds or ``timeout`` [s] passes; its last answer."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(poll)
+    return bool(pred())
+
+
+def _answers(url: str) -> bool:
+    try:
+        with urllib.request.urlopen(url, timeout=1):
+            return True
+    except OSError:
+        return False
+
+
+@contextmanager
+def serve_process(*extra: str) -> Iterator[tuple[subprocess.Popen, str]]:
+    """``microneuro serve`` as its own process on free loopback ports; yields (process, the
+    page's URL with the token) once the backend answers, and kills it afterwards if the
+    caller did not stop it."""
+    port, viser_port = free_port(), free_port()
+    token = secrets.token_urlsafe(16)
+    root = Path(__file__).resolve().parent.parent.parent
+    cmd = [sys.executable, "-m", "app.cli", "serve", "--port", str(port), "--token", token]
+    cmd += ["--viser-port", str(viser_port), *extra]
+    proc = subprocess.Popen(
+        cmd,
+        cwd=root,
+        env={**os.environ, "PYTHONPATH": str(root)},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    url = f"http://127.0.0.1:{port}/?token={token}"
+    try:
+        up = wait_for(lambda: _answers(api_url(url, "config")) or proc.poll() is not None, 60, 0.25)
+        if not up or proc.poll() is not None:
+            raise RuntimeError(f"the console did not come up: {proc.stdout.read()}")
+        yield proc, url
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
 
 
 def api_url(page_url: str, route: str) -> str:

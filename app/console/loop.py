@@ -24,7 +24,8 @@ from app.console.access import AuditEntry, AuditLog
 from app.console.config import ConsoleConfig, load_console_config
 from app.console.messages import Command, EStop, Teleop
 from app.console.operator import CommandHandler
-from app.console.realtime import prioritise_this_thread
+from app.console.overlay import TagOverlay
+from app.console.realtime import prioritise_this_process, prioritise_this_thread
 from app.console.snapshot import Mode, Recorder, Snapshot
 from app.console.telemetry import build_telemetry, encode_new_frames
 from app.console.watchdogs import Watchdogs
@@ -62,6 +63,7 @@ class ControlLoop:
         self.dt = 1.0 / self.config.loop.rate_hz
         self.on_tick = on_tick  # e.g. the simulated world's moving targets
         self.servo = VisualServo(params, self.model, scenario, tag_sizes=tag_sizes or {})
+        self.overlay = TagOverlay(self.model)  # the tags shown outside SERVO
         self.safety = SafetyLayer(params)
         self.watchdogs = Watchdogs.from_config(self.config.watchdogs, self.dt)
         self.handler = CommandHandler(self)
@@ -121,6 +123,7 @@ class ControlLoop:
         # the loop shares the interpreter with the web server: a shorter GIL switch interval
         # (5 ms by default) lets it take the GIL back within a fraction of its period
         sys.setswitchinterval(min(sys.getswitchinterval(), GIL_SWITCH_S))
+        self.overlay.start()
         self._thread = threading.Thread(target=self._run, name="control-loop", daemon=True)
         self._thread.start()
 
@@ -128,11 +131,17 @@ class ControlLoop:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
+        self.overlay.stop()
         self.driver.stop()
 
     def _run(self) -> None:
         cfg = self.config.loop  # the loop should win the CPU over browsers and the 3-D scene
-        self.scheduling = prioritise_this_thread(cfg.realtime_priority, cfg.fallback_nice)
+        self.scheduling = ", ".join(
+            [
+                prioritise_this_thread(cfg.realtime_priority, cfg.fallback_nice),
+                prioritise_this_process(cfg.process_nice),
+            ]
+        )
         self.event("info", f"control loop scheduling: {self.scheduling}")
         next_t = last = time.monotonic()
         while not self._stop.is_set():
@@ -293,12 +302,9 @@ class ControlLoop:
         new = encode_new_frames(frames, jseq)
         for name, (seq, data, t_wall) in new.items():
             jpeg[name], jseq[name], jtime[name] = data, seq, t_wall
-        if step is None and "inner" in frames and self._ticks % 6 == 1:  # not with the sheath
-            detections = self.servo.detector.detect(frames["inner"].image)  # tags at 5 Hz
-        elif step is not None:
-            detections = step.detections
-        else:
-            detections = None  # unchanged
+        if step is None and "inner" in frames and self._ticks % 6 == 1:  # tags at 5 Hz
+            self.overlay.offer(frames["inner"].image)
+        detections = step.detections if step is not None else self.overlay.take()
         if step is not None and np.isfinite(step.error_px):
             self._errors.append(step.error_px)
             del self._errors[:-300]

@@ -13,6 +13,20 @@ from __future__ import annotations
 import os
 
 
+def prioritise_this_process(nice: int) -> str:
+    """Give the whole console (its autogroup: web server, 3-D scene, loop) ``nice`` against
+    the other sessions on the machine, the browsers included. A thread that holds the GIL and
+    is preempted by a browser stalls the real-time loop thread too (priority inversion); with
+    the console ahead of the browsers that is rare. Best effort: Linux only, lowering needs
+    root or CAP_SYS_NICE."""
+    try:
+        with open("/proc/self/autogroup", "w") as f:
+            f.write(str(nice))
+        return f"autogroup nice {nice}"
+    except OSError:
+        return "autogroup unchanged"
+
+
 def prioritise_this_thread(fifo_priority: int, nice: int) -> str:
     """Raise the calling thread's priority; returns what was applied, in words."""
     if fifo_priority > 0 and hasattr(os, "sched_setscheduler"):

@@ -49,19 +49,22 @@ class Scene3D:
         world: World,
         host: str = "127.0.0.1",
         port: int = 8080,
-        rate_hz: float = 10.0,
     ) -> None:
         self.loop, self.plant, self.world = loop, plant, world
         self.server = viser.ViserServer(host=host, port=port, verbose=False)
         self.port = self.server.get_port()  # viser moves to the next free port silently
         # one ring per notch unit is smooth enough on screen and keeps bone updates cheap
         self.mesh = RobotMesh(params, subdivisions=1)
-        self.period = 1.0 / rate_hz
+        self.config = loop.config.scene
+        self.rate_hz = self.config.rate_hz  # the current update rate (it yields when congested)
+        # () -> whether the pages keep up with the camera stream (streams.StreamMonitor)
+        self.keeping_up: Callable[[], bool] = lambda: True
         # while a session is replayed the scene follows it: () -> the newest open Replay
         self.replay_source: Callable[[], Replay | None] = lambda: None
         self.shown_q: np.ndarray | None = None  # the actuators the robot mesh shows
         self.images_on: Callable[[], bool] = lambda: True  # camera images on the frustums
         self._stop = threading.Event()
+        self._sent: dict[str, np.ndarray] = {}  # per body: the bone poses last sent
         self._build()
         self._thread = threading.Thread(target=self._run, name="scene3d", daemon=True)
 
@@ -161,9 +164,9 @@ class Scene3D:
             for body, (handle, _) in self.bones.items():
                 f = frames[body]
                 quats = vtf.SO3.from_matrix(f[:, :3, :3]).wxyz  # all bones in one call
-                for i, bone in enumerate(handle.bones):
-                    bone.wxyz = quats[i]
-                    bone.position = f[i, :3, 3]
+                for i in self._moved(body, quats, f[:, :3, 3]):  # a still robot costs nothing
+                    handle.bones[i].wxyz = quats[i]
+                    handle.bones[i].position = f[i, :3, 3]
             path = snap.telemetry.get("predicted_tip")
             if path and len(path) >= 2:
                 if self.predicted is None:
@@ -188,16 +191,30 @@ class Scene3D:
                     )  # decoded at 1/4 size
                     fr.image = img[..., ::-1]
 
+    def _moved(self, body: str, quats: np.ndarray, positions: np.ndarray) -> np.ndarray:
+        """Indices of the bones of ``body`` that moved since they were last sent (all bones
+        compared in one step; viser's own per-bone check costs ~0.1 ms a bone)."""
+        pose = np.hstack([quats, positions * 1e3])  # quaternion and millimetres: tol 1e-5
+        last = self._sent.setdefault(body, np.full_like(pose, np.inf))
+        moved = np.flatnonzero(np.abs(pose - last).max(axis=1) > 1e-5)
+        last[moved] = pose[moved]  # compared with what was sent: slow drifts still show
+        return moved
+
     def _run(self) -> None:
-        k = 0
+        cfg = self.config
+        last_image = last_check = 0.0
         while not self._stop.is_set():
             t0 = time.monotonic()
+            if t0 - last_check >= 1.0:  # the camera stream first: yield while pages lag
+                self.rate_hz = cfg.rate_hz if self.keeping_up() else cfg.congested_rate_hz
+                last_check = t0
+            images = t0 - last_image >= 1.0 / cfg.image_rate_hz
             try:
-                self.update(with_images=k % 10 == 0)  # images at 1 Hz
+                self.update(with_images=images)
             except Exception:  # the scene is only a view: it must never stop the console
                 pass
-            k += 1
-            self._stop.wait(max(0.0, self.period - (time.monotonic() - t0)))
+            last_image = t0 if images else last_image
+            self._stop.wait(max(0.0, 1.0 / self.rate_hz - (time.monotonic() - t0)))
 
     def start(self) -> None:
         self._thread.start()

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 from fastapi import (
@@ -69,9 +70,11 @@ def create_app(
     sessions: SessionControl | None = None,
     origins: set[str] | None = None,
     viser_proxy_port: int | None = None,
+    scene_rate: Callable[[], float] | None = None,
 ) -> FastAPI:
     """``origins``: the allowed Origins of a browser's WebSocket handshake (the console's own
     by default); a handshake without an Origin (not a browser) needs only the token.
+    ``scene_rate``: () -> the 3-D scene's current update rate [Hz], for ``/api/health``.
     ``viser_proxy_port``: serve the 3-D scene on that loopback port through ``/viser``
     (authenticated), and point the page there instead of ``viser_url``."""
     app = FastAPI(
@@ -160,6 +163,20 @@ def create_app(
         if sessions is None:
             return {"sessions": [], "recording": {"recording": False}}
         return {"sessions": sessions.library.list(), "recording": sessions.status()}
+
+    @api.get("/health", summary="loop rate, missed deadlines, scheduling, clients, scene rate")
+    def health() -> dict:
+        return finite(
+            {
+                "ticks": loop.ticks,
+                "missed": loop.missed,
+                "loop_hz": loop.rate_hz,
+                "scheduling": loop.scheduling,
+                "internal_errors": loop.internal_errors,
+                "clients": len(dispatcher.clients),
+                "scene_hz": None if scene_rate is None else scene_rate(),
+            }
+        )
 
     @api.get("/audit", summary="the latest audit entries")
     def audit(n: int = Query(100, ge=1, le=2000)) -> list[dict]:

@@ -84,3 +84,26 @@ async def send_stream(
                 await asyncio.wait_for(wake.wait(), POLL_S)
     except (WebSocketDisconnect, RuntimeError, asyncio.CancelledError):
         return
+
+
+class StreamMonitor:
+    """Whether the pages that do flow control receive (nearly) every camera frame the loop
+    publishes; polled about once a second (by the 3-D scene, which yields when they lag)."""
+
+    def __init__(self, loop: ControlLoop, dispatcher: Dispatcher, share: float = 0.9) -> None:
+        self.loop, self.dispatcher, self.share = loop, dispatcher, share
+        self._published = 0
+        self._sent: dict[str, int] = {}
+        self.delivered_share = 1.0  # the slowest page's share, at the last poll
+
+    def keeping_up(self) -> bool:
+        published = sum(self.loop.snapshot().jpeg_seq.values())
+        clients = [c for c in list(self.dispatcher.clients.values()) if c.frames_acked is not None]
+        new = published - self._published
+        known = [c for c in clients if c.id in self._sent]  # a new page: from its 2nd second
+        worst = min(((c.frames_sent - self._sent[c.id]) / new for c in known), default=1.0)
+        worst = worst if new > 0 else 1.0
+        self.delivered_share = worst
+        self._published = published
+        self._sent = {c.id: c.frames_sent for c in clients}
+        return worst >= self.share

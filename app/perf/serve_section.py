@@ -1,68 +1,89 @@
-"""``microneuro perf --serve``: the console running as ``serve`` runs it (control loop, backend,
-3-D scene) with three browser clients connected (Debian's chromium through Playwright, each
-page embedding the scene): loop rate, missed deadlines, image-to-browser latency and the frame
-rate each page really got."""
+"""``microneuro perf --serve``: the console as ``microneuro serve`` runs it (its own process:
+control loop, backend, 3-D scene) with three browser clients (Debian's chromium through
+Playwright, from this process, each page embedding the scene) and the first one steering the
+robot with the keyboard (deadman held, a new direction every 1.5 s): loop rate, missed
+deadlines, image-to-browser latency, the frame rate each page really got, the scene's rate."""
 
 from __future__ import annotations
 
+import json
+import tempfile
 import time
-from contextlib import ExitStack
+import urllib.request
 
 import numpy as np
 
-from robot.params import RobotParams
-from servo.scenarios.schema import load_scenario
+
+def _get(page_url: str, route: str) -> dict:
+    from app.console.harness import api_url
+
+    with urllib.request.urlopen(api_url(page_url, route), timeout=5) as r:
+        return json.loads(r.read())
 
 
 def serve_benchmark(
-    params: RobotParams, seconds: float = 20.0, clients: int = 3, scene: bool = True
+    seconds: float = 20.0, clients: int = 3, scene: bool = True, serve_args: tuple = ()
 ) -> dict:
     from playwright.sync_api import sync_playwright
 
-    from app.console.factory import build_console
-    from app.console.harness import CHROMIUM_ARGS, chromium_path, free_port, serving
-    from app.console.scene3d import Scene3D
+    from app.console.harness import CHROMIUM_ARGS, chromium_path, serve_process
 
-    console = build_console(params, load_scenario("biopsy"))
-    loop = console.loop
-    with ExitStack() as stack:
-        viser_url = None
-        if scene:
-            plant = console.robot.plant if console.robot is not None else None
-            view = Scene3D(loop, params, plant, console.world, port=free_port())
-            view.start()
-            stack.callback(view.stop)
-            viser_url = f"http://127.0.0.1:{view.port}"
-        url = stack.enter_context(serving(loop, viser_url=viser_url))
-        p = stack.enter_context(sync_playwright())
+    with (
+        tempfile.TemporaryDirectory() as sessions_dir,
+        serve_process("--scenario", "biopsy", "--sessions-dir", sessions_dir, *serve_args) as (
+            _,
+            url,
+        ),
+        sync_playwright() as p,
+    ):
         browser = p.chromium.launch(executable_path=chromium_path(), args=CHROMIUM_ARGS)
         pages = [browser.new_page() for _ in range(clients)]
         for pg in pages:
-            pg.goto(url)
-        time.sleep(3.0)  # warm-up
+            pg.goto(url if scene else url + "&noscene=1")
+        time.sleep(4.0)  # warm-up: pages loaded, the scene's meshes sent
         frames0 = [pg.evaluate("state.frames || 0") for pg in pages]
-        ticks0, missed0, t0 = loop.ticks, loop.missed, time.monotonic()
-        time.sleep(seconds)
-        ticks, missed = loop.ticks - ticks0, loop.missed - missed0
-        elapsed = time.monotonic() - t0
+        h0, t0 = _get(url, "health"), time.monotonic()
+        travel, scene_hz = _steer(pages[0], url, t0 + seconds)
+        h1, elapsed = _get(url, "health"), time.monotonic() - t0
         frames = [
             pg.evaluate("state.frames || 0") - f0 for pg, f0 in zip(pages, frames0, strict=True)
         ]
-        lat = (
-            np.concatenate([np.array(pg.evaluate("state.latency || []"), float) for pg in pages])
-            * 1e3
-        )
+        lat = np.concatenate([np.array(pg.evaluate("state.latency || []"), float) for pg in pages])
         browser.close()
+    ticks, missed = h1["ticks"] - h0["ticks"], h1["missed"] - h0["missed"]
+    lat_ms = lat * 1e3
     return {
         "clients": clients,
         "scene": scene,
-        "loop_scheduling": loop.scheduling,
+        "loop_scheduling": h1["scheduling"],
         "seconds": elapsed,
         "loop_hz": ticks / elapsed,
         "missed_pct": 100.0 * missed / max(ticks, 1),
-        "latency_median_ms": float(np.median(lat)) if len(lat) else float("nan"),
-        "latency_p99_ms": float(np.percentile(lat, 99)) if len(lat) else float("nan"),
+        "internal_errors": h1["internal_errors"],
+        "latency_median_ms": float(np.median(lat_ms)) if len(lat_ms) else float("nan"),
+        "latency_p99_ms": float(np.percentile(lat_ms, 99)) if len(lat_ms) else float("nan"),
         # inner camera at the loop rate + sheath at a third of it, per page
         "frames_per_s_per_client": float(np.median(frames)) / elapsed,
-        "frames_sent_per_s": (4 / 3) * ticks / elapsed,
+        "frames_published_per_s": (4 / 3) * ticks / elapsed,
+        "scene_hz_median": float(np.median(scene_hz)) if scene_hz else float("nan"),
+        "actuator_travel_mm": travel * 1e3,
     }
+
+
+def _steer(page, url: str, until: float) -> tuple[float, list[float]]:
+    """Keyboard teleoperation from ``page`` until ``until``: the actuators' travel [m] and the
+    scene's update rate sampled on the way."""
+    keys = ("ArrowRight", "ArrowUp", "ArrowLeft", "ArrowDown")
+    q = np.array(_get(url, "state")["q"])
+    travel, k, scene_hz = 0.0, 0, []
+    page.keyboard.down("Control")  # the deadman
+    while (left := until - time.monotonic()) > 0:
+        page.keyboard.down(keys[k % 4])
+        time.sleep(min(1.5, left))
+        page.keyboard.up(keys[k % 4])
+        q_now = np.array(_get(url, "state")["q"])
+        hz = _get(url, "health")["scene_hz"]
+        scene_hz += [] if hz is None else [hz]
+        travel, q, k = travel + float(np.abs(q_now - q).sum()), q_now, k + 1
+    page.keyboard.up("Control")
+    return travel, scene_hz

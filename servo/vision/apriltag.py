@@ -79,10 +79,12 @@ class TagDetector:
         tag_size: float | None = 3e-3,
         quad_decimate: float = 2.0,  # quads found at half resolution, edges refined at full
         threads: int = 1,
+        private: bool = False,  # its own detector, for use from another thread
     ) -> None:
         self.camera = camera
         self.tag_size = tag_size
-        self._det = _shared_detector(float(quad_decimate), int(threads))
+        make = _shared_detector.__wrapped__ if private else _shared_detector
+        self._det = make(float(quad_decimate), int(threads))
         h = (tag_size or 1.0) / 2
         # IPPE_SQUARE's required object points, in the tag frame x right, y down (as printed),
         # z into the print: bottom-left, bottom-right, top-right, top-left
