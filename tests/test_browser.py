@@ -192,3 +192,47 @@ def test_the_scene_is_embedded_under_the_other_loopback_name(page) -> None:
         page.wait_for_function("document.getElementById('scene').src !== ''")
         assert page.evaluate("document.getElementById('scene').src") == f"http://localhost:{port}/"
         page.wait_for_function("(state.frames || 0) > 5")
+
+
+PAD = """
+    const pad = { id: 'flight stick 0x1234', connected: true, axes: [0.3, 0, 0, 0, 0],
+                  buttons: Array.from({length: 12}, () => ({ pressed: false, value: 0 })) };
+    navigator.getGamepads = () => [pad];
+    window.__pad = pad;
+"""
+
+
+def test_gamepad_mapping_is_learned_calibrated_and_kept_per_device(console_url, page) -> None:
+    url, loop = console_url
+    page.add_init_script(PAD)
+    page.goto(url)
+    _has_control(page)
+    page.wait_for_function("document.getElementById('gamepad').textContent.includes('flight')")
+    page.click("#pad-panel summary")
+    # this worn stick rests at +0.3 on its x axis: above the deadzone, it would drift
+    page.click("#pad-centre")
+    # learn: the operator is asked to push "up"; this stick reports that on axis 4, positive
+    page.click("[data-learn='y']")
+    page.wait_for_timeout(100)  # the rest pose is taken first
+    page.evaluate("window.__pad.axes[4] = 0.9")
+    page.wait_for_function("document.getElementById('map-y').value === '4'")
+    assert page.is_checked("#inv-y")  # up must come out as +y: positive raw is inverted
+    page.evaluate("window.__pad.axes[4] = 0")
+    page.click("[data-learn='dm']")
+    page.wait_for_timeout(100)
+    page.evaluate("window.__pad.buttons[7] = { pressed: true, value: 1 }")
+    page.wait_for_function("document.getElementById('map-dm').value === '7'")
+    time.sleep(0.3)
+    q0 = loop.driver.read_state().setpoint.copy()
+    time.sleep(1.0)  # deadman held, stick at rest: nothing moves
+    assert np.array_equal(loop.driver.read_state().setpoint, q0)
+    page.evaluate("window.__pad.axes[4] = 0.9")  # now push up: the robot moves
+    assert wait_for(lambda: np.abs(loop.driver.read_state().setpoint - q0).max() > 1e-5, 3)
+    page.evaluate("window.__pad.axes[4] = 0; window.__pad.buttons[7] = {pressed: false, value: 0}")
+    # the mapping belongs to this device: a reload brings it back
+    page.reload()
+    page.wait_for_function("document.getElementById('gamepad').textContent.includes('flight')")
+    assert page.input_value("#map-y") == "4" and page.input_value("#map-dm") == "7"
+    assert page.is_checked("#inv-y")
+    saved = page.evaluate("JSON.parse(localStorage.getItem('microneuro.pad.flight stick 0x1234'))")
+    assert saved["centre"][0] == pytest.approx(0.3)

@@ -164,17 +164,6 @@ function setupImage() {
   });
 }
 
-function readGamepad() {
-  const pads = navigator.getGamepads ? Array.from(navigator.getGamepads()).filter(Boolean) : [];
-  if (!pads.length) { $("gamepad").textContent = "No gamepad"; return null; }
-  const p = pads[0], dz = Number($("deadzone").value);
-  const axis = (i) => { const v = p.axes[i] || 0; return Math.abs(v) < dz ? 0 : v; };
-  const dmButton = p.buttons[Number($("map-dm").value)];
-  $("gamepad").textContent = `${p.id}`;
-  return { x: axis(Number($("map-x").value)), y: -axis(Number($("map-y").value)),
-           insertion: -axis(Number($("map-ins").value)), deadman: !!(dmButton && dmButton.pressed) };
-}
-
 function teleopInput() {
   const k = state.keys, pad = readGamepad();
   const key = { x: (k.has("ArrowRight") ? 1 : 0) - (k.has("ArrowLeft") ? 1 : 0),
@@ -185,7 +174,8 @@ function teleopInput() {
   if (state.jog) return { type: "teleop", x: 0, y: 0, insertion: 0, extension: 0, ...state.jog,
                           deadman: true, speed: Number($("speed").value),
                           steering_mode: Number($("steer").value) };
-  const src = pad && (pad.deadman || Math.abs(pad.x) + Math.abs(pad.y) + Math.abs(pad.insertion) > 0) ? pad : key;
+  const padMoved = pad && Math.abs(pad.x) + Math.abs(pad.y) + Math.abs(pad.insertion) + Math.abs(pad.extension) > 0;
+  const src = pad && (pad.deadman || padMoved) ? pad : key;
   const clamp = (v) => Math.max(-1, Math.min(1, v || 0));
   return { type: "teleop", x: clamp(src.x), y: clamp(src.y), insertion: clamp(src.insertion),
            extension: clamp(src.extension || 0), deadman: !!src.deadman,
@@ -254,6 +244,6 @@ async function main() {
   const scene = state.cfg.viser_url;  // viser itself on loopback, or /viser/ through the backend
   const noScene = new URLSearchParams(location.search).has("noscene");  // ?noscene: images only
   if (scene && !noScene) $("scene").src = sceneUrl(scene);
-  setupControls(); setupImage(); connect(); requestAnimationFrame(frame);
+  setupControls(); setupGamepadPanel(); setupImage(); connect(); requestAnimationFrame(frame);
 }
 main();
