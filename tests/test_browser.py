@@ -236,3 +236,16 @@ def test_gamepad_mapping_is_learned_calibrated_and_kept_per_device(console_url, 
     assert page.is_checked("#inv-y")
     saved = page.evaluate("JSON.parse(localStorage.getItem('microneuro.pad.flight stick 0x1234'))")
     assert saved["centre"][0] == pytest.approx(0.3)
+
+
+def test_right_click_sets_the_desired_point(console_url, page) -> None:
+    url, loop = console_url
+    page.goto(url)
+    _has_control(page)
+    box = page.locator("#cam-inner").bounding_box()
+    scale = 710 / box["width"]  # canvas pixels per CSS pixel
+    page.mouse.click(box["x"] + 200 / scale, box["y"] + 300 / scale, button="right")
+    assert wait_for(lambda: np.allclose(loop.desired, [200, 300], atol=2), 3)
+    assert loop.mode == "HOLD"  # a right-click starts nothing
+    page.click("#desired-centre")
+    assert wait_for(lambda: np.allclose(loop.desired, loop.model.centre), 3)

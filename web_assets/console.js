@@ -146,12 +146,23 @@ function imagePoint(canvas, ev) {
 function setupImage() {
   const c = $("cam-inner");
   c.addEventListener("mousedown", (ev) => {
-    if (ev.shiftKey) state.drawing = [imagePoint(c, ev)];
+    if (ev.button === 0 && ev.shiftKey) state.drawing = [imagePoint(c, ev)];
   });
   c.addEventListener("mousemove", (ev) => {
     if (state.drawing) { state.drawing.push(imagePoint(c, ev)); state.dirty.add("inner"); }
   });
+  c.addEventListener("contextmenu", (ev) => {  // right-click: where the target should go
+    ev.preventDefault();
+    if (replaying()) return;
+    const [x, y] = imagePoint(c, ev);
+    send({ type: "desired", x, y });
+  });
+  $("desired-centre").onclick = () => {
+    const [x, y] = state.cfg.centre;
+    send({ type: "desired", x, y });
+  };
   c.addEventListener("mouseup", (ev) => {
+    if (ev.button !== 0) return;  // the right button sets the desired point
     if (replaying()) { state.drawing = null; return; }  // a replay is read-only
     const [x, y] = imagePoint(c, ev);
     if (state.drawing) {
