@@ -137,6 +137,9 @@ class OperatorInputMsg(_Model):
     deadman: bool
     speed: float
     steering_mode: int
+    source: str | None = None  # gamepad, keyboard or screen
+    axes: list[float] | None = None  # a gamepad's raw axes, before mapping and deadzone
+    buttons: list[bool] | None = None  # ... and its buttons
 
 
 class AuditMsg(_Model):

@@ -46,6 +46,17 @@ class Spy:
         self.writer.audit(entry)
 
 
+PAD_INPUT = {
+    "type": "teleop",
+    "x": 0.0,
+    "y": 0.0,
+    "deadman": False,
+    "source": "gamepad",
+    "axes": [0.05, -0.02, 0.0, 1.0],  # raw: before the deadzone (and a throttle at full)
+    "buttons": [False, True],
+}
+
+
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory, params: RobotParams) -> tuple[Path, Spy]:
     """A short simulated run: HOLD, a click on a tag (SERVO), an E-STOP; ticked by hand."""
@@ -56,6 +67,7 @@ def recorded(tmp_path_factory, params: RobotParams) -> tuple[Path, Spy]:
     path = tmp_path_factory.mktemp("rec") / "run.mcap"
     spy = Spy(SessionWriter(path, params, session_metadata(params, scenario, cams, "test")))
     loop.recorder = spy
+    loop.submit(parse_command(PAD_INPUT))  # a gamepad at rest, deadman released: no motion
     for _ in range(3):
         loop.tick()
     tag = loop.snapshot().telemetry["detections"][0]
@@ -106,6 +118,9 @@ def test_recording_holds_what_the_loop_produced(recorded) -> None:
     meta = info(path).metadata
     assert meta["scenario"] == "static" and json.loads(meta["cameras_json"])["inner"]
     assert verify(path) == []
+    ((_, pad),) = load(path, "/operator/input")  # the raw gamepad, as the page read it
+    assert pad["source"] == "gamepad" and pad["axes"] == PAD_INPUT["axes"]
+    assert pad["buttons"] == [False, True] and pad["deadman"] is False
 
 
 def test_every_message_matches_its_schema_and_verify_says_what_is_wrong(recorded, tmp_path) -> None:

@@ -181,16 +181,19 @@ function teleopInput() {
                 y: (k.has("ArrowUp") ? 1 : 0) - (k.has("ArrowDown") ? 1 : 0),
                 insertion: (k.has("w") ? 1 : 0) - (k.has("s") ? 1 : 0),
                 extension: (k.has("e") ? 1 : 0) - (k.has("d") ? 1 : 0),
-                deadman: k.has("Control") || state.deadmanButton };
+                deadman: k.has("Control") || state.deadmanButton,
+                source: state.deadmanButton ? "screen" : "keyboard" };
   if (state.jog) return { type: "teleop", x: 0, y: 0, insertion: 0, extension: 0, ...state.jog,
                           deadman: true, speed: Number($("speed").value),
-                          steering_mode: Number($("steer").value) };
+                          steering_mode: Number($("steer").value), source: "screen" };
   const padMoved = pad && Math.abs(pad.x) + Math.abs(pad.y) + Math.abs(pad.insertion) + Math.abs(pad.extension) > 0;
   const src = pad && (pad.deadman || padMoved) ? pad : key;
   const clamp = (v) => Math.max(-1, Math.min(1, v || 0));
+  const raw = src === pad ? { axes: pad.axes, buttons: pad.buttons } : {};
   return { type: "teleop", x: clamp(src.x), y: clamp(src.y), insertion: clamp(src.insertion),
            extension: clamp(src.extension || 0), deadman: !!src.deadman,
-           speed: Number($("speed").value), steering_mode: Number($("steer").value) };
+           speed: Number($("speed").value), steering_mode: Number($("steer").value),
+           source: src.source, ...raw };
 }
 
 function frame(now) {

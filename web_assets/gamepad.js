@@ -90,7 +90,9 @@ function readGamepad() {
   const dm = p.buttons[m.deadman];
   if (padState.learning) return { x: 0, y: 0, insertion: 0, extension: 0, deadman: false };  // no motion while mapping
   return { x: axis("x"), y: -axis("y"), insertion: -axis("ins"), extension: -axis("ext"),
-           deadman: !!(dm && dm.pressed) };
+           deadman: !!(dm && dm.pressed), source: "gamepad",
+           axes: p.axes.slice(0, 16).map((v) => Math.max(-1, Math.min(1, Number(v) || 0))),
+           buttons: p.buttons.slice(0, 32).map((b) => !!b.pressed) };
 }
 
 function setupGamepadPanel() {

@@ -72,6 +72,10 @@ class Teleop(_Msg):
     deadman: bool = False
     speed: Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)] = 0.5
     steering_mode: Literal[1, 2] = 2
+    # where the input came from, and a gamepad's raw state (for the session record)
+    source: Literal["gamepad", "keyboard", "screen"] | None = None
+    axes: Annotated[list[Unit], Field(max_length=16)] | None = None
+    buttons: Annotated[list[bool], Field(max_length=32)] | None = None
 
 
 class Aux(_Msg):

@@ -65,8 +65,8 @@ async def send_stream(
         while True:
             while client.outbox:
                 await socket.send_text(json.dumps(client.outbox.popleft()))
-            replay = client.replay
-            snap = loop.snapshot() if replay is None else replay.snapshot()
+            replay = client.replay  # a replay reads its file: off the event loop
+            snap = loop.snapshot() if replay is None else await asyncio.to_thread(replay.snapshot)
             if replay is not source:  # switched between live and replay: send everything
                 source, seq, jseq = replay, -1, {}
             if snap.seq != seq:
