@@ -43,8 +43,11 @@ def _has_control(page) -> None:
 
 
 def _canvas(page, sel: str = "#cam-inner") -> np.ndarray:
+    # the camera canvases show their image through a bitmaprenderer: copy it to read it
     data = page.evaluate(f"""() => {{ const c = document.querySelector('{sel}');
-        return Array.from(c.getContext('2d').getImageData(0, 0, c.width, c.height).data
+        const copy = document.createElement('canvas'); copy.width = c.width;
+        copy.height = c.height; copy.getContext('2d').drawImage(c, 0, 0);
+        return Array.from(copy.getContext('2d').getImageData(0, 0, c.width, c.height).data
         .filter((_, i) => i % 97 === 0)); }}""")
     return np.array(data, float)
 

@@ -2,8 +2,9 @@
 // Plain JS, no build step. Talks to the backend over one WebSocket (/ws).
 "use strict";
 
-const state = { tel: null, images: {}, cfg: null, ws: null, deadmanButton: false, keys: new Set(),
-                drawing: null, lastTeleopSent: 0, dirty: new Set(), statusDrawn: 0, received: 0 };
+// fresh: decoded frames not yet shown; overlayDirty: the inner overlay needs redrawing
+const state = { tel: null, fresh: {}, cfg: null, ws: null, deadmanButton: false, keys: new Set(),
+                drawing: null, lastTeleopSent: 0, overlayDirty: false, statusDrawn: 0, received: 0 };
 const STATUS_PERIOD_MS = 100;  // the status table and plot: 10 Hz is as fast as anyone reads
 const $ = (id) => document.getElementById(id);
 // text from the server (event texts quote what clients sent) is never markup
@@ -31,7 +32,7 @@ function connect() {
     if (typeof ev.data === "string") {
       const msg = JSON.parse(ev.data);
       if (msg.type === "telemetry") {
-        state.tel = msg; CAMS.forEach((c) => state.dirty.add(c)); onTelemetry(msg); renderLease(msg.lease);
+        state.tel = msg; state.overlayDirty = true; onTelemetry(msg); renderLease(msg.lease);
       }
       else if (msg.type === "error") { addEvent(`error: ${msg.error}`); }
       else if (msg.type === "lease_lost") { alert(`${msg.by} took over control of the robot`); }
@@ -51,20 +52,27 @@ function connect() {
     } finally {  // decoded (or not decodable): the server may send the next one
       send({ type: "frames_ack", received: ++state.received });
     }
-    if (state.images[cam]) state.images[cam].close();
-    state.images[cam] = bitmap;
-    state.dirty.add(cam);
+    if (state.fresh[cam]) state.fresh[cam].close();  // decoded but never shown: superseded
+    state.fresh[cam] = bitmap;
     state.frames = (state.frames || 0) + 1;
   };
   state.ws = ws;
 }
 
-function drawCamera(cam) {
-  const canvas = $(`cam-${cam}`), ctx = canvas.getContext("2d");
-  const img = state.images[cam];
-  if (img) ctx.drawImage(img, 0, 0, canvas.width, canvas.height);
+// the image goes to its canvas without a copy (bitmaprenderer); the overlay is its own
+// transparent canvas on top, redrawn only when the telemetry or the drawn path changes
+function showImage(cam) {
+  const img = state.fresh[cam];
+  if (!img) return;
+  $(`cam-${cam}`).getContext("bitmaprenderer").transferFromImageBitmap(img);
+  state.fresh[cam] = null;
+}
+
+function drawOverlay() {
+  const canvas = $("ovl-inner"), ctx = canvas.getContext("2d");
+  ctx.clearRect(0, 0, canvas.width, canvas.height);
   const tel = state.tel;
-  if (!tel || cam !== "inner") return;
+  if (!tel) return;
   ctx.lineWidth = 2;
   for (const d of tel.detections || []) {
     ctx.strokeStyle = d.id === tel.target ? "#ff0" : "#0f0";
@@ -89,9 +97,19 @@ function drawCamera(cam) {
   }
 }
 
+// DOM writes only when the text changed: no style and layout work for an unchanged value
+const lastSet = new Map();
+function setIfChanged(el, prop, value) {
+  const key = `${el.id}.${prop}`;
+  if (lastSet.get(key) === value) return;
+  lastSet.set(key, value);
+  el[prop] = value;
+}
+
 function renderStatus() {
   const t = state.tel;
-  const m = $("mode"); m.textContent = t.mode; m.className = `mode ${t.mode}`;
+  setIfChanged($("mode"), "textContent", t.mode);
+  setIfChanged($("mode"), "className", `mode ${t.mode}`);
   const fmt = (v, d = 1) => (v === null || v === undefined ? "-" : Number(v).toFixed(d));
   const rows = [
     ["tracking error", `${fmt(t.error_px)} px / ${fmt(t.error_mm, 2)} mm`],
@@ -102,9 +120,9 @@ function renderStatus() {
     ["illumination", fmt(t.aux.illumination, 2)],
     ["irrigation / suction", `${t.aux.irrigation ? "on" : "off"} / ${t.aux.suction ? "on" : "off"}`],
   ];
-  $("status").innerHTML = rows.map(([k, v]) => `<tr><td>${esc(k)}</td><td>${esc(v)}</td></tr>`).join("");
-  $("events").innerHTML = (t.events || []).slice().reverse()
-    .map((e) => `<li class="${esc(e.kind)}">${e.t.toFixed(1)} s ${esc(e.kind)}: ${esc(e.text)}</li>`).join("");
+  setIfChanged($("status"), "innerHTML", rows.map(([k, v]) => `<tr><td>${esc(k)}</td><td>${esc(v)}</td></tr>`).join(""));
+  setIfChanged($("events"), "innerHTML", (t.events || []).slice().reverse()
+    .map((e) => `<li class="${esc(e.kind)}">${e.t.toFixed(1)} s ${esc(e.kind)}: ${esc(e.text)}</li>`).join(""));
   drawPlot(t.errors || []);
 }
 
@@ -149,7 +167,7 @@ function setupImage() {
     if (ev.button === 0 && ev.shiftKey) state.drawing = [imagePoint(c, ev)];
   });
   c.addEventListener("mousemove", (ev) => {
-    if (state.drawing) { state.drawing.push(imagePoint(c, ev)); state.dirty.add("inner"); }
+    if (state.drawing) { state.drawing.push(imagePoint(c, ev)); state.overlayDirty = true; }
   });
   c.addEventListener("contextmenu", (ev) => {  // right-click: where the target should go
     ev.preventDefault();
@@ -197,8 +215,8 @@ function teleopInput() {
 }
 
 function frame(now) {
-  for (const cam of state.dirty) drawCamera(cam);  // only what changed since the last frame
-  state.dirty.clear();
+  CAMS.forEach(showImage);  // only what changed since the last frame
+  if (state.overlayDirty) { drawOverlay(); state.overlayDirty = false; }
   if (state.tel && state.tel !== state.statusOf && now - state.statusDrawn >= STATUS_PERIOD_MS) {
     renderStatus(); state.statusOf = state.tel; state.statusDrawn = now;
   }

@@ -69,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
     from app.console.config import load_console_config
     from app.console.factory import build_console
     from app.console.scene3d import Scene3D
-    from app.console.server import create_app
+    from app.console.server import UVICORN_OPTIONS, create_app
     from app.console.sessions_api import SessionControl
     from app.console.streams import StreamMonitor
     from sessions.library import SessionLibrary, session_metadata
@@ -122,7 +122,7 @@ def run(args: argparse.Namespace) -> int:
         flush=True,
     )
     try:
-        uvicorn.run(app, host=args.host, port=args.port, log_level="warning", ws_max_size=2**16)
+        uvicorn.run(app, host=args.host, port=args.port, **UVICORN_OPTIONS)
     finally:  # Ctrl-C: uvicorn returns, then the loop holds the robot and everything stops
         console.loop.stop()
         sessions.close()

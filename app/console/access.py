@@ -75,6 +75,11 @@ class AuditLog:
         with self._lock:
             return list(self._entries)
 
+    def tail(self, n: int) -> list[AuditEntry]:
+        """The last ``n`` entries, oldest first (without copying the whole log)."""
+        with self._lock:
+            return list(itertools.islice(reversed(self._entries), n))[::-1]
+
 
 @dataclass
 class RateLimiter:

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from app.console.access import default_origins, make_token
 from app.console.loop import ControlLoop
-from app.console.server import create_app
+from app.console.server import UVICORN_OPTIONS, create_app
 from app.console.sessions_api import SessionControl
 
 # headless, as root and offline (the machine notes: background networking must be off)
@@ -116,7 +116,7 @@ def serving(
         loop, token, viser_url, sessions=sessions, origins=default_origins("127.0.0.1", port)
     )
     server = uvicorn.Server(
-        uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", ws_max_size=2**16)
+        uvicorn.Config(app, host="127.0.0.1", port=port, **UVICORN_OPTIONS)
     )
     thread = threading.Thread(target=server.run, daemon=True)
     if start_loop:

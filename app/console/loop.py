@@ -313,7 +313,7 @@ class ControlLoop:
         telemetry["errors"] = self._errors[-150:]
         telemetry["events"] = [
             {"t": e.t - self._t0, "kind": e.kind, "text": e.text, "client": e.client}
-            for e in [e for e in self.audit.entries()[-60:] if e.kind != "accepted"][-12:]
+            for e in [e for e in self.audit.tail(60) if e.kind != "accepted"][-12:]
         ]
         with self._lock:
             self._snapshot = Snapshot(prev.seq + 1, telemetry, jpeg, jseq, jtime)

@@ -49,6 +49,10 @@ from sessions.jsonio import finite
 
 ASSETS = Path(__file__).resolve().parent.parent.parent / "web_assets"
 SLOW_MESSAGES = ('"replay_', '"record_')  # open files: handled in a worker thread
+# uvicorn's settings for this app: client messages are small (the 64 KiB cap), and no
+# permessage-deflate: JPEG frames do not compress, and deflating 40 of them a second per page
+# costs both ends CPU for nothing
+UVICORN_OPTIONS = {"log_level": "warning", "ws_max_size": 2**16, "ws_per_message_deflate": False}
 
 
 class ErrorReply(BaseModel):
@@ -180,7 +184,7 @@ def create_app(
 
     @api.get("/audit", summary="the latest audit entries")
     def audit(n: int = Query(100, ge=1, le=2000)) -> list[dict]:
-        return [e.__dict__ for e in loop.audit.entries()[-n:]]
+        return [e.__dict__ for e in loop.audit.tail(n)]
 
     app.include_router(api)
     if viser_proxy_port is not None:
