@@ -25,6 +25,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--seconds", type=float, default=20.0, help="--serve: measured duration")
     p.add_argument("--no-scene", action="store_true", help="--serve: without the 3-D scene (viser)")
+    p.add_argument("--clients", type=int, default=3, help="--serve: browser pages")
     p.add_argument(
         "--soak",
         action="store_true",
@@ -52,7 +53,9 @@ def run(args: argparse.Namespace) -> int:
         from app.perf.serve_section import serve_benchmark
 
         extra = ("--params", args.params) if args.params else ()
-        res = serve_benchmark(args.seconds, scene=not args.no_scene, serve_args=extra)
+        if args.clients < 1:
+            raise ValueError("--clients must be at least 1")
+        res = serve_benchmark(args.seconds, args.clients, not args.no_scene, extra)
         if args.json:
             print(json.dumps(res, indent=2))
         else:

@@ -115,9 +115,7 @@ def serving(
     app = create_app(
         loop, token, viser_url, sessions=sessions, origins=default_origins("127.0.0.1", port)
     )
-    server = uvicorn.Server(
-        uvicorn.Config(app, host="127.0.0.1", port=port, **UVICORN_OPTIONS)
-    )
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, **UVICORN_OPTIONS))
     thread = threading.Thread(target=server.run, daemon=True)
     if start_loop:
         loop.start()
