@@ -10,7 +10,7 @@ import urllib.request
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from helpers import serve_process
+from helpers import serve_process, wait_for
 
 from app.console.factory import build_console
 from app.console.harness import api_url, serving
@@ -255,3 +255,22 @@ def test_health_reports_the_loop(console) -> None:
     _tick(console.loop, 3)
     h = client.get("/api/health", headers={"X-Token": "secret"}).json()
     assert h["ticks"] == 3 and h["missed"] == 0 and h["scene_hz"] == 30.0
+
+
+def test_overlay_tags_are_found_off_the_loop_thread(console) -> None:
+    from app.console.overlay import TagOverlay
+
+    image = console.loop.cameras["inner"].grab().image
+    overlay = TagOverlay(console.loop.model)
+    overlay.offer(image)  # not started: inline, as when the loop is ticked by hand
+    inline = overlay.take()
+    assert inline and overlay.take() is None  # each result is taken once
+    overlay.start()
+    try:
+        overlay.offer(np.zeros_like(image))  # superseded before it is searched, or found empty
+        overlay.offer(image)
+        found: list = []
+        assert wait_for(lambda: bool(found.extend(overlay.take() or []) or found), 5)
+    finally:
+        overlay.stop()
+    assert {d.tag_id for d in found} == {d.tag_id for d in inline}

@@ -50,7 +50,8 @@ class TagOverlay:
 
     def take(self) -> list[Detection] | None:
         """The tags found since the last call, or None (nothing new)."""
-        found, self._found = self._found, None
+        with self._cv:
+            found, self._found = self._found, None
         return found
 
     def _run(self) -> None:
@@ -62,6 +63,8 @@ class TagOverlay:
                     return
                 image, self._image = self._image, None
             try:
-                self._found = self._detector.detect(image)
+                found = self._detector.detect(image)
             except Exception:  # an overlay only: a bad frame shows no tags, the loop goes on
-                self._found = []
+                found = []
+            with self._cv:
+                self._found = found
