@@ -1,6 +1,7 @@
-"""What recording a session costs the control loop: tick time with and without the recorder
-attached, interleaved in one run at the real 30 Hz pace (so the writer thread works as it does
-live), and the messages the writer dropped."""
+"""What recording a session costs the control loop: the time the loop spends handing each tick
+to the recorder (measured around that call), tick time with and without the recorder attached,
+interleaved in one run at the real 30 Hz pace (so the writer thread works as it does live),
+and the messages the writer dropped."""
 
 from __future__ import annotations
 
@@ -16,7 +17,9 @@ from servo.scenarios.schema import load_scenario
 from sessions.library import session_metadata
 from sessions.writer import SessionWriter
 
-BLOCK = 15  # ticks per block; blocks alternate recorder on / off
+# ticks per block; blocks alternate recorder on / off. Prime, so that the blocks do not lock
+# onto the loop's own schedules (the sheath camera every 3rd tick, tags every 6th)
+BLOCK = 17
 
 
 def _summary(name: str, samples: list[float]) -> Timing:
@@ -33,6 +36,16 @@ def session_section(params: RobotParams, cycles: int) -> tuple[list[Timing], dic
     n = max(2 * BLOCK, min(cycles, 600))
     on: list[float] = []
     off: list[float] = []
+    handover: list[float] = []
+    record = loop._record
+
+    def timed_record(*args) -> None:  # the loop's own cost of recording: this call
+        t0 = time.perf_counter()
+        record(*args)
+        if loop.recorder is not None:
+            handover.append(time.perf_counter() - t0)
+
+    loop._record = timed_record
     with tempfile.TemporaryDirectory() as tmp:
         meta = session_metadata(params, scenario, cams, "perf")
         writer = SessionWriter(Path(tmp) / "perf.mcap", params, meta)
@@ -53,7 +66,11 @@ def session_section(params: RobotParams, cycles: int) -> tuple[list[Timing], dic
     t_on = _summary("loop tick, recording", on)
     t_off = _summary("loop tick, not recording", off)
     extra = {
-        "recording cost per tick, median [ms]": t_on.median_ms - t_off.median_ms,
+        "recording cost per tick, median [ms]": float(np.median(handover)) * 1e3,
+        "recording cost per tick, p99 [ms]": float(np.percentile(handover, 99)) * 1e3,
+        # means, not medians: a tick's time is a mixture (a sheath frame every 3rd tick, tags
+        # every 6th) whose median sits on a jump; means add up
+        "tick mean, recording minus not [ms]": t_on.mean_ms - t_off.mean_ms,
         "recorder: messages written": float(writer.stats.written),
         "recorder: messages dropped": float(writer.stats.dropped),
         "recorder: MB per minute": size / 2**20 / (len(on) * loop.dt / 60),
