@@ -252,3 +252,14 @@ def test_right_click_sets_the_desired_point(console_url, page) -> None:
     assert loop.mode == "HOLD"  # a right-click starts nothing
     page.click("#desired-centre")
     assert wait_for(lambda: np.allclose(loop.desired, loop.model.centre), 3)
+
+
+def test_perf_serve_runs_end_to_end_for_a_moment() -> None:
+    """The benchmark's plumbing (the console as its own process, a page steering it, the
+    figures read back); its numbers are for `microneuro perf --serve`, not for a test."""
+    from app.perf.serve_section import serve_benchmark
+
+    res = serve_benchmark(seconds=3.0, clients=1)
+    assert res["loop_hz"] > 0 and res["frames_per_s_per_client"] > 0
+    assert res["actuator_travel_mm"] > 0  # the page did steer the robot
+    assert res["internal_errors"] == 0 and res["scene_hz_median"] > 0
