@@ -216,13 +216,13 @@ def test_gamepad_mapping_is_learned_calibrated_and_kept_per_device(console_url, 
     page.click("#pad-centre")
     # learn: the operator is asked to push "up"; this stick reports that on axis 4, positive
     page.click("[data-learn='y']")
-    page.wait_for_timeout(100)  # the rest pose is taken first
+    page.wait_for_function("padState.rest !== null")  # the rest pose is taken first
     page.evaluate("window.__pad.axes[4] = 0.9")
     page.wait_for_function("document.getElementById('map-y').value === '4'")
     assert page.is_checked("#inv-y")  # up must come out as +y: positive raw is inverted
     page.evaluate("window.__pad.axes[4] = 0")
     page.click("[data-learn='dm']")
-    page.wait_for_timeout(100)
+    page.wait_for_function("padState.rest !== null")
     page.evaluate("window.__pad.buttons[7] = { pressed: true, value: 1 }")
     page.wait_for_function("document.getElementById('map-dm').value === '7'")
     time.sleep(0.3)

@@ -188,7 +188,7 @@ def test_a_page_that_acks_frames_has_at_most_the_window_in_flight(console) -> No
     with client.websocket_connect("/ws?token=secret") as ws:
 
         def frames_until_reply() -> list[bytes]:
-            time.sleep(0.3)  # the sender has caught up with the ticks
+            """Frames received until the reply to a marker (messages are handled in order)."""
             ws.send_text('{"type": "no such message"}')  # answered with an error: a marker
             got = []
             while True:
@@ -198,14 +198,23 @@ def test_a_page_that_acks_frames_has_at_most_the_window_in_flight(console) -> No
                 elif json.loads(msg["text"]).get("type") == "error":
                     return got
 
+        def frames(n: int) -> list[bytes]:
+            """Wait for ``n`` frames, then for whatever else comes before a marker's reply."""
+            got = []
+            while len(got) < n:
+                msg = ws.receive()
+                if msg.get("bytes"):
+                    got.append(msg["bytes"])
+            time.sleep(0.3)  # a sender that broke the window would have sent more by now
+            return got + frames_until_reply()
+
         ws.send_text('{"type": "frames_ack", "received": 0}')  # no reply: flow control on
-        time.sleep(0.1)
+        assert frames_until_reply() == []  # the ack is handled; nothing published yet
         _tick(console.loop, 8)  # 8 new inner frames (and sheath ones) published
-        first = frames_until_reply()
+        first = frames(FRAME_WINDOW)
         assert len(first) == FRAME_WINDOW  # the rest skipped, not queued
         ws.send_text(json.dumps({"type": "frames_ack", "received": len(first)}))
-        time.sleep(0.1)
-        second = frames_until_reply()
+        second = frames(1)
         # the next frames are the newest ones, not the ones that were skipped
         assert 1 <= len(second) <= FRAME_WINDOW
         assert second[0] != first[-1]
