@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import base64
 import bisect
+import dataclasses
 import json
 import threading
 import time
@@ -131,10 +132,9 @@ class Replay:
             if i >= 0:
                 frames[cam] = i
         key = (k, tuple(frames.items()))
-        if self._last is not None and self._last[0] == key:
-            snap = self._last[1]
-            snap.telemetry["replay"] = self.status()
-            return snap
+        if self._last is not None and self._last[0] == key:  # a copy: snapshots are read-only
+            snap = self._last[1]  # (and cache their JSON), the status is the clock's now
+            return dataclasses.replace(snap, telemetry={**snap.telemetry, "replay": self.status()})
         tel["errors"] = [e for e in self._errors[max(0, k - 149) : k + 1] if e is not None]
         j = bisect.bisect_right(self._event_ns, ns)
         tel["events"] = [_event(t - self.start_ns, e) for t, e in self._events[max(0, j - 12) : j]]

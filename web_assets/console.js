@@ -130,15 +130,12 @@ function renderStatus() {
 // connect; a held one only by an explicit take-over; a stale one (its holder left) by a click.
 function renderLease(lease) {
   if (!lease) return;
-  const key = JSON.stringify(lease);
-  if (key === state.leaseKey) return;  // unchanged: no DOM work at the telemetry rate
-  state.leaseKey = key;
-  state.lease = lease;
-  const el = $("lease");
-  el.textContent = lease.you ? "you have control" : lease.stale ? "lease stale: take control to re-arm"
-    : lease.holder ? `observer (${lease.holder} has control)` : "no one has control";
-  el.className = `lease ${lease.you ? "you" : "other"}`;
-  $("claim").hidden = lease.you;
+  state.lease = lease;  // at the telemetry rate: DOM writes only on a change
+  setIfChanged($("lease"), "textContent", lease.you ? "you have control"
+    : lease.stale ? "lease stale: take control to re-arm"
+    : lease.holder ? `observer (${lease.holder} has control)` : "no one has control");
+  setIfChanged($("lease"), "className", `lease ${lease.you ? "you" : "other"}`);
+  setIfChanged($("claim"), "hidden", lease.you);
   if (!lease.holder && !lease.stale && !state.autoClaimed) { state.autoClaimed = true; send({ type: "lease_claim" }); }
 }
 
@@ -206,10 +203,9 @@ function teleopInput() {
                           steering_mode: Number($("steer").value), source: "screen" };
   const padMoved = pad && Math.abs(pad.x) + Math.abs(pad.y) + Math.abs(pad.insertion) + Math.abs(pad.extension) > 0;
   const src = pad && (pad.deadman || padMoved) ? pad : key;
-  const clamp = (v) => Math.max(-1, Math.min(1, v || 0));
   const raw = src === pad ? { axes: pad.axes, buttons: pad.buttons } : {};
-  return { type: "teleop", x: clamp(src.x), y: clamp(src.y), insertion: clamp(src.insertion),
-           extension: clamp(src.extension || 0), deadman: !!src.deadman,
+  return { type: "teleop", x: unitRange(src.x), y: unitRange(src.y), insertion: unitRange(src.insertion),
+           extension: unitRange(src.extension || 0), deadman: !!src.deadman,
            speed: Number($("speed").value), steering_mode: Number($("steer").value),
            source: src.source, ...raw };
 }

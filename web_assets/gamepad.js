@@ -10,6 +10,13 @@ const PAD_AXES = ["x", "y", "ins", "ext"];  // the panel's inputs map-x, map-y, 
 const PAD_PROMPTS = { x: "right", y: "up", ins: "forward (insert)", ext: "forward (extend)" };
 const padState = { id: null, learning: null, rest: null, centre: [], shown: 0 };
 
+function unitRange(v) { return Math.max(-1, Math.min(1, Number(v) || 0)); }
+
+function firstPad() {
+  const pads = navigator.getGamepads ? Array.from(navigator.getGamepads()).filter(Boolean) : [];
+  return pads[0] || null;
+}
+
 function padKey(id) { return `microneuro.pad.${id}`; }
 
 function padMapping() {
@@ -73,32 +80,31 @@ function showPad(p, now) {
 
 // the mapped gamepad input (camera frame, -1..1), or null without a gamepad
 function readGamepad() {
-  const pads = navigator.getGamepads ? Array.from(navigator.getGamepads()).filter(Boolean) : [];
-  if (!pads.length) { $("gamepad").textContent = "No gamepad"; padState.id = null; return null; }
-  const p = pads[0];
+  const p = firstPad();
+  if (!p) { $("gamepad").textContent = "No gamepad"; padState.id = null; return null; }
   if (p.id !== padState.id) { padState.id = p.id; loadPadMapping(p.id); $("gamepad").textContent = `${p.id}`; }
   learnStep(p);
   showPad(p, performance.now());
+  if (padState.learning) return { x: 0, y: 0, insertion: 0, extension: 0, deadman: false };  // no motion while mapping
   const m = padMapping();
   const axis = (f) => {
     const i = m[f];
     if (!(i >= 0) || i >= p.axes.length) return 0;  // unmapped (-1) or not on this device
-    const v = Math.max(-1, Math.min(1, (p.axes[i] || 0) - (m.centre[i] || 0)));
+    const v = unitRange((p.axes[i] || 0) - (m.centre[i] || 0));
     if (Math.abs(v) < m.deadzone) return 0;
     return m[`inv_${f}`] ? -v : v;
   };
   const dm = p.buttons[m.deadman];
-  if (padState.learning) return { x: 0, y: 0, insertion: 0, extension: 0, deadman: false };  // no motion while mapping
   return { x: axis("x"), y: -axis("y"), insertion: -axis("ins"), extension: -axis("ext"),
            deadman: !!(dm && dm.pressed), source: "gamepad",
-           axes: p.axes.slice(0, 16).map((v) => Math.max(-1, Math.min(1, Number(v) || 0))),
+           axes: p.axes.slice(0, 16).map(unitRange),
            buttons: p.buttons.slice(0, 32).map((b) => !!b.pressed) };
 }
 
 function setupGamepadPanel() {
   document.querySelectorAll("[data-learn]").forEach((b) => { b.onclick = () => startLearning(b.dataset.learn); });
   $("pad-centre").onclick = () => {
-    const p = navigator.getGamepads ? Array.from(navigator.getGamepads()).filter(Boolean)[0] : null;
+    const p = firstPad();
     if (!p) return;
     padState.centre = p.axes.slice();
     $("pad-learn").textContent = "rest centres set";

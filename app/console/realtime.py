@@ -33,7 +33,7 @@ def prioritise_this_thread(fifo_priority: int, nice: int) -> str:
         try:  # pid 0: the calling thread on Linux
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo_priority))
             return f"SCHED_FIFO priority {fifo_priority}"
-        except (OSError, PermissionError):
+        except OSError:  # PermissionError included
             pass
     try:
         os.setpriority(os.PRIO_PROCESS, 0, nice)

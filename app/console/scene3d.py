@@ -213,7 +213,8 @@ class Scene3D:
                 self.update(with_images=images)
             except Exception:  # the scene is only a view: it must never stop the console
                 pass
-            last_image = t0 if images else last_image
+            if images:
+                last_image = t0
             self._stop.wait(max(0.0, 1.0 / self.rate_hz - (time.monotonic() - t0)))
 
     def start(self) -> None:

@@ -24,7 +24,7 @@ class Snapshot:
     jpeg: dict[str, bytes] = field(default_factory=dict)
     jpeg_seq: dict[str, int] = field(default_factory=dict)
     jpeg_time: dict[str, float] = field(default_factory=dict)  # capture, wall clock [s]
-    _json: str | None = field(default=None, repr=False, compare=False)
+    _json: str | None = field(default=None, init=False, repr=False, compare=False)
 
     def telemetry_json(self) -> str:
         """The telemetry message as JSON text, encoded once for all the clients."""
