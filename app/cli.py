@@ -10,15 +10,28 @@ from collections.abc import Sequence
 from app.commands import (
     bench,
     calibrate,
+    controller,
     demo,
     params_cmd,
     perf,
     serve,
     sessions_cmd,
     virtual_robot,
+    web,
 )
 
-COMMANDS = (bench, calibrate, demo, params_cmd, perf, serve, sessions_cmd, virtual_robot)
+COMMANDS = (
+    bench,
+    calibrate,
+    controller,
+    demo,
+    params_cmd,
+    perf,
+    serve,
+    sessions_cmd,
+    virtual_robot,
+    web,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

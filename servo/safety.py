@@ -23,6 +23,11 @@ class SafeCommand:
     held: bool  # the input was unusable; q is the hold position
     limited: np.ndarray  # (8,) bool: the actuator was clamped (position, bend or rate)
     reasons: tuple[str, ...] = field(default=())
+    # how far the position and bend limits pulled the command back, largest actuator [m]
+    # (rate limits excluded): a controller winding up against a limit shows here, a request
+    # that rounds onto a limit it is already at (e.g. 1e-7 rad of bend asked of an endoscope
+    # with no extension, which cannot bend at all) does not
+    limit_clip_m: float = 0.0
 
 
 @dataclass
@@ -48,7 +53,9 @@ class SafetyLayer:
         q_now = np.asarray(q_now, float)
         q_cmd = np.asarray(q_cmd, float)
         if q_cmd.shape != (8,) or not np.all(np.isfinite(q_cmd)) or not np.isfinite(dt):
-            return SafeCommand(q_now.copy(), True, np.ones(8, bool), ("non-finite command",))
+            return SafeCommand(
+                q_now.copy(), True, np.ones(8, bool), ("non-finite command",), float("inf")
+            )
         reasons = []
         # zero-sum cables (inextensible backbone) and the bend limits, via the linear coords
         xi = K.xi_from_q(q_cmd, self.params)
@@ -69,6 +76,7 @@ class SafetyLayer:
                     q_box[sl] = q[sl] * (bound / peak)
             limited |= q_box != q
             q = q_box
+        limit_clip_m = float(np.max(np.abs(q - q_cmd)))
         # rate limit: scale the whole step, which keeps its direction and the zero-sum cables
         step = self.params.qdot_max * self.rate_scale * max(dt, 0.0)
         delta = q - q_now
@@ -87,8 +95,9 @@ class SafetyLayer:
                     True,
                     np.ones(8, bool),
                     (*reasons, "camera would leave the workspace box"),
+                    limit_clip_m,
                 )
-        return SafeCommand(q, False, limited, tuple(reasons))
+        return SafeCommand(q, False, limited, tuple(reasons), limit_clip_m)
 
     def _box_distance(self, q: np.ndarray) -> float:
         cam = K.camera_pose(K.configuration(q, self.params), self.params)[:3, 3]

@@ -9,13 +9,14 @@ on a failed solve, the command is the current setpoint (hold).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from robot.params import RobotParams
 from servo.camera.model import CameraModel
-from servo.controllers.base import ServoInput, SolveStatus
+from servo.controllers.base import ServoController, ServoInput, SolveStatus
 from servo.controllers.ibvs import AdaptiveGain, IBVSController
 from servo.controllers.mpc import MPCSettings, VisualMPC
 from servo.estimator import JacobianEstimator
@@ -29,29 +30,36 @@ ROI_HALF_PX = 90
 MM = 1e-3
 
 
-def make_controller(scenario: Scenario, kind: str | None = None) -> IBVSController | VisualMPC:
+def _ibvs(scenario: Scenario) -> ServoController:
     c = scenario.controller
-    kind = kind or c.kind
-    if kind == "ibvs":
-        gain = (
-            AdaptiveGain(c.gain_at_zero_per_s, c.gain_per_s, 0.05)
-            if c.adaptive_gain
-            else c.gain_per_s
-        )
-        return IBVSController(gain=gain)
-    if kind == "mpc":
-        settings = MPCSettings(
-            horizon=c.horizon,
-            q_weight=tuple(c.q_weight),
-            r_weight=c.r_weight,
-            rate_weight=c.rate_weight,
-            insertion_weight=c.insertion_weight,
-            reference_time_s=c.reference_time_s,
-        )
-        return VisualMPC(
-            2 if scenario.features == "centre" else 8, settings, camera_box=c.camera_box
-        )
-    raise ValueError(f"unknown controller {kind!r} (mpc or ibvs)")
+    gain = (
+        AdaptiveGain(c.gain_at_zero_per_s, c.gain_per_s, 0.05) if c.adaptive_gain else c.gain_per_s
+    )
+    return IBVSController(gain=gain)
+
+
+def _mpc(scenario: Scenario) -> ServoController:
+    c = scenario.controller
+    settings = MPCSettings(
+        horizon=c.horizon,
+        q_weight=tuple(c.q_weight),
+        r_weight=c.r_weight,
+        rate_weight=c.rate_weight,
+        insertion_weight=c.insertion_weight,
+        reference_time_s=c.reference_time_s,
+    )
+    return VisualMPC(2 if scenario.features == "centre" else 8, settings, camera_box=c.camera_box)
+
+
+# name -> factory from the scenario's [controller] table: a new controller is one entry
+CONTROLLERS: dict[str, Callable[[Scenario], ServoController]] = {"ibvs": _ibvs, "mpc": _mpc}
+
+
+def make_controller(scenario: Scenario, kind: str | None = None) -> ServoController:
+    kind = kind or scenario.controller.kind
+    if kind not in CONTROLLERS:
+        raise ValueError(f"unknown controller {kind!r} ({' or '.join(CONTROLLERS)})")
+    return CONTROLLERS[kind](scenario)
 
 
 @dataclass(frozen=True)
@@ -69,6 +77,7 @@ class ServoStep:
     predicted_q: np.ndarray | None = None  # (Np, 8) the controller's planned setpoints
     requested: np.ndarray | None = None  # (8,) the controller's setpoint before the safety layer
     jacobian_weight: float | None = None  # w of eq. (jhat) when blending, else None
+    limit_clip_m: float = 0.0  # how far the position and bend limits pulled it back [m]
 
 
 @dataclass
@@ -190,8 +199,7 @@ class VisualServo:
             )
         )
         safe = self.safety.filter(hold, hold + out.dq, dt)
-        if isinstance(self.controller, VisualMPC):
-            self.controller.applied(safe.q - hold, jac)
+        self.controller.applied(safe.q - hold, jac)
         predicted = None
         if out.predicted is not None:
             predicted = out.predicted.reshape(len(out.predicted), -1, 2).mean(axis=1)
@@ -209,6 +217,7 @@ class VisualServo:
             None if out.predicted_dq is None else hold + out.predicted_dq,
             hold + out.dq,
             self.estimator.weight if self.estimator.mode == "blend" else None,
+            safe.limit_clip_m,
         )
 
     def in_output_box(self, image_points: np.ndarray) -> bool:

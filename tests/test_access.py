@@ -13,10 +13,8 @@ from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, invariant, precondition, rule
 from starlette.websockets import WebSocketDisconnect
 
-from app.console.config import load_console_config
-from app.console.dispatch import Dispatcher
 from app.console.factory import build_console
-from app.console.server import create_app
+from app.console.harness import local_app, local_dispatcher
 from robot.params import RobotParams, load
 from servo.scenarios.schema import load_scenario
 
@@ -31,7 +29,7 @@ def console(params: RobotParams):
 
 @pytest.fixture()
 def client(console) -> TestClient:
-    return TestClient(create_app(console.loop, TOKEN, origins={ORIGIN}))
+    return TestClient(local_app(console.loop, TOKEN, origins={ORIGIN}))
 
 
 def _until(ws, kind: str, n: int = 400) -> dict:
@@ -112,7 +110,7 @@ def test_observer_cannot_command_takeover_is_announced(client, console) -> None:
         a.send_text('{"type": "hold"}')
         assert "observer" in _until(a, "error")["error"]
     # b (the holder) disconnected: the lease is stale, the robot holds until re-armed
-    lease = client.app.state.dispatcher.lease
+    lease = client.app.state.dispatcher.link.gate.lease
     assert lease.stale
     loop.tick()
     texts = [e.text for e in loop.audit.entries()]
@@ -132,7 +130,7 @@ def test_rest_observer_is_refused_with_409(client, console) -> None:
 
 
 def test_rate_limit_spares_estop(console) -> None:
-    d = Dispatcher(console.loop, None, load_console_config().access)
+    d = local_dispatcher(console.loop)
     c = d.connect()
     d.handle({"type": "lease_claim"}, c)
     replies = [d.handle({"type": "desired", "x": 10, "y": 10}, c) for _ in range(400)]
@@ -142,7 +140,7 @@ def test_rate_limit_spares_estop(console) -> None:
 
 
 def test_audit_entries_are_ordered_and_attributed(console) -> None:
-    d = Dispatcher(console.loop, None, load_console_config().access)
+    d = local_dispatcher(console.loop)
     c = d.connect()
     d.handle({"type": "hold"}, c)  # refused: no lease
     d.handle({"type": "lease_claim"}, c)
@@ -165,7 +163,7 @@ class LeaseProtocol(RuleBasedStateMachine):
         super().__init__()
         self.console = build_console(PARAMS, load_scenario("static"))
         self.loop = self.console.loop
-        self.d = Dispatcher(self.loop, None, load_console_config().access)
+        self.d = local_dispatcher(self.loop)
         self.clients = []
         self.estopped = False
         self.sent = 0  # setpoints sent to the driver
@@ -178,7 +176,7 @@ class LeaseProtocol(RuleBasedStateMachine):
         driver.command = counted
 
     def _tick(self) -> None:
-        lease = self.d.lease
+        lease = self.d.link.gate.lease
         unleased = lease.holder is None or lease.stale
         sent = self.sent
         self.loop.tick()
@@ -240,7 +238,7 @@ class LeaseProtocol(RuleBasedStateMachine):
     def reset(self, k: int) -> None:
         c = self.clients[k % len(self.clients)]
         ok = self.d.handle({"type": "reset"}, c)["type"] == "ack"
-        holder = self.d.lease.holder == c.id and not self.d.lease.stale
+        holder = self.d.link.gate.lease.holder == c.id and not self.d.link.gate.lease.stale
         assert ok == holder  # reset only from the lease holder
         if ok:
             self.estopped = False
@@ -254,7 +252,7 @@ class LeaseProtocol(RuleBasedStateMachine):
 
     @invariant()
     def at_most_one_controller(self) -> None:
-        status = [self.d.lease.status(c.id)["you"] for c in self.clients]
+        status = [self.d.link.gate.lease.status(c.id)["you"] for c in self.clients]
         assert sum(status) <= 1
 
 
@@ -282,13 +280,16 @@ def test_viser_through_the_authenticated_proxy(console) -> None:
     from websockets.sync.client import connect
 
     from app.console.harness import free_port
+    from app.console.link import LocalLink
     from app.console.scene3d import Scene3D
 
     loop = console.loop
-    scene = Scene3D(loop, loop.params, console.robot.plant, console.world, port=free_port())
+    scene = Scene3D(
+        LocalLink(loop), loop.params, console.world, loop.config.scene, port=free_port()
+    )
     port = free_port()
     origin = f"http://127.0.0.1:{port}"
-    app = create_app(loop, TOKEN, origins={origin}, viser_proxy_port=scene.port)
+    app = local_app(loop, TOKEN, origins={origin}, viser_proxy_port=scene.port)
     server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()
@@ -316,7 +317,7 @@ def test_viser_through_the_authenticated_proxy(console) -> None:
 
 
 def test_scene_images_toggle_needs_the_lease(console) -> None:
-    d = Dispatcher(console.loop, None, load_console_config().access)
+    d = local_dispatcher(console.loop)
     a, b = d.connect(), d.connect()
     d.handle({"type": "lease_claim"}, a)
     assert d.handle({"type": "scene_images", "on": False}, b)["type"] == "error"

@@ -6,18 +6,19 @@ from __future__ import annotations
 import json
 import random
 import time
+import urllib.request
 
 import schemathesis
 from hypothesis import HealthCheck, settings
 
 from app.console.factory import build_console
-from app.console.server import create_app
+from app.console.harness import local_app
 from robot.params import load
 from servo.scenarios.schema import load_scenario
 
 TOKEN = "fuzz-token"
 CONSOLE = build_console(load(), load_scenario("static"))
-APP = create_app(CONSOLE.loop, TOKEN, origins=set())
+APP = local_app(CONSOLE.loop, TOKEN, origins=set())
 schema = schemathesis.openapi.from_asgi("/openapi.json", APP)
 
 
@@ -65,18 +66,17 @@ def _random_message(rng: random.Random) -> str:
 
 
 def test_ten_thousand_random_messages_with_the_loop_at_rate() -> None:
+    """Against ``microneuro serve`` as deployed: the controller in its own process misses
+    nothing while the web process validates 1,000 random messages a second."""
     from websockets.sync.client import connect
 
-    from app.console.harness import serving
+    from app.console.harness import api_url, serve_process
 
-    console = build_console(load(), load_scenario("static"))
-    loop = console.loop
     rng = random.Random(7)
-    with serving(loop) as url:
+    with serve_process("--scenario", "static") as (_, url):
         base, _, query = url.partition("?")
         ws_url = base.replace("http://", "ws://") + "ws?" + query
-        time.sleep(1.0)
-        ticks0, missed0 = loop.ticks, loop.missed
+        health0 = _json(api_url(url, "health"))
         replies = 0
         with connect(ws_url, origin=base.rstrip("/"), max_size=2**22) as ws:
             t0 = time.monotonic()
@@ -88,8 +88,15 @@ def test_ten_thousand_random_messages_with_the_loop_at_rate() -> None:
                 msg = ws.recv(timeout=10)
                 if isinstance(msg, str) and json.loads(msg)["type"] in ("ack", "error"):
                     replies += 1
-        ticks, missed = loop.ticks - ticks0, loop.missed - missed0
+        health = _json(api_url(url, "health"))
+        audit = _json(api_url(url, "audit") + "&n=2000")
+    ticks, missed = health["ticks"] - health0["ticks"], health["missed"] - health0["missed"]
     assert replies == 10_000  # every message answered
-    assert missed <= 0.01 * ticks, f"{missed} of {ticks} ticks late"
-    internal = [e for e in loop.audit.entries() if "internal error" in e.text]
-    assert not internal
+    assert missed <= 0.005 * ticks, f"{missed} deadlines missed in {ticks} ticks"
+    assert health["internal_errors"] == 0
+    assert not [e for e in audit if "internal error" in e["text"]]
+
+
+def _json(url: str):
+    with urllib.request.urlopen(url, timeout=10) as r:
+        return json.loads(r.read())

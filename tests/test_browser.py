@@ -123,26 +123,28 @@ def test_gamepad_without_deadman_moves_nothing(console_url, page) -> None:
 
 def test_replay_seek_changes_the_image_and_the_3d_pose(page, tmp_path) -> None:
     from app.console.harness import free_port
+    from app.console.link import LocalLink
     from app.console.scene3d import Scene3D
-    from app.console.sessions_api import SessionControl
+    from app.console.sessions_api import Recording, Replays
     from sessions.library import SessionLibrary
 
     params, scenario = load(), load_scenario("static")
     console = build_console(params, scenario)
     loop = console.loop
-    sessions = SessionControl(loop, SessionLibrary(tmp_path), lambda note: {"scenario": "static"})
-    scene = Scene3D(loop, params, console.robot.plant, console.world, port=free_port())
-    scene.replay_source = sessions.active_replay
+    recording = Recording(loop, SessionLibrary(tmp_path), lambda note: {"scenario": "static"})
+    replays = Replays(recording.library)
+    scene = Scene3D(LocalLink(loop), params, console.world, loop.config.scene, port=free_port())
+    scene.replay_source = replays.active_replay
     try:
-        with serving(loop, sessions=sessions) as url:
+        with serving(loop, recording=recording, replays=replays) as url:
             assert wait_for(lambda: len(_telemetry(loop).get("detections", [])) == 6, 10)
-            sessions.start("replay test")
+            recording.start("replay test")
             tag = _telemetry(loop)["detections"][0]
             loop.submit(
                 parse_command({"type": "click", "x": tag["centre"][0], "y": tag["centre"][1]})
             )
             time.sleep(2.5)  # the robot servos: the image and the pose change
-            sessions.stop()
+            recording.stop()
             loop.submit(parse_command({"type": "hold"}))
             assert wait_for(lambda: loop.mode == "HOLD", 3)
             page.goto(url)

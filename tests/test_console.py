@@ -13,9 +13,8 @@ from fastapi.testclient import TestClient
 from helpers import serve_process, wait_for
 
 from app.console.factory import build_console
-from app.console.harness import api_url, serving
+from app.console.harness import api_url, local_app, local_dispatcher, serving
 from app.console.messages import CommandError, parse_command
-from app.console.server import create_app
 from robot.params import RobotParams
 from servo.scenarios.schema import load_scenario
 
@@ -118,7 +117,7 @@ def test_teleop_needs_the_deadman(console) -> None:
 
 
 def test_rest_and_websocket(console) -> None:
-    client = TestClient(create_app(console.loop, "secret"), headers={"X-Token": "secret"})
+    client = TestClient(local_app(console.loop, "secret"), headers={"X-Token": "secret"})
     console.loop.tick()
     assert client.get("/").status_code == 200
     assert "MicroNeuro" in client.get("/").text
@@ -184,7 +183,7 @@ def test_aux_commands_reach_the_driver_and_the_image(console) -> None:
 def test_a_page_that_acks_frames_has_at_most_the_window_in_flight(console) -> None:
     from app.console.dispatch import FRAME_WINDOW
 
-    client = TestClient(create_app(console.loop, "secret"))
+    client = TestClient(local_app(console.loop, "secret"))
     with client.websocket_connect("/ws?token=secret") as ws:
 
         def frames_until_reply() -> list[bytes]:
@@ -235,12 +234,11 @@ def test_the_loop_thread_asks_for_real_time_scheduling(console) -> None:
 
 def test_the_scene_yields_when_pages_fall_behind_the_camera_stream(console) -> None:
     """StreamMonitor: the slowest page that acks frames must get 90 % of the new ones."""
-    from app.console.dispatch import Dispatcher
     from app.console.streams import StreamMonitor
 
     loop = console.loop
-    dispatcher = Dispatcher(loop, None, loop.config.access)
-    monitor = StreamMonitor(loop, dispatcher)
+    dispatcher = local_dispatcher(loop)
+    monitor = StreamMonitor(dispatcher.link, dispatcher)
     fast, slow = dispatcher.connect(), dispatcher.connect()
     dispatcher.connect()  # a page without flow control (it gets every frame): not counted
     fast.frames_acked = slow.frames_acked = 0
@@ -258,7 +256,7 @@ def test_the_scene_yields_when_pages_fall_behind_the_camera_stream(console) -> N
 
 def test_health_reports_the_loop(console) -> None:
     client = TestClient(
-        create_app(console.loop, "secret", scene_rate=lambda: 30.0), headers={"X-Token": "s"}
+        local_app(console.loop, "secret", scene_rate=lambda: 30.0), headers={"X-Token": "s"}
     )
     assert client.get("/api/health").status_code == 401
     _tick(console.loop, 3)

@@ -12,7 +12,7 @@ from app.cli import main
 from app.perf.servo_sections import _example_input, naive_opti_step
 from robot import kinematics as K
 from robot.params import RobotParams
-from servo.controllers.base import ServoInput
+from servo.controllers.base import ComputeBudget, ServoInput
 from servo.controllers.ibvs import AdaptiveGain, IBVSController
 from servo.controllers.mpc import VisualMPC
 from servo.safety import SafetyLayer
@@ -23,6 +23,7 @@ from servo.scenarios.schema import ScenarioError, load_scenario, shipped
 def test_qp_solution_matches_an_independent_solver(params: RobotParams) -> None:
     inp = _example_input(params)
     mpc = VisualMPC(2)
+    mpc.budget = mpc.budget.simulated()  # the numbers, not this machine's load, are tested
     mpc.reset(inp.features)
     qp = mpc.qp(inp)
     out = mpc.step(inp)
@@ -66,6 +67,7 @@ def _offset_loop(controller, params: RobotParams, steps: int = 150) -> float:
     plant = inp0.features.copy()
     q = inp0.q.copy()
     controller.reset(plant)  # the model starts where the plant is, then meets the offset
+    controller.budget = controller.budget.simulated()  # a busy machine changes nothing
     for _ in range(steps):
         s = plant + offset
         inp = ServoInput(
@@ -175,3 +177,11 @@ def test_four_corner_features(params: RobotParams) -> None:
     sc = load_scenario("static").model_copy(update={"features": "corners"})
     res = run_scenario(sc, params, "mpc", seed=0, duration_s=5.0, max_trials=1)
     assert res.metrics["terminal_error_px"] < 10.0
+
+
+def test_a_solve_is_late_by_the_clock_on_the_robot_and_by_simulated_time_in_the_bench() -> None:
+    robot = ComputeBudget(0.02)
+    assert robot.late(0.021) and not robot.late(0.019)
+    bench = robot.simulated(0.0015)
+    assert not bench.late(5.0)  # a busy machine changes nothing
+    assert ComputeBudget(0.001).simulated(0.0015).late(0.0)  # a budget below the model: late

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import signal
 import time
 import urllib.request
@@ -15,12 +16,10 @@ from helpers import serve_process
 from mcap.reader import make_reader
 
 from app.cli import main as cli
-from app.console.config import load_console_config
-from app.console.dispatch import Dispatcher
 from app.console.factory import build_console
-from app.console.harness import api_url
+from app.console.harness import api_url, local_dispatcher
 from app.console.messages import parse_command
-from app.console.sessions_api import SessionControl
+from app.console.sessions_api import Recording, Replays
 from robot.params import RobotParams
 from servo.scenarios.schema import load_scenario
 from sessions.library import SessionLibrary, session_metadata
@@ -220,8 +219,7 @@ def test_replay_seeks_plays_and_is_read_only(recorded, params) -> None:
         replay.control(speed=10.0)
     # the console: a client watching a replay cannot command the robot (E-STOP still works)
     console = build_console(params, load_scenario("static"))
-    control = SessionControl(console.loop, SessionLibrary(path.parent), lambda n: {})
-    d = Dispatcher(console.loop, control, load_console_config().access)
+    d = local_dispatcher(console.loop, replays=Replays(SessionLibrary(path.parent)))
     view = d.connect()
     assert d.handle({"type": "replay_open", "file": path.name}, view)["type"] == "ack"
     reply = d.handle({"type": "hold"}, view)
@@ -235,10 +233,10 @@ def test_replay_seeks_plays_and_is_read_only(recorded, params) -> None:
 def test_record_start_stop_note_through_the_dispatcher(tmp_path, params) -> None:
     console = build_console(params, load_scenario("static"))
     loop = console.loop
-    control = SessionControl(
+    control = Recording(
         loop, SessionLibrary(tmp_path), lambda note: {"scenario": "static", "note": note}
     )
-    d = Dispatcher(loop, control, load_console_config().access)
+    d = local_dispatcher(loop, control)
     view = d.connect()
     assert d.handle({"type": "lease_claim"}, view)["type"] == "ack"
     started = d.handle({"type": "record_start", "note": "case 12"}, view)
@@ -279,16 +277,18 @@ def _post(url: str, body: dict) -> dict:
 
 
 def test_kill_9_while_recording_loses_at_most_the_last_second(tmp_path) -> None:
+    """The recorder lives in the controller process: kill -9 it."""
     with serve_process("--scenario", "static", "--record", "--sessions-dir", str(tmp_path)) as (
-        proc,
+        _,
         url,
     ):
         time.sleep(2.0)
         _post(url, {"type": "estop"})  # a mode change: it must survive
         time.sleep(2.0)
+        with urllib.request.urlopen(api_url(url, "health"), timeout=5) as r:
+            pid = json.loads(r.read())["controller_pid"]
         killed_ns = time.time_ns()
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(timeout=10)
+        os.kill(pid, signal.SIGKILL)
     (path,) = tmp_path.glob("*.mcap")
     assert (
         verify(path)[0] in ("no footer: the recording was interrupted",)

@@ -182,13 +182,16 @@ def test_actuator_held_at_its_limit_for_1_s_pauses_servo(console) -> None:
     step = loop.servo.step
 
     def pinned(*args, **kwargs):
-        return dataclasses.replace(step(*args, **kwargs), reasons=("actuator limit",))
+        return dataclasses.replace(
+            step(*args, **kwargs), reasons=("actuator limit",), limit_clip_m=1e-3
+        )
 
     loop.servo.step = pinned
+    loop.watchdogs.limit.persistence.reset()  # pinned from now (the real start may push)
     bound = loop.config.watchdogs.limit_hold_s
     k = ticks_until(loop, lambda: loop.mode == "HOLD", 60)
     assert math.floor(bound / loop.dt) <= k <= within(bound, loop.dt)
-    assert "held at its limit" in alarms(loop)[-1]
+    assert "pushed against its limit" in alarms(loop)[-1]
 
 
 def test_silent_bridge_estops_within_100_ms(params: RobotParams, plant_config: PlantConfig):

@@ -35,7 +35,12 @@ function connect() {
         state.tel = msg; state.overlayDirty = true; onTelemetry(msg); renderLease(msg.lease);
       }
       else if (msg.type === "error") { addEvent(`error: ${msg.error}`); }
-      else if (msg.type === "lease_lost") { alert(`${msg.by} took over control of the robot`); }
+      else if (msg.type === "lease_lost") { addEvent(`${msg.by} took over control of the robot`); }
+      else if (msg.type === "controller") {  // the controller process went down or came back
+        state.controllerDown = !msg.up;
+        addEvent(msg.up ? "controller up" : "CONTROLLER DOWN: nothing can be commanded");
+        if (state.tel) renderStatus();
+      }
       else onReply(msg);
       return;
     }
@@ -108,8 +113,9 @@ function setIfChanged(el, prop, value) {
 
 function renderStatus() {
   const t = state.tel;
-  setIfChanged($("mode"), "textContent", t.mode);
-  setIfChanged($("mode"), "className", `mode ${t.mode}`);
+  const mode = state.controllerDown ? "CONTROLLER DOWN" : t.mode;
+  setIfChanged($("mode"), "textContent", mode);
+  setIfChanged($("mode"), "className", `mode ${state.controllerDown ? "DOWN" : t.mode}`);
   const fmt = (v, d = 1) => (v === null || v === undefined ? "-" : Number(v).toFixed(d));
   const rows = [
     ["tracking error", `${fmt(t.error_px)} px / ${fmt(t.error_mm, 2)} mm`],

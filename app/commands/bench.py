@@ -42,6 +42,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="record each trial as a session file in DIR (replay it with 'serve --sessions-dir')",
     )
     p.add_argument(
+        "--wall-clock",
+        action="store_true",
+        help="judge a solve late by its measured time (default: a simulated compute time, "
+        "so results do not depend on the machine's load)",
+    )
+    p.add_argument(
         "--jobs",
         type=int,
         default=min(2, os.cpu_count() or 1),
@@ -51,9 +57,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def _task(args: tuple) -> ScenarioResult:
-    name, ctrl, seed, jacobian, short, params_path, record = args
+    name, ctrl, seed, jacobian, short, params_path, record, wall_clock = args
     return run_scenario(
-        load_scenario(name), load(params_path), ctrl, seed, jacobian, short, record_dir=record
+        load_scenario(name),
+        load(params_path),
+        ctrl,
+        seed,
+        jacobian,
+        short,
+        record_dir=record,
+        wall_clock=wall_clock,
     )
 
 
@@ -117,7 +130,7 @@ def run(args: argparse.Namespace) -> int:
             if u not in ("analytic", "blend", "broyden"):
                 raise ValueError(f"--jacobian: unknown update {u!r} (analytic, blend, broyden)")
     tasks = [
-        (n, c, seed, u, args.short, args.params, args.record)
+        (n, c, seed, u, args.short, args.params, args.record, args.wall_clock)
         for n in names
         for c in controllers
         for u in updates

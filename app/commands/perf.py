@@ -27,6 +27,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-scene", action="store_true", help="--serve: without the 3-D scene (viser)")
     p.add_argument("--clients", type=int, default=3, help="--serve: browser pages")
     p.add_argument(
+        "--ipc",
+        action="store_true",
+        help="the controller -> web link candidates (zmq, pipe, shared memory) measured",
+    )
+    p.add_argument(
         "--soak",
         action="store_true",
         help="instead: minutes of mixed teleop and servo, 3 clients, injected faults",
@@ -39,6 +44,16 @@ def run(args: argparse.Namespace) -> int:
     if args.cycles < 1:
         raise ValueError("--cycles must be at least 1")
     params = load(args.params)
+    if args.ipc:
+        from app.perf.ipc_section import ipc_benchmark
+
+        res = ipc_benchmark()
+        if args.json:
+            print(json.dumps(res, indent=2))
+        else:
+            for kind, row in res.items():
+                print(f"{kind:5s} " + ", ".join(f"{k} {v:.3f}" for k, v in row.items()))
+        return 0
     if args.soak:
         from app.perf.soak import soak_benchmark
 

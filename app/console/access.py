@@ -35,6 +35,15 @@ def token_ok(given: str | None, token: str) -> bool:
     return given is not None and hmac.compare_digest(given.encode(), token.encode())
 
 
+def pick_token(token: str | None, authorization: str | None, x_token: str | None) -> str | None:
+    """The token a request shows: ``?token=``, ``Authorization: Bearer`` or ``X-Token``."""
+    if token:
+        return token
+    if authorization and authorization.lower().startswith("bearer "):
+        return authorization[7:].strip()
+    return x_token
+
+
 def default_origins(host: str, port: int) -> set[str]:
     """The console's own origins (the page's, as a browser names it)."""
     hosts = {host, "127.0.0.1", "localhost"} if host in ("127.0.0.1", "localhost") else {host}

@@ -43,6 +43,18 @@ class WatchdogConfig(_C):
     tracking_error_max_m: Pos
     tracking_error_time_s: Pos
     limit_hold_s: Pos
+    limit_push_min_m: Pos
+    web_silence_s: Pos
+
+
+class LinkConfig(_C):
+    heartbeat_period_s: Pos
+    heartbeat_priority: Annotated[int, Field(ge=0, le=99)]
+    event_loop_stall_s: Pos
+    controller_silence_s: Pos
+    request_timeout_s: Pos
+    publish_queue: Annotated[int, Field(ge=1, le=1000)]
+    web_restarts_per_minute: Annotated[int, Field(ge=0, le=100)]
 
 
 class AccessConfig(_C):
@@ -56,6 +68,7 @@ class ConsoleConfig(_C):
     scene: SceneConfig
     watchdogs: WatchdogConfig
     access: AccessConfig
+    link: LinkConfig
 
 
 def _merge(base: dict, over: dict) -> dict:

@@ -15,11 +15,16 @@ import urllib.request
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
+
+from fastapi import FastAPI
 
 from app.console.access import default_origins, make_token
+from app.console.dispatch import Dispatcher
+from app.console.link import LocalLink
 from app.console.loop import ControlLoop
 from app.console.server import UVICORN_OPTIONS, create_app
-from app.console.sessions_api import SessionControl
+from app.console.sessions_api import Recording, Replays
 
 # headless, as root and offline (the machine notes: background networking must be off)
 CHROMIUM_ARGS = [
@@ -88,8 +93,70 @@ def serve_process(*extra: str) -> Iterator[tuple[subprocess.Popen, str]]:
         yield proc, url
     finally:
         if proc.poll() is None:
+            proc.terminate()  # serve stops its web process and controller
+            try:
+                proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                proc.kill()  # its children get SIGTERM from the kernel (PR_SET_PDEATHSIG)
+                proc.wait(timeout=10)
+
+
+def _cli(*words: str, **popen: Any) -> subprocess.Popen:
+    root = Path(__file__).resolve().parent.parent.parent
+    return subprocess.Popen(
+        [sys.executable, "-m", "app.cli", *words],
+        cwd=root,
+        env={**os.environ, "PYTHONPATH": str(root)},
+        **popen,
+    )
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=15)
+        except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait(timeout=10)
+
+
+@contextmanager
+def controller_process(ipc_dir: Path, *extra: str) -> Iterator[subprocess.Popen]:
+    """``microneuro controller`` alone (headless) on ``ipc_dir``; yields once it is ready."""
+    proc = _cli("controller", "--ipc", str(ipc_dir), *extra, stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            if line.startswith("controller ready"):
+                break
+        else:
+            raise RuntimeError(f"the controller did not come up (exit code {proc.wait()})")
+        threading.Thread(target=proc.stdout.read, daemon=True).start()  # never fills the pipe
+        yield proc
+    finally:
+        _stop(proc)
+
+
+def start_web_process(ipc_dir: Path, port: int, token: str, *extra: str) -> subprocess.Popen:
+    """``microneuro web`` attached to the controller on ``ipc_dir``; returns once it answers."""
+    proc = _cli(
+        "web",
+        "--ipc",
+        str(ipc_dir),
+        "--port",
+        str(port),
+        "--token",
+        token,
+        "--viser-port",
+        str(free_port()),
+        *extra,
+    )
+    url = f"http://127.0.0.1:{port}/?token={token}"
+    if not wait_for(lambda: _answers(api_url(url, "config")) or proc.poll() is not None, 60, 0.1):
+        _stop(proc)
+        raise RuntimeError("the web process did not come up")
+    return proc
 
 
 def api_url(page_url: str, route: str) -> str:
@@ -98,11 +165,30 @@ def api_url(page_url: str, route: str) -> str:
     return f"{base}api/{route}?{query}"
 
 
+def local_app(
+    loop: ControlLoop,
+    token: str,
+    recording: Recording | None = None,
+    replays: Replays | None = None,
+    **options: Any,
+) -> FastAPI:
+    """The backend over a ``LocalLink``: the controller's parts in this process (tests)."""
+    link = LocalLink(loop, recording)
+    return create_app(link, token, loop.config.access, replays=replays, **options)
+
+
+def local_dispatcher(
+    loop: ControlLoop, recording: Recording | None = None, replays: Replays | None = None
+) -> Dispatcher:
+    return Dispatcher(LocalLink(loop, recording), replays, loop.config.access)
+
+
 @contextmanager
 def serving(
     loop: ControlLoop,
     start_loop: bool = True,
-    sessions: SessionControl | None = None,
+    recording: Recording | None = None,
+    replays: Replays | None = None,
     viser_url: str | None = None,
 ) -> Iterator[str]:
     """The backend for ``loop`` on 127.0.0.1:<free port>; yields the page's URL (with the
@@ -112,8 +198,13 @@ def serving(
 
     port = free_port()
     token = make_token(16)
-    app = create_app(
-        loop, token, viser_url, sessions=sessions, origins=default_origins("127.0.0.1", port)
+    app = local_app(
+        loop,
+        token,
+        recording,
+        replays,
+        viser_url=viser_url,
+        origins=default_origins("127.0.0.1", port),
     )
     server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, **UVICORN_OPTIONS))
     thread = threading.Thread(target=server.run, daemon=True)

@@ -26,7 +26,7 @@ from app.console.messages import Command, EStop, Teleop
 from app.console.operator import CommandHandler
 from app.console.overlay import TagOverlay
 from app.console.realtime import prioritise_this_process, prioritise_this_thread
-from app.console.snapshot import Mode, Recorder, Snapshot
+from app.console.snapshot import BodyFrames, Mode, Recorder, Snapshot
 from app.console.telemetry import build_telemetry, encode_new_frames
 from app.console.watchdogs import Watchdogs
 from robot.driver import RobotDriver, SimulatedRobot
@@ -90,6 +90,10 @@ class ControlLoop:
         self.scheduling = "not started"  # the loop thread's priority, in words
         # called after each new snapshot (e.g. to wake the WebSocket senders); must not block
         self.on_publish: list[Callable[[], None]] = []
+        # () -> time.monotonic() of the web process's last heartbeat, when one is watched
+        # (the controller process; see watchdogs.WebLinkWatchdog)
+        self.web_heartbeat: Callable[[], float] | None = None
+        self.link_state = "not watched"
 
     # ---- the one way in ------------------------------------------------------------------
     def submit(self, command: Command, client: str = "local", lease: int | None = None) -> None:
@@ -111,7 +115,7 @@ class ControlLoop:
 
     @property
     def missed(self) -> int:
-        """Ticks that started later than their deadline."""
+        """Deadlines missed: a tick that starts k periods late misses k of them."""
         return self._missed
 
     def snapshot(self) -> Snapshot:
@@ -156,8 +160,8 @@ class ControlLoop:
                 self.driver.stop()
             next_t += self.dt
             delay = next_t - time.monotonic()
-            if delay < 0:
-                self._missed += 1
+            if delay < 0:  # late by -delay: every period it overran is a missed deadline
+                self._missed += int(-delay // self.dt) + 1
                 next_t = time.monotonic() + cfg.overrun_sleep_s
                 time.sleep(cfg.overrun_sleep_s)  # never a busy loop at real-time priority
             else:
@@ -172,6 +176,7 @@ class ControlLoop:
         if isinstance(self.driver, SimulatedRobot):
             self.driver.advance(self.dt)
         state = self._check_robot(t)
+        self._check_web_link()
         frames = self._grab()
         inner = frames.get("inner")
         step = None
@@ -194,6 +199,15 @@ class ControlLoop:
         if problem is not None and self.mode != "ESTOP":
             self._fault(problem)
         return state
+
+    def _check_web_link(self) -> None:
+        """The web process went silent (killed, frozen): whatever it was driving stops."""
+        if self.web_heartbeat is None:
+            return
+        problem = self.watchdogs.web_link.update(time.monotonic() - self.web_heartbeat())
+        self.link_state = "silent" if problem else "alive"
+        if problem is not None and self.mode in ("TELEOP", "SERVO"):
+            self._pause(problem)
 
     def _fault(self, reason: str) -> None:
         self.enter("ESTOP", reason)
@@ -242,13 +256,13 @@ class ControlLoop:
             "commanded": step.command.tolist(),
             "reasons": list(step.reasons),
         }
-        problem = wd.limit.update(step.reasons, t)
+        problem = wd.limit.update(step.limit_clip_m, t)
         if problem is not None:
             self._pause(problem)
         return step
 
     def _pause(self, reason: str) -> None:
-        """SERVO -> HOLD with an alarm; it resumes only on an operator action."""
+        """SERVO or TELEOP -> HOLD with an alarm; it resumes only on an operator action."""
         self.driver.stop()
         self.enter("HOLD", reason)
         self.event("alarm", reason)
@@ -315,8 +329,12 @@ class ControlLoop:
             {"t": e.t - self._t0, "kind": e.kind, "text": e.text, "client": e.client}
             for e in [e for e in self.audit.tail(60) if e.kind != "accepted"][-12:]
         ]
+        truth = state.truth
+        bodies = None
+        if truth is not None:
+            bodies = BodyFrames(truth.sheath_frames, truth.inner_frames, dict(truth.frames))
         with self._lock:
-            self._snapshot = Snapshot(prev.seq + 1, telemetry, jpeg, jseq, jtime)
+            self._snapshot = Snapshot(prev.seq + 1, telemetry, jpeg, jseq, jtime, bodies)
         for notify in self.on_publish:
             notify()
 

@@ -87,6 +87,7 @@ class Aux(_Msg):
     suction: bool | None = None
 
 
+ROBOT_COMMANDS = (EStop, Reset, Hold, Click, Desired, Path, Teleop, Aux)  # what the loop takes
 Command = Annotated[
     EStop | Reset | Hold | Click | Desired | Path | Teleop | Aux, Field(discriminator="type")
 ]

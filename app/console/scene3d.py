@@ -1,6 +1,7 @@
 """The 3-D scene in viser: the phantom, the robot following the plant's true shape, camera
 frustums with their live images, the targets and the camera-position box. View-only: nothing
-in it commands the robot.
+in it commands the robot. It runs in the web process and reads only the controller's snapshots
+(link.py): the true shape where a simulator publishes one, else the model at the measured q.
 
 The robot is one skinned mesh per body (one bone per ring); each update only moves bones,
 inside ``server.atomic()``, never re-sending the mesh.
@@ -17,11 +18,11 @@ import numpy as np
 import viser
 import viser.transforms as vtf
 
-from app.console.loop import ControlLoop
+from app.console.config import SceneConfig
+from app.console.link import ControllerLink
 from robot import kinematics as K
 from robot.meshes import RobotMesh, default_phantom
 from robot.params import RobotParams
-from robot.plant import Plant
 from servo.scenarios.world import World
 from sessions.replay import Replay
 
@@ -43,19 +44,19 @@ def _wxyz(rot: np.ndarray) -> np.ndarray:
 class Scene3D:
     def __init__(
         self,
-        loop: ControlLoop,
+        link: ControllerLink,
         params: RobotParams,
-        plant: Plant | None,
         world: World,
+        config: SceneConfig,
         host: str = "127.0.0.1",
         port: int = 8080,
     ) -> None:
-        self.loop, self.plant, self.world = loop, plant, world
+        self.link, self.params, self.world = link, params, world
         self.server = viser.ViserServer(host=host, port=port, verbose=False)
         self.port = self.server.get_port()  # viser moves to the next free port silently
         # one ring per notch unit is smooth enough on screen and keeps bone updates cheap
         self.mesh = RobotMesh(params, subdivisions=1)
-        self.config = loop.config.scene
+        self.config = config
         self.rate_hz = self.config.rate_hz  # the current update rate (it yields when congested)
         # () -> whether the pages keep up with the camera stream (streams.StreamMonitor)
         self.keeping_up: Callable[[], bool] = lambda: True
@@ -140,26 +141,24 @@ class Scene3D:
     def _frames(self, replay: Replay | None = None) -> dict[str, np.ndarray]:
         """Ring frames: the plant's true shape live in simulation; the model's shape at the
         measured (or, in replay, recorded) actuators otherwise."""
-        if replay is not None:
-            q = np.asarray(replay.snapshot().telemetry["q"], float)
-        elif self.plant is not None:
-            self.shown_q = self.plant.state.measured_q
-            return self.mesh.ring_frames_plant(self.plant.state)
-        else:
-            q = self.loop.driver.read_state().q
-        self.shown_q = q
-        return self.mesh.ring_frames_phi(K.configuration(q, self.loop.params))
+        snap = self.link.snapshot() if replay is None else replay.snapshot()
+        self.shown_bodies = snap.bodies if replay is None else None
+        q = snap.telemetry.get("q")
+        self.shown_q = np.zeros(8) if q is None else np.asarray(q, float)
+        if self.shown_bodies is not None:
+            return self.mesh.ring_frames_plant(self.shown_bodies)
+        return self.mesh.ring_frames_phi(K.configuration(self.shown_q, self.params))
 
-    def _camera_pose(self, name: str, replay: Replay | None) -> np.ndarray:
-        if replay is None and self.plant is not None:
-            return self.plant.state.frames[f"{name}_camera"]
-        phi = K.configuration(self.shown_q, self.loop.params)
-        return K.camera_pose(phi, self.loop.params, name)
+    def _camera_pose(self, name: str) -> np.ndarray:
+        if self.shown_bodies is not None:
+            return self.shown_bodies.frames[f"{name}_camera"]
+        phi = K.configuration(self.shown_q, self.params)
+        return K.camera_pose(phi, self.params, name)
 
     def update(self, with_images: bool) -> None:
         replay = self.replay_source()
         frames = self._frames(replay)
-        snap = self.loop.snapshot() if replay is None else replay.snapshot()
+        snap = self.link.snapshot() if replay is None else replay.snapshot()
         with self.server.atomic():
             for body, (handle, _) in self.bones.items():
                 f = frames[body]
@@ -182,7 +181,7 @@ class Scene3D:
             elif self.predicted is not None:
                 self.predicted.visible = False
             for name, fr in self.frustums.items():
-                pose = self._camera_pose(name, replay)
+                pose = self._camera_pose(name)
                 fr.wxyz, fr.position = _wxyz(pose[:3, :3]), pose[:3, 3]
                 jpeg = snap.jpeg.get(name)
                 if with_images and jpeg and self.images_on():

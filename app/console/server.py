@@ -4,9 +4,10 @@ Access (access.py): every route but the page shell, its static files and the API
 needs the token (``?token=``, ``Authorization: Bearer`` or ``X-Token``); the WebSocket
 handshake is checked before ``accept()`` (token, and the Origin against the allow-list) and
 refused with close code 1008. Every message then goes through ``Dispatcher.handle`` (the one
-place messages enter: validation, rate limit, lease, audit) to the loop. Telemetry and camera
-frames come from the loop's latest snapshot, or from the client's replay; a slow client only
-misses frames, it never slows the loop.
+place messages enter: validation, rate limit) to the controller (lease, audit, the loop).
+Telemetry and camera frames come from the controller's latest snapshot (link.py), or from the
+client's replay; a slow client only misses frames, it never slows the controller. This process
+holds no robot state.
 
 WebSocket ``/ws``: text messages from the client are JSON messages; the server sends
 telemetry as JSON text (each loop tick, with the client's ``lease`` status), replies and
@@ -17,8 +18,10 @@ notifications (``lease_lost``) as JSON text, and camera frames as binary message
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
-from collections.abc import Callable
+import os
+from collections.abc import AsyncIterator, Callable
 from pathlib import Path
 
 from fastapi import (
@@ -38,11 +41,13 @@ from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel
 
-from app.console.access import token_ok
+from app.console.access import pick_token, token_ok
+from app.console.config import AccessConfig
 from app.console.dispatch import Dispatcher
-from app.console.loop import ControlLoop
-from app.console.messages import Message
-from app.console.sessions_api import SessionControl
+from app.console.edge import BodyGuard
+from app.console.link import ControllerLink
+from app.console.messages import MAX_MESSAGE_BYTES, Message
+from app.console.sessions_api import Replays
 from app.console.streams import Wakeups, send_stream
 from app.console.viser_proxy import mount_viser_proxy
 from sessions.jsonio import finite
@@ -59,29 +64,39 @@ class ErrorReply(BaseModel):
     detail: str  # what was wrong, in words
 
 
-def _given_token(token: str | None, authorization: str | None, x_token: str | None) -> str | None:
-    if token:
-        return token
-    if authorization and authorization.lower().startswith("bearer "):
-        return authorization[7:].strip()
-    return x_token
-
-
 def create_app(
-    loop: ControlLoop,
+    link: ControllerLink,
     token: str,
+    access: AccessConfig,
     viser_url: str | None = None,
-    sessions: SessionControl | None = None,
+    replays: Replays | None = None,
     origins: set[str] | None = None,
     viser_proxy_port: int | None = None,
     scene_rate: Callable[[], float] | None = None,
+    event_loop_beat_s: float | None = None,
 ) -> FastAPI:
     """``origins``: the allowed Origins of a browser's WebSocket handshake (the console's own
     by default); a handshake without an Origin (not a browser) needs only the token.
     ``scene_rate``: () -> the 3-D scene's current update rate [Hz], for ``/api/health``.
     ``viser_proxy_port``: serve the 3-D scene on that loopback port through ``/viser``
-    (authenticated), and point the page there instead of ``viser_url``."""
+    (authenticated), and point the page there instead of ``viser_url``.
+    ``event_loop_beat_s``: tell the link every so often that the event loop runs (its
+    heartbeat to the controller stops when it hangs)."""
+
+    @contextlib.asynccontextmanager
+    async def lifespan(_: FastAPI) -> AsyncIterator[None]:
+        async def beat(period_s: float) -> None:
+            while True:
+                link.beat_from_event_loop()
+                await asyncio.sleep(period_s)
+
+        task = None if event_loop_beat_s is None else asyncio.create_task(beat(event_loop_beat_s))
+        yield
+        if task is not None:
+            task.cancel()
+
     app = FastAPI(
+        lifespan=lifespan,
         title="MicroNeuro Console",
         description="Teleoperation and visual servoing of the MicroNeuro endoscope. Every route "
         "needs the access token (?token=, Authorization: Bearer, or X-Token). Messages: "
@@ -89,9 +104,9 @@ def create_app(
         version="0.1.0",
     )
     app.mount("/static", StaticFiles(directory=ASSETS), name="static")
-    dispatcher = Dispatcher(loop, sessions, loop.config.access)
+    dispatcher = Dispatcher(link, replays, access)
     wakeups = Wakeups()
-    loop.on_publish.append(wakeups.from_loop_thread)
+    link.on_publish.append(wakeups.from_loop_thread)
 
     @app.exception_handler(RequestValidationError)
     async def invalid(_: Request, err: RequestValidationError) -> JSONResponse:
@@ -100,17 +115,19 @@ def create_app(
             f"{'.'.join(str(x) for x in e['loc'][1:]) or e['loc'][0]}: {e['msg']}"
             for e in err.errors()[:10]
         ]
-        loop.audit.log("refused", f"invalid request: {'; '.join(problems)[:300]}", "rest", None)
+        link.audit("refused", f"invalid request: {'; '.join(problems)[:300]}", "rest")
         return JSONResponse({"detail": "; ".join(problems)}, status_code=422)
 
     app.state.dispatcher = dispatcher
+    # the token and the body cap, from the headers, before anything is read (edge.py)
+    app.add_middleware(BodyGuard, token=token, max_body_bytes=MAX_MESSAGE_BYTES)
 
     def authorised(
         token_q: str | None = Query(None, alias="token"),
         authorization: str | None = Header(None),
         x_token: str | None = Header(None),
     ) -> None:
-        if not token_ok(_given_token(token_q, authorization, x_token), token):
+        if not token_ok(pick_token(token_q, authorization, x_token), token):
             raise HTTPException(status.HTTP_401_UNAUTHORIZED, "missing or wrong access token")
 
     api = APIRouter(
@@ -129,16 +146,16 @@ def create_app(
 
     @api.get("/state", summary="latest telemetry")
     def state() -> dict:
-        return finite(loop.snapshot().telemetry)
+        return finite(link.snapshot().telemetry)
 
     @api.get("/config", summary="what the page needs to know")
     def config() -> dict:
-        m = loop.model
+        i = link.info
         return {
-            "image_size": [m.width, m.height],
-            "mpe_px": 30.0,
+            "image_size": list(i.image_size),
+            "mpe_px": i.mpe_px,
             "viser_url": viser_url,
-            "centre": m.centre.tolist(),
+            "centre": list(i.centre),
         }
 
     @api.post(
@@ -160,23 +177,20 @@ def create_app(
 
     @api.get("/lease", summary="who holds the control lease")
     def lease(x_client_id: str | None = Header(None, max_length=64)) -> dict:
-        return dispatcher.lease.status(f"rest:{x_client_id or 'default'}")
+        return link.lease_status(f"rest:{x_client_id or 'default'}")
 
     @api.get("/sessions", summary="the sessions directory, newest first")
     def list_sessions() -> dict:
-        if sessions is None:
-            return {"sessions": [], "recording": {"recording": False}}
-        return {"sessions": sessions.library.list(), "recording": sessions.status()}
+        listed = [] if replays is None else replays.library.list()
+        return {"sessions": listed, "recording": link.recording()}
 
     @api.get("/health", summary="loop rate, missed deadlines, scheduling, clients, scene rate")
     def health() -> dict:
         return finite(
             {
-                "ticks": loop.ticks,
-                "missed": loop.missed,
-                "loop_hz": loop.rate_hz,
-                "scheduling": loop.scheduling,
-                "internal_errors": loop.internal_errors,
+                **link.health(),
+                "controller_up": link.up,
+                "web_pid": os.getpid(),
                 "clients": len(dispatcher.clients),
                 "scene_hz": None if scene_rate is None else scene_rate(),
             }
@@ -184,16 +198,16 @@ def create_app(
 
     @api.get("/audit", summary="the latest audit entries")
     def audit(n: int = Query(100, ge=1, le=2000)) -> list[dict]:
-        return [e.__dict__ for e in loop.audit.tail(n)]
+        return link.audit_tail(n)
 
     app.include_router(api)
     if viser_proxy_port is not None:
-        mount_viser_proxy(app, viser_proxy_port, token, origins or set(), loop.audit.log)
+        mount_viser_proxy(app, viser_proxy_port, token, origins or set(), link.audit)
         viser_url = "/viser/"  # the page adds its token
 
     @app.websocket("/ws")
     async def ws(socket: WebSocket) -> None:
-        given = _given_token(
+        given = pick_token(
             socket.query_params.get("token"),
             socket.headers.get("authorization"),
             socket.headers.get("x-token"),
@@ -202,13 +216,13 @@ def create_app(
         allowed = origins if origins is not None else set()
         if not token_ok(given, token) or (origin is not None and origin not in allowed):
             why = "bad token" if not token_ok(given, token) else f"origin {origin} not allowed"
-            loop.audit.log("refused", f"WebSocket handshake: {why}", "?", None)
+            link.audit("refused", f"WebSocket handshake: {why}", "?")
             await socket.close(code=status.WS_1008_POLICY_VIOLATION)  # before accept()
             return
         await socket.accept()
         client = dispatcher.connect()
         wake = wakeups.add()
-        sender = asyncio.create_task(send_stream(socket, loop, dispatcher, client, wake))
+        sender = asyncio.create_task(send_stream(socket, link, dispatcher, client, wake))
         try:
             while True:
                 text = await socket.receive_text()

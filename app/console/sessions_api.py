@@ -1,8 +1,10 @@
-"""Recording and replay as the console offers them: start/stop/note a recording of the live
-loop, list the sessions directory, open a session for replay.
+"""Recording and replay as the console offers them.
 
-Opening and closing files happens here, in the server's threads; the control loop only sees a
-``SessionWriter`` appear as its recorder (one attribute, read once per tick) and disappear.
+- ``Recording`` (the controller process): start/stop/note a recording of the live loop. The
+  control loop only sees a ``SessionWriter`` appear as its recorder (one attribute, read once
+  per tick) and disappear; files are opened and closed in the controller's link thread.
+- ``Replays`` (the web process): list the sessions directory, open a session for one page's
+  read-only replay. Replays read files and never touch the robot.
 """
 
 from __future__ import annotations
@@ -21,13 +23,12 @@ from sessions.writer import SessionWriter
 
 
 @dataclass
-class SessionControl:
+class Recording:
     loop: ControlLoop
     library: SessionLibrary
     metadata: Callable[[str], dict[str, str]]  # note -> the session's metadata record
     label: str = "session"  # in the file name (the scenario)
     writer: SessionWriter | None = None
-    replays: list[Replay] = field(default_factory=list)  # open replays, newest last
     _lock: threading.Lock = field(default_factory=threading.Lock)
 
     def start(self, note: str = "") -> Path:
@@ -70,6 +71,17 @@ class SessionControl:
             "dropped": s.dropped,
         }
 
+    def close(self) -> None:
+        if self.writer is not None:
+            self.stop()
+
+
+@dataclass
+class Replays:
+    library: SessionLibrary
+    replays: list[Replay] = field(default_factory=list)  # open replays, newest last
+    _lock: threading.Lock = field(default_factory=threading.Lock)
+
     def open_replay(self, name: str) -> Replay:
         replay = Replay(self.library.resolve(name))
         with self._lock:
@@ -85,7 +97,3 @@ class SessionControl:
         """The newest open replay (the 3-D scene follows it)."""
         with self._lock:
             return self.replays[-1] if self.replays else None
-
-    def close(self) -> None:
-        if self.writer is not None:
-            self.stop()

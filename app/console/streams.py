@@ -15,14 +15,12 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
-import struct
 
 from fastapi import WebSocket, WebSocketDisconnect
 
 from app.console.dispatch import Client, Dispatcher
-from app.console.loop import ControlLoop
+from app.console.link import ControllerLink
 
-CAMERA_BYTE = {"inner": 0, "sheath": 1}
 POLL_S = 1 / 60  # replay clocks and outboxes without a wake-up
 
 
@@ -55,30 +53,33 @@ class Wakeups:
 
 async def send_stream(
     socket: WebSocket,
-    loop: ControlLoop,
+    link: ControllerLink,
     dispatcher: Dispatcher,
     client: Client,
     wake: asyncio.Event,
 ) -> None:
-    seq, jseq, source = -1, {}, None
+    seq, jseq, source, up = -1, {}, None, None
     try:
         while True:
+            client.outbox.extend(link.notifications(client.id))
             while client.outbox:
                 await socket.send_text(json.dumps(client.outbox.popleft()))
+            if link.up != up:  # the controller went down or came back: the page says so
+                up = link.up
+                await socket.send_text(json.dumps({"type": "controller", "up": up}))
             replay = client.replay  # a replay reads its file: off the event loop
-            snap = loop.snapshot() if replay is None else await asyncio.to_thread(replay.snapshot)
+            snap = link.snapshot() if replay is None else await asyncio.to_thread(replay.snapshot)
             if replay is not source:  # switched between live and replay: send everything
                 source, seq, jseq = replay, -1, {}
             if snap.seq != seq:
                 seq = snap.seq
-                lease = json.dumps(dispatcher.lease.status(client.id))
+                lease = json.dumps(dispatcher.lease_status(client))
                 await socket.send_text(f'{snap.telemetry_json()[:-1]}, "lease": {lease}}}')
-            for name, data in snap.jpeg.items():  # the newest frame; a slow page skips some
+            for name in snap.jpeg:  # the newest frame; a slow page skips some
                 if jseq.get(name) != snap.jpeg_seq.get(name) and client.may_send_frame():
                     jseq[name] = snap.jpeg_seq.get(name)
-                    stamp = struct.pack("<d", snap.jpeg_time.get(name, 0.0))
                     client.frames_sent += 1
-                    await socket.send_bytes(bytes([CAMERA_BYTE[name]]) + stamp + data)
+                    await socket.send_bytes(snap.frame_message(name))
             wake.clear()
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(wake.wait(), POLL_S)
@@ -90,14 +91,14 @@ class StreamMonitor:
     """Whether the pages that do flow control receive (nearly) every camera frame the loop
     publishes; polled about once a second (by the 3-D scene, which yields when they lag)."""
 
-    def __init__(self, loop: ControlLoop, dispatcher: Dispatcher, share: float = 0.9) -> None:
-        self.loop, self.dispatcher, self.share = loop, dispatcher, share
+    def __init__(self, link: ControllerLink, dispatcher: Dispatcher, share: float = 0.9) -> None:
+        self.link, self.dispatcher, self.share = link, dispatcher, share
         self._published = 0
         self._sent: dict[str, int] = {}
         self.delivered_share = 1.0  # the slowest page's share, at the last poll
 
     def keeping_up(self) -> bool:
-        published = sum(self.loop.snapshot().jpeg_seq.values())
+        published = sum(self.link.snapshot().jpeg_seq.values())
         clients = [c for c in list(self.dispatcher.clients.values()) if c.frames_acked is not None]
         new = published - self._published
         known = [c for c in clients if c.id in self._sent]  # a new page: from its 2nd second

@@ -14,7 +14,6 @@ import numpy as np
 from app.console.config import WatchdogConfig
 
 FAILED = ("failed", "infeasible", "late")
-LIMIT_REASONS = ("bend or range limit", "actuator limit")
 
 
 @dataclass
@@ -92,15 +91,39 @@ class TrackingWatchdog:
 
 @dataclass
 class LimitWatchdog:
-    """An actuator held at its limit by the safety layer for longer than the bound in SERVO:
-    alarm and pause (no wind-up against the limit)."""
+    """The controller pushing an actuator against its limit for longer than the bound in
+    SERVO: alarm and pause (no wind-up against the limit).
+
+    "Pushing" is the safety layer pulling the request back by more than ``push_min_m``: a
+    servo that has converged with an actuator resting at its limit (the static experiment
+    starts with the endoscope retracted, where it cannot bend at all) asks for next to
+    nothing beyond it, and that is no reason to stop tracking."""
 
     persistence: Persistence
+    push_min_m: float
 
-    def update(self, reasons: tuple[str, ...], t: float) -> str | None:
-        at_limit = any(r in LIMIT_REASONS for r in reasons)
-        if self.persistence.update(at_limit, t):
-            return f"actuator held at its limit for more than {self.persistence.bound_s:.1f} s"
+    def update(self, limit_clip_m: float, t: float) -> str | None:
+        if self.persistence.update(limit_clip_m > self.push_min_m, t):
+            return (
+                f"actuator pushed against its limit (by {limit_clip_m * 1e6:.0f} um) for more "
+                f"than {self.persistence.bound_s:.1f} s"
+            )
+        return None
+
+
+@dataclass
+class WebLinkWatchdog:
+    """The web process's heartbeat older than ``max_silence_s`` (it was killed or frozen):
+    TELEOP and SERVO go to HOLD, recording goes on. The controller never waits for it."""
+
+    max_silence_s: float
+
+    def update(self, silence_s: float) -> str | None:
+        if silence_s > self.max_silence_s:
+            return (
+                f"web process silent for {silence_s * 1e3:.0f} ms "
+                f"(bound {self.max_silence_s * 1e3:.0f} ms)"
+            )
         return None
 
 
@@ -112,6 +135,7 @@ class Watchdogs:
     limit: LimitWatchdog
     teleop_timeout_s: float
     target_lost_frames: int
+    web_link: WebLinkWatchdog
 
     @classmethod
     def from_config(cls, c: WatchdogConfig, dt: float) -> Watchdogs:
@@ -119,9 +143,10 @@ class Watchdogs:
             CameraWatchdog(c.camera_max_age_periods * dt),
             SolverWatchdog(c.solver_failures_max),
             TrackingWatchdog(c.tracking_error_max_m, Persistence(c.tracking_error_time_s)),
-            LimitWatchdog(Persistence(c.limit_hold_s)),
+            LimitWatchdog(Persistence(c.limit_hold_s), c.limit_push_min_m),
             c.teleop_timeout_s,
             c.target_lost_frames,
+            WebLinkWatchdog(c.web_silence_s),
         )
 
     def reset_servo(self) -> None:

@@ -41,7 +41,11 @@ def _inject(loop, fault: str, on: bool, originals: dict) -> None:
     elif fault == "limit":
         step = originals["step"]
         servo.step = (
-            (lambda *a, **k: dataclasses.replace(step(*a, **k), reasons=("actuator limit",)))
+            (
+                lambda *a, **k: dataclasses.replace(
+                    step(*a, **k), reasons=("actuator limit",), limit_clip_m=1e-3
+                )
+            )
             if on
             else step
         )

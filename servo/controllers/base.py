@@ -10,6 +10,30 @@ import numpy as np
 SolveStatus = Literal["ok", "infeasible", "failed", "late"]
 
 
+BUDGET_S = 0.02  # a solve that takes longer than this is "late" (sends nothing)
+SIMULATED_SOLVE_S = 0.0015  # the MPC's measured median solve on 2 cores (docs/servoing.md)
+
+
+@dataclass(frozen=True)
+class ComputeBudget:
+    """Whether a solve came too late to be sent.
+
+    On the robot (``simulated_solve_s`` None) the measured solve time counts against the
+    budget. In the bench, which runs in simulated time, a solve is charged a fixed simulated
+    compute time instead, so that a run gives the same numbers on an idle and on a busy
+    machine; the measured time is still reported (``ServoOutput.solve_time_s``)."""
+
+    budget_s: float
+    simulated_solve_s: float | None = None
+
+    def late(self, measured_s: float) -> bool:
+        charged = measured_s if self.simulated_solve_s is None else self.simulated_solve_s
+        return charged > self.budget_s
+
+    def simulated(self, solve_s: float = SIMULATED_SOLVE_S) -> ComputeBudget:
+        return ComputeBudget(self.budget_s, solve_s)
+
+
 @dataclass(frozen=True)
 class ServoInput:
     """One control step. Features are stacked (u1, v1, u2, v2, ...) in pixels."""
@@ -41,8 +65,16 @@ class ServoOutput:
 
 
 class ServoController(Protocol):
+    """A new controller is one new file with this shape, registered in
+    ``servo.visual_servo.CONTROLLERS``."""
+
     name: str
+    budget: ComputeBudget  # when a solve is too late to send
 
     def reset(self, features: np.ndarray) -> None: ...
 
     def step(self, inp: ServoInput) -> ServoOutput: ...
+
+    def applied(self, dq: np.ndarray, jacobian: np.ndarray) -> None:
+        """What the safety layer let through of the last step (an internal model follows
+        the command the plant received)."""

@@ -10,11 +10,11 @@ with a constant gain or ViSP's adaptive gain (vpAdaptiveGain):
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from servo.controllers.base import ServoInput, ServoOutput
+from servo.controllers.base import BUDGET_S, ComputeBudget, ServoInput, ServoOutput
 
 
 @dataclass(frozen=True)
@@ -38,8 +38,12 @@ class IBVSController:
     gain: float | AdaptiveGain = 2.0  # [1/s]
     damping: float = 1e2  # sigma [px^2], eq. (dls)
     name: str = "ibvs"
+    budget: ComputeBudget = field(default_factory=lambda: ComputeBudget(BUDGET_S))
 
     def reset(self, features: np.ndarray) -> None:  # stateless
+        return None
+
+    def applied(self, dq: np.ndarray, jacobian: np.ndarray) -> None:  # no internal model
         return None
 
     def step(self, inp: ServoInput) -> ServoOutput:
@@ -61,9 +65,10 @@ class IBVSController:
         if np.any(boxed != dq):
             active = (*active, "actuator")
             dq = boxed
+        elapsed = time.perf_counter() - t0
         if not np.all(np.isfinite(dq)):
-            return ServoOutput(np.zeros(8), "failed", time.perf_counter() - t0)
+            return ServoOutput(np.zeros(8), "failed", elapsed)
+        if self.budget.late(elapsed):
+            return ServoOutput(np.zeros(8), "late", elapsed)
         predicted = (inp.features + j @ dq)[None, :]
-        return ServoOutput(
-            dq, "ok", time.perf_counter() - t0, predicted, predicted_dq=dq[None, :], active=active
-        )
+        return ServoOutput(dq, "ok", elapsed, predicted, predicted_dq=dq[None, :], active=active)

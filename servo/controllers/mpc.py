@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from servo.controllers.base import ServoInput, ServoOutput
+from servo.controllers.base import BUDGET_S, ComputeBudget, ServoInput, ServoOutput
 
 MM = 1e3  # QP inputs in millimetres
 QP_KEYS = ("h", "g", "a", "lba", "uba", "lbx", "ubx")
@@ -45,7 +45,7 @@ class MPCSettings:
     r_weight: float = 20.0  # R [px^2 per mm^2 of actuator step]
     rate_weight: float = 50.0  # S on u(i) - u(i-1)
     insertion_weight: float = 50.0  # extra R on z_b and z_e (keep depth and mode steady)
-    budget_s: float = 0.02  # a solve later than this is "late"
+    budget_s: float = BUDGET_S  # a solve later than this is "late"
     # time constant of the reference trajectory; 0 is the paper's step reference. A short
     # trajectory keeps the MPC from chasing every pixel at once through the actuators' lag
     # and backlash: in the biopsy scenario it cut the error RMS under the forceps by ~40 %.
@@ -65,6 +65,7 @@ class VisualMPC:
         solver_options: dict | None = None,
     ) -> None:
         self.s = settings or MPCSettings()
+        self.budget = ComputeBudget(self.s.budget_s)  # the bench charges simulated time
         self.nf = n_features
         self.camera_box = camera_box
         n, nu = self.s.horizon, 8
@@ -233,7 +234,7 @@ class VisualMPC:
         if not ok or not np.all(np.isfinite(u)):
             self._warm[:] = 0.0
             return ServoOutput(np.zeros(8), "failed", elapsed)
-        if elapsed > self.s.budget_s:
+        if self.budget.late(elapsed):
             return ServoOutput(np.zeros(8), "late", elapsed)
         self._lam_x = np.asarray(sol["lam_x"]).ravel()
         self._lam_a = np.asarray(sol["lam_a"]).ravel()

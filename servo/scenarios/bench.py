@@ -32,10 +32,12 @@ def run_scenario(
     duration_s: float | None = None,
     max_trials: int | None = None,
     record_dir: Path | None = None,
+    wall_clock: bool = False,
 ) -> ScenarioResult:
     """All trials of ``scenario`` (six markers, four letters, ...); ``duration_s`` and
     ``max_trials`` shorten it (the test suite's short form). With ``record_dir`` each trial
-    is recorded there as a session (replayable in the console)."""
+    is recorded there as a session (replayable in the console). ``wall_clock``: judge solves
+    late by the measured time (the default charges a simulated compute time: runner.py)."""
     ctrl = controller or scenario.controller.kind
     upd = jacobian or scenario.jacobian.update
     trials: list[tuple[str, int, str | None]] = []
@@ -48,6 +50,7 @@ def run_scenario(
     per: list[dict[str, float]] = []
     for i, (label, target, letter) in enumerate(trials):
         trial = Trial(scenario, params, target, letter, ctrl, seed * 100 + i, upd)
+        trial.wall_clock = wall_clock
         recorder = None
         if record_dir is not None:
             from sessions.bench_record import TrialRecorder  # only when recording

@@ -86,6 +86,9 @@ class Trial:
     q0: np.ndarray | None = None
     goal_fn: Callable[[float], np.ndarray] | None = None
     t_offset_s: float = 0.0
+    # False (the default): a solve is "late" by a simulated compute time, so a run gives the
+    # same numbers on a busy machine; True: by the measured time, as on the robot
+    wall_clock: bool = False
 
     def run(self, duration_s: float | None = None) -> Trace:
         sc, p = self.scenario, self.params
@@ -114,6 +117,8 @@ class Trial:
             self.target,
             tag_sizes,
         )
+        if not self.wall_clock:
+            servo.controller.budget = servo.controller.budget.simulated()
         trace = Trace()
         wall0 = time.perf_counter()
         n = round((duration_s or sc.duration_s) / FRAME_S)

@@ -1,0 +1,153 @@
+"""What the web process sees of the controller: ``ControllerLink``.
+
+The web side (server.py, dispatch.py, streams.py, scene3d.py) holds no robot state: it reads
+the controller's latest ``Snapshot`` and forwards validated messages. Two links implement it:
+
+- ``LocalLink``: the controller's parts in this same process (tests, and tools that want the
+  console in one interpreter);
+- ``ipc_client.RemoteLink``: the controller in its own process (``microneuro controller``),
+  over the IPC of ipc.py. This is what ``microneuro serve`` runs.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from typing import Protocol
+
+from app.console.gate import CommandGate, Reply
+from app.console.loop import ControlLoop
+from app.console.sessions_api import Recording
+from app.console.snapshot import Snapshot
+
+
+@dataclass(frozen=True)
+class ControllerInfo:
+    """What a page and the web process need to know of the controller, once."""
+
+    image_size: tuple[int, int]  # the inner camera's [px]
+    centre: tuple[float, float]  # the default desired point [px]
+    mpe_px: float  # the paper's maximum permitted error, drawn on the page
+    rate_hz: float  # the control loop's rate
+    scenario: str  # the world the controller runs (the 3-D scene builds the same)
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+MPE_PX = 30.0  # the paper's maximum permitted image error
+
+
+def controller_info(loop: ControlLoop, scenario: str) -> ControllerInfo:
+    m = loop.model
+    return ControllerInfo(
+        (m.width, m.height), tuple(m.centre.tolist()), MPE_PX, loop.config.loop.rate_hz, scenario
+    )
+
+
+class ControllerLink(Protocol):
+    info: ControllerInfo
+    on_publish: list[Callable[[], None]]  # called (from any thread) when a snapshot is new
+
+    @property
+    def up(self) -> bool: ...  # the controller answers (ticks arrive)
+
+    def snapshot(self) -> Snapshot: ...
+
+    def command(self, message: dict, client: str) -> Reply: ...  # a validated message
+
+    def connect(self, client: str) -> None: ...
+
+    def disconnect(self, client: str) -> None: ...
+
+    def lease_status(self, client: str) -> dict: ...
+
+    def audit(self, kind: str, text: str, client: str, lease: int | None = None) -> None: ...
+
+    def audit_tail(self, n: int) -> list[dict]: ...
+
+    def health(self) -> dict: ...
+
+    def recording(self) -> dict: ...
+
+    def notifications(self, client: str) -> list[dict]: ...  # lease_lost etc., once each
+
+    def beat_from_event_loop(self) -> None: ...  # the web process's event loop is alive
+
+
+def health_of(loop: ControlLoop) -> dict:
+    return {
+        "controller_pid": os.getpid(),
+        "ticks": loop.ticks,
+        "missed": loop.missed,
+        "loop_hz": loop.rate_hz,
+        "scheduling": loop.scheduling,
+        "internal_errors": loop.internal_errors,
+        "web_link": loop.link_state,
+    }
+
+
+def audit_dicts(loop: ControlLoop, n: int) -> list[dict]:
+    return [e.__dict__ for e in loop.audit.tail(n)]
+
+
+def personal_lease(public: dict, client: str) -> dict:
+    """The lease status as one client sees it."""
+    return {**public, "you": public.get("holder") == client and not public.get("stale", False)}
+
+
+class LocalLink:
+    """The controller's parts in this process: every call goes straight to them."""
+
+    def __init__(
+        self, loop: ControlLoop, recording: Recording | None = None, scenario: str = ""
+    ) -> None:
+        self.loop = loop
+        self.gate = CommandGate(loop, recording, notify=self._notify)
+        self.recording_control = recording
+        self.info = controller_info(loop, scenario or "static")
+        self.on_publish = loop.on_publish
+        self._outboxes: dict[str, list[dict]] = {}
+
+    @property
+    def up(self) -> bool:
+        return True
+
+    def snapshot(self) -> Snapshot:
+        return self.loop.snapshot()
+
+    def command(self, message: dict, client: str) -> Reply:
+        return self.gate.handle(message, client)
+
+    def connect(self, client: str) -> None:
+        self.gate.connect(client)
+
+    def disconnect(self, client: str) -> None:
+        self.gate.disconnect(client)
+        self._outboxes.pop(client, None)
+
+    def lease_status(self, client: str) -> dict:
+        return personal_lease(self.gate.lease_status(), client)
+
+    def audit(self, kind: str, text: str, client: str, lease: int | None = None) -> None:
+        self.loop.audit.log(kind, text, client, lease)
+
+    def audit_tail(self, n: int) -> list[dict]:
+        return audit_dicts(self.loop, n)
+
+    def health(self) -> dict:
+        return health_of(self.loop)
+
+    def recording(self) -> dict:
+        r = self.recording_control
+        return {"recording": False} if r is None else r.status()
+
+    def _notify(self, client: str, msg: dict) -> None:
+        self._outboxes.setdefault(client, []).append(msg)
+
+    def notifications(self, client: str) -> list[dict]:
+        return self._outboxes.pop(client, [])
+
+    def beat_from_event_loop(self) -> None:
+        pass  # one process: nothing to tell

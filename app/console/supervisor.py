@@ -1,0 +1,148 @@
+"""``microneuro serve``'s supervisor: starts the controller and the web process, restarts a
+web process that dies, reports a controller that dies, stops both on Ctrl-C / SIGTERM."""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import ctypes
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+from app.commands import console_args
+from app.commands.web import WEB_ARGS
+from app.console.access import make_token
+from app.console.config import load_console_config
+from app.console.controller_main import READY
+from app.console.web_main import TOKEN_ENV
+
+PR_SET_PDEATHSIG = 1  # prctl(2): the signal a child gets when its parent dies
+START_TIMEOUT_S = 120.0  # the controller's start-up (meshes, renderer, first frames)
+POLL_S = 0.2
+
+
+def _die_with_parent() -> None:
+    """In the child, before exec: SIGTERM when the supervisor dies, however it dies (kill -9
+    included), so that no controller outlives its `serve` and keeps a robot (and the CPU)."""
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    except (OSError, AttributeError):  # not Linux: the child outlives a killed supervisor
+        pass
+
+
+class Supervisor:
+    def __init__(self, args: argparse.Namespace) -> None:
+        self.args = args
+        self.config = load_console_config(args.console_config)  # a bad file fails here, once
+        console_args.cameras(args.camera)
+        self._own_ipc = args.ipc is None
+        self.ipc = args.ipc or tempfile.mkdtemp(prefix="microneuro-")
+        self.token = args.token or make_token(self.config.access.token_bytes)
+        self._stop = threading.Event()
+        self._restarts: collections.deque[float] = collections.deque()
+
+    def _command(self, name: str, specs: list) -> list[str]:
+        words = console_args.forward(self.args, specs)
+        return [sys.executable, "-m", "app.cli", name, "--ipc", self.ipc, *words]
+
+    def _env(self) -> dict[str, str]:
+        root = str(Path(__file__).resolve().parent.parent.parent)
+        path = os.environ.get("PYTHONPATH")
+        return {
+            **os.environ,
+            TOKEN_ENV: self.token,
+            "PYTHONPATH": f"{root}:{path}" if path else root,
+        }
+
+    def start_controller(self) -> subprocess.Popen:
+        specs = console_args.WORLD_ARGS + console_args.CONTROLLER_ARGS
+        proc = subprocess.Popen(
+            self._command("controller", specs),
+            env=self._env(),
+            preexec_fn=_die_with_parent,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        end = time.monotonic() + START_TIMEOUT_S
+        assert proc.stdout is not None
+        while time.monotonic() < end:
+            line = proc.stdout.readline()
+            if not line:  # it exited: its error line went to stderr already
+                raise ValueError(f"the controller did not start (exit code {proc.wait()})")
+            print(line.rstrip(), flush=True)
+            if line.startswith(READY):
+                threading.Thread(target=self._relay, args=(proc,), daemon=True).start()
+                return proc
+        proc.kill()
+        raise ValueError(f"the controller did not become ready within {START_TIMEOUT_S:.0f} s")
+
+    @staticmethod
+    def _relay(proc: subprocess.Popen) -> None:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            print(line.rstrip(), flush=True)
+
+    def start_web(self) -> subprocess.Popen:
+        sim = all(v == "sim" for v in console_args.cameras(self.args.camera).values())
+        words = ["--scene-images", "on" if sim else "off"]
+        return subprocess.Popen(
+            self._command("web", console_args.WORLD_ARGS + WEB_ARGS[:-1]) + words,
+            env=self._env(),
+            preexec_fn=_die_with_parent,
+        )
+
+    def _may_restart(self) -> bool:
+        now = time.monotonic()
+        while self._restarts and now - self._restarts[0] > 60.0:
+            self._restarts.popleft()
+        if len(self._restarts) >= self.config.link.web_restarts_per_minute:
+            return False
+        self._restarts.append(now)
+        return True
+
+    def run(self) -> int:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: self._stop.set())
+        controller = self.start_controller()
+        web = self.start_web()
+        a = self.args
+        print(
+            f"MicroNeuro Console: open http://{a.host}:{a.port}/?token={self.token}  "
+            f"(controller pid {controller.pid}, web pid {web.pid})",
+            flush=True,
+        )
+        controller_reported = False
+        try:
+            while not self._stop.wait(POLL_S):
+                if controller.poll() is not None and not controller_reported:
+                    print(
+                        f"controller down (exit code {controller.returncode}): nothing is "
+                        "commanded; restart `microneuro serve` to control the robot again",
+                        file=sys.stderr,
+                        flush=True,
+                    )
+                    controller_reported = True
+                if web.poll() is not None:
+                    if not self._may_restart():
+                        print("the web process keeps dying: stopping", file=sys.stderr)
+                        return 1
+                    print(f"web process exited ({web.returncode}): restarting", file=sys.stderr)
+                    web = self.start_web()
+        finally:
+            for proc in (web, controller):  # the pages first, then the robot's side
+                if proc.poll() is None:
+                    proc.terminate()
+                    try:
+                        proc.wait(timeout=10)
+                    except subprocess.TimeoutExpired:
+                        proc.kill()
+            if self._own_ipc:
+                shutil.rmtree(self.ipc, ignore_errors=True)
+        return 0 if controller.returncode in (0, None, -signal.SIGTERM) else 1

@@ -1,0 +1,73 @@
+"""The web process: the backend, the page and the 3-D scene, over a ``RemoteLink`` to the
+controller. It holds no robot state: killed or restarted, it changes nothing in the robot but
+what the controller's watchdogs decide (HOLD)."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+from pathlib import Path
+
+from app.console.access import default_origins, make_token
+from app.console.config import load_console_config
+from app.console.ipc import Endpoints
+from app.console.ipc_client import ControllerUnavailable, RemoteLink
+from app.console.scene3d import Scene3D
+from app.console.server import UVICORN_OPTIONS, create_app
+from app.console.sessions_api import Replays
+from app.console.streams import StreamMonitor
+from robot.params import load
+from servo.scenarios.schema import load_scenario
+from servo.scenarios.world import World
+from sessions.library import SessionLibrary
+
+TOKEN_ENV = "MICRONEURO_TOKEN"  # how `serve` hands the token over (not on the command line)
+
+
+def run_web(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    params = load(args.params)
+    scenario = load_scenario(args.scenario)
+    config = load_console_config(args.console_config)
+    try:
+        link = RemoteLink(Endpoints(Path(args.ipc)), config.link)
+    except ControllerUnavailable as err:
+        raise ValueError(str(err)) from None
+    replays = Replays(SessionLibrary(Path(args.sessions_dir)))
+    scene = Scene3D(
+        link, params, World.build(scenario, params), config.scene, "127.0.0.1", args.viser_port
+    )
+    scene.replay_source = replays.active_replay
+    viser_url = f"http://127.0.0.1:{scene.port}"
+    proxied = args.viser_proxy or args.host not in ("127.0.0.1", "localhost")
+    token = args.token or os.environ.get(TOKEN_ENV) or make_token(config.access.token_bytes)
+    origins = default_origins(args.host, args.port) | set(args.allow_origin)
+    app = create_app(
+        link,
+        token,
+        config.access,
+        viser_url,
+        replays,
+        origins,
+        scene.port if proxied else None,
+        scene_rate=lambda: scene.rate_hz,
+        event_loop_beat_s=config.link.heartbeat_period_s,
+    )
+    dispatcher = app.state.dispatcher
+    scene.keeping_up = StreamMonitor(link, dispatcher).keeping_up
+    # patient images stay out of the 3-D scene with a real camera, unless the operator asks
+    dispatcher.scene_images["on"] = args.scene_images == "on"
+    scene.images_on = lambda: dispatcher.scene_images["on"]
+
+    scene.start()
+    signal.signal(signal.SIGTERM, lambda *_: signal.raise_signal(signal.SIGINT))
+    if not args.token and TOKEN_ENV not in os.environ:
+        print(f"MicroNeuro Console: open http://{args.host}:{args.port}/?token={token}", flush=True)
+    try:
+        uvicorn.run(app, host=args.host, port=args.port, **UVICORN_OPTIONS)
+    finally:
+        scene.stop()
+        link.close()
+    return 0

@@ -1,0 +1,261 @@
+"""The controller and the web process across their boundary: the web process killed or frozen
+in TELEOP and SERVO (HOLD within 3 controller cycles, recording intact), restarted and
+reattached, the controller killed ("controller down", nothing commanded). Each test starts its
+own processes on free loopback ports and a private IPC directory, and stops them.
+
+Cycles are counted in the controller's period: CLOCK_MONOTONIC is one clock for every process
+on the machine, so the controller's audit time of its HOLD and the test's time of the kill
+compare directly."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import secrets
+import signal
+import time
+import urllib.error
+import urllib.request
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import pytest
+from websockets.sync.client import ClientConnection, connect
+
+from app.console.config import load_console_config
+from app.console.harness import (
+    api_url,
+    controller_process,
+    free_port,
+    start_web_process,
+    wait_for,
+)
+from app.console.ipc import Endpoints
+from app.console.ipc_client import RemoteLink
+from sessions.reader import load, recover, verify
+
+LINK = load_console_config().link
+DT = 1.0 / load_console_config().loop.rate_hz
+
+
+def _get(url: str) -> dict | list:
+    with urllib.request.urlopen(url, timeout=5) as r:
+        return json.loads(r.read())
+
+
+@contextmanager
+def page(url: str) -> Iterator[ClientConnection]:
+    base, _, query = url.partition("?")
+    with connect(base.replace("http://", "ws://") + "ws?" + query, origin=base.rstrip("/")) as ws:
+        yield ws
+
+
+def _ask(ws: ClientConnection, msg: dict) -> dict:
+    ws.send(json.dumps(msg))
+    while True:
+        reply = ws.recv(timeout=10)
+        if isinstance(reply, str) and json.loads(reply)["type"] in ("ack", "error"):
+            return json.loads(reply)
+
+
+@pytest.fixture()
+def rig(tmp_path: Path):
+    """A recording controller, its web process, and an observer link (the test's own view)."""
+    ipc = tmp_path / "ipc"
+    with controller_process(
+        ipc, "--scenario", "static", "--record", "--sessions-dir", str(tmp_path)
+    ) as controller:
+        port, token = free_port(), secrets.token_urlsafe(12)
+        web = start_web_process(ipc, port, token, "--scenario", "static")
+        observer = RemoteLink(Endpoints(ipc), LINK, observer=True)
+        try:
+            yield {
+                "controller": controller,
+                "web": web,
+                "observer": observer,
+                "ipc": ipc,
+                "port": port,
+                "token": token,
+                "dir": tmp_path,
+                "url": f"http://127.0.0.1:{port}/?token={token}",
+            }
+        finally:
+            observer.close()
+            if web.poll() is None:
+                os.kill(web.pid, signal.SIGCONT)
+                web.terminate()
+                web.wait(timeout=15)
+
+
+def _mode(observer: RemoteLink) -> str | None:
+    return observer.snapshot().telemetry.get("mode")
+
+
+def _hold_entry(observer: RemoteLink, after: float) -> dict | None:
+    for e in observer.audit_tail(200):
+        if e["kind"] == "mode" and "-> HOLD" in e["text"] and e["t"] >= after:
+            return e
+    return None
+
+
+def _cycles_to_hold(rig: dict, sig: signal.Signals) -> tuple[int, dict]:
+    observer = rig["observer"]
+    t_fault = time.monotonic()
+    os.kill(rig["web"].pid, sig)
+    assert wait_for(lambda: _mode(observer) == "HOLD", 5)
+    entry = _hold_entry(observer, t_fault)
+    assert entry is not None
+    return math.ceil((entry["t"] - t_fault) / DT), entry
+
+
+@pytest.mark.parametrize("mode", ["TELEOP", "SERVO"])
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGSTOP], ids=["kill-9", "SIGSTOP"])
+def test_a_dead_or_frozen_web_process_holds_the_robot_within_3_cycles(rig, mode, sig) -> None:
+    with page(rig["url"]) as ws:
+        assert _ask(ws, {"type": "lease_claim"})["type"] == "ack"
+        if mode == "TELEOP":
+            assert _ask(ws, {"type": "teleop", "insertion": 0.2, "deadman": True})["type"] == "ack"
+        else:
+            obs = rig["observer"]
+            assert wait_for(lambda: len(obs.snapshot().telemetry.get("detections") or []), 10)
+            tag = obs.snapshot().telemetry["detections"][0]
+            click = {"type": "click", "x": tag["centre"][0], "y": tag["centre"][1]}
+            assert _ask(ws, click)["type"] == "ack"
+        assert wait_for(lambda: _mode(rig["observer"]) == mode, 5)
+        cycles, entry = _cycles_to_hold(rig, sig)
+        assert cycles <= 3, entry
+        assert "web process silent" in entry["text"]
+        setpoint = rig["observer"].snapshot().telemetry["q"]
+        if sig == signal.SIGSTOP:  # thawed, it changes nothing: the robot does not move
+            os.kill(rig["web"].pid, signal.SIGCONT)
+            ticks = rig["observer"].health()["ticks"]
+            assert wait_for(lambda: rig["observer"].health()["ticks"] > ticks + 15, 5)
+            assert _mode(rig["observer"]) == "HOLD"
+            assert rig["observer"].snapshot().telemetry["q"] == pytest.approx(setpoint, abs=2e-5)
+    # the recording went on: the controller closes it on SIGTERM, with the alarm in it
+    rig["controller"].terminate()
+    rig["controller"].wait(timeout=20)
+    (path,) = rig["dir"].glob("*.mcap")
+    assert verify(path) == []
+    logs = [m["message"] for _, m in load(path, "/events")]
+    assert any("web process silent" in m for m in logs), logs[-5:]
+
+
+def test_a_restarted_web_process_reattaches_and_the_robot_never_moves(rig) -> None:
+    observer = rig["observer"]
+    with page(rig["url"]) as ws:
+        assert _ask(ws, {"type": "lease_claim"})["type"] == "ack"
+        assert _ask(ws, {"type": "teleop", "insertion": 0.2, "deadman": True})["type"] == "ack"
+        assert wait_for(lambda: _mode(observer) == "TELEOP", 5)
+        rig["web"].kill()
+        rig["web"].wait(timeout=10)
+    assert wait_for(lambda: _mode(observer) == "HOLD", 5)
+    q = observer.snapshot().telemetry["q"]
+    rig["web"] = start_web_process(rig["ipc"], rig["port"], rig["token"], "--scenario", "static")
+    health = _get(api_url(rig["url"], "health"))
+    assert health["controller_up"] and health["web_link"] == "alive"
+    assert health["controller_pid"] == rig["controller"].pid
+    state = _get(api_url(rig["url"], "state"))
+    assert state["mode"] == "HOLD" and state["q"] == pytest.approx(q, abs=2e-5)
+    with page(rig["url"]) as ws:  # a new page: the old lease is stale, it must claim again
+        reply = _ask(ws, {"type": "teleop", "insertion": 0.2, "deadman": True})
+        assert reply["type"] == "error" and "lease" in reply["error"]
+        assert _ask(ws, {"type": "lease_claim"})["type"] == "ack"
+        assert _ask(ws, {"type": "teleop", "insertion": 0.2, "deadman": True})["type"] == "ack"
+        assert wait_for(lambda: _mode(observer) == "TELEOP", 5)
+
+
+def test_a_killed_controller_shows_on_the_page_and_nothing_is_commanded(rig) -> None:
+    with page(rig["url"]) as ws:
+        rig["controller"].kill()
+        t_kill = time.monotonic()
+        while True:  # the page is told at once
+            msg = ws.recv(timeout=5)
+            if isinstance(msg, str) and json.loads(msg) == {"type": "controller", "up": False}:
+                break
+        assert time.monotonic() - t_kill < 1.0
+        reply = _ask(ws, {"type": "estop"})
+        assert reply["type"] == "error" and "controller down" in reply["error"]
+    health = _get(api_url(rig["url"], "health"))
+    assert health["controller_up"] is False
+    req = urllib.request.Request(
+        api_url(rig["url"], "command"), b'{"type":"hold"}', {"Content-Type": "application/json"}
+    )
+    with pytest.raises(urllib.error.HTTPError) as err:
+        urllib.request.urlopen(req, timeout=5)
+    assert err.value.code == 409 and "controller down" in err.value.read().decode()
+    # the session file survives a kill -9 of its recorder: recoverable, events inside
+    (path,) = rig["dir"].glob("*.mcap")
+    out, found = recover(path)
+    assert found.messages > 0 and verify(out) == []
+
+
+def _post_raw(url: str, body: bytes) -> int:
+    """A token-less POST of ``body`` to /api/command; the status code (0: connection cut)."""
+    base = url.partition("?")[0]
+    req = urllib.request.Request(
+        f"{base}api/command", body, {"Content-Type": "application/json"}, method="POST"
+    )
+    try:
+        with urllib.request.urlopen(req, timeout=30) as r:
+            return r.status
+    except urllib.error.HTTPError as err:
+        return err.code
+    except (ConnectionError, urllib.error.URLError):
+        return 0
+
+
+def test_huge_token_less_bodies_cost_the_controller_nothing(tmp_path: Path) -> None:
+    """The issue's reproduction, with the robot on the TCP bridge in TELEOP: 10 MB and 20 MB
+    of JSON without a token. Refused from the headers (never read), 0 missed deadlines, no
+    E-STOP, no HOLD."""
+    from app.console.harness import _cli, _stop
+
+    robot_port = free_port()
+    robot = _cli("virtual-robot", "--port", str(robot_port))
+    ipc = tmp_path / "ipc"
+    try:
+        assert wait_for(lambda: _connectable(robot_port), 30)
+        extra = ("--scenario", "static", "--robot", f"tcp://127.0.0.1:{robot_port}")
+        with controller_process(ipc, *extra):
+            port, token = free_port(), secrets.token_urlsafe(12)
+            web = start_web_process(ipc, port, token, "--scenario", "static")
+            observer = RemoteLink(Endpoints(ipc), LINK, observer=True)
+            url = f"http://127.0.0.1:{port}/?token={token}"
+            try:
+                with page(url) as ws:
+                    assert _ask(ws, {"type": "lease_claim"})["type"] == "ack"
+                    teleop = {"type": "teleop", "insertion": 0.1, "deadman": True}
+                    assert _ask(ws, teleop)["type"] == "ack"
+                    assert wait_for(lambda: _mode(observer) == "TELEOP", 5)
+                    before = observer.health()
+                    for n in (10, 20):  # megabytes
+                        body = (
+                            b'{"type":"path","points":['
+                            + b",".join([b"[1.5,2.5]"] * (n * 10**5))
+                            + b"]}"
+                        )
+                        assert _post_raw(url, body) in (401, 0)
+                    ticks = observer.health()["ticks"]
+                    assert wait_for(lambda: observer.health()["ticks"] > ticks + 5, 5)
+                    after = observer.health()
+                    assert _mode(observer) == "TELEOP"
+            finally:
+                observer.close()
+                _stop(web)
+        assert after["missed"] - before["missed"] == 0
+        assert after["ticks"] > before["ticks"]
+    finally:
+        _stop(robot)
+
+
+def _connectable(port: int) -> bool:
+    import socket
+
+    try:
+        socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
+        return True
+    except OSError:
+        return False
