@@ -1,5 +1,7 @@
 """Fault injection: one test per watchdog, each asserting the safe state within its bound,
-counted in loop cycles (the loop is ticked by hand at its real period)."""
+counted in loop cycles. The loop is ticked by hand on a simulated clock (one period a tick,
+however long the machine takes), so a busy machine changes nothing; the bridge's test runs in
+real time, as its virtual robot does."""
 
 from __future__ import annotations
 
@@ -10,6 +12,7 @@ import time
 import numpy as np
 import pytest
 
+from app.console.clock import SimClock
 from app.console.factory import build_console
 from app.console.messages import parse_command
 from robot.driver import RobotState
@@ -35,12 +38,16 @@ class Counter:
 
 @pytest.fixture()
 def console(params: RobotParams):
-    return build_console(params, load_scenario("static"))
+    return build_console(params, load_scenario("static"), clock=SimClock())
 
 
 def paced(loop, n: int) -> None:
-    """n ticks at the loop's real period (the watchdogs use the monotonic clock)."""
+    """n ticks, each one loop period after the last (simulated, or real for a real clock)."""
     for _ in range(n):
+        if isinstance(loop.clock, SimClock):
+            loop.clock.advance(loop.dt)
+            loop.tick()
+            continue
         t0 = time.monotonic()
         loop.tick()
         time.sleep(max(0.0, loop.dt - (time.monotonic() - t0)))
@@ -109,7 +116,7 @@ def test_stale_camera_frame_holds_within_one_cycle(console) -> None:
     cam = loop.cameras["inner"]
     grab = cam.grab
     old = grab()
-    cam.grab = lambda: dataclasses.replace(old, t_capture=time.monotonic() - 0.2)  # frozen
+    cam.grab = lambda: dataclasses.replace(old, t_capture=loop.clock() - 0.2)  # frozen
     count = Counter(loop.driver)
     assert ticks_until(loop, lambda: loop.mode == "HOLD", 3) == 1
     assert count.sent == 0 and any("camera frame" in a for a in alarms(loop))

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
 
+from app.console.clock import Clock
 from app.console.config import ConsoleConfig, load_console_config
 from app.console.loop import ControlLoop
 from robot import kinematics as K
@@ -35,11 +37,13 @@ def build_console(
     seed: int = 0,
     robot_url: str = "sim",
     config: ConsoleConfig | None = None,
+    clock: Clock = time.monotonic,
 ) -> Console:
     """The default console: the simulated robot at the scenario's start, in its world; each
     camera simulated, or an OpenCV source (index, file or URL) when given. With
     ``robot_url = "tcp://HOST:PORT"`` the robot is behind the bridge protocol; simulated
-    cameras are then posed by the nominal kinematics of the measured q (no plant truth)."""
+    cameras are then posed by the nominal kinematics of the measured q (no plant truth).
+    ``clock``: the loop's and the simulated cameras' time (a ``SimClock`` to tick by hand)."""
     config = config or load_console_config()
     driver: RobotDriver
     if robot_url == "sim":
@@ -72,6 +76,7 @@ def build_console(
                 world.scene,
                 pose,
                 EndoscopeRenderer(model, RenderSettings(seed=seed)),
+                clock=clock,
             )
         else:
             sources[name] = OpenCVCamera(parse_source(spec), default_camera(name))
@@ -85,5 +90,6 @@ def build_console(
         tag_sizes=tag_sizes,
         on_tick=world.update,  # moving targets follow the loop's clock
         config=config,
+        clock=clock,
     )
     return Console(loop, world, robot)

@@ -21,6 +21,7 @@ from collections.abc import Callable
 import numpy as np
 
 from app.console.access import AuditEntry, AuditLog
+from app.console.clock import Clock
 from app.console.config import ConsoleConfig, load_console_config
 from app.console.messages import Command, EStop, Teleop
 from app.console.operator import CommandHandler
@@ -54,8 +55,12 @@ class ControlLoop:
         tag_sizes: dict[int, float] | None = None,
         on_tick: Callable[[float], None] | None = None,
         config: ConsoleConfig | None = None,
+        clock: Clock = time.monotonic,
     ) -> None:
+        """``clock``: the loop's time (clock.py); the thread paces itself on the real clock,
+        so a ``SimClock`` goes with ticking by hand (``tick``), never with ``start``."""
         self.config = config or load_console_config()
+        self.clock = clock
         self.params = params
         self.driver = driver
         self.cameras = cameras
@@ -82,7 +87,7 @@ class ControlLoop:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._t0 = time.monotonic()
+        self._t0 = clock()
         self._ticks = self._missed = self._lost = 0
         self._errors: list[float] = []
         self._rate = 0.0
@@ -169,7 +174,7 @@ class ControlLoop:
 
     # ---- one tick -------------------------------------------------------------------------
     def tick(self) -> None:
-        t = time.monotonic() - self._t0
+        t = self.clock() - self._t0
         self._handle_commands(t)
         if self.on_tick is not None:
             self.on_tick(t)
@@ -230,7 +235,7 @@ class ControlLoop:
         """One SERVO tick, guarded: a stale frame, a lost target, a bad solve or an actuator
         pinned at its limit never turns into motion."""
         wd = self.watchdogs
-        age = None if inner is None else time.monotonic() - inner.t_capture
+        age = None if inner is None else self.clock() - inner.t_capture
         problem = wd.camera.update(age)
         if problem is not None:
             self._pause(problem)
@@ -313,7 +318,7 @@ class ControlLoop:
     def _publish(self, t: float, state, frames: dict, step: ServoStep | None) -> None:
         prev = self._snapshot
         jpeg, jseq, jtime = dict(prev.jpeg), dict(prev.jpeg_seq), dict(prev.jpeg_time)
-        new = encode_new_frames(frames, jseq)
+        new = encode_new_frames(frames, jseq, self.clock)
         for name, (seq, data, t_wall) in new.items():
             jpeg[name], jseq[name], jtime[name] = data, seq, t_wall
         if step is None and "inner" in frames and self._ticks % 6 == 1:  # tags at 5 Hz

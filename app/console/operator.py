@@ -3,7 +3,6 @@ start of a tick). Mode transitions and refusals carry their reason into the audi
 
 from __future__ import annotations
 
-import time
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -73,7 +72,7 @@ class CommandHandler:
         lp = self.loop
         frame = lp.cameras["inner"].latest() if "inner" in lp.cameras else None
         # the latest frame was grabbed in the previous tick: one period older than in SERVO
-        age = None if frame is None else time.monotonic() - frame.t_capture - lp.dt
+        age = None if frame is None else lp.clock() - frame.t_capture - lp.dt
         problem = lp.watchdogs.camera.update(age)
         if problem is not None:
             lp.event("refused", f"cannot servo: {problem}")

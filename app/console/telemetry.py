@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import cv2
@@ -35,7 +36,7 @@ def jpeg(image: np.ndarray) -> bytes | None:
 
 
 def encode_new_frames(
-    frames: dict[str, Frame], seqs: dict[str, int]
+    frames: dict[str, Frame], seqs: dict[str, int], clock: Callable[[], float] = time.monotonic
 ) -> dict[str, tuple[int, bytes, float]]:
     """JPEG-encode the frames not yet published: name -> (seq, JPEG, capture wall time [s])."""
     out = {}
@@ -44,7 +45,7 @@ def encode_new_frames(
             continue
         data = jpeg(frame.image)
         if data is not None:  # wall-clock capture time: image latency, the session's stamps
-            t_wall = time.time() - (time.monotonic() - frame.t_capture)
+            t_wall = time.time() - (clock() - frame.t_capture)
             out[name] = (frame.seq, data, t_wall)
     return out
 
@@ -90,7 +91,7 @@ def build_telemetry(
         "active": [] if step is None else list(step.active),
         "loop_hz": loop.rate_hz,
         "missed": loop.missed,
-        "image_age_ms": None if inner is None else (time.monotonic() - inner.t_capture) * 1e3,
+        "image_age_ms": None if inner is None else (loop.clock() - inner.t_capture) * 1e3,
         "detections": previous.get("detections", [])
         if detections is None
         else detection_dicts(detections),

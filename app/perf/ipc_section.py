@@ -26,7 +26,7 @@ import zmq
 FRAME_BYTES = (60_000, 30_000)  # inner and sheath JPEGs at the console's quality
 TELEMETRY_BYTES = 5_000
 RATE_HZ = 30.0
-SLOT_BYTES = sum(FRAME_BYTES) + TELEMETRY_BYTES + 16
+SLOT_BYTES = 8 + sum(FRAME_BYTES) + TELEMETRY_BYTES  # the stamp, then the payload
 
 
 def _payload() -> list[bytes]:
@@ -34,7 +34,7 @@ def _payload() -> list[bytes]:
     return [rng.bytes(n) for n in (TELEMETRY_BYTES, *FRAME_BYTES)]
 
 
-def _receiver(kind: str, where: str, n: int, stall_after: int, stall_s: float, out) -> None:
+def _receiver(kind: str, where: str, stall_after: int, stall_s: float, out) -> None:
     latencies = []
     if kind == "zmq":
         sock = zmq.Context().socket(zmq.SUB)
@@ -42,9 +42,7 @@ def _receiver(kind: str, where: str, n: int, stall_after: int, stall_s: float, o
         sock.setsockopt(zmq.RCVHWM, 4)
         sock.connect(where)
         out.send("ready")
-        while len(latencies) < n - 10:
-            if not sock.poll(2000):
-                break
+        while sock.poll(5000 if not latencies else 1000):  # until the sender has stopped
             parts = sock.recv_multipart(copy=False)
             (t,) = struct.unpack("<d", parts[0].bytes)
             latencies.append(time.monotonic() - t)
@@ -54,8 +52,7 @@ def _receiver(kind: str, where: str, n: int, stall_after: int, stall_s: float, o
         conn: Connection = out
         shm = SharedMemory(where) if kind == "shm" else None
         conn.send("ready")
-        while len(latencies) < n - 10 and conn.poll(2.0):
-            msg = conn.recv_bytes()
+        while (msg := conn.recv_bytes()) != b"end":
             if shm is not None:  # the data sits in shared memory, the pipe says which
                 data = bytes(shm.buf[:SLOT_BYTES])
                 (t,) = struct.unpack("<d", data[:8])
@@ -79,11 +76,11 @@ def measure(kind: str, n: int = 300, stall_s: float = 0.5) -> dict[str, float]:
         sock = zmq.Context().socket(zmq.PUB)
         sock.setsockopt(zmq.SNDHWM, 4)
         sock.bind(where)
-        proc = ctx.Process(target=_receiver, args=(kind, where, n, n // 2, stall_s, there))
+        proc = ctx.Process(target=_receiver, args=(kind, where, n // 2, stall_s, there))
     else:
         shm = SharedMemory(create=True, size=SLOT_BYTES) if kind == "shm" else None
         where = shm.name if shm is not None else ""
-        proc = ctx.Process(target=_receiver, args=(kind, where, n, n // 2, stall_s, there))
+        proc = ctx.Process(target=_receiver, args=(kind, where, n // 2, stall_s, there))
     proc.start()
     assert here.recv() == "ready"
     time.sleep(0.3)  # the subscription settles
@@ -96,11 +93,13 @@ def measure(kind: str, n: int = 300, stall_s: float = 0.5) -> dict[str, float]:
         elif kind == "pipe":
             here.send_bytes(b"".join([stamp, *parts]))
         else:
-            shm.buf[: SLOT_BYTES - 16] = b"".join([stamp, *parts])
+            shm.buf[:SLOT_BYTES] = b"".join([stamp, *parts])
             here.send_bytes(stamp)
         send_ms.append((time.perf_counter() - t0) * 1e3)
         next_t += 1.0 / RATE_HZ
         time.sleep(max(0.0, next_t - time.monotonic()))
+    if kind != "zmq":
+        here.send_bytes(b"end")
     latencies = np.asarray(here.recv(), float) * 1e3
     proc.join(timeout=10)
     if kind == "shm":

@@ -1,0 +1,51 @@
+"""The console's own loop on each shipped scenario: a click on the target holds SERVO for the
+scenario's whole duration, with no alarm, and keeps the target within the paper's MPE. Ticked
+by hand on a simulated clock: the figures are the same on an idle and a busy machine."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from app.console.clock import SimClock
+from app.console.factory import build_console
+from app.console.link import MPE_PX
+from app.console.messages import parse_command
+from robot.params import RobotParams
+from servo.scenarios.schema import load_scenario, shipped
+
+
+def _tick(loop, n: int = 1) -> None:
+    for _ in range(n):
+        loop.clock.advance(loop.dt)
+        loop.tick()
+
+
+@pytest.mark.parametrize("name", shipped())
+def test_a_click_on_the_target_holds_servo_for_the_whole_scenario(
+    params: RobotParams, name: str
+) -> None:
+    scenario = load_scenario(name)
+    loop = build_console(params, scenario, clock=SimClock()).loop
+    # not started, the loop searches tags inline (at 5 Hz): tick until the target is shown
+    target = scenario.targets[0]
+    for _ in range(200):
+        _tick(loop)
+        tags = {d["id"]: d for d in loop.snapshot().telemetry.get("detections", [])}
+        if target in tags:
+            break
+    assert target in tags, f"tag {target} never seen"
+    x, y = tags[target]["centre"]
+    loop.submit(parse_command({"type": "click", "x": x, "y": y}))
+    errors, modes = [], set()
+    for _ in range(round(scenario.duration_s / loop.dt)):
+        _tick(loop)
+        t = loop.snapshot().telemetry
+        modes.add(t["mode"])
+        if t["error_px"] is not None:
+            errors.append(t["error_px"])
+    alarms = [e.text for e in loop.audit.entries() if e.kind == "alarm"]
+    assert modes == {"SERVO"} and not alarms, (modes, alarms)
+    settled = np.asarray(errors[round(1.0 / loop.dt) :])  # after a second of capture
+    assert len(settled) > 0.9 * (len(errors) - 1.0 / loop.dt)
+    assert settled.max() < MPE_PX, f"{name}: worst error {settled.max():.1f} px"
