@@ -12,9 +12,10 @@ from pathlib import Path
 
 import numpy as np
 
-from app.console.telemetry import MM_PER_PX, detection_dicts, jpeg, predicted_camera_path
+from app.console.telemetry import MM_PER_PX, detection_dicts, predicted_camera_path
 from robot.driver import RobotState
 from robot.params import RobotParams
+from servo.camera.jpeg import jpeg
 from servo.camera.model import CameraModel
 from servo.scenarios.schema import Scenario
 from servo.visual_servo import ServoStep

@@ -18,6 +18,7 @@ from scipy.spatial.transform import Rotation
 
 from robot import kinematics as K
 from robot.params import RobotParams
+from servo.camera.jpeg import LazyJpeg
 from sessions.schemas import stamp
 
 if TYPE_CHECKING:
@@ -42,7 +43,8 @@ class TickRecord:
     setpoint: np.ndarray
     telemetry: dict[str, Any]
     truth_frames: dict[str, np.ndarray] | None = None  # the plant's true frames (simulator)
-    images: dict[str, tuple[int, bytes]] = field(default_factory=dict)  # new: capture ns, JPEG
+    # the new frames: capture ns, JPEG (bytes, or a LazyJpeg the writer thread encodes)
+    images: dict[str, tuple[int, bytes | LazyJpeg]] = field(default_factory=dict)
     command: dict[str, Any] | None = None  # source, requested, commanded, reasons
     operator: dict[str, Any] | None = None  # the latest teleop input, when fresh
     features_px: np.ndarray | None = None
@@ -104,7 +106,8 @@ def audit_messages(ns: int, entry: AuditEntry) -> list[Message]:
 
 def tick_messages(rec: TickRecord, params: RobotParams) -> Iterator[Message]:
     ns, tel = rec.wall_ns, rec.telemetry
-    for cam, (cap_ns, jpeg) in rec.images.items():
+    for cam, (cap_ns, image) in rec.images.items():
+        jpeg = image if isinstance(image, bytes) else image.bytes()  # encoded here, if not yet
         yield (
             f"/camera/{cam}/image/compressed",
             cap_ns,

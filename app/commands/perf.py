@@ -27,6 +27,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-scene", action="store_true", help="--serve: without the 3-D scene (viser)")
     p.add_argument("--clients", type=int, default=3, help="--serve: browser pages")
     p.add_argument(
+        "--ws-clients",
+        type=int,
+        help="--serve: this many page-like WebSocket clients instead of browsers (e.g. 200)",
+    )
+    p.add_argument(
         "--ipc",
         action="store_true",
         help="the controller -> web link candidates (zmq, pipe, shared memory) measured",
@@ -66,11 +71,15 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if args.serve:
         from app.perf.serve_section import serve_benchmark
+        from app.perf.ws_clients import ws_clients_benchmark
 
         extra = ("--params", args.params) if args.params else ()
-        if args.clients < 1:
-            raise ValueError("--clients must be at least 1")
-        res = serve_benchmark(args.seconds, args.clients, not args.no_scene, extra)
+        if args.clients < 1 or (args.ws_clients is not None and args.ws_clients < 1):
+            raise ValueError("--clients and --ws-clients must be at least 1")
+        if args.ws_clients is not None:
+            res = ws_clients_benchmark(args.ws_clients, args.seconds)
+        else:
+            res = serve_benchmark(args.seconds, args.clients, not args.no_scene, extra)
         if args.json:
             print(json.dumps(res, indent=2))
         else:

@@ -85,6 +85,8 @@ def health_of(loop: ControlLoop) -> dict:
         "scheduling": loop.scheduling,
         "internal_errors": loop.internal_errors,
         "web_link": loop.link_state,
+        "tick_median_ms": loop.tick_ms()[0],
+        "tick_p99_ms": loop.tick_ms()[1],
     }
 
 

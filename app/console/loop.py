@@ -28,10 +28,11 @@ from app.console.operator import CommandHandler
 from app.console.overlay import TagOverlay
 from app.console.realtime import prioritise_this_process, prioritise_this_thread
 from app.console.snapshot import BodyFrames, Mode, Recorder, Snapshot
-from app.console.telemetry import build_telemetry, encode_new_frames
+from app.console.telemetry import build_telemetry, new_frames
 from app.console.watchdogs import Watchdogs
 from robot.driver import RobotDriver, SimulatedRobot
 from robot.params import RobotParams
+from servo.camera.jpeg import LazyJpeg, LazyJpegs
 from servo.camera.model import CameraModel, default_camera
 from servo.camera.sources import CameraSource
 from servo.safety import SafetyLayer
@@ -42,6 +43,7 @@ from sessions.tap import TickRecord
 
 Actor = tuple[str, int | None]  # client id, lease id
 GIL_SWITCH_S = 0.0005
+TICK_WINDOW = 900  # ticks over which the tick time is summarised (30 s at 30 Hz)
 
 
 class ControlLoop:
@@ -91,6 +93,8 @@ class ControlLoop:
         self._ticks = self._missed = self._lost = 0
         self._errors: list[float] = []
         self._rate = 0.0
+        self._tick_s = np.zeros(TICK_WINDOW)  # the last ticks' compute times (a ring)
+        self._jpegs: dict[str, LazyJpeg] = {}  # each camera's newest frame
         self.internal_errors = 0  # exceptions the loop caught (each one ESTOPs)
         self.scheduling = "not started"  # the loop thread's priority, in words
         # called after each new snapshot (e.g. to wake the WebSocket senders); must not block
@@ -122,6 +126,14 @@ class ControlLoop:
     def missed(self) -> int:
         """Deadlines missed: a tick that starts k periods late misses k of them."""
         return self._missed
+
+    def tick_ms(self) -> tuple[float, float]:
+        """Median and p99 of the last ticks' compute times [ms] (read, update, write,
+        publish; the sleep excluded)."""
+        recent = self._tick_s[: min(self._ticks, TICK_WINDOW)]
+        if not len(recent):
+            return float("nan"), float("nan")
+        return float(np.median(recent)) * 1e3, float(np.percentile(recent, 99)) * 1e3
 
     def snapshot(self) -> Snapshot:
         with self._lock:
@@ -159,6 +171,7 @@ class ControlLoop:
             last = now
             try:
                 self.tick()
+                self._tick_s[self._ticks % TICK_WINDOW] = time.monotonic() - now
             except Exception as err:  # the loop must survive to hold the robot
                 self.internal_errors += 1
                 self.enter("ESTOP", f"internal error in the control loop: {err!r}")
@@ -317,10 +330,11 @@ class ControlLoop:
 
     def _publish(self, t: float, state, frames: dict, step: ServoStep | None) -> None:
         prev = self._snapshot
-        jpeg, jseq, jtime = dict(prev.jpeg), dict(prev.jpeg_seq), dict(prev.jpeg_time)
-        new = encode_new_frames(frames, jseq, self.clock)
+        jseq, jtime = dict(prev.jpeg_seq), dict(prev.jpeg_time)
+        new = new_frames(frames, jseq, self.clock)  # encoded by their first reader
         for name, (seq, data, t_wall) in new.items():
-            jpeg[name], jseq[name], jtime[name] = data, seq, t_wall
+            self._jpegs[name], jseq[name], jtime[name] = data, seq, t_wall
+        jpeg = LazyJpegs(self._jpegs)
         if step is None and "inner" in frames and self._ticks % 6 == 1:  # tags at 5 Hz
             self.overlay.offer(frames["inner"].image)
         detections = step.detections if step is not None else self.overlay.take()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import struct
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Literal, Protocol
 
@@ -36,7 +37,7 @@ class Snapshot:
 
     seq: int = 0
     telemetry: dict = field(default_factory=dict)
-    jpeg: dict[str, bytes] = field(default_factory=dict)
+    jpeg: Mapping[str, bytes] = field(default_factory=dict)  # may encode on first access
     jpeg_seq: dict[str, int] = field(default_factory=dict)
     jpeg_time: dict[str, float] = field(default_factory=dict)  # capture, wall clock [s]
     bodies: BodyFrames | None = None

@@ -6,12 +6,12 @@ import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
-import cv2
 import numpy as np
 
 from robot import kinematics as K
 from robot.driver import RobotState
 from robot.params import RobotParams
+from servo.camera.jpeg import LazyJpeg
 from servo.camera.sources import Frame
 from servo.vision.apriltag import Detection
 
@@ -19,7 +19,6 @@ if TYPE_CHECKING:
     from app.console.loop import ControlLoop
     from servo.visual_servo import ServoStep
 
-JPEG_QUALITY = 80
 MM_PER_PX = 2.6 / 30.0  # the paper's scale at the working distance (30 px MPE ~ 2.6 mm)
 
 
@@ -30,23 +29,16 @@ def detection_dicts(detections: list[Detection]) -> list[dict]:
     ]
 
 
-def jpeg(image: np.ndarray) -> bytes | None:
-    ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
-    return buf.tobytes() if ok else None
-
-
-def encode_new_frames(
+def new_frames(
     frames: dict[str, Frame], seqs: dict[str, int], clock: Callable[[], float] = time.monotonic
-) -> dict[str, tuple[int, bytes, float]]:
-    """JPEG-encode the frames not yet published: name -> (seq, JPEG, capture wall time [s])."""
+) -> dict[str, tuple[int, LazyJpeg, float]]:
+    """The frames not yet published, to be JPEG-encoded off the loop (servo.camera.jpeg):
+    name -> (seq, JPEG, capture wall time [s])."""
     out = {}
     for name, frame in frames.items():
-        if seqs.get(name) == frame.seq:
-            continue
-        data = jpeg(frame.image)
-        if data is not None:  # wall-clock capture time: image latency, the session's stamps
+        if seqs.get(name) != frame.seq:  # wall-clock capture time: latency, session stamps
             t_wall = time.time() - (clock() - frame.t_capture)
-            out[name] = (frame.seq, data, t_wall)
+            out[name] = (frame.seq, LazyJpeg(frame.image), t_wall)
     return out
 
 

@@ -59,6 +59,8 @@ def serve_benchmark(
         "seconds": elapsed,
         "loop_hz": ticks / elapsed,
         "missed_pct": 100.0 * missed / max(ticks, 1),
+        "tick_median_ms": h1["tick_median_ms"],
+        "tick_p99_ms": h1["tick_p99_ms"],
         "internal_errors": h1["internal_errors"],
         "latency_median_ms": float(np.median(lat_ms)) if len(lat_ms) else float("nan"),
         "latency_p99_ms": float(np.percentile(lat_ms, 99)) if len(lat_ms) else float("nan"),

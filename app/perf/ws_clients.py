@@ -1,0 +1,72 @@
+"""``microneuro perf --serve --ws-clients N``: N WebSocket clients that behave like pages (they
+read telemetry and camera frames and ack each frame, as the page's flow control does), no
+browser, against ``microneuro serve`` on loopback, for a bounded time. What the controller
+misses, what its tick costs, and what the clients received."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import tempfile
+import time
+
+import websockets
+
+from app.perf.serve_section import _get
+
+
+async def _page_like(ws_url: str, origin: str, until: float, counts: list[int]) -> None:
+    try:
+        async with websockets.connect(ws_url, origin=origin, max_size=2**22) as ws:
+            await ws.send(json.dumps({"type": "frames_ack", "received": 0}))
+            frames = 0
+            while (left := until - time.monotonic()) > 0:
+                try:
+                    msg = await asyncio.wait_for(ws.recv(), min(left, 5.0))
+                except TimeoutError:
+                    continue
+                if isinstance(msg, bytes):
+                    frames += 1
+                    await ws.send(json.dumps({"type": "frames_ack", "received": frames}))
+                else:
+                    counts[1] += 1
+            counts[0] += frames
+    except (OSError, websockets.WebSocketException):
+        counts[2] += 1
+
+
+async def _clients(url: str, n: int, seconds: float) -> list[int]:
+    base, _, query = url.partition("?")
+    ws_url = base.replace("http://", "ws://") + "ws?" + query
+    counts = [0, 0, 0]  # frames, text messages, clients that failed
+    until = time.monotonic() + seconds
+    await asyncio.gather(*(_page_like(ws_url, base.rstrip("/"), until, counts) for _ in range(n)))
+    return counts
+
+
+def ws_clients_benchmark(clients: int = 200, seconds: float = 20.0) -> dict:
+    from app.console.harness import serve_process
+
+    with (
+        tempfile.TemporaryDirectory() as sessions_dir,
+        serve_process("--scenario", "biopsy", "--sessions-dir", sessions_dir) as (_, url),
+    ):
+        time.sleep(2.0)
+        h0 = _get(url, "health")
+        t0 = time.monotonic()
+        frames, texts, failed = asyncio.run(_clients(url, clients, seconds))
+        elapsed = time.monotonic() - t0
+        h1 = _get(url, "health")
+    ticks, missed = h1["ticks"] - h0["ticks"], h1["missed"] - h0["missed"]
+    return {
+        "ws_clients": clients,
+        "seconds": elapsed,
+        "loop_hz": ticks / elapsed,
+        "missed_pct": 100.0 * missed / max(ticks, 1),
+        "tick_median_ms": h1["tick_median_ms"],
+        "tick_p99_ms": h1["tick_p99_ms"],
+        "internal_errors": h1["internal_errors"],
+        "frames_per_s_per_client": frames / clients / elapsed,
+        "telemetry_per_s_per_client": texts / clients / elapsed,
+        "clients_failed": failed,
+    }
