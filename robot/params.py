@@ -21,7 +21,7 @@ DEFAULT_PATH = Path(__file__).with_name("params.toml")
 # pulling cable 2 (at +90 deg) alone bends the segment toward phi = +90 deg.
 CABLE_BEARINGS_RAD = np.deg2rad([-30.0, 90.0, 210.0])
 
-MM = 1e-3
+MM = 1e-3  # metres per millimetre: the one conversion (value_mm * MM is in metres)
 DEG = math.pi / 180.0
 
 

@@ -26,9 +26,10 @@ from robot.bridge import (
     decode,
     encode,
 )
-from robot.driver import AuxState, SimulatedRobot
+from robot.driver import AuxState
 from robot.params import RobotParams
 from robot.plant import PlantConfig
+from robot.simulated_driver import SimulatedRobot
 
 
 class VirtualRobot:

@@ -14,7 +14,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from robot.params import RobotParams
+from robot.params import (
+    MM,  # metres per millimetre
+    RobotParams,
+)
 from servo.camera.model import CameraModel
 from servo.controllers.base import ServoController, ServoInput, SolveStatus
 from servo.controllers.ibvs import AdaptiveGain, IBVSController
@@ -27,7 +30,6 @@ from servo.vision.apriltag import Detection, TagDetector
 from servo.vision.patch_tracker import PatchTracker
 
 ROI_HALF_PX = 90
-MM = 1e-3
 
 
 def _ibvs(scenario: Scenario) -> ServoController:

@@ -8,18 +8,20 @@ as 20 s, however fast it ran).
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
-from app.console.telemetry import MM_PER_PX, detection_dicts, predicted_camera_path
 from robot.driver import RobotState
 from robot.params import RobotParams
 from servo.camera.jpeg import jpeg
 from servo.camera.model import CameraModel
+from servo.readouts import MM_PER_PX, detection_dicts, predicted_camera_path
+from servo.scenarios.runner import Trial
 from servo.scenarios.schema import Scenario
 from servo.visual_servo import ServoStep
-from sessions.library import session_metadata
+from sessions.library import SessionLibrary, session_metadata
 from sessions.tap import TickRecord
 from sessions.writer import SessionWriter
 
@@ -97,3 +99,27 @@ class TrialRecorder:
 
     def close(self) -> None:
         self.writer.close()
+
+
+def recorders_in(
+    directory: Path,
+    params: RobotParams,
+    scenario: Scenario,
+    controller: str,
+    jacobian: str,
+    seed: int,
+) -> Callable[[str, Trial], TrialRecorder]:
+    """``run_scenario``'s ``recorders``: each trial as its own session file in ``directory``."""
+
+    def recorder(label: str, trial: Trial) -> TrialRecorder:
+        name = f"{scenario.name}_{controller}-{jacobian}_{label.replace(' ', '-')}_seed{seed}"
+        return TrialRecorder(
+            SessionLibrary(directory).new_path(name),
+            params,
+            scenario,
+            trial.camera_model,
+            f"bench {name} ({jacobian} Jacobian)",
+            trial.seed,
+        )
+
+    return recorder

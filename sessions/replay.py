@@ -17,8 +17,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from app.console.snapshot import Snapshot
 from sessions.reader import SessionError, info, iter_messages
+from sessions.snapshot import Snapshot
 
 CAMERAS = ("inner", "sheath")
 IMAGE_TOPIC = "/camera/{}/image/compressed"

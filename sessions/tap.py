@@ -11,7 +11,7 @@ from __future__ import annotations
 import base64
 from collections.abc import Iterator
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -20,9 +20,6 @@ from robot import kinematics as K
 from robot.params import RobotParams
 from servo.camera.jpeg import LazyJpeg
 from sessions.schemas import stamp
-
-if TYPE_CHECKING:
-    from app.console.access import AuditEntry
 
 FRAME_PARENTS = {  # child -> parent for /tf (the robot's chain, base frame "base")
     "sheath_base": "base",
@@ -33,6 +30,16 @@ FRAME_PARENTS = {  # child -> parent for /tf (the robot's chain, base frame "bas
 }
 LEVELS = {"accepted": 1, "lease": 2, "mode": 2, "info": 2, "refused": 3, "alarm": 4}
 Message = tuple[str, int, dict[str, Any]]  # topic, log_time [ns], JSON-able payload
+
+
+@dataclass(frozen=True)
+class AuditEntry:
+    seq: int
+    t: float  # time.monotonic() [s]
+    client: str  # "loop" for the loop's own decisions (watchdogs)
+    lease: int | None  # the lease id in force
+    kind: str  # accepted, refused, lease, mode, alarm, info
+    text: str
 
 
 @dataclass

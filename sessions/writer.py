@@ -23,7 +23,7 @@ from mcap.writer import CompressionType, Writer
 from robot.params import RobotParams
 
 if TYPE_CHECKING:
-    from app.console.access import AuditEntry
+    from sessions.tap import AuditEntry
 from sessions.jsonio import dumps
 from sessions.schemas import CHANNELS, json_schema, stamp
 from sessions.tap import Message, TickRecord, audit_messages, event_message, tick_messages

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from robot import kinematics as K
-from robot.driver import SimulatedRobot
 from robot.params import RobotParams
 from robot.plant import EMTracker, PlantConfig
+from robot.simulated_driver import SimulatedRobot
 from servo.camera.model import default_camera
 from servo.jacobian import (
     BlendedJacobian,

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from robot import kinematics as K
-from robot.driver import RobotDriver, SimulatedRobot
+from robot.driver import RobotDriver
 from robot.params import RobotParams
 from robot.plant import EMTracker, ForcepsDisturbance, Plant, PlantConfig
 from robot.plant.characterise import (
@@ -16,6 +16,7 @@ from robot.plant.characterise import (
     reversal_dead_zone,
     settle,
 )
+from robot.simulated_driver import SimulatedRobot
 
 
 def test_effects_off_equals_the_nominal_model(params: RobotParams, plant_config: PlantConfig):

@@ -58,15 +58,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def _task(args: tuple) -> ScenarioResult:
     name, ctrl, seed, jacobian, short, params_path, record, wall_clock = args
+    scenario, params = load_scenario(name), load(params_path)
+    recorders = None
+    if record is not None:
+        from sessions.bench_record import recorders_in
+
+        update = jacobian or scenario.jacobian.update
+        recorders = recorders_in(record, params, scenario, ctrl, update, seed)
     return run_scenario(
-        load_scenario(name),
-        load(params_path),
-        ctrl,
-        seed,
-        jacobian,
-        short,
-        record_dir=record,
-        wall_clock=wall_clock,
+        scenario, params, ctrl, seed, jacobian, short, recorders=recorders, wall_clock=wall_clock
     )
 
 

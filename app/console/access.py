@@ -26,6 +26,8 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from sessions.tap import AuditEntry
+
 
 def make_token(nbytes: int) -> str:
     return secrets.token_urlsafe(nbytes)
@@ -48,16 +50,6 @@ def default_origins(host: str, port: int) -> set[str]:
     """The console's own origins (the page's, as a browser names it)."""
     hosts = {host, "127.0.0.1", "localhost"} if host in ("127.0.0.1", "localhost") else {host}
     return {f"http://{h}:{port}" for h in hosts} | {f"https://{h}:{port}" for h in hosts}
-
-
-@dataclass(frozen=True)
-class AuditEntry:
-    seq: int
-    t: float  # time.monotonic() [s]
-    client: str  # "loop" for the loop's own decisions (watchdogs)
-    lease: int | None  # the lease id in force
-    kind: str  # accepted, refused, lease, mode, alarm, info
-    text: str
 
 
 @dataclass

@@ -12,9 +12,10 @@ from app.console.config import ConsoleConfig, load_console_config
 from app.console.loop import ControlLoop
 from robot import kinematics as K
 from robot.bridge import TcpRobotDriver
-from robot.driver import RobotDriver, SimulatedRobot
+from robot.driver import RobotDriver
 from robot.params import RobotParams
 from robot.plant import load_plant_config
+from robot.simulated_driver import SimulatedRobot
 from servo.camera.model import default_camera
 from servo.camera.sources import OpenCVCamera, SimulatedCamera, parse_source
 from servo.render.renderer import EndoscopeRenderer, RenderSettings

@@ -20,18 +20,20 @@ from collections.abc import Callable
 
 import numpy as np
 
-from app.console.access import AuditEntry, AuditLog
+from app.console.access import AuditLog
 from app.console.clock import Clock
 from app.console.config import ConsoleConfig, load_console_config
 from app.console.messages import Command, EStop, Teleop
+from app.console.modes import Actor, Mode, transition
 from app.console.operator import CommandHandler
 from app.console.overlay import TagOverlay
 from app.console.realtime import prioritise_this_process, prioritise_this_thread
-from app.console.snapshot import BodyFrames, Mode, Recorder, Snapshot
+from app.console.snapshot import BodyFrames, Recorder, Snapshot
 from app.console.telemetry import build_telemetry, new_frames
 from app.console.watchdogs import Watchdogs
-from robot.driver import RobotDriver, SimulatedRobot
+from robot.driver import RobotDriver
 from robot.params import RobotParams
+from robot.simulated_driver import SimulatedRobot
 from servo.camera.jpeg import LazyJpeg, LazyJpegs
 from servo.camera.model import CameraModel, default_camera
 from servo.camera.sources import CameraSource
@@ -39,9 +41,9 @@ from servo.safety import SafetyLayer
 from servo.scenarios.schema import Scenario
 from servo.scenarios.world import sample_path
 from servo.visual_servo import ServoStep, VisualServo
-from sessions.tap import TickRecord
+from sessions.tap import AuditEntry, TickRecord
 
-Actor = tuple[str, int | None]  # client id, lease id
+Requester = tuple[str, int | None]  # who sent a command: client id, lease id
 GIL_SWITCH_S = 0.0005
 TICK_WINDOW = 900  # ticks over which the tick time is summarised (30 s at 30 Hz)
 
@@ -75,7 +77,7 @@ class ControlLoop:
         self.watchdogs = Watchdogs.from_config(self.config.watchdogs, self.dt)
         self.handler = CommandHandler(self)
         self.audit = AuditLog(sink=self._to_recorder)
-        self.mode: Mode = "HOLD"
+        self.mode = Mode.HOLD
         self.desired = self.model.centre.copy()
         self.path: tuple[np.ndarray, float, float] | None = None  # points, speed, start time
         self.illumination, self.irrigation, self.suction = 1.0, False, False
@@ -83,8 +85,8 @@ class ControlLoop:
         self.recorder: Recorder | None = None  # set by the server; read once per tick
         self.command_log: dict | None = None  # this tick's command, for the recorder
         self.operator_log: dict | None = None  # this tick's fresh operator input
-        self._inbox: queue.Queue[tuple[Command, Actor]] = queue.Queue(maxsize=256)
-        self._actor: Actor = ("loop", None)
+        self._inbox: queue.Queue[tuple[Command, Requester]] = queue.Queue(maxsize=256)
+        self._actor: Requester = ("loop", None)
         self._snapshot = Snapshot()
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -174,7 +176,7 @@ class ControlLoop:
                 self._tick_s[self._ticks % TICK_WINDOW] = time.monotonic() - now
             except Exception as err:  # the loop must survive to hold the robot
                 self.internal_errors += 1
-                self.enter("ESTOP", f"internal error in the control loop: {err!r}")
+                self.enter(Mode.ESTOP, f"internal error in the control loop: {err!r}", Actor.FAULT)
                 self.driver.stop()
             next_t += self.dt
             delay = next_t - time.monotonic()
@@ -228,7 +230,7 @@ class ControlLoop:
             self._pause(problem)
 
     def _fault(self, reason: str) -> None:
-        self.enter("ESTOP", reason)
+        self.enter(Mode.ESTOP, reason, Actor.FAULT)
         self.event("alarm", reason)
         self.driver.stop()
 
@@ -282,14 +284,14 @@ class ControlLoop:
     def _pause(self, reason: str) -> None:
         """SERVO or TELEOP -> HOLD with an alarm; it resumes only on an operator action."""
         self.driver.stop()
-        self.enter("HOLD", reason)
+        self.enter(Mode.HOLD, reason, Actor.WATCHDOG)
         self.event("alarm", reason)
 
     def start_servo(self, reason: str) -> None:
         self._errors.clear()
         self._lost = 0
         self.watchdogs.reset_servo()
-        self.enter("SERVO", reason)
+        self.enter(Mode.SERVO, reason, Actor.OPERATOR)
 
     def _goal(self, t: float) -> np.ndarray:
         if self.path is None:
@@ -318,10 +320,16 @@ class ControlLoop:
         the loop itself, for its watchdogs)."""
         self.audit.log(kind, text, *self._actor)
 
-    def enter(self, mode: Mode, reason: str) -> None:
-        if mode != self.mode:
-            self.event("mode", f"{self.mode} -> {mode}: {reason}")
-        self.mode = mode
+    def enter(self, mode: Mode, reason: str, by: Actor = Actor.OPERATOR) -> bool:
+        """Change mode if the transition table (modes.py) allows ``by`` to; audited."""
+        if mode == self.mode:
+            return True
+        if transition(self.mode, mode, by) is None:
+            self.event("refused", f"{self.mode} -> {mode} by the {by}: not an allowed transition")
+            return False
+        self.event("mode", f"{self.mode} -> {mode}: {reason}")
+        self.mode = Mode(mode)
+        return True
 
     def _to_recorder(self, entry: AuditEntry) -> None:
         recorder = self.recorder

@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from app.console.messages import Aux, Click, Command, Desired, EStop, Hold, Path, Reset, Teleop
+from app.console.modes import Mode
 from app.console.teleop import teleop_increment
 from robot.driver import AuxState
 
@@ -24,14 +25,14 @@ class CommandHandler:
     def apply(self, c: Command, t: float) -> None:
         lp = self.loop
         if isinstance(c, EStop):
-            lp.enter("ESTOP", "E-STOP pressed")
+            lp.enter(Mode.ESTOP, "E-STOP pressed")
             lp.driver.stop()
             return
         if isinstance(c, Reset):
             if lp.mode != "ESTOP":
                 lp.event("refused", "reset: not in ESTOP")
                 return
-            lp.enter("HOLD", "reset after E-STOP (the robot holds until armed)")
+            lp.enter(Mode.HOLD, "reset after E-STOP (the robot holds until armed)")
             return
         if isinstance(c, Aux):
             if c.illumination is not None:
@@ -50,7 +51,7 @@ class CommandHandler:
             lp.event("refused", f"{c.type}: E-STOP latched (reset first)")
             return
         if isinstance(c, Hold):
-            lp.enter("HOLD", f"operator HOLD{': ' + c.reason if c.reason else ''}")
+            lp.enter(Mode.HOLD, f"operator HOLD{': ' + c.reason if c.reason else ''}")
             lp.driver.stop()
         elif isinstance(c, Click):
             self._click(c)
@@ -64,7 +65,7 @@ class CommandHandler:
             moving = c.deadman and (abs(c.x) + abs(c.y) + abs(c.insertion) + abs(c.extension) > 0)
             if moving and lp.mode in ("HOLD", "SERVO"):
                 lp.enter(
-                    "TELEOP", "operator input" + (" aborted SERVO" if lp.mode == "SERVO" else "")
+                    Mode.TELEOP, "operator input" + (" aborted SERVO" if lp.mode == "SERVO" else "")
                 )
 
     def _fresh_frame(self):

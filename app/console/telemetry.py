@@ -8,25 +8,15 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from robot import kinematics as K
 from robot.driver import RobotState
-from robot.params import RobotParams
 from servo.camera.jpeg import LazyJpeg
 from servo.camera.sources import Frame
+from servo.readouts import MM_PER_PX, detection_dicts, predicted_camera_path
 from servo.vision.apriltag import Detection
 
 if TYPE_CHECKING:
     from app.console.loop import ControlLoop
     from servo.visual_servo import ServoStep
-
-MM_PER_PX = 2.6 / 30.0  # the paper's scale at the working distance (30 px MPE ~ 2.6 mm)
-
-
-def detection_dicts(detections: list[Detection]) -> list[dict]:
-    return [
-        {"id": d.tag_id, "centre": d.centre_px.tolist(), "corners": d.corners_px.tolist()}
-        for d in detections
-    ]
 
 
 def new_frames(
@@ -40,14 +30,6 @@ def new_frames(
             t_wall = time.time() - (clock() - frame.t_capture)
             out[name] = (frame.seq, LazyJpeg(frame.image), t_wall)
     return out
-
-
-def predicted_camera_path(predicted_q: np.ndarray | None, params: RobotParams) -> list | None:
-    """The MPC's planned path of the inner camera, base frame [m] (for the 3-D scene)."""
-    if predicted_q is None:
-        return None
-    phi = K.configuration(predicted_q, params)
-    return K.camera_pose(phi, params, "inner")[:, :3, 3].tolist()
 
 
 def build_telemetry(

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import trimesh
 
-MM = 1e-3
+from robot.params import MM  # metres per millimetre
 
 
 @dataclass(frozen=True)

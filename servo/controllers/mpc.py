@@ -34,7 +34,7 @@ import numpy as np
 
 from servo.controllers.base import BUDGET_S, ComputeBudget, ServoInput, ServoOutput
 
-MM = 1e3  # QP inputs in millimetres
+MM_PER_M = 1e3  # QP inputs in millimetres
 QP_KEYS = ("h", "g", "a", "lba", "uba", "lbx", "ubx")
 
 
@@ -184,19 +184,19 @@ class VisualMPC:
         nf = self.nf
         big = np.full(3, 1e9)
         return [
-            np.asarray(inp.jacobian, float) / MM,
+            np.asarray(inp.jacobian, float) / MM_PER_M,
             self.model,
             inp.features,
             inp.goal,
-            inp.q * MM,
-            inp.q_lo * MM,
-            inp.q_hi * MM,
-            inp.qdot_max * inp.dt * MM,
+            inp.q * MM_PER_M,
+            inp.q_lo * MM_PER_M,
+            inp.q_hi * MM_PER_M,
+            inp.qdot_max * inp.dt * MM_PER_M,
             np.full(nf, -1e9) if inp.image_lo is None else np.resize(inp.image_lo, nf),
             np.full(nf, 1e9) if inp.image_hi is None else np.resize(inp.image_hi, nf),
-            self._u_prev * MM,
+            self._u_prev * MM_PER_M,
             np.zeros(3) if inp.camera_position is None else inp.camera_position,
-            np.zeros((3, 8)) if inp.camera_jacobian is None else inp.camera_jacobian / MM,
+            np.zeros((3, 8)) if inp.camera_jacobian is None else inp.camera_jacobian / MM_PER_M,
             -big if inp.camera_lo is None else inp.camera_lo,
             big if inp.camera_hi is None else inp.camera_hi,
         ]
@@ -239,7 +239,7 @@ class VisualMPC:
         self._lam_x = np.asarray(sol["lam_x"]).ravel()
         self._lam_a = np.asarray(sol["lam_a"]).ravel()
         self._warm = np.concatenate([u[self.nu :], u[-self.nu :]])  # shifted warm start
-        dq = u[: self.nu] / MM
+        dq = u[: self.nu] / MM_PER_M
         # predictions and active constraints from the cumulative inputs (cheap in numpy)
         cum = np.cumsum(u.reshape(self.s.horizon, self.nu), axis=0)  # [mm]
         b_mm = args[0]
@@ -267,7 +267,7 @@ class VisualMPC:
         self.model = self.model + inp.jacobian @ dq  # the internal model advances
         self._u_prev = dq
         return ServoOutput(
-            dq, "ok", elapsed, predicted, predicted_dq=cum / MM, active=tuple(active)
+            dq, "ok", elapsed, predicted, predicted_dq=cum / MM_PER_M, active=tuple(active)
         )
 
     def applied(self, dq: np.ndarray, jacobian: np.ndarray) -> None:

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 
@@ -11,6 +12,14 @@ from robot.params import RobotParams
 from servo.scenarios import metrics as M
 from servo.scenarios.runner import Trace, Trial
 from servo.scenarios.schema import Scenario
+
+
+class TrialObserver(Protocol):
+    """Sees every frame of a trial (``Trial.observer``); closed when the trial ends."""
+
+    def __call__(self, *args: object) -> None: ...
+
+    def close(self) -> None: ...
 
 
 @dataclass
@@ -31,11 +40,12 @@ def run_scenario(
     jacobian: str | None = None,
     duration_s: float | None = None,
     max_trials: int | None = None,
-    record_dir: Path | None = None,
+    recorders: Callable[[str, Trial], TrialObserver] | None = None,
     wall_clock: bool = False,
 ) -> ScenarioResult:
     """All trials of ``scenario`` (six markers, four letters, ...); ``duration_s`` and
-    ``max_trials`` shorten it (the test suite's short form). With ``record_dir`` each trial
+    ``max_trials`` shorten it (the test suite's short form). With ``recorders`` (label, trial)
+    -> an observer, e.g. ``sessions.bench_record.recorders_in(DIR, ...)``, each trial
     is recorded there as a session (replayable in the console). ``wall_clock``: judge solves
     late by the measured time (the default charges a simulated compute time: runner.py)."""
     ctrl = controller or scenario.controller.kind
@@ -51,21 +61,8 @@ def run_scenario(
     for i, (label, target, letter) in enumerate(trials):
         trial = Trial(scenario, params, target, letter, ctrl, seed * 100 + i, upd)
         trial.wall_clock = wall_clock
-        recorder = None
-        if record_dir is not None:
-            from sessions.bench_record import TrialRecorder  # only when recording
-            from sessions.library import SessionLibrary
-
-            name = f"{scenario.name}_{ctrl}-{upd}_{label.replace(' ', '-')}_seed{seed}"
-            recorder = TrialRecorder(
-                SessionLibrary(record_dir).new_path(name),
-                params,
-                scenario,
-                trial.camera_model,
-                f"bench {name} ({upd} Jacobian)",
-                trial.seed,
-            )
-            trial.observer = recorder
+        recorder = None if recorders is None else recorders(label, trial)
+        trial.observer = recorder
         try:
             tr = trial.run(duration_s)
         finally:

@@ -15,9 +15,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from robot import kinematics as K
-from robot.driver import SimulatedRobot
-from robot.params import RobotParams
+from robot.params import MM, RobotParams
 from robot.plant import ForcepsDisturbance, load_plant_config
+from robot.simulated_driver import SimulatedRobot
 from servo.camera.model import CameraModel, default_camera
 from servo.camera.sources import SimulatedCamera
 from servo.render.renderer import EndoscopeRenderer, RenderSettings
@@ -26,7 +26,7 @@ from servo.scenarios.world import World
 from servo.visual_servo import VisualServo
 
 FRAME_S = 1 / 30
-DEG, MM = np.pi / 180, 1e-3
+DEG = np.pi / 180
 
 
 @dataclass

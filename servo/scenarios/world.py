@@ -14,12 +14,13 @@ from robot.meshes import (
     static_circle_board,
 )
 from robot.meshes.boards import CAIR_LETTERS_MM, CAIR_OFFSETS_MM, Board
-from robot.params import RobotParams
+from robot.params import (
+    MM,  # metres per millimetre
+    RobotParams,
+)
 from servo.render.renderer import Scene
 from servo.render.textures import TexturedPlane, board_texture
 from servo.scenarios.schema import Scenario
-
-MM = 1e-3
 
 
 def make_board(scenario: Scenario, params: RobotParams) -> Board:
