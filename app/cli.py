@@ -4,34 +4,24 @@ itself with ``add_parser(subparsers)``; its handler returns the process exit cod
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 from collections.abc import Sequence
 
-from app.commands import (
-    bench,
-    calibrate,
-    controller,
-    demo,
-    params_cmd,
-    perf,
-    serve,
-    sessions_cmd,
-    virtual_robot,
-    web,
+# one module per subcommand in app/commands/, each with add_parser(subparsers)
+COMMAND_MODULES = (
+    "bench",
+    "calibrate",
+    "controller",
+    "demo",
+    "params_cmd",
+    "perf",
+    "serve",
+    "sessions_cmd",
+    "virtual_robot",
+    "web",
 )
-
-COMMANDS = (
-    bench,
-    calibrate,
-    controller,
-    demo,
-    params_cmd,
-    perf,
-    serve,
-    sessions_cmd,
-    virtual_robot,
-    web,
-)
+COMMANDS = tuple(importlib.import_module(f"app.commands.{m}") for m in COMMAND_MODULES)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -281,3 +281,38 @@ def test_overlay_tags_are_found_off_the_loop_thread(console) -> None:
     finally:
         overlay.stop()
     assert {d.tag_id for d in found} == {d.tag_id for d in inline}
+
+
+def test_observers_are_throttled_before_the_operator(console) -> None:
+    """A page without the lease gets at most ``observer_frame_rate_hz`` frames per camera;
+    the lease holder gets every one."""
+    loop = console.loop
+    client = TestClient(local_app(loop, "secret"))
+    cap_hz = loop.config.streams.observer_frame_rate_hz
+    with (
+        client.websocket_connect("/ws?token=secret") as operator,
+        client.websocket_connect("/ws?token=secret") as observer,
+    ):
+        operator.send_text('{"type": "lease_claim"}')
+        while (m := operator.receive()).get("bytes") or json.loads(m["text"])["type"] != "ack":
+            pass
+        t0 = time.monotonic()
+        _tick(loop, 30)  # 30 inner frames published as fast as the machine ticks
+        time.sleep(0.3)
+        elapsed = time.monotonic() - t0
+        seen_by_operator = _until_reply(operator)
+        seen_by_observer = _until_reply(observer)
+    assert seen_by_observer <= elapsed * cap_hz + 1
+    assert seen_by_operator > seen_by_observer
+
+
+def _until_reply(ws) -> int:
+    """Inner frames received until the reply to a marker message."""
+    ws.send_text('{"type": "no such message"}')  # answered with an error: a marker
+    inner = 0
+    while True:
+        msg = ws.receive()
+        if msg.get("bytes"):
+            inner += msg["bytes"][0] == 0
+        elif json.loads(msg["text"]).get("type") == "error":
+            return inner

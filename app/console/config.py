@@ -34,6 +34,10 @@ class SceneConfig(_C):
     image_rate_hz: Annotated[float, Field(gt=0, le=30)]
 
 
+class StreamsConfig(_C):
+    observer_frame_rate_hz: Annotated[float, Field(gt=0, le=240)]
+
+
 class WatchdogConfig(_C):
     teleop_timeout_s: Pos
     camera_max_age_periods: Pos
@@ -66,6 +70,7 @@ class AccessConfig(_C):
 class ConsoleConfig(_C):
     loop: LoopConfig
     scene: SceneConfig
+    streams: StreamsConfig
     watchdogs: WatchdogConfig
     access: AccessConfig
     link: LinkConfig

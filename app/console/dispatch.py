@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from app.console.access import RateLimiter
-from app.console.config import AccessConfig
+from app.console.config import ConsoleConfig
 from app.console.gate import Reply, error_reply
 from app.console.link import ControllerLink
 from app.console.messages import (
@@ -48,23 +48,29 @@ class Client:
     outbox: collections.deque = field(default_factory=lambda: collections.deque(maxlen=OUTBOX_MAX))
     frames_sent: int = 0
     frames_acked: int | None = None  # None: the client does no flow control
+    last_frame_t: dict[str, float] = field(default_factory=dict)  # camera -> monotonic [s]
 
     def may_send_frame(self) -> bool:
         return self.frames_acked is None or self.frames_sent - self.frames_acked < FRAME_WINDOW
+
+    def frame_due(self, camera: str, now: float, min_period_s: float) -> bool:
+        """At most one frame of ``camera`` per ``min_period_s`` (0: every frame)."""
+        return now - self.last_frame_t.get(camera, float("-inf")) >= min_period_s
 
 
 @dataclass
 class Dispatcher:
     link: ControllerLink
     replays: Replays | None
-    access: AccessConfig
+    config: ConsoleConfig
     scene_images: dict[str, bool] = field(default_factory=lambda: {"on": True})
     clients: dict[str, Client] = field(default_factory=dict)
     _ids: itertools.count = field(default_factory=lambda: itertools.count(1))
     _lock: threading.Lock = field(default_factory=threading.Lock)
 
     def __post_init__(self) -> None:
-        self.limiter = RateLimiter(self.access.rate_limit_per_s, self.access.rate_burst)
+        access = self.config.access
+        self.limiter = RateLimiter(access.rate_limit_per_s, access.rate_burst)
 
     # ---- clients ---------------------------------------------------------------------------
     def connect(self, name: str | None = None) -> Client:

@@ -174,13 +174,13 @@ def local_app(
 ) -> FastAPI:
     """The backend over a ``LocalLink``: the controller's parts in this process (tests)."""
     link = LocalLink(loop, recording)
-    return create_app(link, token, loop.config.access, replays=replays, **options)
+    return create_app(link, token, loop.config, replays=replays, **options)
 
 
 def local_dispatcher(
     loop: ControlLoop, recording: Recording | None = None, replays: Replays | None = None
 ) -> Dispatcher:
-    return Dispatcher(LocalLink(loop, recording), replays, loop.config.access)
+    return Dispatcher(LocalLink(loop, recording), replays, loop.config)
 
 
 @contextmanager

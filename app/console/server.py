@@ -42,7 +42,7 @@ from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel
 
 from app.console.access import pick_token, token_ok
-from app.console.config import AccessConfig
+from app.console.config import ConsoleConfig
 from app.console.dispatch import Dispatcher
 from app.console.edge import BodyGuard
 from app.console.link import ControllerLink
@@ -67,7 +67,7 @@ class ErrorReply(BaseModel):
 def create_app(
     link: ControllerLink,
     token: str,
-    access: AccessConfig,
+    config: ConsoleConfig,
     viser_url: str | None = None,
     replays: Replays | None = None,
     origins: set[str] | None = None,
@@ -104,7 +104,7 @@ def create_app(
         version="0.1.0",
     )
     app.mount("/static", StaticFiles(directory=ASSETS), name="static")
-    dispatcher = Dispatcher(link, replays, access)
+    dispatcher = Dispatcher(link, replays, config)
     wakeups = Wakeups()
     link.on_publish.append(wakeups.from_loop_thread)
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import time
 
 from fastapi import WebSocket, WebSocketDisconnect
 
@@ -75,10 +76,19 @@ async def send_stream(
                 seq = snap.seq
                 lease = json.dumps(dispatcher.lease_status(client))
                 await socket.send_text(f'{snap.telemetry_json()[:-1]}, "lease": {lease}}}')
+            # observers are capped, so that the operator's page is served first
+            watching = replay is None and not dispatcher.lease_status(client)["you"]
+            period = 1.0 / dispatcher.config.streams.observer_frame_rate_hz if watching else 0.0
+            now = time.monotonic()
             for name in snap.jpeg:  # the newest frame; a slow page skips some
-                if jseq.get(name) != snap.jpeg_seq.get(name) and client.may_send_frame():
+                if (
+                    jseq.get(name) != snap.jpeg_seq.get(name)
+                    and client.may_send_frame()
+                    and client.frame_due(name, now, period)
+                ):
                     jseq[name] = snap.jpeg_seq.get(name)
                     client.frames_sent += 1
+                    client.last_frame_t[name] = now
                     await socket.send_bytes(snap.frame_message(name))
             wake.clear()
             with contextlib.suppress(TimeoutError):

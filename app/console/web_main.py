@@ -47,7 +47,7 @@ def run_web(args: argparse.Namespace) -> int:
     app = create_app(
         link,
         token,
-        config.access,
+        config,
         viser_url,
         replays,
         origins,

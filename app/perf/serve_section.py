@@ -21,6 +21,19 @@ def _get(page_url: str, route: str) -> dict:
         return json.loads(r.read())
 
 
+def loop_figures(h0: dict, h1: dict, elapsed: float) -> dict:
+    """The controller's figures between two ``/api/health`` readings ``elapsed`` [s] apart."""
+    ticks, missed = h1["ticks"] - h0["ticks"], h1["missed"] - h0["missed"]
+    return {
+        "seconds": elapsed,
+        "loop_hz": ticks / elapsed,
+        "missed_pct": 100.0 * missed / max(ticks, 1),
+        "tick_median_ms": h1["tick_median_ms"],
+        "tick_p99_ms": h1["tick_p99_ms"],
+        "internal_errors": h1["internal_errors"],
+    }
+
+
 def serve_benchmark(
     seconds: float = 20.0, clients: int = 3, scene: bool = True, serve_args: tuple = ()
 ) -> dict:
@@ -48,28 +61,32 @@ def serve_benchmark(
         frames = [
             pg.evaluate("state.frames || 0") - f0 for pg, f0 in zip(pages, frames0, strict=True)
         ]
-        lat = np.concatenate([np.array(pg.evaluate("state.latency || []"), float) for pg in pages])
+        per_page = [np.array(pg.evaluate("state.latency || []"), float) * 1e3 for pg in pages]
+        lat = np.concatenate(per_page) / 1e3
         browser.close()
-    ticks, missed = h1["ticks"] - h0["ticks"], h1["missed"] - h0["missed"]
+    ticks = h1["ticks"] - h0["ticks"]
     lat_ms = lat * 1e3
     return {
         "clients": clients,
         "scene": scene,
         "loop_scheduling": h1["scheduling"],
-        "seconds": elapsed,
-        "loop_hz": ticks / elapsed,
-        "missed_pct": 100.0 * missed / max(ticks, 1),
-        "tick_median_ms": h1["tick_median_ms"],
-        "tick_p99_ms": h1["tick_p99_ms"],
-        "internal_errors": h1["internal_errors"],
+        **loop_figures(h0, h1, elapsed),
         "latency_median_ms": float(np.median(lat_ms)) if len(lat_ms) else float("nan"),
         "latency_p99_ms": float(np.percentile(lat_ms, 99)) if len(lat_ms) else float("nan"),
+        # the first page holds the lease and steers: the operator's own view
+        "operator_latency_median_ms": _pct(per_page[0], 50),
+        "operator_latency_p99_ms": _pct(per_page[0], 99),
+        "operator_frames_per_s": frames[0] / elapsed,
         # inner camera at the loop rate + sheath at a third of it, per page
         "frames_per_s_per_client": float(np.median(frames)) / elapsed,
         "frames_published_per_s": (4 / 3) * ticks / elapsed,
         "scene_hz_median": float(np.median(scene_hz)) if scene_hz else float("nan"),
         "actuator_travel_mm": travel * 1e3,
     }
+
+
+def _pct(values_ms: np.ndarray, q: float) -> float:
+    return float(np.percentile(values_ms, q)) if len(values_ms) else float("nan")
 
 
 def _steer(page, url: str, until: float) -> tuple[float, list[float]]:

@@ -12,7 +12,7 @@ import time
 
 import websockets
 
-from app.perf.serve_section import _get
+from app.perf.serve_section import _get, loop_figures
 
 
 async def _page_like(ws_url: str, origin: str, until: float, counts: list[int]) -> None:
@@ -57,15 +57,9 @@ def ws_clients_benchmark(clients: int = 200, seconds: float = 20.0) -> dict:
         frames, texts, failed = asyncio.run(_clients(url, clients, seconds))
         elapsed = time.monotonic() - t0
         h1 = _get(url, "health")
-    ticks, missed = h1["ticks"] - h0["ticks"], h1["missed"] - h0["missed"]
     return {
         "ws_clients": clients,
-        "seconds": elapsed,
-        "loop_hz": ticks / elapsed,
-        "missed_pct": 100.0 * missed / max(ticks, 1),
-        "tick_median_ms": h1["tick_median_ms"],
-        "tick_p99_ms": h1["tick_p99_ms"],
-        "internal_errors": h1["internal_errors"],
+        **loop_figures(h0, h1, elapsed),
         "frames_per_s_per_client": frames / clients / elapsed,
         "telemetry_per_s_per_client": texts / clients / elapsed,
         "clients_failed": failed,
