@@ -6,10 +6,11 @@ from __future__ import annotations
 import numpy as np
 
 from robot import kinematics as K
-from robot.params import RobotParams
+from robot.params import MM, RobotParams
+from servo.camera.model import MPE_M, MPE_PX
 from servo.vision.apriltag import Detection
 
-MM_PER_PX = 2.6 / 30.0  # the paper's scale at the working distance (30 px MPE ~ 2.6 mm)
+MM_PER_PX = MPE_M / MM / MPE_PX  # the paper's scale at the working distance (30 px ~ 2.6 mm)
 
 
 def detection_dicts(detections: list[Detection]) -> list[dict]:

@@ -113,7 +113,7 @@ def rerun(
     )
     trial.observer = recorder
     try:
-        trace = trial.run(max(float(seg.t[-1]), 1 / 30))
+        trace = trial.run(max(float(seg.t[-1]), FRAME_S))
     finally:
         recorder.close()
     return Comparison(

@@ -261,7 +261,8 @@ def test_perf_serve_runs_end_to_end_for_a_moment() -> None:
     figures read back); its numbers are for `microneuro perf --serve`, not for a test."""
     from app.perf.serve_section import serve_benchmark
 
-    res = serve_benchmark(seconds=3.0, clients=1)
-    assert res["loop_hz"] > 0 and res["frames_per_s_per_client"] > 0
+    res = serve_benchmark(seconds=6.0, clients=1, scene=False)  # the page without its iframe
+    # a busy machine may starve a software-rendering page for seconds: frames since load
+    assert res["loop_hz"] > 0 and res["operator_frames_since_load"] > 0
     assert res["actuator_travel_mm"] > 0  # the page did steer the robot
     assert res["internal_errors"] == 0 and res["scene_hz_median"] > 0

@@ -9,9 +9,9 @@ import pytest
 
 from app.console.clock import SimClock
 from app.console.factory import build_console
-from app.console.link import MPE_PX
 from app.console.messages import parse_command
 from robot.params import RobotParams
+from servo.camera.model import MPE_PX
 from servo.scenarios.schema import load_scenario, shipped
 
 

@@ -34,7 +34,10 @@ function connect() {
       if (msg.type === "telemetry") {
         state.tel = msg; state.overlayDirty = true; onTelemetry(msg); renderLease(msg.lease);
       }
-      else if (msg.type === "error") { addEvent(`error: ${msg.error}`); }
+      else if (msg.type === "error") {
+        addEvent(`error: ${msg.error}`);
+        if (msg.command === "lease_claim") state.autoClaimed = false;  // retried while free
+      }
       else if (msg.type === "lease_lost") { addEvent(`${msg.by} took over control of the robot`); }
       else if (msg.type === "controller") {  // the controller process went down or came back
         state.controllerDown = !msg.up;

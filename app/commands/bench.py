@@ -18,6 +18,7 @@ import numpy as np
 from robot.params import load
 from servo.scenarios.bench import ScenarioResult, run_scenario
 from servo.scenarios.metrics import PAPER
+from servo.scenarios.runner import FRAME_S
 from servo.scenarios.schema import load_scenario, shipped
 
 
@@ -145,7 +146,7 @@ def run(args: argparse.Namespace) -> int:
         with ProcessPoolExecutor(args.jobs) as pool:
             results = list(pool.map(_task, tasks))
     wall = time.perf_counter() - t0
-    simulated = sum(len(tr.t) for r in results for tr in r.traces.values()) / 30.0
+    simulated = sum(len(tr.t) for r in results for tr in r.traces.values()) * FRAME_S
     report = []
     for name in names:
         sc = load_scenario(name)

@@ -46,11 +46,10 @@ def forward(args: argparse.Namespace, specs: list[tuple[tuple[str, ...], dict]])
         value = getattr(args, name[2:].replace("-", "_"))
         if options.get("action") == "store_true":
             out += [name] if value else []
-        elif options.get("action") == "append":
-            for v in value:
-                out += [name, v]
+        elif options.get("action") == "append":  # NAME=VALUE: a value may start with "-"
+            out += [f"{name}={v}" for v in value]
         elif value is not None:
-            out += [name, str(value)]
+            out += [f"{name}={value}"]
     return out
 
 

@@ -75,7 +75,8 @@ def serve_process(*extra: str) -> Iterator[tuple[subprocess.Popen, str]]:
     port, viser_port = free_port(), free_port()
     token = secrets.token_urlsafe(16)
     root = Path(__file__).resolve().parent.parent.parent
-    cmd = [sys.executable, "-m", "app.cli", "serve", "--port", str(port), "--token", token]
+    # --token=T: a random token may start with "-"
+    cmd = [sys.executable, "-m", "app.cli", "serve", "--port", str(port), f"--token={token}"]
     cmd += ["--viser-port", str(viser_port), *extra]
     proc = subprocess.Popen(
         cmd,
@@ -146,8 +147,7 @@ def start_web_process(ipc_dir: Path, port: int, token: str, *extra: str) -> subp
         str(ipc_dir),
         "--port",
         str(port),
-        "--token",
-        token,
+        f"--token={token}",  # a random token may start with "-"
         "--viser-port",
         str(free_port()),
         *extra,

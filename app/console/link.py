@@ -20,6 +20,7 @@ from app.console.gate import CommandGate, Reply
 from app.console.loop import ControlLoop
 from app.console.sessions_api import Recording
 from app.console.snapshot import Snapshot
+from servo.camera.model import MPE_PX  # the paper's maximum permitted image error
 
 
 @dataclass(frozen=True)
@@ -34,9 +35,6 @@ class ControllerInfo:
 
     def as_dict(self) -> dict:
         return asdict(self)
-
-
-MPE_PX = 30.0  # the paper's maximum permitted image error
 
 
 def controller_info(loop: ControlLoop, scenario: str) -> ControllerInfo:

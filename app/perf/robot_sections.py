@@ -10,6 +10,7 @@ from robot.meshes import RobotMesh
 from robot.params import RobotParams
 from robot.plant import Plant, load_plant_config
 from robot.plant.characterise import random_configurations
+from servo.scenarios.runner import FRAME_S
 
 
 def robot_sections(params: RobotParams, n: int) -> list[Timing]:
@@ -27,7 +28,7 @@ def robot_sections(params: RobotParams, n: int) -> list[Timing]:
     plant = Plant(params, load_plant_config())
     k = itertools.count()
     out.append(
-        time_call("plant: one 30 Hz frame", lambda: plant.step(q[next(k) % 1000], 1 / 30), n)
+        time_call("plant: one 30 Hz frame", lambda: plant.step(q[next(k) % 1000], FRAME_S), n)
     )
     mesh = RobotMesh(params)
     topo = mesh.topologies

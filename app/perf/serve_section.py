@@ -13,6 +13,10 @@ import urllib.request
 
 import numpy as np
 
+CONNECTED = "document.getElementById('conn').textContent === 'connected'"
+IN_CONTROL = "document.getElementById('lease').textContent === 'you have control'"
+PAGE_TIMEOUT_MS = 120_000  # a page's start on a busy machine (software WebGL, the scene)
+
 
 def _get(page_url: str, route: str) -> dict:
     from app.console.harness import api_url
@@ -52,15 +56,19 @@ def serve_benchmark(
         browser = p.chromium.launch(executable_path=chromium_path(), args=CHROMIUM_ARGS)
         pages = [browser.new_page() for _ in range(clients)]
         for pg in pages:
-            pg.goto(url if scene else url + "&noscene=1")
+            pg.set_default_timeout(PAGE_TIMEOUT_MS)
+        for pg in pages:  # the page itself; the scene's iframe goes on loading meanwhile
+            pg.goto(url if scene else url + "&noscene=1", wait_until="domcontentloaded")
+        for pg in pages:
+            pg.wait_for_function(CONNECTED, timeout=PAGE_TIMEOUT_MS)
+        pages[0].wait_for_function(IN_CONTROL, timeout=PAGE_TIMEOUT_MS)  # it steers
         time.sleep(4.0)  # warm-up: pages loaded, the scene's meshes sent
         frames0 = [pg.evaluate("state.frames || 0") for pg in pages]
         h0, t0 = _get(url, "health"), time.monotonic()
         travel, scene_hz = _steer(pages[0], url, t0 + seconds)
         h1, elapsed = _get(url, "health"), time.monotonic() - t0
-        frames = [
-            pg.evaluate("state.frames || 0") - f0 for pg, f0 in zip(pages, frames0, strict=True)
-        ]
+        totals = [pg.evaluate("state.frames || 0") for pg in pages]
+        frames = [t - f0 for t, f0 in zip(totals, frames0, strict=True)]
         per_page = [np.array(pg.evaluate("state.latency || []"), float) * 1e3 for pg in pages]
         lat = np.concatenate(per_page) / 1e3
         browser.close()
@@ -77,6 +85,7 @@ def serve_benchmark(
         "operator_latency_median_ms": _pct(per_page[0], 50),
         "operator_latency_p99_ms": _pct(per_page[0], 99),
         "operator_frames_per_s": frames[0] / elapsed,
+        "operator_frames_since_load": totals[0],
         # inner camera at the loop rate + sheath at a third of it, per page
         "frames_per_s_per_client": float(np.median(frames)) / elapsed,
         "frames_published_per_s": (4 / 3) * ticks / elapsed,

@@ -14,7 +14,7 @@ from servo.controllers.base import ServoInput
 from servo.controllers.mpc import VisualMPC
 from servo.estimator import JacobianEstimator
 from servo.safety import SafetyLayer
-from servo.scenarios.runner import Trial
+from servo.scenarios.runner import FRAME_S, Trial
 from servo.scenarios.schema import load_scenario
 
 
@@ -32,7 +32,7 @@ def _example_input(params: RobotParams) -> ServoInput:
         features=s,
         goal=np.array([355.0, 355.0]),
         jacobian=jac,
-        dt=1 / 30,
+        dt=FRAME_S,
         q_lo=lo,
         q_hi=hi,
         qdot_max=params.qdot_max,
@@ -77,7 +77,7 @@ def servo_sections(params: RobotParams, n: int) -> list[Timing]:
             lambda: naive_opti_step(mpc, inp),
             max(20, n // 20),
         ),
-        time_call("safety layer", lambda: safety.filter(inp.q, target, 1 / 30), n),
+        time_call("safety layer", lambda: safety.filter(inp.q, target, FRAME_S), n),
     ]
     # the whole cycle: plant, render, detect, Jacobian, MPC, safety, per simulated frame
     trial = Trial(load_scenario("static"), params, 0)

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from servo.camera.model import FRAME_RATE_HZ
 from servo.controllers.base import BUDGET_S, ComputeBudget, ServoInput, ServoOutput
 
 MM_PER_M = 1e3  # QP inputs in millimetres
@@ -50,7 +51,7 @@ class MPCSettings:
     # trajectory keeps the MPC from chasing every pixel at once through the actuators' lag
     # and backlash: in the biopsy scenario it cut the error RMS under the forceps by ~40 %.
     reference_time_s: float = 0.07
-    frame_s: float = 1 / 30  # the control period the reference trajectory assumes
+    frame_s: float = 1 / FRAME_RATE_HZ  # the control period the reference trajectory assumes
 
 
 class VisualMPC:

@@ -18,14 +18,14 @@ from robot import kinematics as K
 from robot.params import MM, RobotParams
 from robot.plant import ForcepsDisturbance, load_plant_config
 from robot.simulated_driver import SimulatedRobot
-from servo.camera.model import CameraModel, default_camera
+from servo.camera.model import FRAME_RATE_HZ, CameraModel, default_camera
 from servo.camera.sources import SimulatedCamera
 from servo.render.renderer import EndoscopeRenderer, RenderSettings
 from servo.scenarios.schema import Scenario
 from servo.scenarios.world import World
 from servo.visual_servo import VisualServo
 
-FRAME_S = 1 / 30
+FRAME_S = 1 / FRAME_RATE_HZ  # one simulated frame: one tick
 DEG = np.pi / 180
 
 
