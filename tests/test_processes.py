@@ -211,7 +211,8 @@ def test_huge_token_less_bodies_cost_the_controller_nothing(tmp_path: Path) -> N
     """The issue's reproduction, with the robot on the TCP bridge in TELEOP: 10 MB and 20 MB
     of JSON without a token. Refused from the headers (never read), 0 missed deadlines, no
     E-STOP, no HOLD."""
-    from app.console.harness import _cli, _stop
+    from app.console.harness import _cli
+    from app.console.supervisor import stop_process
 
     robot_port = free_port()
     robot = _cli("virtual-robot", "--port", str(robot_port))
@@ -244,11 +245,11 @@ def test_huge_token_less_bodies_cost_the_controller_nothing(tmp_path: Path) -> N
                     assert _mode(observer) == "TELEOP"
             finally:
                 observer.close()
-                _stop(web)
+                stop_process(web)
         assert after["missed"] - before["missed"] == 0
         assert after["ticks"] > before["ticks"]
     finally:
-        _stop(robot)
+        stop_process(robot)
 
 
 def _connectable(port: int) -> bool:
@@ -259,3 +260,13 @@ def _connectable(port: int) -> bool:
         return True
     except OSError:
         return False
+
+
+def test_perf_serve_with_page_like_clients_runs_end_to_end_for_a_moment() -> None:
+    """``perf --serve --ws-clients``'s plumbing: serve as deployed, clients that read and ack
+    frames; its numbers are for the benchmark, not for a test."""
+    from app.perf.ws_clients import ws_clients_benchmark
+
+    res = ws_clients_benchmark(clients=3, seconds=3.0)
+    assert res["loop_hz"] > 0 and res["clients_failed"] == 0 and res["internal_errors"] == 0
+    assert res["frames_per_s_per_client"] > 0 and res["telemetry_per_s_per_client"] > 0

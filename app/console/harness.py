@@ -25,6 +25,7 @@ from app.console.link import LocalLink
 from app.console.loop import ControlLoop
 from app.console.server import UVICORN_OPTIONS, create_app
 from app.console.sessions_api import Recording, Replays
+from app.console.supervisor import stop_process
 
 # headless, as root and offline (the machine notes: background networking must be off)
 CHROMIUM_ARGS = [
@@ -92,14 +93,8 @@ def serve_process(*extra: str) -> Iterator[tuple[subprocess.Popen, str]]:
         if not up or proc.poll() is not None:
             raise RuntimeError(f"the console did not come up: {proc.stdout.read()}")
         yield proc, url
-    finally:
-        if proc.poll() is None:
-            proc.terminate()  # serve stops its web process and controller
-            try:
-                proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                proc.kill()  # its children get SIGTERM from the kernel (PR_SET_PDEATHSIG)
-                proc.wait(timeout=10)
+    finally:  # serve stops its web process and controller; killed, the kernel stops them
+        stop_process(proc)
 
 
 def _cli(*words: str, **popen: Any) -> subprocess.Popen:
@@ -110,16 +105,6 @@ def _cli(*words: str, **popen: Any) -> subprocess.Popen:
         env={**os.environ, "PYTHONPATH": str(root)},
         **popen,
     )
-
-
-def _stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=10)
 
 
 @contextmanager
@@ -136,7 +121,7 @@ def controller_process(ipc_dir: Path, *extra: str) -> Iterator[subprocess.Popen]
         threading.Thread(target=proc.stdout.read, daemon=True).start()  # never fills the pipe
         yield proc
     finally:
-        _stop(proc)
+        stop_process(proc)
 
 
 def start_web_process(ipc_dir: Path, port: int, token: str, *extra: str) -> subprocess.Popen:
@@ -154,7 +139,7 @@ def start_web_process(ipc_dir: Path, port: int, token: str, *extra: str) -> subp
     )
     url = f"http://127.0.0.1:{port}/?token={token}"
     if not wait_for(lambda: _answers(api_url(url, "config")) or proc.poll() is not None, 60, 0.1):
-        _stop(proc)
+        stop_process(proc)
         raise RuntimeError("the web process did not come up")
     return proc
 

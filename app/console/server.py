@@ -53,7 +53,9 @@ from app.console.viser_proxy import mount_viser_proxy
 from sessions.jsonio import finite
 
 ASSETS = Path(__file__).resolve().parent.parent.parent / "web_assets"
-SLOW_MESSAGES = ('"replay_', '"record_')  # open files: handled in a worker thread
+# frame acks are answered in this process (the page sends one per frame); every other message
+# waits for the controller or opens files, in a worker thread: the event loop never waits
+FRAME_ACK = '"frames_ack"'
 # uvicorn's settings for this app: client messages are small (the 64 KiB cap), and no
 # permessage-deflate: JPEG frames do not compress, and deflating 40 of them a second per page
 # costs both ends CPU for nothing
@@ -226,10 +228,10 @@ def create_app(
         try:
             while True:
                 text = await socket.receive_text()
-                if any(k in text for k in SLOW_MESSAGES):  # file I/O: off the event loop
-                    reply = await asyncio.to_thread(dispatcher.handle, text, client)
-                else:  # ~25 us: inline (a thread hand-off would cost more than the work)
+                if FRAME_ACK in text and len(text) < 100:  # handled here, ~25 us: inline
                     reply = dispatcher.handle(text, client)
+                else:  # a round trip to the controller, or file I/O: off the event loop
+                    reply = await asyncio.to_thread(dispatcher.handle, text, client)
                 if reply is None:  # a frame ack: the sender may send the next frame
                     wake.set()
                 else:

@@ -28,6 +28,17 @@ START_TIMEOUT_S = 120.0  # the controller's start-up (meshes, renderer, first fr
 POLL_S = 0.2
 
 
+def stop_process(proc: subprocess.Popen, timeout_s: float = 15.0) -> None:
+    """SIGTERM (a controller closes its session file), then SIGKILL if it does not stop."""
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=10)
+
+
 def _die_with_parent() -> None:
     """In the child, before exec: SIGTERM when the supervisor dies, however it dies (kill -9
     included), so that no controller outlives its `serve` and keeps a robot (and the CPU)."""
@@ -137,12 +148,7 @@ class Supervisor:
                     web = self.start_web()
         finally:
             for proc in (web, controller):  # the pages first, then the robot's side
-                if proc.poll() is None:
-                    proc.terminate()
-                    try:
-                        proc.wait(timeout=10)
-                    except subprocess.TimeoutExpired:
-                        proc.kill()
+                stop_process(proc)
             if self._own_ipc:
                 shutil.rmtree(self.ipc, ignore_errors=True)
         return 0 if controller.returncode in (0, None, -signal.SIGTERM) else 1

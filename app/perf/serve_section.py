@@ -67,6 +67,7 @@ def serve_benchmark(
         h0, t0 = _get(url, "health"), time.monotonic()
         travel, scene_hz = _steer(pages[0], url, t0 + seconds)
         h1, elapsed = _get(url, "health"), time.monotonic() - t0
+        audit = _get(url, "audit")  # the latest 100 entries
         totals = [pg.evaluate("state.frames || 0") for pg in pages]
         frames = [t - f0 for t, f0 in zip(totals, frames0, strict=True)]
         per_page = [np.array(pg.evaluate("state.latency || []"), float) * 1e3 for pg in pages]
@@ -91,6 +92,11 @@ def serve_benchmark(
         "frames_published_per_s": (4 / 3) * ticks / elapsed,
         "scene_hz_median": float(np.median(scene_hz)) if scene_hz else float("nan"),
         "actuator_travel_mm": travel * 1e3,
+        # the page's teleop commands the controller accepted (a starved page's input may be
+        # stale by the time it arrives: then it moves nothing, by design)
+        "teleop_commands_accepted": sum(
+            1 for e in audit if e["kind"] == "accepted" and e["text"] == "teleop"
+        ),
     }
 
 
