@@ -70,19 +70,21 @@ def rig(tmp_path: Path):
         port, token = free_port(), secrets.token_urlsafe(12)
         web = start_web_process(ipc, port, token, "--scenario", "static")
         observer = RemoteLink(Endpoints(ipc), LINK, observer=True)
+        rig = {
+            "controller": controller,
+            "web": web,
+            "observer": observer,
+            "ipc": ipc,
+            "port": port,
+            "token": token,
+            "dir": tmp_path,
+            "url": f"http://127.0.0.1:{port}/?token={token}",
+        }
         try:
-            yield {
-                "controller": controller,
-                "web": web,
-                "observer": observer,
-                "ipc": ipc,
-                "port": port,
-                "token": token,
-                "dir": tmp_path,
-                "url": f"http://127.0.0.1:{port}/?token={token}",
-            }
+            yield rig
         finally:
             observer.close()
+            web = rig["web"]  # a test may have replaced it with a restarted one
             if web.poll() is None:
                 os.kill(web.pid, signal.SIGCONT)
                 web.terminate()
