@@ -72,8 +72,8 @@ def encode_tick(snap: Snapshot, extra: dict) -> list:
             "frames": frame_names,
         }
         parts = [b.sheath_frames, b.inner_frames, *(b.frames[n] for n in frame_names)]
-        bodies = np.concatenate([np.asarray(p, np.float64).reshape(-1, 16) for p in parts])
-        bodies = bodies.tobytes()
+        flat = np.concatenate([np.asarray(p, np.float64).reshape(-1, 16) for p in parts])
+        bodies = flat.tobytes()
     telemetry = snap.telemetry_json().encode()
     return [
         TICK,

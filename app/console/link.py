@@ -75,6 +75,7 @@ class ControllerLink(Protocol):
 
 
 def health_of(loop: ControlLoop) -> dict:
+    tick_median_ms, tick_p99_ms = loop.tick_ms()  # one pass over the window
     return {
         "controller_pid": os.getpid(),
         "ticks": loop.ticks,
@@ -83,8 +84,8 @@ def health_of(loop: ControlLoop) -> dict:
         "scheduling": loop.scheduling,
         "internal_errors": loop.internal_errors,
         "web_link": loop.link_state,
-        "tick_median_ms": loop.tick_ms()[0],
-        "tick_p99_ms": loop.tick_ms()[1],
+        "tick_median_ms": tick_median_ms,
+        "tick_p99_ms": tick_p99_ms,
     }
 
 
