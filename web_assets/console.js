@@ -41,6 +41,7 @@ function connect() {
       else if (msg.type === "lease_lost") { addEvent(`${msg.by} took over control of the robot`); }
       else if (msg.type === "controller") {  // the controller process went down or came back
         state.controllerDown = !msg.up;
+        document.body.classList.toggle("controller-down", !msg.up);  // the images are stale
         addEvent(msg.up ? "controller up" : "CONTROLLER DOWN: nothing can be commanded");
         if (state.tel) renderStatus();
       }
