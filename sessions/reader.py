@@ -17,6 +17,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+import zstandard
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.records import Channel, Footer, Message, Metadata, Schema
@@ -27,7 +28,17 @@ from pydantic import ValidationError
 from sessions.schemas import CHANNELS
 
 MAGIC = b"\x89MCAP0\r\n"
-READ_ERRORS = (McapError, struct.error, zlib.error, ValueError, EOFError, MemoryError, OSError)
+# a damaged chunk may fail its CRC or, first, its decompression (zstd, the writer's default)
+READ_ERRORS = (
+    McapError,
+    struct.error,
+    zlib.error,
+    zstandard.ZstdError,
+    ValueError,
+    EOFError,
+    MemoryError,
+    OSError,
+)
 
 
 OnMessage = Callable[["Scan", Channel | None, Message], None]
