@@ -59,6 +59,9 @@ class SafetyLayer:
         reasons = []
         # zero-sum cables (inextensible backbone) and the bend limits, via the linear coords
         xi = K.xi_from_q(q_cmd, self.params)
+        # the request made zero-sum, before any limit: what the limits cut is measured from
+        # here (a controller's common-mode cable drift is not a push against a limit)
+        q_zero_sum = K.q_from_xi(xi, self.params)
         xi_safe = clamp_xi(xi, self.params)
         q = K.q_from_xi(xi_safe, self.params)
         limited = np.abs(q - q_cmd) > 1e-12
@@ -76,7 +79,7 @@ class SafetyLayer:
                     q_box[sl] = q[sl] * (bound / peak)
             limited |= q_box != q
             q = q_box
-        limit_clip_m = float(np.max(np.abs(q - q_cmd)))
+        limit_clip_m = float(np.max(np.abs(q - q_zero_sum)))
         # rate limit: scale the whole step, which keeps its direction and the zero-sum cables
         step = self.params.qdot_max * self.rate_scale * max(dt, 0.0)
         delta = q - q_now
@@ -103,3 +106,22 @@ class SafetyLayer:
         cam = K.camera_pose(K.configuration(q, self.params), self.params)[:3, 3]
         out = np.maximum(self.workspace_min - cam, 0) + np.maximum(cam - self.workspace_max, 0)
         return float(np.linalg.norm(out))
+
+
+@dataclass(frozen=True)
+class CommandRecord:
+    """What a tick sent to the driver, for the session recorder (``/robot/command``): built
+    once, where the command is made (the servo tick, the teleop step)."""
+
+    source: str  # "servo" or "teleop"
+    requested: np.ndarray | None  # (8,) what the controller or the operator asked for [m]
+    commanded: np.ndarray  # (8,) what the safety layer let through [m]
+    reasons: tuple[str, ...] = ()  # what the safety layer changed
+
+    def message(self) -> dict[str, object]:
+        return {
+            "source": self.source,
+            "requested": None if self.requested is None else self.requested.tolist(),
+            "commanded": self.commanded.tolist(),
+            "reasons": list(self.reasons),
+        }

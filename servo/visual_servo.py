@@ -19,6 +19,7 @@ from robot.params import (
     RobotParams,
 )
 from servo.camera.model import CameraModel
+from servo.config import default_servo_config
 from servo.controllers.base import ServoController, ServoInput, SolveStatus
 from servo.controllers.ibvs import AdaptiveGain, IBVSController
 from servo.controllers.mpc import MPCSettings, VisualMPC
@@ -32,7 +33,7 @@ from servo.vision.patch_tracker import PatchTracker
 ROI_HALF_PX = 90
 
 
-def _ibvs(scenario: Scenario) -> ServoController:
+def _ibvs(scenario: Scenario, period_s: float) -> ServoController:
     c = scenario.controller
     gain = (
         AdaptiveGain(c.gain_at_zero_per_s, c.gain_per_s, 0.05) if c.adaptive_gain else c.gain_per_s
@@ -40,7 +41,7 @@ def _ibvs(scenario: Scenario) -> ServoController:
     return IBVSController(gain=gain)
 
 
-def _mpc(scenario: Scenario) -> ServoController:
+def _mpc(scenario: Scenario, period_s: float) -> ServoController:
     c = scenario.controller
     settings = MPCSettings(
         horizon=c.horizon,
@@ -49,19 +50,26 @@ def _mpc(scenario: Scenario) -> ServoController:
         rate_weight=c.rate_weight,
         insertion_weight=c.insertion_weight,
         reference_time_s=c.reference_time_s,
+        frame_s=period_s,
     )
     return VisualMPC(2 if scenario.features == "centre" else 8, settings, camera_box=c.camera_box)
 
 
-# name -> factory from the scenario's [controller] table: a new controller is one entry
-CONTROLLERS: dict[str, Callable[[Scenario], ServoController]] = {"ibvs": _ibvs, "mpc": _mpc}
+# name -> factory from the scenario's [controller] table and the tick's period: a new
+# controller is one entry
+CONTROLLERS: dict[str, Callable[[Scenario, float], ServoController]] = {
+    "ibvs": _ibvs,
+    "mpc": _mpc,
+}
 
 
-def make_controller(scenario: Scenario, kind: str | None = None) -> ServoController:
+def make_controller(
+    scenario: Scenario, period_s: float, kind: str | None = None
+) -> ServoController:
     kind = kind or scenario.controller.kind
     if kind not in CONTROLLERS:
         raise ValueError(f"unknown controller {kind!r} ({' or '.join(CONTROLLERS)})")
-    return CONTROLLERS[kind](scenario)
+    return CONTROLLERS[kind](scenario, period_s)
 
 
 @dataclass(frozen=True)
@@ -91,15 +99,13 @@ class VisualServo:
     jacobian_update: str | None = None
     target: int | None = None
     tag_sizes: dict[int, float] = field(default_factory=dict)  # [m]; default 3 mm
+    period_s: float = field(default_factory=lambda: default_servo_config().period_s)
 
     def __post_init__(self) -> None:
         sc, cm = self.scenario, self.camera_model
         self.detector = TagDetector(cm)
         self.safety = SafetyLayer(self.params)
-        self.controller = make_controller(sc, self.controller_kind)
-        self.estimator = JacobianEstimator(
-            self.params, cm, self.jacobian_update or sc.jacobian.update, sc.camera
-        )
+        self.controller = make_controller(sc, self.period_s, self.controller_kind)
         reach = (cm.field_radius_px or cm.width / 2) - sc.controller.output_margin_px
         self.image_lo = cm.centre - reach / np.sqrt(2)
         self.image_hi = cm.centre + reach / np.sqrt(2)
@@ -111,6 +117,10 @@ class VisualServo:
         """Forget the target's history (a new target or a new servo run)."""
         if target is not None:
             self.target = target
+        sc = self.scenario  # what the Broyden update learnt belongs to the last run
+        self.estimator = JacobianEstimator(
+            self.params, self.camera_model, self.jacobian_update or sc.jacobian.update, sc.camera
+        )
         self.patch: PatchTracker | None = None
         self._last: np.ndarray | None = None
         self._prev: tuple[np.ndarray, np.ndarray] | None = None

@@ -13,16 +13,16 @@ from pathlib import Path
 
 import numpy as np
 
-from robot.driver import RobotState
+from robot.driver import AuxState, RobotState
 from robot.params import RobotParams
 from servo.camera.jpeg import jpeg
 from servo.camera.model import CameraModel
-from servo.readouts import MM_PER_PX, detection_dicts, predicted_camera_path
 from servo.scenarios.runner import Trial
 from servo.scenarios.schema import Scenario
-from servo.visual_servo import ServoStep
+from servo.tick import ServoOutcome
 from sessions.library import SessionLibrary, session_metadata
 from sessions.tap import TickRecord
+from sessions.telemetry import tick_telemetry
 from sessions.writer import SessionWriter
 
 
@@ -50,32 +50,28 @@ class TrialRecorder:
         t: float,
         state: RobotState,
         image: np.ndarray,
-        step: ServoStep,
+        outcome: ServoOutcome,
         goal: np.ndarray,
         target: int,
     ) -> None:
         ns = self.t0_ns + round(t * 1e9)
-        err = step.error_px if np.isfinite(step.error_px) else None
-        telemetry = {
-            "t": t,
-            "mode": "SERVO",
-            "q": state.q.tolist(),
-            "desired": np.asarray(goal, float).tolist(),
-            "path": None,
-            "target": target,
-            "error_px": err,
-            "error_mm": None if err is None else err * MM_PER_PX,
-            "predicted": None if step.predicted_px is None else step.predicted_px.tolist(),
-            "predicted_tip": predicted_camera_path(step.predicted_q, self.params),
-            "solve_ms": step.solve_time_s * 1e3,
-            "status": str(step.status),
-            "active": list(step.active),
-            "loop_hz": 30.0,
-            "missed": 0,
-            "image_age_ms": 0.0,
-            "detections": detection_dicts(step.detections),
-            "aux": {"illumination": 1.0, "irrigation": False, "suction": False},
-        }
+        step = outcome.step
+        assert step is not None  # the trial calls only when a step ran
+        telemetry = tick_telemetry(
+            t=t,
+            mode="SERVO",
+            q=state.q,
+            desired_px=goal,
+            path_px=None,
+            target=target,
+            step=step,
+            detections=step.detections,
+            aux=AuxState(),
+            params=self.params,
+            loop_hz=None,  # no loop ran: simulated time
+            missed=0,
+            image_age_ms=0.0,
+        )
         data = jpeg(image)
         self.writer.tap(
             TickRecord(
@@ -86,12 +82,7 @@ class TrialRecorder:
                 telemetry=telemetry,
                 truth_frames=None if state.truth is None else dict(state.truth.frames),
                 images={} if data is None else {self.camera: (ns, data)},
-                command={
-                    "source": "servo",
-                    "requested": None if step.requested is None else step.requested.tolist(),
-                    "commanded": step.command.tolist(),
-                    "reasons": list(step.reasons),
-                },
+                command=None if outcome.send is None else outcome.send.message(),
                 features_px=step.features_px,
                 jacobian_weight=step.jacobian_weight,
             )

@@ -162,13 +162,34 @@ class RecorderStatsMsg(_Model):
     written: int
 
 
-class TelemetryMsg(BaseModel):
-    """What the console page showed at this tick (replay draws the page from this)."""
+class AuxMsg(_Model):
+    illumination: Annotated[float, Field(ge=0, le=1)]
+    irrigation: bool
+    suction: bool
 
-    model_config = ConfigDict(extra="allow")
-    t: float
-    mode: str
-    q: Vec
+
+class TelemetryMsg(_Model):
+    """What the console page showed at this tick (replay draws the page from this): one model,
+    built in one place (sessions/telemetry.py) for the live loop and the bench recording."""
+
+    t: float  # the loop's time since it started [s]
+    mode: Literal["HOLD", "TELEOP", "SERVO", "ESTOP"]
+    q: Vec  # measured actuators [m]
+    desired: Vec  # the desired point [px]
+    path: list[Vec] | None  # a drawn path [px], if any
+    target: int | None  # the tag servoed (None: not in SERVO, or a markerless patch)
+    error_px: float | None  # |s - s_G| of the target's centre, when seen
+    error_mm: float | None  # ... at the working distance
+    predicted: list[Vec] | None  # the MPC's predicted centre path [px]
+    predicted_tip: list[Vec] | None  # the MPC's planned inner-camera path, base frame [m]
+    solve_ms: float | None
+    status: str | None  # the controller's, or "lost" / "idle"
+    active: list[str]  # active constraint groups
+    loop_hz: float | None  # the measured loop rate (None: simulated time, the bench)
+    missed: int  # deadlines missed so far (by lateness)
+    image_age_ms: float | None  # the inner frame's age when the tick used it
+    detections: list[Detection]  # tags in the inner image (the servo's, or the overlay's)
+    aux: AuxMsg
 
 
 Channel = tuple[str, type[BaseModel]]  # schema name, model

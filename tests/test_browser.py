@@ -250,10 +250,10 @@ def test_right_click_sets_the_desired_point(console_url, page) -> None:
     box = page.locator("#cam-inner").bounding_box()
     scale = 710 / box["width"]  # canvas pixels per CSS pixel
     page.mouse.click(box["x"] + 200 / scale, box["y"] + 300 / scale, button="right")
-    assert wait_for(lambda: np.allclose(loop.desired, [200, 300], atol=2), 3)
+    assert wait_for(lambda: np.allclose(loop.state.desired_px, [200, 300], atol=2), 3)
     assert loop.mode == "HOLD"  # a right-click starts nothing
     page.click("#desired-centre")
-    assert wait_for(lambda: np.allclose(loop.desired, loop.model.centre), 3)
+    assert wait_for(lambda: np.allclose(loop.state.desired_px, loop.model.centre), 3)
 
 
 def test_perf_serve_runs_end_to_end_for_a_moment() -> None:

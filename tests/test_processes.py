@@ -37,7 +37,7 @@ from app.console.ipc_client import RemoteLink
 from sessions.reader import load, recover, verify
 
 LINK = load_console_config().link
-DT = 1.0 / load_console_config().loop.rate_hz
+DT = load_console_config().servo.period_s
 
 
 def _get(url: str) -> dict | list:

@@ -116,13 +116,16 @@ def test_stale_camera_frame_holds_within_one_cycle(console) -> None:
     cam = loop.cameras["inner"]
     grab = cam.grab
     old = grab()
-    cam.grab = lambda: dataclasses.replace(old, t_capture=loop.clock() - 0.2)  # frozen
+    cam.grab = lambda **_: dataclasses.replace(old, t_capture=loop.clock() - 0.2)  # frozen
     count = Counter(loop.driver)
-    assert ticks_until(loop, lambda: loop.mode == "HOLD", 3) == 1
-    assert count.sent == 0 and any("camera frame" in a for a in alarms(loop))
+    # the next tick reads the frame exposed before the freeze (exposure.py); the one after
+    # gets the stale frame and holds in that same tick
+    assert ticks_until(loop, lambda: loop.mode == "HOLD", 3) == 2
+    assert count.sent == 1  # on the fresh frame; nothing on the stale one
+    assert any("camera frame" in a for a in alarms(loop))
     cam.grab = grab  # fresh frames again: still HOLD until the operator acts
     paced(loop, 5)
-    assert loop.mode == "HOLD" and count.sent == 0
+    assert loop.mode == "HOLD" and count.sent == 1
 
 
 def test_target_lost_for_more_than_5_frames_holds_with_an_alarm(console) -> None:
@@ -130,8 +133,10 @@ def test_target_lost_for_more_than_5_frames_holds_with_an_alarm(console) -> None
     servo_a_tag(loop)
     loop.servo.detect = lambda image: []  # the tag leaves the view
     count = Counter(loop.driver)
-    bound = loop.watchdogs.target_lost_frames
-    lost_before = loop._lost  # frames already lost in a row (0 while the tag was seen)
+    bound = loop.servo_tick.watchdogs.target_lost.max_frames
+    lost_before = (
+        loop.servo_tick.watchdogs.target_lost.in_a_row
+    )  # frames already lost in a row (0 while the tag was seen)
     k = ticks_until(loop, lambda: loop.mode == "HOLD", bound + 3)
     assert lost_before + k == bound + 1  # held (no motion) meanwhile; HOLD on the sixth
     assert count.sent == 0 and "target lost for more than 5 frames" in alarms(loop)[-1]
@@ -151,7 +156,7 @@ def test_bad_solves_send_nothing_and_three_in_a_row_hold(console, fault) -> None
     ctrl.step = broken
     count = Counter(loop.driver)
     k = ticks_until(loop, lambda: loop.mode == "HOLD", 6)
-    assert k == loop.watchdogs.solver.max_in_a_row == 3
+    assert k == loop.servo_tick.watchdogs.solver.max_in_a_row == 3
     assert count.sent == 0 and "bad solves in a row" in alarms(loop)[-1]
 
 
@@ -183,22 +188,37 @@ def test_normal_motion_stays_within_the_tracking_bound(console) -> None:
     assert loop.mode in ("SERVO", "TELEOP") and not alarms(loop)
 
 
-def test_actuator_held_at_its_limit_for_1_s_pauses_servo(console) -> None:
-    loop = console.loop
-    servo_a_tag(loop)
+def pin_at_a_limit(loop, error_px: float) -> None:
+    """Every step from now has its request cut by 1 mm, with the target ``error_px`` away."""
     step = loop.servo.step
 
     def pinned(*args, **kwargs):
         return dataclasses.replace(
-            step(*args, **kwargs), reasons=("actuator limit",), limit_clip_m=1e-3
+            step(*args, **kwargs), reasons=("actuator limit",), limit_clip_m=1e-3, error_px=error_px
         )
 
     loop.servo.step = pinned
-    loop.watchdogs.limit.persistence.reset()  # pinned from now (the real start may push)
-    bound = loop.config.watchdogs.limit_hold_s
+    loop.servo_tick.watchdogs.limit.persistence.reset()  # pinned from now (the real start may push)
+
+
+def test_actuator_held_at_its_limit_for_1_s_pauses_servo(console) -> None:
+    loop = console.loop
+    servo_a_tag(loop)
+    pin_at_a_limit(loop, error_px=50.0)  # short of the goal
+    bound = loop.config.servo.watchdogs.limit_hold_s
     k = ticks_until(loop, lambda: loop.mode == "HOLD", 60)
     assert math.floor(bound / loop.dt) <= k <= within(bound, loop.dt)
     assert "pushed against its limit" in alarms(loop)[-1]
+    assert "short of the target" in alarms(loop)[-1]
+
+
+def test_a_servo_resting_at_a_limit_within_its_tolerance_keeps_tracking(console) -> None:
+    loop = console.loop
+    servo_a_tag(loop)
+    pin_at_a_limit(loop, error_px=0.5 * loop.servo.scenario.capture_px)
+    bound = loop.config.servo.watchdogs.limit_hold_s
+    paced(loop, 2 * round(bound / loop.dt))
+    assert loop.mode == "SERVO" and not alarms(loop)
 
 
 def test_silent_bridge_estops_within_100_ms(params: RobotParams, plant_config: PlantConfig):

@@ -1,5 +1,6 @@
 """The console's safety and access bounds: ``console.toml`` (the documented defaults, the one
-place they are written) validated by pydantic, with an optional override file merged over it;
+place they are written; the servo tick's own, rate included, in servo/servo.toml) validated by
+pydantic, with an optional override file merged over it;
 an unknown key or a bad value names itself."""
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from typing import Annotated
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from robot.params import format_validation_error
+from servo.config import ServoConfig, servo_defaults
 
 DEFAULTS = Path(__file__).with_name("console.toml")
 Pos = Annotated[float, Field(gt=0, allow_inf_nan=False)]
@@ -21,7 +23,6 @@ class _C(BaseModel):
 
 
 class LoopConfig(_C):
-    rate_hz: Annotated[float, Field(gt=0, le=1000)]
     realtime_priority: Annotated[int, Field(ge=0, le=99)]
     fallback_nice: Annotated[int, Field(ge=-20, le=19)]
     process_nice: Annotated[int, Field(ge=-20, le=19)]
@@ -40,14 +41,9 @@ class StreamsConfig(_C):
 
 class WatchdogConfig(_C):
     teleop_timeout_s: Pos
-    camera_max_age_periods: Pos
-    target_lost_frames: Annotated[int, Field(ge=0)]
-    solver_failures_max: Annotated[int, Field(ge=1)]
     bridge_silence_s: Pos
     tracking_error_max_m: Pos
     tracking_error_time_s: Pos
-    limit_hold_s: Pos
-    limit_push_min_m: Pos
     web_silence_s: Pos
 
 
@@ -68,6 +64,7 @@ class AccessConfig(_C):
 
 
 class ConsoleConfig(_C):
+    servo: ServoConfig  # the tick's rate and its watchdogs: servo/servo.toml
     loop: LoopConfig
     scene: SceneConfig
     streams: StreamsConfig
@@ -84,7 +81,7 @@ def _merge(base: dict, over: dict) -> dict:
 
 
 def load_console_config(path: str | Path | None = None) -> ConsoleConfig:
-    data = tomllib.loads(DEFAULTS.read_text())
+    data = {"servo": servo_defaults(), **tomllib.loads(DEFAULTS.read_text())}
     source = str(DEFAULTS)
     if path is not None:
         p = Path(path)

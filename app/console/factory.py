@@ -14,12 +14,11 @@ from robot import kinematics as K
 from robot.bridge import TcpRobotDriver
 from robot.driver import RobotDriver
 from robot.params import RobotParams
-from robot.plant import load_plant_config
 from robot.simulated_driver import SimulatedRobot
 from servo.camera.model import default_camera
 from servo.camera.sources import OpenCVCamera, SimulatedCamera, parse_source
 from servo.render.renderer import EndoscopeRenderer, RenderSettings
-from servo.scenarios.runner import start_q
+from servo.scenarios.runner import simulated_robot
 from servo.scenarios.schema import Scenario
 from servo.scenarios.world import World
 
@@ -48,8 +47,7 @@ def build_console(
     config = config or load_console_config()
     driver: RobotDriver
     if robot_url == "sim":
-        cfg = load_plant_config().with_overrides(scenario.plant).with_overrides({"seed": seed})
-        robot: SimulatedRobot | None = SimulatedRobot(params, cfg, start_q(scenario, params))
+        robot: SimulatedRobot | None = simulated_robot(scenario, params, seed)
         driver = robot
     elif robot_url.startswith("tcp://"):
         host, _, port = robot_url[len("tcp://") :].rpartition(":")

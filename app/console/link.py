@@ -40,7 +40,11 @@ class ControllerInfo:
 def controller_info(loop: ControlLoop, scenario: str) -> ControllerInfo:
     m = loop.model
     return ControllerInfo(
-        (m.width, m.height), tuple(m.centre.tolist()), MPE_PX, loop.config.loop.rate_hz, scenario
+        (m.width, m.height),
+        tuple(m.centre.tolist()),
+        MPE_PX,
+        loop.config.servo.tick.rate_hz,
+        scenario,
     )
 
 

@@ -21,14 +21,16 @@ from collections.abc import Callable
 import numpy as np
 
 from app.console.access import AuditLog
-from app.console.clock import Clock
+from app.console.clock import Clock, SimClock
 from app.console.config import ConsoleConfig, load_console_config
-from app.console.messages import Command, EStop, Teleop
+from app.console.exposure import Exposure
+from app.console.messages import Command, EStop
 from app.console.modes import Actor, Mode, transition
 from app.console.operator import CommandHandler
 from app.console.overlay import TagOverlay
 from app.console.realtime import prioritise_this_process, prioritise_this_thread
 from app.console.snapshot import BodyFrames, Recorder, Snapshot
+from app.console.state import LoopState
 from app.console.telemetry import build_telemetry, new_frames
 from app.console.watchdogs import Watchdogs
 from robot.driver import RobotDriver
@@ -37,9 +39,10 @@ from robot.simulated_driver import SimulatedRobot
 from servo.camera.jpeg import LazyJpeg, LazyJpegs
 from servo.camera.model import CameraModel, default_camera
 from servo.camera.sources import CameraSource
-from servo.safety import SafetyLayer
+from servo.safety import CommandRecord, SafetyLayer
 from servo.scenarios.schema import Scenario
 from servo.scenarios.world import sample_path
+from servo.tick import ServoTick
 from servo.visual_servo import ServoStep, VisualServo
 from sessions.tap import AuditEntry, TickRecord
 
@@ -69,21 +72,23 @@ class ControlLoop:
         self.driver = driver
         self.cameras = cameras
         self.model = camera_model or default_camera()
-        self.dt = 1.0 / self.config.loop.rate_hz
-        self.on_tick = on_tick  # e.g. the simulated world's moving targets
-        self.servo = VisualServo(params, self.model, scenario, tag_sizes=tag_sizes or {})
+        self.dt = self.config.servo.period_s
+        self.exposure = Exposure(cameras, on_tick)  # on_tick: e.g. the world's moving targets
+        self._next_tick_at: float | None = None  # when the loop's thread schedules the next
+        self.servo = VisualServo(
+            params, self.model, scenario, tag_sizes=tag_sizes or {}, period_s=self.dt
+        )
+        if isinstance(clock, SimClock):  # simulated time: solves are charged simulated time
+            self.servo.controller.budget = self.servo.controller.budget.simulated()
+        self.servo_tick = ServoTick(self.servo, self.config.servo)
         self.overlay = TagOverlay(self.model)  # the tags shown outside SERVO
         self.safety = SafetyLayer(params)
-        self.watchdogs = Watchdogs.from_config(self.config.watchdogs, self.dt)
+        self.watchdogs = Watchdogs.from_config(self.config.watchdogs)
         self.handler = CommandHandler(self)
         self.audit = AuditLog(sink=self._to_recorder)
-        self.mode = Mode.HOLD
-        self.desired = self.model.centre.copy()
-        self.path: tuple[np.ndarray, float, float] | None = None  # points, speed, start time
-        self.illumination, self.irrigation, self.suction = 1.0, False, False
-        self.teleop_input: tuple[Teleop, float] | None = None
+        self.state = LoopState(Mode.HOLD, np.asarray(scenario.desired_px, float))
         self.recorder: Recorder | None = None  # set by the server; read once per tick
-        self.command_log: dict | None = None  # this tick's command, for the recorder
+        self.command_log: CommandRecord | None = None  # this tick's command, for the recorder
         self.operator_log: dict | None = None  # this tick's fresh operator input
         self._inbox: queue.Queue[tuple[Command, Requester]] = queue.Queue(maxsize=256)
         self._actor: Requester = ("loop", None)
@@ -92,7 +97,7 @@ class ControlLoop:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._t0 = clock()
-        self._ticks = self._missed = self._lost = 0
+        self._ticks = self._missed = 0
         self._errors: list[float] = []
         self._rate = 0.0
         self._tick_s = np.zeros(TICK_WINDOW)  # the last ticks' compute times (a ring)
@@ -114,6 +119,11 @@ class ControlLoop:
             self._inbox.put_nowait((command, (client, lease)))
         except queue.Full:
             self.audit.log("refused", f"{command.type}: command queue full", client, lease)
+
+    @property
+    def mode(self) -> Mode:
+        """The current mode (changed only through ``enter``)."""
+        return self.state.mode
 
     @property
     def ticks(self) -> int:
@@ -147,6 +157,7 @@ class ControlLoop:
         # (5 ms by default) lets it take the GIL back within a fraction of its period
         sys.setswitchinterval(min(sys.getswitchinterval(), GIL_SWITCH_S))
         self.overlay.start()
+        self.exposure.start(self.config.loop.realtime_priority, self.config.loop.fallback_nice)
         self._thread = threading.Thread(target=self._run, name="control-loop", daemon=True)
         self._thread.start()
 
@@ -154,6 +165,7 @@ class ControlLoop:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
+        self.exposure.stop()
         self.overlay.stop()
         self.driver.stop()
 
@@ -171,6 +183,7 @@ class ControlLoop:
             now = time.monotonic()
             self._rate = 0.9 * self._rate + 0.1 / max(now - last, 1e-6)
             last = now
+            self._next_tick_at = next_t + self.dt
             try:
                 self.tick()
                 self._tick_s[self._ticks % TICK_WINDOW] = time.monotonic() - now
@@ -189,15 +202,12 @@ class ControlLoop:
 
     # ---- one tick -------------------------------------------------------------------------
     def tick(self) -> None:
-        t = self.clock() - self._t0
+        now = self.clock()
+        t = now - self._t0
         self._handle_commands(t)
-        if self.on_tick is not None:
-            self.on_tick(t)
-        if isinstance(self.driver, SimulatedRobot):
-            self.driver.advance(self.dt)
         state = self._check_robot(t)
         self._check_web_link()
-        frames = self._grab()
+        frames = self.exposure.frames(t, now, self._ticks, self.state.aux.illumination)
         inner = frames.get("inner")
         step = None
         if self.mode == "SERVO":
@@ -208,6 +218,10 @@ class ControlLoop:
         self._publish(t, state, frames, step)
         self.command_log = self.operator_log = None
         self._ticks += 1
+        if isinstance(self.driver, SimulatedRobot):  # its time passes while the loop sleeps
+            self.driver.advance(self.dt)
+        at = now + self.dt if self._next_tick_at is None else self._next_tick_at
+        self.exposure.schedule(at - self._t0, at, self._ticks, self.state.aux.illumination)
 
     def _check_robot(self, t: float):
         """The driver's health (a silent or babbling bridge) and the dVRK's tracking check."""
@@ -234,52 +248,18 @@ class ControlLoop:
         self.event("alarm", reason)
         self.driver.stop()
 
-    def _grab(self) -> dict:
-        frames = {}
-        for name, cam in self.cameras.items():
-            if hasattr(cam, "illumination"):
-                cam.illumination = self.illumination
-            grab = getattr(cam, "grab", None)  # simulated cameras render on demand
-            live = grab is not None and (name == "inner" or self._ticks % 3 == 0)
-            frame = grab() if live else cam.latest()
-            if frame is not None:
-                frames[name] = frame
-        return frames
-
     def _servo_step(self, t: float, state, inner) -> ServoStep | None:
-        """One SERVO tick, guarded: a stale frame, a lost target, a bad solve or an actuator
-        pinned at its limit never turns into motion."""
-        wd = self.watchdogs
+        """One SERVO tick (servo/tick.py, the bench's too), acted on here."""
         age = None if inner is None else self.clock() - inner.t_capture
-        problem = wd.camera.update(age)
-        if problem is not None:
-            self._pause(problem)
-            return None
-        step = self.servo.step(inner.image, state.q, state.setpoint, self._goal(t), self.dt)
-        if step.centre_px is None:
-            self._lost += 1
-            self.driver.stop()  # hold while the target is out of sight
-            if self._lost > wd.target_lost_frames:
-                self._pause(f"target lost for more than {wd.target_lost_frames} frames")
-            return step
-        self._lost = 0
-        asked = step.command if step.requested is None else step.requested  # NaN shows here
-        problem = wd.solver.update(str(step.status), asked)
-        if wd.solver.bad(str(step.status), asked):
-            if problem is not None:
-                self._pause(problem)
-            return step  # no command is sent
-        self.driver.command(step.command)
-        self.command_log = {
-            "source": "servo",
-            "requested": None if step.requested is None else step.requested.tolist(),
-            "commanded": step.command.tolist(),
-            "reasons": list(step.reasons),
-        }
-        problem = wd.limit.update(step.limit_clip_m, t)
-        if problem is not None:
-            self._pause(problem)
-        return step
+        out = self.servo_tick.run(t, inner, age, state, self._goal(t))
+        if out.stop:
+            self.driver.stop()
+        if out.send is not None:
+            self.driver.command(out.send.commanded)
+            self.command_log = self.state.last_command = out.send
+        if out.pause is not None:
+            self._pause(out.pause)
+        return out.step
 
     def _pause(self, reason: str) -> None:
         """SERVO or TELEOP -> HOLD with an alarm; it resumes only on an operator action."""
@@ -289,15 +269,14 @@ class ControlLoop:
 
     def start_servo(self, reason: str) -> None:
         self._errors.clear()
-        self._lost = 0
-        self.watchdogs.reset_servo()
+        self.servo_tick.start()
         self.enter(Mode.SERVO, reason, Actor.OPERATOR)
 
     def _goal(self, t: float) -> np.ndarray:
-        if self.path is None:
-            return self.desired
-        pts, speed, t_start = self.path
-        return sample_path(pts, speed, t - t_start)
+        path = self.state.path
+        if path is None:
+            return self.state.desired_px
+        return sample_path(path.points_px, path.speed_px_s, t - path.t_start_s)
 
     def _handle_commands(self, t: float) -> None:
         cmds = []
@@ -328,7 +307,7 @@ class ControlLoop:
             self.event("refused", f"{self.mode} -> {mode} by the {by}: not an allowed transition")
             return False
         self.event("mode", f"{self.mode} -> {mode}: {reason}")
-        self.mode = Mode(mode)
+        self.state.mode = Mode(mode)
         return True
 
     def _to_recorder(self, entry: AuditEntry) -> None:
@@ -351,17 +330,20 @@ class ControlLoop:
             del self._errors[:-300]
         telemetry = build_telemetry(self, t, state, frames, step, detections, prev.telemetry)
         self._record(t, state, new, step, telemetry)
-        telemetry["errors"] = self._errors[-150:]
-        telemetry["events"] = [
-            {"t": e.t - self._t0, "kind": e.kind, "text": e.text, "client": e.client}
-            for e in [e for e in self.audit.tail(60) if e.kind != "accepted"][-12:]
-        ]
+        page = {  # the recorded message is the strict one; the page also gets these
+            **telemetry,
+            "errors": self._errors[-150:],
+            "events": [
+                {"t": e.t - self._t0, "kind": e.kind, "text": e.text, "client": e.client}
+                for e in [e for e in self.audit.tail(60) if e.kind != "accepted"][-12:]
+            ],
+        }
         truth = state.truth
         bodies = None
         if truth is not None:
             bodies = BodyFrames(truth.sheath_frames, truth.inner_frames, dict(truth.frames))
         with self._lock:
-            self._snapshot = Snapshot(prev.seq + 1, telemetry, jpeg, jseq, jtime, bodies)
+            self._snapshot = Snapshot(prev.seq + 1, page, jpeg, jseq, jtime, bodies)
         for notify in self.on_publish:
             notify()
 
@@ -380,7 +362,7 @@ class ControlLoop:
                 telemetry=telemetry,
                 truth_frames=None if truth is None else dict(truth),
                 images={n: (int(tw * 1e9), data) for n, (_, data, tw) in new.items()},
-                command=self.command_log,
+                command=None if self.command_log is None else self.command_log.message(),
                 operator=self.operator_log,
                 features_px=None if step is None else step.features_px,
                 jacobian_weight=None if step is None else step.jacobian_weight,

@@ -3,14 +3,17 @@ start of a tick). Mode transitions and refusals carry their reason into the audi
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from app.console.messages import Aux, Click, Command, Desired, EStop, Hold, Path, Reset, Teleop
 from app.console.modes import Mode
+from app.console.state import DrawnPath, OperatorInput
 from app.console.teleop import teleop_increment
-from robot.driver import AuxState
+from robot.params import MM
+from servo.safety import CommandRecord
 
 if TYPE_CHECKING:
     from app.console.loop import ControlLoop
@@ -35,17 +38,13 @@ class CommandHandler:
             lp.enter(Mode.HOLD, "reset after E-STOP (the robot holds until armed)")
             return
         if isinstance(c, Aux):
-            if c.illumination is not None:
-                lp.illumination = c.illumination
-            if c.irrigation is not None:
-                lp.irrigation = c.irrigation
-            if c.suction is not None:
-                lp.suction = c.suction
-            lp.driver.set_aux(AuxState(lp.illumination, lp.irrigation, lp.suction))
+            given = {k: v for k, v in c.model_dump(exclude={"type"}).items() if v is not None}
+            lp.state.aux = replace(lp.state.aux, **given)
+            lp.driver.set_aux(lp.state.aux)
             return
         if isinstance(c, Desired):
-            lp.desired = np.array([c.x, c.y])
-            lp.path = None
+            lp.state.desired_px = np.array([c.x, c.y])
+            lp.state.path = None
             return
         if lp.mode == "ESTOP":
             lp.event("refused", f"{c.type}: E-STOP latched (reset first)")
@@ -56,11 +55,11 @@ class CommandHandler:
         elif isinstance(c, Click):
             self._click(c)
         elif isinstance(c, Path):
-            lp.path = (np.asarray(c.points, float), c.speed_px_s, t)
+            lp.state.path = DrawnPath(np.asarray(c.points, float), c.speed_px_s, t)
             if lp.mode != "SERVO":
                 lp.event("info", "path set: click a target to follow it")
         elif isinstance(c, Teleop):
-            lp.teleop_input = (c, t)
+            lp.state.operator = OperatorInput(c, t)
             lp.operator_log = c.model_dump(exclude={"type"})
             moving = c.deadman and (abs(c.x) + abs(c.y) + abs(c.insertion) + abs(c.extension) > 0)
             if moving and lp.mode in ("HOLD", "SERVO"):
@@ -74,7 +73,7 @@ class CommandHandler:
         frame = lp.cameras["inner"].latest() if "inner" in lp.cameras else None
         # the latest frame was grabbed in the previous tick: one period older than in SERVO
         age = None if frame is None else lp.clock() - frame.t_capture - lp.dt
-        problem = lp.watchdogs.camera.update(age)
+        problem = lp.servo_tick.watchdogs.camera.update(age)
         if problem is not None:
             lp.event("refused", f"cannot servo: {problem}")
             return None
@@ -95,7 +94,8 @@ class CommandHandler:
             self._servo_patch(frame, click)
             return
         lp.servo.reset(int(best["id"]))
-        lp.start_servo(f"servo tag {best['id']} to ({lp.desired[0]:.0f}, {lp.desired[1]:.0f}) px")
+        x, y = lp.state.desired_px
+        lp.start_servo(f"servo tag {best['id']} to ({x:.0f}, {y:.0f}) px")
 
     def _servo_patch(self, frame, click: np.ndarray) -> None:
         """No tag near the click: servo the textured patch under it, if it can be tracked."""
@@ -114,18 +114,15 @@ class CommandHandler:
         """One tick of TELEOP: motion only with the deadman held and input fresher than the
         timeout; otherwise nothing is sent and the driver holds (zero velocity)."""
         lp = self.loop
-        if lp.teleop_input is None:
+        if lp.state.operator is None:
             return
-        cmd, t_in = lp.teleop_input
+        cmd, t_in = lp.state.operator.command, lp.state.operator.t_s
         if not cmd.deadman or t - t_in > lp.watchdogs.teleop_timeout_s:
             return
-        depth = lp.servo.scenario.jacobian.desired_depth_mm * 1e-3
+        depth = lp.servo.scenario.jacobian.desired_depth_mm * MM
         dq = teleop_increment(cmd, setpoint, lp.params, lp.model, depth, lp.dt)
         safe = lp.safety.filter(setpoint, setpoint + dq, lp.dt)
         lp.driver.command(safe.q)
-        lp.command_log = {
-            "source": "teleop",
-            "requested": (setpoint + dq).tolist(),
-            "commanded": safe.q.tolist(),
-            "reasons": list(safe.reasons),
-        }
+        lp.command_log = lp.state.last_command = CommandRecord(
+            "teleop", setpoint + dq, safe.q, safe.reasons
+        )

@@ -23,11 +23,11 @@ from multiprocessing.shared_memory import SharedMemory
 import numpy as np
 import zmq
 
-from servo.camera.model import FRAME_RATE_HZ
+from servo.config import default_servo_config
 
 FRAME_BYTES = (60_000, 30_000)  # inner and sheath JPEGs at the console's quality
 TELEMETRY_BYTES = 5_000
-RATE_HZ = FRAME_RATE_HZ
+RATE_HZ = default_servo_config().tick.rate_hz
 SLOT_BYTES = 8 + sum(FRAME_BYTES) + TELEMETRY_BYTES  # the stamp, then the payload
 
 

@@ -27,9 +27,7 @@ def robot_sections(params: RobotParams, n: int) -> list[Timing]:
     ]
     plant = Plant(params, load_plant_config())
     k = itertools.count()
-    out.append(
-        time_call("plant: one 30 Hz frame", lambda: plant.step(q[next(k) % 1000], FRAME_S), n)
-    )
+    out.append(time_call("plant: one frame", lambda: plant.step(q[next(k) % 1000], FRAME_S), n))
     mesh = RobotMesh(params)
     topo = mesh.topologies
 

@@ -82,7 +82,7 @@ def servo_sections(params: RobotParams, n: int) -> list[Timing]:
     # the whole cycle: plant, render, detect, Jacobian, MPC, safety, per simulated frame
     trial = Trial(load_scenario("static"), params, 0)
     frames = max(60, min(n, 600))
-    trace = trial.run(frames / 30)
+    trace = trial.run(frames * FRAME_S)
     ms = np.asarray(trace.frame_s[5:]) * 1e3  # after the first frames' warm-up
     out.append(
         Timing(

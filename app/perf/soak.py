@@ -31,7 +31,7 @@ def _inject(loop, fault: str, on: bool, originals: dict) -> None:
     if fault == "camera":
         if on:
             old = cam.grab()
-            cam.grab = lambda: dataclasses.replace(old, t_capture=time.monotonic() - 0.5)
+            cam.grab = lambda **_: dataclasses.replace(old, t_capture=time.monotonic() - 0.5)
         else:
             cam.grab = originals["grab"]
     elif fault == "solver":

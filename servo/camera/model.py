@@ -23,7 +23,6 @@ PAPER_IMAGE_SIZE = 710
 SENSOR_SIZE = 400
 _UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-14)
 MPE_PX = 30.0
-FRAME_RATE_HZ = 30.0  # the endoscope cameras' frame rate (the paper's); the bench's period
 MPE_M = 2.6e-3
 WORKING_DISTANCE_M = 20e-3
 

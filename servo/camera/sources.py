@@ -72,14 +72,15 @@ class SimulatedCamera:
         self._last_pose: np.ndarray | None = None
         self._state: SourceState = "ok"
 
-    def grab(self) -> Frame:
-        """Render a new frame now (the simulated shutter)."""
+    def grab(self, at: float | None = None) -> Frame:
+        """Render a new frame of the scene as it is now (the simulated shutter), stamped
+        ``at`` (the simulated time it shows; default: the clock's now)."""
         pose = np.asarray(self.pose_fn(), float)
         motion = self._image_motion(pose)
         image = self.renderer.render(pose, self.scene, motion, self.illumination)
         self._last_pose = pose
         self._seq += 1
-        self._queue.append(Frame(image, self._clock(), self._seq))
+        self._queue.append(Frame(image, self._clock() if at is None else at, self._seq))
         self._queue = self._queue[-(self.latency_frames + 1) :]
         return self._queue[0]
 

@@ -27,12 +27,12 @@ motion and says so.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import casadi as ca
 import numpy as np
 
-from servo.camera.model import FRAME_RATE_HZ
+from servo.config import default_servo_config
 from servo.controllers.base import BUDGET_S, ComputeBudget, ServoInput, ServoOutput
 
 MM_PER_M = 1e3  # QP inputs in millimetres
@@ -51,7 +51,8 @@ class MPCSettings:
     # trajectory keeps the MPC from chasing every pixel at once through the actuators' lag
     # and backlash: in the biopsy scenario it cut the error RMS under the forceps by ~40 %.
     reference_time_s: float = 0.07
-    frame_s: float = 1 / FRAME_RATE_HZ  # the control period the reference trajectory assumes
+    # the control period the reference trajectory assumes: the servo tick's (servo.toml)
+    frame_s: float = field(default_factory=lambda: default_servo_config().period_s)
 
 
 class VisualMPC:

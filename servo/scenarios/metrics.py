@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from servo.scenarios.runner import FRAME_S, Trace
-
-MPE_PX = 30.0
+from servo.camera.model import MPE_PX
+from servo.scenarios.runner import Trace
 
 # Section V of the paper
 PAPER = {
@@ -28,11 +27,11 @@ def _stays_below(err: np.ndarray, bound: float) -> int | None:
 
 def static_metrics(trace: Trace, capture_px: float) -> dict[str, float]:
     err = np.asarray(trace.error_px)
-    tail = err[-round(1.0 / FRAME_S) :]
+    tail = err[-round(1.0 / trace.period_s) :]
     k = _stays_below(err, capture_px)
     return {
         "terminal_error_px": float(np.nanmean(tail)),
-        "time_s": float("nan") if k is None else k * FRAME_S,
+        "time_s": float("nan") if k is None else k * trace.period_s,
     }
 
 
@@ -41,7 +40,7 @@ def dynamic_metrics(trace: Trace) -> dict[str, float]:
     k = _stays_below(err, MPE_PX)
     after = err[k:] if k is not None else err[:0]
     return {
-        "capture_s": float("nan") if k is None else k * FRAME_S,
+        "capture_s": float("nan") if k is None else k * trace.period_s,
         "lowest_px": float(np.nanmin(err)),
         "sd_after_capture_px": float(np.nanstd(after)) if len(after) else float("nan"),
     }
@@ -89,5 +88,6 @@ def safety_metrics(trace: Trace) -> dict[str, float]:
         "out_of_bounds_frames": float(trace.out_of_bounds),
         "lost_frames": float(trace.status.count("lost")),
         "solve_median_ms": float(np.median(solve) * 1e3) if len(solve) else float("nan"),
-        "realtime_factor": len(trace.t) * FRAME_S / max(trace.wall_s, 1e-9),
+        "alarms": float(len(trace.alarms)),  # watchdogs that paused SERVO (as in the console)
+        "realtime_factor": len(trace.t) * trace.period_s / max(trace.wall_s, 1e-9),
     }

@@ -1,9 +1,12 @@
-"""One closed visual-servoing loop in simulation, frame by frame, like the console's loop:
+"""One closed visual-servoing loop in simulation, frame by frame, running the console's own
+servo tick (servo/tick.py: the same order, the same watchdogs, the same period):
 
-    plant advances -> camera renders -> tags detected -> Jacobian estimated ->
-    controller step -> safety layer -> driver command
+    world moves -> read the robot -> camera renders -> servo tick (detect, estimate, control,
+    safety, watchdogs) -> write the command -> the plant advances one period
 
-It runs as fast as the machine allows (simulated time), and records a ``Trace``.
+It runs as fast as the machine allows (simulated time), and records a ``Trace``. A watchdog
+that would have paused the console pauses the trial too: the alarm is in the trace, and the
+robot holds from then on (the bench does not click again for the surgeon).
 """
 
 from __future__ import annotations
@@ -18,14 +21,16 @@ from robot import kinematics as K
 from robot.params import MM, RobotParams
 from robot.plant import ForcepsDisturbance, load_plant_config
 from robot.simulated_driver import SimulatedRobot
-from servo.camera.model import FRAME_RATE_HZ, CameraModel, default_camera
+from servo.camera.model import CameraModel, default_camera
 from servo.camera.sources import SimulatedCamera
+from servo.config import ServoConfig, default_servo_config
 from servo.render.renderer import EndoscopeRenderer, RenderSettings
 from servo.scenarios.schema import Scenario
 from servo.scenarios.world import World
+from servo.tick import ServoTick
 from servo.visual_servo import VisualServo
 
-FRAME_S = 1 / FRAME_RATE_HZ  # one simulated frame: one tick
+FRAME_S = default_servo_config().period_s  # one simulated frame: one tick (servo.toml)
 DEG = np.pi / 180
 
 
@@ -47,6 +52,8 @@ class Trace:
     limit_violation_m: float = 0.0  # worst excursion of the plant beyond its actuator limits
     wall_s: float = 0.0
     frame_s: list[float] = field(default_factory=list)  # wall time of each loop iteration
+    period_s: float = FRAME_S  # one row: one tick
+    alarms: list[tuple[float, str]] = field(default_factory=list)  # (t, why SERVO paused)
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {k: np.asarray(getattr(self, k)) for k in ("t", "error_px", "solve_s")}
@@ -67,6 +74,20 @@ def start_q(scenario: Scenario, params: RobotParams) -> np.ndarray:
     return K.actuators(phi, params)
 
 
+def simulated_robot(
+    scenario: Scenario, params: RobotParams, seed: int, q0: np.ndarray | None = None
+) -> SimulatedRobot:
+    """The scenario's plant (its overrides, its disturbances) at its start or at ``q0``: the
+    bench's and the simulated console's."""
+    cfg = load_plant_config().with_overrides(scenario.plant).with_overrides({"seed": seed})
+    robot = SimulatedRobot(params, cfg, start_q(scenario, params) if q0 is None else q0)
+    for d in scenario.disturbances:
+        robot.plant.disturbances.append(
+            ForcepsDisturbance(d.start_s, d.duration_s, d.push_N, d.shake_N, d.shake_hz, seed=seed)
+        )
+    return robot
+
+
 @dataclass
 class Trial:
     """One trial of a scenario: one target (and, for CAIR, one letter)."""
@@ -79,7 +100,8 @@ class Trial:
     seed: int = 0
     jacobian_update: str | None = None
     camera_model: CameraModel = field(default_factory=default_camera)
-    # called each frame with (t, state, image, step, goal, target): e.g. a session recorder
+    # called each SERVO frame with (t, state, image, ServoOutcome, goal, target): e.g. a
+    # session recorder
     observer: Callable[..., None] | None = None
     # a re-run of a recorded session: its start configuration, its goal over time, and the
     # session time at which this trial starts (moving boards are where they were then)
@@ -89,23 +111,23 @@ class Trial:
     # False (the default): a solve is "late" by a simulated compute time, so a run gives the
     # same numbers on a busy machine; True: by the measured time, as on the robot
     wall_clock: bool = False
+    config: ServoConfig = field(default_factory=default_servo_config)  # period, watchdogs
+    colour: bool = False  # render colour, as the console does (slower; grey is what's read)
+    click_s: float = 0.0  # the robot holds this long before the servo starts (the click)
 
     def run(self, duration_s: float | None = None) -> Trace:
-        sc, p = self.scenario, self.params
-        cfg = load_plant_config().with_overrides(sc.plant).with_overrides({"seed": self.seed})
-        robot = SimulatedRobot(p, cfg, start_q(sc, p) if self.q0 is None else self.q0)
-        for d in sc.disturbances:
-            robot.plant.disturbances.append(
-                ForcepsDisturbance(
-                    d.start_s, d.duration_s, d.push_N, d.shake_N, d.shake_hz, seed=self.seed
-                )
-            )
+        sc, p, dt = self.scenario, self.params, self.config.period_s
+        robot = simulated_robot(sc, p, self.seed, self.q0)
         world = World.build(sc, p, self.letter)
         cam_key = f"{sc.camera}_camera"
-        # headless: render grey (what the detector reads); the console renders colour
-        renderer = EndoscopeRenderer(self.camera_model, RenderSettings(seed=self.seed, grey=True))
+        # headless, the bench renders grey (what the detector reads); the console renders
+        # colour, and so does the bench with ``colour`` (a run then matches the console's)
+        settings = RenderSettings(seed=self.seed, grey=not self.colour)
         camera = SimulatedCamera(
-            self.camera_model, world.scene, lambda: robot.plant.state.frames[cam_key], renderer
+            self.camera_model,
+            world.scene,
+            lambda: robot.plant.state.frames[cam_key],
+            EndoscopeRenderer(self.camera_model, settings),
         )
         tag_sizes = {m.tag_id: m.size for m in world.board.markers}
         servo = VisualServo(
@@ -116,43 +138,57 @@ class Trial:
             self.jacobian_update,
             self.target,
             tag_sizes,
+            period_s=dt,
         )
         if not self.wall_clock:
             servo.controller.budget = servo.controller.budget.simulated()
-        trace = Trace()
+        tick = ServoTick(servo, self.config)
+        tick.start()
+        trace = Trace(period_s=dt)
+        servoing = True
         wall0 = time.perf_counter()
-        n = round((duration_s or sc.duration_s) / FRAME_S)
+        n_hold = round(self.click_s / dt)
+        n = n_hold + round((duration_s or sc.duration_s) / dt)
         for k in range(n):
             tf = time.perf_counter()
-            t = k * FRAME_S
+            t = k * dt
             world.update(t + self.t_offset_s)
             state = robot.read_state()
             frame = camera.grab()
+            if k < n_hold:  # before the click: the robot holds, the world goes on
+                robot.advance(dt)
+                continue
             goal = world.goal(t) if self.goal_fn is None else self.goal_fn(t)
-            step = servo.step(frame.image, state.q, state.setpoint, goal, FRAME_S)
-            if self.observer is not None:
-                self.observer(t, state, frame.image, step, goal, self.target)
-            if step.centre_px is None:
-                robot.stop()
-            else:
-                robot.command(step.command)
+            out = tick.run(t, frame, 0.0, state, goal) if servoing else None
+            step = None if out is None else out.step
+            if self.observer is not None and out is not None and step is not None:
+                self.observer(t, state, frame.image, out, goal, self.target)
+            if out is not None:
+                if out.stop:
+                    robot.stop()
+                if out.send is not None:
+                    robot.command(out.send.commanded)
+                if out.pause is not None:
+                    trace.alarms.append((t, out.pause))
+                    robot.stop()
+                    servoing = False
+            if step is not None and step.centre_px is not None:
                 if not servo.in_output_box(step.features_px):
                     trace.out_of_bounds += 1
-            status, solve, active, err = step.status, step.solve_time_s, step.active, step.error_px
-            s = step.centre_px if step.centre_px is not None else np.full(2, np.nan)
-            robot.advance(FRAME_S)
+            robot.advance(dt)
             motor = robot.plant.state.motor_q
             trace.limit_violation_m = max(
                 trace.limit_violation_m, float(np.max(np.maximum(motor - p.q_max, p.q_min - motor)))
             )
+            seen = step is not None and step.centre_px is not None
             trace.t.append(t)
-            trace.error_px.append(err)
-            trace.feature.append(s)
+            trace.error_px.append(step.error_px if step is not None else float("nan"))
+            trace.feature.append(step.centre_px if seen else np.full(2, np.nan))
             trace.goal.append(goal)
             trace.q.append(motor.copy())
-            trace.status.append(status)
-            trace.solve_s.append(solve)
-            trace.active.append(active)
+            trace.status.append(str(step.status) if step is not None else "paused")
+            trace.solve_s.append(step.solve_time_s if step is not None else 0.0)
+            trace.active.append(step.active if step is not None else ())
             trace.following.append(world.following(t))
             trace.disturbed.append(
                 any(d.start_s <= t <= d.start_s + d.duration_s for d in sc.disturbances)

@@ -1,0 +1,59 @@
+"""The servo tick's settings: ``servo.toml`` (the documented defaults, their one home),
+validated by pydantic; an unknown key or a bad value names itself."""
+
+from __future__ import annotations
+
+import functools
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from robot.params import format_validation_error
+
+DEFAULTS = Path(__file__).with_name("servo.toml")
+Pos = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+
+
+class _C(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class TickConfig(_C):
+    rate_hz: Annotated[float, Field(gt=0, le=1000, allow_inf_nan=False)]
+
+
+class ServoWatchdogConfig(_C):
+    camera_max_age_periods: Pos
+    target_lost_frames: Annotated[int, Field(ge=0)]
+    solver_failures_max: Annotated[int, Field(ge=1)]
+    limit_hold_s: Pos
+    limit_push_min_m: Pos
+
+
+class ServoConfig(_C):
+    tick: TickConfig
+    watchdogs: ServoWatchdogConfig
+
+    @property
+    def period_s(self) -> float:
+        """One tick: one camera frame [s]."""
+        return 1.0 / self.tick.rate_hz
+
+
+def servo_defaults() -> dict[str, Any]:
+    """servo.toml as a table (the console merges its overrides over it)."""
+    return tomllib.loads(DEFAULTS.read_text())
+
+
+@functools.cache
+def default_servo_config() -> ServoConfig:
+    return load_servo_config()
+
+
+def load_servo_config(data: dict[str, Any] | None = None) -> ServoConfig:
+    try:
+        return ServoConfig.model_validate(servo_defaults() if data is None else data)
+    except ValidationError as err:
+        raise ValueError(f"{DEFAULTS}: {format_validation_error(err)}") from None

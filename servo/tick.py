@@ -1,0 +1,66 @@
+"""The one SERVO tick: what the console's control loop and the bench's trials both run.
+
+    camera watchdog (the frame's age) -> VisualServo.step (detect, estimate, control, safety)
+    -> target-lost, solver and limit watchdogs -> what to do
+
+``ServoTick.run`` decides and the caller acts, on its driver (the console) or its simulated
+robot (the bench): ``send`` a setpoint, or ``stop`` (hold where it is), and ``pause`` (leave
+SERVO for HOLD with an alarm: the operator must click again). A stale frame, a lost target, a
+bad solve or an actuator pinned at its limit never turns into motion.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from robot.driver import RobotState
+from servo.camera.sources import Frame
+from servo.config import ServoConfig
+from servo.safety import CommandRecord
+from servo.visual_servo import ServoStep, VisualServo
+from servo.watchdogs import ServoWatchdogs
+
+
+@dataclass(frozen=True)
+class ServoOutcome:
+    step: ServoStep | None  # None: no step ran (no usable frame)
+    send: CommandRecord | None = None  # the setpoint to command (``send.commanded``)
+    stop: bool = False  # hold where it is (the target is out of sight)
+    pause: str | None = None  # a watchdog's reason to leave SERVO
+
+
+class ServoTick:
+    def __init__(self, servo: VisualServo, config: ServoConfig) -> None:
+        self.servo = servo
+        self.period_s = config.period_s
+        self.watchdogs = ServoWatchdogs.from_config(config.watchdogs, self.period_s)
+
+    def start(self) -> None:
+        """A new SERVO run (the target is chosen on ``servo``): clean watchdog counters."""
+        self.watchdogs.reset()
+
+    def run(
+        self,
+        t: float,
+        frame: Frame | None,
+        frame_age_s: float | None,
+        state: RobotState,
+        goal_px: np.ndarray,
+    ) -> ServoOutcome:
+        wd = self.watchdogs
+        problem = wd.camera.update(frame_age_s)
+        if problem is not None or frame is None:
+            return ServoOutcome(None, pause=problem or "no camera frame")
+        step = self.servo.step(frame.image, state.q, state.setpoint, goal_px, self.period_s)
+        if step.centre_px is None:  # hold while the target is out of sight
+            return ServoOutcome(step, stop=True, pause=wd.target_lost.update(False))
+        wd.target_lost.update(True)
+        asked = step.command if step.requested is None else step.requested  # NaN shows here
+        problem = wd.solver.update(str(step.status), asked)
+        if wd.solver.bad(str(step.status), asked):
+            return ServoOutcome(step, pause=problem)  # nothing is sent
+        send = CommandRecord("servo", step.requested, step.command, step.reasons)
+        short = not step.error_px < self.servo.scenario.capture_px  # "done" tolerance
+        return ServoOutcome(step, send, pause=wd.limit.update(step.limit_clip_m, short, t))

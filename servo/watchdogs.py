@@ -1,0 +1,137 @@
+"""The servo tick's watchdogs, one small class each; bounds in servo/servo.toml.
+
+Each ``update`` is called once per tick with what the tick just saw and returns the reason to
+leave SERVO (a string) or None. The console's loop and the bench's trials run the same ones
+(servo/tick.py): a bench run shows every alarm the console would have raised.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from servo.config import ServoWatchdogConfig
+
+FAILED = ("failed", "infeasible", "late")
+
+
+@dataclass
+class Persistence:
+    """True once a condition has held continuously for longer than ``bound_s``."""
+
+    bound_s: float
+    since: float | None = None
+
+    def update(self, condition: bool, t: float) -> bool:
+        if not condition:
+            self.since = None
+            return False
+        if self.since is None:
+            self.since = t
+        return t - self.since > self.bound_s
+
+    def reset(self) -> None:
+        self.since = None
+
+
+@dataclass
+class CameraWatchdog:
+    """SERVO on a frame older than ``max_age_s``: HOLD (resume on fresh frames and a click)."""
+
+    max_age_s: float
+
+    def update(self, frame_age_s: float | None) -> str | None:
+        if frame_age_s is None:
+            return "no camera frame"
+        if frame_age_s > self.max_age_s:
+            return f"camera frame {frame_age_s * 1e3:.0f} ms old (bound {self.max_age_s * 1e3:.0f})"
+        return None
+
+
+@dataclass
+class SolverWatchdog:
+    """A failed, infeasible, NaN or late solve sends nothing; ``max_in_a_row`` of them: HOLD."""
+
+    max_in_a_row: int
+    in_a_row: int = 0
+
+    def bad(self, status: str, command: np.ndarray) -> bool:
+        return status in FAILED or not bool(np.all(np.isfinite(command)))
+
+    def update(self, status: str, command: np.ndarray) -> str | None:
+        if not self.bad(status, command):
+            self.in_a_row = 0
+            return None
+        self.in_a_row += 1
+        if self.in_a_row >= self.max_in_a_row:
+            return f"solver: {self.in_a_row} bad solves in a row (last: {status})"
+        return None
+
+    def reset(self) -> None:
+        self.in_a_row = 0
+
+
+@dataclass
+class TargetLostWatchdog:
+    """The target unseen for more than ``max_frames`` frames in a row: HOLD."""
+
+    max_frames: int
+    in_a_row: int = 0
+
+    def update(self, seen: bool) -> str | None:
+        self.in_a_row = 0 if seen else self.in_a_row + 1
+        if self.in_a_row > self.max_frames:
+            return f"target lost for more than {self.max_frames} frames"
+        return None
+
+    def reset(self) -> None:
+        self.in_a_row = 0
+
+
+@dataclass
+class LimitWatchdog:
+    """The controller pushing an actuator against its limit, short of its goal, for longer
+    than the bound in SERVO: alarm and pause (the target cannot be reached from here; no
+    wind-up against the limit).
+
+    "Pushing" is the safety layer's limits cutting the request by more than ``push_min_m``
+    (measured from the request made zero-sum: servo.safety). "Short of its goal" is the
+    target further from it than the experiment's capture tolerance: a servo that has
+    converged with an actuator resting at its limit (the static experiment starts with the
+    endoscope retracted, where it can hardly bend; its cables' square box holds more than
+    the round bend limit) is no reason to stop tracking."""
+
+    persistence: Persistence
+    push_min_m: float
+
+    def update(self, limit_clip_m: float, short_of_goal: bool, t: float) -> str | None:
+        if self.persistence.update(limit_clip_m > self.push_min_m and short_of_goal, t):
+            return (
+                f"actuator pushed against its limit (by {limit_clip_m * 1e6:.0f} um) short of "
+                f"the target for more than {self.persistence.bound_s:.1f} s"
+            )
+        return None
+
+
+@dataclass
+class ServoWatchdogs:
+    camera: CameraWatchdog
+    target_lost: TargetLostWatchdog
+    solver: SolverWatchdog
+    limit: LimitWatchdog
+
+    @classmethod
+    def from_config(cls, c: ServoWatchdogConfig, period_s: float) -> ServoWatchdogs:
+        return cls(
+            CameraWatchdog(c.camera_max_age_periods * period_s),
+            TargetLostWatchdog(c.target_lost_frames),
+            SolverWatchdog(c.solver_failures_max),
+            LimitWatchdog(Persistence(c.limit_hold_s), c.limit_push_min_m),
+        )
+
+    def reset(self) -> None:
+        """A new SERVO starts with clean counters."""
+        self.target_lost.reset()
+        self.solver.reset()
+        self.limit.persistence.reset()

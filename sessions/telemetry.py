@@ -1,0 +1,62 @@
+"""The telemetry message of one tick, built here and only here: the console's loop publishes
+it (pages, recorder, replay) and the bench's trial recorder writes it (a bench run replays in
+the console like a live session). Strict: a field the model does not name is an error."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from robot.driver import AuxState
+from robot.params import RobotParams
+from servo.readouts import MM_PER_PX, detection_dicts, predicted_camera_path
+from servo.vision.apriltag import Detection
+from servo.visual_servo import ServoStep
+from sessions.schemas import TelemetryMsg
+
+
+def tick_telemetry(
+    *,
+    t: float,
+    mode: str,
+    q: np.ndarray,
+    desired_px: np.ndarray,
+    path_px: np.ndarray | None,
+    target: int | None,
+    step: ServoStep | None,
+    detections: list[Detection] | list[dict],
+    aux: AuxState,
+    params: RobotParams,
+    loop_hz: float | None,
+    missed: int,
+    image_age_ms: float | None,
+) -> dict:
+    """``detections``: this tick's, or the dicts of an earlier tick's message (the overlay
+    runs at 5 Hz). Returns the message as a dict (validated against ``TelemetryMsg``)."""
+    err = float("nan") if step is None else step.error_px
+    seen = bool(np.isfinite(err))
+    dets = detections if not detections or isinstance(detections[0], dict) else None
+    msg = TelemetryMsg(
+        t=t,
+        mode=mode,
+        q=np.asarray(q, float).tolist(),
+        desired=np.asarray(desired_px, float).tolist(),
+        path=None if path_px is None else np.asarray(path_px, float).tolist(),
+        target=target,
+        error_px=err if seen else None,
+        error_mm=err * MM_PER_PX if seen else None,
+        predicted=None if step is None or step.predicted_px is None else step.predicted_px.tolist(),
+        predicted_tip=None if step is None else predicted_camera_path(step.predicted_q, params),
+        solve_ms=None if step is None else step.solve_time_s * 1e3,
+        status=None if step is None else str(step.status),
+        active=[] if step is None else list(step.active),
+        loop_hz=loop_hz,
+        missed=missed,
+        image_age_ms=image_age_ms,
+        detections=dets if dets is not None else detection_dicts(detections),  # type: ignore[arg-type]
+        aux={
+            "illumination": aux.illumination,
+            "irrigation": aux.irrigation,
+            "suction": aux.suction,
+        },
+    )
+    return msg.model_dump()
