@@ -13,7 +13,9 @@ console -> robot
     {"type": "aux", "illumination": f, "irrigation": b, "suction": b}
 
 The robot holds when it hears nothing from the console for 200 ms; the console treats a robot
-that sends no state for 100 ms, or sends something that does not parse, as a fault (ESTOP).
+that sends no state for 100 ms, sends something that does not parse, reports a state outside
+its own limits (checked on arrival), or floods the link (more than 4x its rate for 1 s; the
+excess is read late, never faster) as a fault (ESTOP).
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from __future__ import annotations
 import socket
 import threading
 import time
+from dataclasses import dataclass
 from typing import Annotated, Literal
 
 import numpy as np
@@ -36,6 +39,10 @@ Vec8 = Annotated[
 STATE_TIMEOUT_S = 0.1
 CONSOLE_TIMEOUT_S = 0.2
 HEARTBEAT_S = 0.05
+LIMIT_SLACK = 0.02  # a reported q may exceed the robot's limits by this fraction of its range
+STATE_RATE_MARGIN = 4.0  # state lines read per second: at most this times the hello's rate_hz
+MIN_STATES_PER_S = 200.0  # ... and never fewer than this
+FLOOD_FAULT_S = 1.0  # a robot over that budget for this long is a fault
 
 
 class _M(BaseModel):
@@ -104,6 +111,35 @@ def decode(line: bytes, side: Literal["robot", "console"]) -> BaseModel:
         raise BridgeError(format_validation_error(err, "(message)", "unknown field")) from None
 
 
+@dataclass
+class FloodBudget:
+    """At most ``per_s`` state lines a second are read: in a window that reaches its share the
+    reader sleeps the window out (TCP back-pressure slows the robot, not the console's loop,
+    which shares the interpreter); windows over budget for ``FLOOD_FAULT_S`` are a fault."""
+
+    per_s: float
+    window_s: float = 0.1
+    start: float = float("-inf")
+    count: int = 0
+    over_since: float | None = None
+    excess: int = 0  # lines read late because of the budget (the robot sent too many)
+
+    def pace(self, now: float) -> str | None:
+        if now - self.start >= self.window_s:
+            if self.count < self.per_s * self.window_s:
+                self.over_since = None
+            self.start, self.count = now, 0
+        self.count += 1
+        if self.count <= self.per_s * self.window_s:
+            return None
+        self.excess += 1
+        self.over_since = now if self.over_since is None else self.over_since
+        time.sleep(max(0.0, self.start + self.window_s - now))
+        if now - self.over_since > FLOOD_FAULT_S:
+            return f"robot floods the link (over {self.per_s:.0f} states/s for {FLOOD_FAULT_S} s)"
+        return None
+
+
 class TcpRobotDriver:
     """A ``RobotDriver`` for a robot behind the bridge protocol (``tcp://HOST:PORT``)."""
 
@@ -132,6 +168,7 @@ class TcpRobotDriver:
         self._limits = ActuatorLimits(
             np.array(hello.q_min), np.array(hello.q_max), np.array(hello.qdot_max)
         )
+        self._rate_hz = hello.rate_hz
         self._lock = threading.Lock()
         self._state: RobotState | None = None
         self._last_rx = time.monotonic()
@@ -150,7 +187,11 @@ class TcpRobotDriver:
         return self._limits
 
     def _read(self) -> None:
+        budget = FloodBudget(max(MIN_STATES_PER_S, STATE_RATE_MARGIN * self._rate_hz))
         while not self._stop_flag.is_set():
+            flooding = budget.pace(time.monotonic())  # sleeps out a window over its budget
+            if flooding is not None:
+                self._set_fault(flooding)
             try:
                 line = self._file.readline(MAX_LINE + 1)
             except OSError as err:
@@ -165,9 +206,24 @@ class TcpRobotDriver:
                 self._set_fault(f"bridge sent nonsense: {err}")
                 continue
             if isinstance(msg, State):
+                q, setpoint = np.array(msg.q), np.array(msg.setpoint)
+                wrong = self._outside_limits(q, "q") or self._outside_limits(setpoint, "setpoint")
+                if wrong:  # checked on arrival: a fault within the next cycle
+                    self._set_fault(f"robot state out of its limits: {wrong}")
+                    continue
                 with self._lock:
-                    self._state = RobotState(msg.t, np.array(msg.q), np.array(msg.setpoint))
+                    self._state = RobotState(msg.t, q, setpoint)
                     self._last_rx = time.monotonic()
+
+    def _outside_limits(self, q: np.ndarray, name: str) -> str:
+        """'' if q is within the robot's own limits (a little slack: sensor noise)."""
+        lim = self._limits
+        slack = LIMIT_SLACK * (lim.q_max - lim.q_min)
+        bad = np.flatnonzero((q < lim.q_min - slack) | (q > lim.q_max + slack))
+        if not len(bad):
+            return ""
+        i = int(bad[0])
+        return f"{name}[{i}] = {q[i]:.3g} (limits {lim.q_min[i]:.3g} .. {lim.q_max[i]:.3g})"
 
     def _set_fault(self, text: str) -> None:
         with self._lock:

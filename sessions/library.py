@@ -66,9 +66,12 @@ class SessionLibrary:
 
     def resolve(self, name: str) -> Path:
         """A session by file name, never outside the directory."""
-        if not _NAME.match(name) or ".." in name:
+        # fullmatch: "$" would let a trailing newline through
+        if not _NAME.fullmatch(name) or ".." in name:
             raise SessionError(f"{name!r}: not a session file name (NAME.mcap, no folders)")
         path = self.root / name
+        if path.is_symlink():  # it could point anywhere on the machine
+            raise SessionError(f"{name}: a symbolic link, not a session file: refused")
         if not path.is_file():
             raise SessionError(f"{name}: no such session in {self.root}")
         return path
@@ -77,6 +80,12 @@ class SessionLibrary:
         """One row per file, newest first; a damaged file is listed with its problem."""
         rows = []
         for path in sorted(self.root.glob("*.mcap"), reverse=True):
+            if path.is_symlink() or not _NAME.fullmatch(path.name):
+                why = "a symbolic link" if path.is_symlink() else "not a session file name"
+                rows.append(
+                    {"file": repr(path.name), "complete": False, "error": f"{why}: refused"}
+                )
+                continue
             try:
                 rows.append(info(path).row())
             except SessionError as err:

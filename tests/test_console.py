@@ -36,8 +36,10 @@ def test_commands_are_validated() -> None:
         ({"type": "teleop", "x": 3.0}, "teleop.x"),
         ({"type": "estop", "please": 1}, "estop.please: unknown field"),
         ({"type": "fly"}, "does not match"),
-        ('{"type": "teleop", "x": NaN}', "teleop.x"),
-        ("not json", "Invalid JSON"),
+        ('{"type": "teleop", "x": NaN}', "NaN is not JSON"),
+        ('{"type": "estop", "type": "reset"}', "duplicate key 'type'"),
+        ('{"type": "teleop", "steering_mode": true}', "teleop.steering_mode"),
+        ("not json", "invalid JSON"),
         ("x" * 70_000, "too large"),
     ]:
         with pytest.raises(CommandError, match=named):

@@ -52,6 +52,9 @@ def default_origins(host: str, port: int) -> set[str]:
     return {f"http://{h}:{port}" for h in hosts} | {f"https://{h}:{port}" for h in hosts}
 
 
+SAFETY_KINDS = ("mode", "alarm")  # what the operator must never miss
+
+
 @dataclass
 class AuditLog:
     """Thread-safe, bounded in memory; each entry also goes to ``sink`` (the recorder)."""
@@ -75,6 +78,15 @@ class AuditLog:
     def entries(self) -> list[AuditEntry]:
         with self._lock:
             return list(self._entries)
+
+    def for_page(self, n: int = 12, safety: int = 6, scan: int = 400) -> list[AuditEntry]:
+        """The page's event list: the newest ``n`` entries worth showing, of which the newest
+        ``safety`` mode changes and alarms (E-STOP included) are always among them, however
+        many other entries came since (a flood of refusals cannot push an E-STOP out)."""
+        shown = [e for e in self.tail(scan) if e.kind != "accepted"]
+        kept = [e for e in shown if e.kind in SAFETY_KINDS][-safety:]
+        others = [e for e in shown if e.kind not in SAFETY_KINDS][-(n - len(kept)) :]
+        return sorted(kept + others, key=lambda e: e.seq)
 
     def tail(self, n: int) -> list[AuditEntry]:
         """The last ``n`` entries, oldest first (without copying the whole log)."""
@@ -103,6 +115,39 @@ class RateLimiter:
     def forget(self, client: str) -> None:
         with self._lock:
             self._buckets.pop(client, None)
+
+
+@dataclass
+class RefusalSummary:
+    """Refusals of unauthenticated or invalid input are summarised, never one audit entry per
+    attempt: per (client, kind) the first in each ``window_s`` is audited, the rest are counted
+    and reported with the next one audited ("... and 57 more like it"). Bounded in keys."""
+
+    window_s: float
+    max_keys: int = 1024
+    _windows: dict[tuple[str, str], tuple[float, int]] = field(default_factory=dict)
+    _lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def admit(self, client: str, kind: str, now: float | None = None) -> int | None:
+        """None: counted, not audited; else audit now (with this many counted since)."""
+        now = time.monotonic() if now is None else now
+        key = (client, kind)
+        with self._lock:
+            start, counted = self._windows.get(key, (float("-inf"), 0))
+            if now - start < self.window_s:
+                self._windows[key] = (start, counted + 1)
+                return None
+            self._windows.pop(key, None)  # re-inserted last: the dict stays in age order
+            self._windows[key] = (now, 0)
+            while len(self._windows) > self.max_keys:
+                self._windows.pop(next(iter(self._windows)))
+            return counted
+
+    def audit(self, log: Callable[[str, str, str], None], client: str, kind: str, text: str):
+        """``log("refused", text, client)`` if admitted, the count of the others appended."""
+        counted = self.admit(client, kind)
+        if counted is not None:
+            log("refused", text + (f" (and {counted} more like it)" if counted else ""), client)
 
 
 class LeaseError(PermissionError):

@@ -59,8 +59,12 @@ class LinkConfig(_C):
 
 class AccessConfig(_C):
     token_bytes: Annotated[int, Field(ge=16, le=128)]
+    allowed_hosts: Annotated[
+        list[Annotated[str, Field(min_length=1, max_length=253)]], Field(max_length=64)
+    ]
     rate_limit_per_s: Pos
     rate_burst: Annotated[int, Field(ge=1)]
+    refusal_summary_s: Pos
 
 
 class ConsoleConfig(_C):

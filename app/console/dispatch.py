@@ -17,7 +17,7 @@ import threading
 from dataclasses import dataclass, field
 from typing import Any
 
-from app.console.access import RateLimiter
+from app.console.access import RateLimiter, RefusalSummary
 from app.console.config import ConsoleConfig
 from app.console.gate import Reply, error_reply
 from app.console.link import ControllerLink
@@ -37,6 +37,7 @@ from sessions.replay import Replay
 
 OUTBOX_MAX = 32
 FRAME_WINDOW = 2  # camera frames in flight to a page that acks them
+REST_CLIENTS_MAX = 16  # REST caller ids kept (each is a lease identity)
 
 
 @dataclass
@@ -44,6 +45,7 @@ class Client:
     """One connected page or REST caller."""
 
     id: str
+    rate_key: str = ""  # whose rate limit it draws on (its own id if empty)
     replay: Replay | None = None
     outbox: collections.deque = field(default_factory=lambda: collections.deque(maxlen=OUTBOX_MAX))
     frames_sent: int = 0
@@ -71,8 +73,30 @@ class Dispatcher:
     def __post_init__(self) -> None:
         access = self.config.access
         self.limiter = RateLimiter(access.rate_limit_per_s, access.rate_burst)
+        self._rest: dict[str, Client] = {}  # REST callers by name, least recently seen first
+        self.refusals = RefusalSummary(access.refusal_summary_s)  # the server's too
 
     # ---- clients ---------------------------------------------------------------------------
+    def rest_client(self, header_id: str | None) -> Client:
+        """A REST caller, by the ``X-Client-Id`` it sends (its lease identity). The id is the
+        caller's choice, so all REST callers share one rate limit, and at most
+        ``REST_CLIENTS_MAX`` ids are kept (the least recently seen is dropped)."""
+        name = f"rest:{header_id or 'default'}"  # never the id of a WebSocket client
+        with self._lock:
+            client = self._rest.pop(name, None)
+            if client is not None:
+                self._rest[name] = client  # most recently seen last
+                return client
+        while len(self._rest) >= REST_CLIENTS_MAX:
+            with self._lock:
+                oldest = self._rest.pop(next(iter(self._rest)))
+            self.disconnect(oldest)
+        client = self.connect(name)
+        client.rate_key = "rest"
+        with self._lock:
+            self._rest[name] = client
+        return client
+
     def connect(self, name: str | None = None) -> Client:
         with self._lock:
             cid = name or f"client-{next(self._ids)}"
@@ -97,14 +121,18 @@ class Dispatcher:
         (None: nothing to answer, a stream's flow-control ack)."""
         try:
             msg = parse_message(data)
-        except CommandError as err:
-            self.link.audit("refused", f"invalid message: {str(err)[:300]}", client.id)
+        except CommandError as err:  # rate-limited like a valid message; summarised
+            if not self.limiter.allow(client.rate_key or client.id):
+                return error_reply("rate_limited", None, "rate limit: slow down")
+            self.refusals.audit(
+                self.link.audit, client.id, "invalid", f"invalid message: {str(err)[:300]}"
+            )
             return error_reply("invalid", None, str(err))
         if isinstance(msg, FramesAck):  # flow control, not a command: no audit, no reply
             client.frames_acked = min(int(msg.received), client.frames_sent)
             return None
-        if not isinstance(msg, EStop) and not self.limiter.allow(client.id):
-            self.link.audit("refused", f"{msg.type}: rate limit", client.id)
+        if not isinstance(msg, EStop) and not self.limiter.allow(client.rate_key or client.id):
+            self.refusals.audit(self.link.audit, client.id, "rate", f"{msg.type}: rate limit")
             return error_reply("rate_limited", msg.type, "rate limit: slow down")
         try:
             if isinstance(msg, ReplayOpen | ReplayControl | ReplayClose):

@@ -1,5 +1,9 @@
-"""The web process's edge, before FastAPI reads anything: ``BodyGuard``, a plain ASGI
-middleware.
+"""The web process's edge, before FastAPI reads anything: plain ASGI middlewares.
+
+``HostGuard``: the ``Host`` header must name this console (loopback names, the address it
+serves on, the names in ``console.toml`` ``[access] allowed_hosts``), on HTTP and on every
+WebSocket: a page on another site that rebinds its DNS name to 127.0.0.1 is refused (400, or
+the handshake closed 1008) before the token or the Origin is even looked at.
 
 An ``/api`` request without the token is answered 401 from its headers alone: its body is never
 read, let alone parsed. A body over ``max_body_bytes`` is refused 413 from its Content-Length,
@@ -23,8 +27,36 @@ Send = Callable[[Message], Awaitable[None]]
 ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
 
 
+LOOPBACK_NAMES = frozenset({"127.0.0.1", "localhost", "[::1]"})
+
+
 class BodyTooLarge(Exception):
     pass
+
+
+def host_name(host_header: str) -> str:
+    """'localhost:8000' -> 'localhost', '[::1]:8000' -> '[::1]' (lower case)."""
+    host = host_header.strip().lower()
+    if host.startswith("["):
+        return host[: host.find("]") + 1] if "]" in host else host
+    return host.rsplit(":", 1)[0] if ":" in host else host
+
+
+class HostGuard:
+    def __init__(self, app: ASGIApp, allowed: frozenset[str]) -> None:
+        self.app, self.allowed = app, frozenset(h.lower() for h in allowed) | LOOPBACK_NAMES
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] not in ("http", "websocket"):
+            await self.app(scope, receive, send)
+            return
+        host = next((v.decode("latin-1") for k, v in scope["headers"] if k == b"host"), "")
+        if host_name(host) in self.allowed:
+            await self.app(scope, receive, send)
+        elif scope["type"] == "http":
+            await _reply(send, 400, f"Host {host[:80]!r} is not this console")
+        else:  # before the handshake is accepted
+            await send({"type": "websocket.close", "code": 1008})
 
 
 class BodyGuard:

@@ -157,8 +157,10 @@ def local_app(
     replays: Replays | None = None,
     **options: Any,
 ) -> FastAPI:
-    """The backend over a ``LocalLink``: the controller's parts in this process (tests)."""
+    """The backend over a ``LocalLink``: the controller's parts in this process (tests; it
+    answers to starlette's TestClient, whose requests say ``Host: testserver``)."""
     link = LocalLink(loop, recording)
+    options.setdefault("hosts", {"testserver"})
     return create_app(link, token, loop.config, replays=replays, **options)
 
 

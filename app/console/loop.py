@@ -335,7 +335,7 @@ class ControlLoop:
             "errors": self._errors[-150:],
             "events": [
                 {"t": e.t - self._t0, "kind": e.kind, "text": e.text, "client": e.client}
-                for e in [e for e in self.audit.tail(60) if e.kind != "accepted"][-12:]
+                for e in self.audit.for_page()
             ],
         }
         truth = state.truth

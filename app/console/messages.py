@@ -6,6 +6,7 @@ numbers and unknown types are rejected with a message naming the problem, and no
 
 from __future__ import annotations
 
+import json
 from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
@@ -71,7 +72,7 @@ class Teleop(_Msg):
     extension: Unit = 0.0
     deadman: bool = False
     speed: Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)] = 0.5
-    steering_mode: Literal[1, 2] = 2
+    steering_mode: Annotated[int, Field(ge=1, le=2)] = 2  # strict: true and 1.0 are not 1
     # where the input came from, and a gamepad's raw state (for the session record)
     source: Literal["gamepad", "keyboard", "screen"] | None = None
     axes: Annotated[list[Unit], Field(max_length=16)] | None = None
@@ -99,14 +100,39 @@ class CommandError(ValueError):
     pass
 
 
+def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in out:  # '{"type": "estop", "type": "reset"}' must not become a reset
+            raise CommandError(f"duplicate key {key!r}")
+        out[key] = value
+    return out
+
+
+def _no_constant(name: str) -> Any:
+    raise CommandError(f"{name} is not JSON")
+
+
+def strict_loads(data: str | bytes) -> Any:
+    """Strict JSON: duplicate keys and NaN / Infinity are errors, invalid UTF-8 too."""
+    if len(data) > MAX_MESSAGE_BYTES:
+        raise CommandError(f"message too large ({len(data)} bytes > {MAX_MESSAGE_BYTES})")
+    try:
+        text = data.decode("utf-8") if isinstance(data, bytes) else data
+        return json.loads(text, object_pairs_hook=_unique_keys, parse_constant=_no_constant)
+    except UnicodeDecodeError as err:
+        raise CommandError(f"not UTF-8 text (byte {err.start})") from None
+    except json.JSONDecodeError as err:
+        raise CommandError(f"invalid JSON: {err.msg} at character {err.pos}") from None
+    except RecursionError:
+        raise CommandError("invalid JSON: nested too deeply") from None
+
+
 def _parse(adapter: TypeAdapter[Any], data: str | bytes | dict) -> Any:
     if isinstance(data, str | bytes):
-        if len(data) > MAX_MESSAGE_BYTES:
-            raise CommandError(f"message too large ({len(data)} bytes > {MAX_MESSAGE_BYTES})")
-        try:
-            return adapter.validate_json(data)
-        except ValidationError as err:
-            raise CommandError(format_validation_error(err, "(message)", "unknown field")) from None
+        data = strict_loads(data)
+    if not isinstance(data, dict):
+        raise CommandError("a message is a JSON object")
     try:
         return adapter.validate_python(data)
     except ValidationError as err:

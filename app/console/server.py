@@ -21,7 +21,7 @@ import asyncio
 import contextlib
 import json
 import os
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator, Callable, Iterable
 from pathlib import Path
 
 from fastapi import (
@@ -44,9 +44,10 @@ from pydantic import BaseModel
 from app.console.access import pick_token, token_ok
 from app.console.config import ConsoleConfig
 from app.console.dispatch import Dispatcher
-from app.console.edge import BodyGuard
+from app.console.edge import BodyGuard, HostGuard
+from app.console.gate import error_reply
 from app.console.link import ControllerLink
-from app.console.messages import MAX_MESSAGE_BYTES, Message
+from app.console.messages import MAX_MESSAGE_BYTES, CommandError, Message, strict_loads
 from app.console.sessions_api import Replays
 from app.console.streams import Wakeups, send_stream
 from app.console.viser_proxy import mount_viser_proxy
@@ -66,6 +67,15 @@ class ErrorReply(BaseModel):
     detail: str  # what was wrong, in words
 
 
+async def strict_json(request: Request) -> None:
+    """The body as /ws reads it (duplicate keys, NaN, bad UTF-8 are errors), before FastAPI's
+    own parse of it (which keeps the last of duplicate keys)."""
+    try:
+        strict_loads(await request.body())
+    except CommandError as err:
+        raise HTTPException(422, str(err)) from None
+
+
 def create_app(
     link: ControllerLink,
     token: str,
@@ -76,6 +86,7 @@ def create_app(
     viser_proxy_port: int | None = None,
     scene_rate: Callable[[], float] | None = None,
     event_loop_beat_s: float | None = None,
+    hosts: Iterable[str] = (),
 ) -> FastAPI:
     """``origins``: the allowed Origins of a browser's WebSocket handshake (the console's own
     by default); a handshake without an Origin (not a browser) needs only the token.
@@ -117,12 +128,16 @@ def create_app(
             f"{'.'.join(str(x) for x in e['loc'][1:]) or e['loc'][0]}: {e['msg']}"
             for e in err.errors()[:10]
         ]
-        link.audit("refused", f"invalid request: {'; '.join(problems)[:300]}", "rest")
+        text = f"invalid request: {'; '.join(problems)[:300]}"
+        dispatcher.refusals.audit(link.audit, "rest", "invalid", text)
         return JSONResponse({"detail": "; ".join(problems)}, status_code=422)
 
     app.state.dispatcher = dispatcher
     # the token and the body cap, from the headers, before anything is read (edge.py)
     app.add_middleware(BodyGuard, token=token, max_body_bytes=MAX_MESSAGE_BYTES)
+    # outermost, checked first: the Host names this console (loopback, ``hosts``: the address
+    # it serves on, and console.toml's allowed_hosts)
+    app.add_middleware(HostGuard, allowed=frozenset([*hosts, *config.access.allowed_hosts]))
 
     def authorised(
         token_q: str | None = Query(None, alias="token"),
@@ -168,9 +183,12 @@ def create_app(
             429: {"model": ErrorReply, "description": "rate limit"},
         },
     )
-    def command(msg: Message, x_client_id: str | None = Header(None, max_length=64)) -> dict:
-        name = f"rest:{x_client_id or 'default'}"  # never the id of a WebSocket client
-        client = dispatcher.clients.get(name) or dispatcher.connect(name)
+    def command(
+        msg: Message,
+        x_client_id: str | None = Header(None, max_length=64),
+        _: None = Depends(strict_json),
+    ) -> dict:
+        client = dispatcher.rest_client(x_client_id)
         reply = dispatcher.handle(msg.model_dump(), client) or {"type": "ack"}
         if reply["type"] == "error":  # valid but refused in this state: 409; too fast: 429
             code = {"invalid": 422, "rate_limited": 429}.get(reply["kind"], 409)
@@ -204,7 +222,13 @@ def create_app(
 
     app.include_router(api)
     if viser_proxy_port is not None:
-        mount_viser_proxy(app, viser_proxy_port, token, origins or set(), link.audit)
+        mount_viser_proxy(
+            app,
+            viser_proxy_port,
+            token,
+            origins or set(),
+            lambda text: dispatcher.refusals.audit(link.audit, "?", "scene", text),
+        )
         viser_url = "/viser/"  # the page adds its token
 
     @app.websocket("/ws")
@@ -218,7 +242,7 @@ def create_app(
         allowed = origins if origins is not None else set()
         if not token_ok(given, token) or (origin is not None and origin not in allowed):
             why = "bad token" if not token_ok(given, token) else f"origin {origin} not allowed"
-            link.audit("refused", f"WebSocket handshake: {why}", "?")
+            dispatcher.refusals.audit(link.audit, "?", "handshake", f"WebSocket handshake: {why}")
             await socket.close(code=status.WS_1008_POLICY_VIOLATION)  # before accept()
             return
         await socket.accept()
@@ -227,7 +251,14 @@ def create_app(
         sender = asyncio.create_task(send_stream(socket, link, dispatcher, client, wake))
         try:
             while True:
-                text = await socket.receive_text()
+                message = await socket.receive()
+                if message["type"] == "websocket.disconnect":
+                    break
+                text = message.get("text")
+                if text is None:  # a binary frame: this API speaks JSON text only
+                    reply = error_reply("invalid", None, "binary frame: send JSON text")
+                    await socket.send_text(json.dumps(reply))
+                    continue
                 if FRAME_ACK in text and len(text) < 100:  # handled here, ~25 us: inline
                     reply = dispatcher.handle(text, client)
                 else:  # a round trip to the controller, or file I/O: off the event loop

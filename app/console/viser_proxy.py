@@ -13,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import urllib.error
 import urllib.request
+from collections.abc import Callable
 
 from fastapi import FastAPI, HTTPException, Request, WebSocket, status
 from fastapi.responses import Response
@@ -25,8 +26,9 @@ FORWARD_HEADERS = ("content-type", "cache-control", "etag", "last-modified")
 
 
 def mount_viser_proxy(
-    app: FastAPI, viser_port: int, token: str, origins: set[str], audit_log
+    app: FastAPI, viser_port: int, token: str, origins: set[str], refused: Callable[[str], None]
 ) -> None:
+    """``refused(text)``: a refused connection, for the (summarised) audit trail."""
     upstream = f"http://127.0.0.1:{viser_port}"
 
     def _fetch(path: str) -> tuple[int, bytes, dict[str, str]]:
@@ -58,7 +60,7 @@ def mount_viser_proxy(
         if not token_ok(socket.cookies.get(COOKIE), token) or (
             origin is not None and origin not in origins
         ):
-            audit_log("refused", "3-D scene WebSocket: bad token or origin", "?", None)
+            refused("3-D scene WebSocket: bad token or origin")
             await socket.close(code=status.WS_1008_POLICY_VIOLATION)
             return
         protocols = list(socket.scope.get("subprotocols", []))

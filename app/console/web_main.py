@@ -54,6 +54,7 @@ def run_web(args: argparse.Namespace) -> int:
         scene.port if proxied else None,
         scene_rate=lambda: scene.rate_hz,
         event_loop_beat_s=config.link.heartbeat_period_s,
+        hosts={args.host},
     )
     dispatcher = app.state.dispatcher
     scene.keeping_up = StreamMonitor(link, dispatcher).keeping_up

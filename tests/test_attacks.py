@@ -1,0 +1,250 @@
+"""Attacks on a running ``microneuro serve`` (free loopback ports, bounded in count and time),
+one test per promise of docs/safety.md's edge table (issue #13's numbered points)."""
+
+from __future__ import annotations
+
+import http.client
+import json
+import os
+import time
+import urllib.error
+import urllib.request
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from websockets.exceptions import ConnectionClosed, InvalidStatus
+from websockets.sync.client import connect
+
+from app.console.harness import api_url, serve_process
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory) -> Iterator[tuple[str, Path]]:
+    sessions = tmp_path_factory.mktemp("sessions")
+    with serve_process("--scenario", "static", "--sessions-dir", str(sessions)) as (_, url):
+        yield url, sessions
+
+
+def ws_url(url: str) -> str:
+    base, _, query = url.partition("?")
+    return base.replace("http://", "ws://") + "ws?" + query
+
+
+def origin(url: str) -> str:
+    return url.partition("?")[0].rstrip("/")
+
+
+def reply(ws, message: str | bytes) -> dict:
+    """Send one message; the next JSON reply (telemetry and frames skipped)."""
+    ws.send(message)
+    while True:
+        got = ws.recv(timeout=10)
+        if isinstance(got, str) and (msg := json.loads(got))["type"] in ("ack", "error"):
+            return msg
+
+
+def next_telemetry(ws) -> dict:
+    while True:
+        got = ws.recv(timeout=10)
+        if isinstance(got, str) and (msg := json.loads(got))["type"] == "telemetry":
+            return msg
+
+
+def get(url: str) -> object:
+    with urllib.request.urlopen(url, timeout=10) as r:
+        return json.loads(r.read())
+
+
+def post(url: str, body: bytes, **headers: str) -> tuple[int, dict]:
+    req = urllib.request.Request(
+        api_url(url, "command"), body, {"content-type": "application/json", **headers}
+    )
+    try:
+        with urllib.request.urlopen(req, timeout=10) as r:
+            return r.status, json.loads(r.read())
+    except urllib.error.HTTPError as err:
+        return err.code, json.loads(err.read())
+
+
+# 6. strict messages ----------------------------------------------------------------------------
+def test_booleans_numbers_and_duplicate_keys_are_errors(served) -> None:
+    url, _ = served
+    mode = get(api_url(url, "state"))["mode"]
+    with connect(ws_url(url), origin=origin(url), max_size=2**22) as ws:
+        for bad, named in [
+            ('{"type": "teleop", "steering_mode": true}', "steering_mode"),
+            ('{"type": "teleop", "steering_mode": 1.0}', "steering_mode"),
+            ('{"type": "teleop", "deadman": 1}', "deadman"),
+            ('{"type": "teleop", "x": NaN}', "NaN"),
+            ('{"type": "estop", "type": "reset"}', "duplicate key 'type'"),
+        ]:
+            msg = reply(ws, bad)
+            assert msg["type"] == "error" and named in msg["error"], (bad, msg)
+        msg = reply(ws, b"\x00\x01binary")  # a binary frame: a clear reply, the socket lives
+        assert msg["type"] == "error" and "binary" in msg["error"]
+        assert reply(ws, '{"type": "lease_claim"}')["type"] == "ack"
+    code, body = post(url, b'{"type": "estop", "type": "reset"}')
+    assert code == 422 and "duplicate key" in body["detail"]
+    assert get(api_url(url, "state"))["mode"] == mode  # neither an estop nor a reset ran
+
+
+def test_invalid_utf8_closes_1007_without_a_traceback(served) -> None:
+    url, _ = served
+    with connect(ws_url(url), origin=origin(url)) as ws:
+        ws.send(b"\xff\xfe", text=True)  # a text frame that is not UTF-8
+        with pytest.raises(ConnectionClosed):
+            while True:
+                ws.recv(timeout=10)
+        assert ws.protocol.close_rcvd is not None and ws.protocol.close_rcvd.code == 1007
+    assert get(api_url(url, "health"))["internal_errors"] == 0
+
+
+# 8. the Host header ------------------------------------------------------------------------------
+def test_a_foreign_host_header_is_refused_on_http_and_websocket(served) -> None:
+    url, _ = served
+    port = int(url.split(":")[2].split("/")[0])
+    token = url.partition("token=")[2]
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
+    conn.request("GET", f"/api/health?token={token}", headers={"Host": f"evil.example:{port}"})
+    answer = conn.getresponse()
+    assert answer.status == 400 and b"not this console" in answer.read()
+    conn.close()
+    with pytest.raises(InvalidStatus):
+        connect(ws_url(url), additional_headers={"Host": "evil.example"}).close()
+    assert get(api_url(url, "health"))["controller_up"]  # the right Host still answers
+
+
+# 3. the audit trail keeps what matters -----------------------------------------------------------
+def test_floods_are_summarised_and_cannot_push_an_estop_out(served) -> None:
+    url, _ = served
+    with connect(ws_url(url), origin=origin(url), max_size=2**22) as ws:
+        assert reply(ws, '{"type": "estop"}')["type"] == "ack"
+        for _ in range(300):  # a token holder's invalid messages
+            ws.send('{"type": "teleop", "x": "fast"}')
+        bad = ws_url(url).replace("token=", "token=wrong")
+        for _ in range(200):  # token-less handshakes
+            with pytest.raises(InvalidStatus):
+                connect(bad).close()
+        for _ in range(200):
+            post(url.replace("token=", "token=wrong"), b"{}")
+        time.sleep(0.5)  # the worker threads answer the last invalid messages
+        telemetry = next_telemetry(ws)
+    assert any("ESTOP" in e["text"] for e in telemetry["events"]), telemetry["events"]
+    audit = get(api_url(url, "audit") + "&n=100")
+    assert any("-> ESTOP" in e["text"] for e in audit)
+    refused = [e for e in audit if e["kind"] == "refused"]
+    assert len(refused) < 20, [e["text"] for e in refused]  # summarised, not 700 entries
+    assert any("more like it" in e["text"] for e in refused) or len(refused) <= 3
+    # reset for the other tests
+    with connect(ws_url(url), origin=origin(url)) as ws:
+        reply(ws, '{"type": "reset"}')
+
+
+# 5. the REST rate limit is not the caller's to pick -------------------------------------------
+def test_a_new_client_id_per_request_does_not_escape_the_rate_limit(served) -> None:
+    url, _ = served
+    codes = [post(url, b'{"type": "hold"}', **{"X-Client-Id": f"id-{k}"})[0] for k in range(300)]
+    assert codes.count(429) > 100, codes.count(429)
+    health = get(api_url(url, "health"))
+    assert health["clients"] <= 16 + 4, health["clients"]  # the REST ids kept are bounded
+
+
+# 9. the sessions directory ------------------------------------------------------------------------
+def test_symlinks_and_control_characters_in_session_names_are_refused(served) -> None:
+    url, sessions = served
+    secret = sessions.parent / "outside.mcap"
+    secret.write_bytes(b"\x89MCAP0\r\nnot yours")
+    os.symlink(secret, sessions / "link.mcap")
+    with connect(ws_url(url), origin=origin(url)) as ws:
+        msg = reply(ws, json.dumps({"type": "replay_open", "file": "link.mcap"}))
+        assert msg["type"] == "error" and "symbolic link" in msg["error"]
+        msg = reply(ws, json.dumps({"type": "replay_open", "file": "a.mcap\n"}))
+        assert msg["type"] == "error" and "not a session file name" in msg["error"]
+    listed = get(api_url(url, "sessions"))["sessions"]
+    assert any("symbolic link" in (row.get("error") or "") for row in listed)
+
+
+# 10. the robot bridge -------------------------------------------------------------------------
+class FakeRobot:
+    """A robot server that says hello with the real limits, then sends states: normal (at
+    100 Hz, the setpoint it holds), ``wild`` (q far outside its limits) or ``flood``."""
+
+    def __init__(self, params) -> None:
+        import socket
+        import threading
+
+        self.params, self.mode = params, "normal"
+        self.server = socket.create_server(("127.0.0.1", 0))
+        self.port = self.server.getsockname()[1]
+        self.stop = threading.Event()
+        threading.Thread(target=self._serve, daemon=True).start()
+
+    def _serve(self) -> None:
+        p = self.params
+        conn, _ = self.server.accept()
+        hello = {
+            "type": "hello",
+            "version": 1,
+            "q_min": p.q_min.tolist(),
+            "q_max": p.q_max.tolist(),
+            "qdot_max": p.qdot_max.tolist(),
+            "rate_hz": 100.0,
+        }
+        conn.sendall((json.dumps(hello) + "\n").encode())
+        q = ((p.q_min + p.q_max) / 2).tolist()
+        line = (json.dumps({"type": "state", "t": 0.0, "q": q, "setpoint": q}) + "\n").encode()
+        wild = json.dumps({"type": "state", "t": 0.0, "q": [1e300, *q[1:]], "setpoint": q})
+        burst = line * 200
+        try:
+            while not self.stop.is_set():
+                if self.mode == "flood":
+                    conn.sendall(burst)
+                else:
+                    conn.sendall(line if self.mode == "normal" else (wild + "\n").encode())
+                    time.sleep(0.01)
+        except OSError:
+            pass
+        finally:
+            conn.close()
+
+
+def test_a_wild_or_flooding_robot_is_a_fault_and_cannot_starve_the_loop(params) -> None:
+    robot = FakeRobot(params)
+    try:
+        with serve_process("--scenario", "static", "--robot", f"tcp://127.0.0.1:{robot.port}") as (
+            _,
+            url,
+        ):
+            health0 = get(api_url(url, "health"))
+            robot.mode = "flood"
+            time.sleep(3.0)  # bounded: 3 s of as many state lines as TCP takes
+            health = get(api_url(url, "health"))
+            state = get(api_url(url, "state"))
+            ticks = health["ticks"] - health0["ticks"]
+            missed = health["missed"] - health0["missed"]
+            assert missed <= 0.005 * ticks + 1, f"{missed} missed of {ticks}"
+            assert state["mode"] == "ESTOP"
+            events = [e["text"] for e in get(api_url(url, "audit") + "&n=200")]
+            assert any("floods the link" in t for t in events), events[-10:]
+    finally:
+        robot.stop.set()
+
+
+def test_a_state_outside_the_limits_is_a_fault_within_a_cycle(params) -> None:
+    from robot.bridge import TcpRobotDriver
+
+    robot = FakeRobot(params)
+    drv = TcpRobotDriver("127.0.0.1", robot.port)
+    try:
+        from helpers import wait_for
+
+        assert wait_for(lambda: drv.health().ok, 3.0)
+        robot.mode = "wild"
+        t0 = time.monotonic()
+        assert wait_for(lambda: not drv.health().ok, 1.0)
+        assert time.monotonic() - t0 < 0.05  # the next state line, not the silence timeout
+        assert "out of its limits" in drv.health().reason and "q[0]" in drv.health().reason
+    finally:
+        robot.stop.set()
+        drv.close()
