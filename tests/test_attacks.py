@@ -143,9 +143,17 @@ def test_floods_are_summarised_and_cannot_push_an_estop_out(served) -> None:
 
 # 5. the REST rate limit is not the caller's to pick -------------------------------------------
 def test_a_new_client_id_per_request_does_not_escape_the_rate_limit(served) -> None:
+    from app.console.config import load_console_config
+
     url, _ = served
+    access = load_console_config().access
+    t0 = time.monotonic()
     codes = [post(url, b'{"type": "hold"}', **{"X-Client-Id": f"id-{k}"})[0] for k in range(300)]
-    assert codes.count(429) > 100, codes.count(429)
+    elapsed = time.monotonic() - t0
+    # one bucket for all of them: no more than its burst and its refill got through (with a
+    # bucket per id, all 300 would)
+    through = sum(code != 429 for code in codes)
+    assert through <= access.rate_burst + access.rate_limit_per_s * elapsed + 1, (through, elapsed)
     health = get(api_url(url, "health"))
     assert health["clients"] <= 16 + 4, health["clients"]  # the REST ids kept are bounded
 

@@ -8,7 +8,8 @@ put at the next tick's time, then each camera rendered, stamped with that time) 
 loop sleeps, on a worker thread (``start``), or inline when the loop is ticked by hand. The
 next tick waits for it (it is long done: a render is ~6 ms of a 33 ms period). The frames are
 the ones an in-tick render would give, number for number; the tick's time no longer holds
-them, as ros2_control's read() holds no simulator.
+them, as ros2_control's read() holds no simulator. On the worker, each frame is also JPEG-
+encoded right away (``jpegs``): the pages get it without waiting for an encoder after the tick.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 
 from app.console.realtime import prioritise_this_thread
+from servo.camera.jpeg import LazyJpeg
 from servo.camera.sources import CameraSource, Frame
 
 SHEATH_EVERY = 3  # the sheath camera renders every third tick (it is only shown)
@@ -32,12 +34,14 @@ class Exposure:
         self.on_world = on_world
         self._pending: Future[dict[str, Frame]] | dict[str, Frame] | None = None
         self._worker: ThreadPoolExecutor | None = None
+        self.jpegs: dict[str, tuple[int, LazyJpeg]] = {}  # camera -> (frame seq, its JPEG)
 
     def start(self, priority: int, nice: int) -> None:
-        """Expose on a worker thread from now on (just below the loop's priority)."""
+        """Expose on a worker thread from now on (below the loop's priority and the link
+        publisher's, which sends the tick's snapshot while the next frame renders)."""
 
         def prioritise() -> None:
-            prioritise_this_thread(max(priority - 1, 0), nice)
+            prioritise_this_thread(max(priority - 2, 0), nice)
 
         self._worker = ThreadPoolExecutor(1, "sim-camera", initializer=prioritise)
 
@@ -77,5 +81,9 @@ class Exposure:
                 continue
             if hasattr(cam, "illumination"):
                 cam.illumination = illumination
-            out[name] = grab(at=stamp)
+            out[name] = frame = grab(at=stamp)
+            if self._worker is not None:  # on the worker's time: encoded before it is needed
+                encoded = LazyJpeg(frame.image)
+                encoded.bytes()
+                self.jpegs[name] = (frame.seq, encoded)
         return out

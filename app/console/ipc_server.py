@@ -21,6 +21,7 @@ from app.console.gate import CommandGate, error_reply
 from app.console.ipc import NOTE, Endpoints, encode_tick
 from app.console.link import ControllerInfo, audit_dicts, health_of
 from app.console.loop import ControlLoop
+from app.console.realtime import prioritise_this_thread
 from app.console.sessions_api import Recording
 from sessions.jsonio import finite
 
@@ -76,6 +77,10 @@ class ControllerServer:
 
     # ---- out: snapshots and notifications -------------------------------------------------
     def _publish(self) -> None:
+        # just below the loop, above the simulated cameras' exposure (exposure.py): a snapshot
+        # goes out as soon as the tick made it, not after the next frame's render
+        loop_cfg = self.loop.config.loop
+        prioritise_this_thread(max(loop_cfg.realtime_priority - 1, 0), loop_cfg.fallback_nice)
         seq = -1
         while not self._stop.is_set():
             self._wake.wait(0.1)

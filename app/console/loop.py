@@ -13,7 +13,6 @@ in console.toml) move the loop to its safe state.
 from __future__ import annotations
 
 import queue
-import sys
 import threading
 import time
 from collections.abc import Callable
@@ -28,7 +27,11 @@ from app.console.messages import Command, EStop
 from app.console.modes import Actor, Mode, transition
 from app.console.operator import CommandHandler
 from app.console.overlay import TagOverlay
-from app.console.realtime import prioritise_this_process, prioritise_this_thread
+from app.console.realtime import (
+    prioritise_this_process,
+    prioritise_this_thread,
+    shorten_gil_switch,
+)
 from app.console.snapshot import BodyFrames, Recorder, Snapshot
 from app.console.state import LoopState
 from app.console.telemetry import build_telemetry, new_frames
@@ -47,7 +50,6 @@ from servo.visual_servo import ServoStep, VisualServo
 from sessions.tap import AuditEntry, TickRecord
 
 Requester = tuple[str, int | None]  # who sent a command: client id, lease id
-GIL_SWITCH_S = 0.0005
 TICK_WINDOW = 900  # ticks over which the tick time is summarised (30 s at 30 Hz)
 
 
@@ -153,9 +155,9 @@ class ControlLoop:
 
     # ---- thread ---------------------------------------------------------------------------
     def start(self) -> None:
-        # the loop shares the interpreter with the web server: a shorter GIL switch interval
-        # (5 ms by default) lets it take the GIL back within a fraction of its period
-        sys.setswitchinterval(min(sys.getswitchinterval(), GIL_SWITCH_S))
+        # the loop shares the interpreter with other threads (the link, the recorder): a
+        # shorter GIL switch interval lets it take the GIL back within a fraction of its period
+        shorten_gil_switch()
         self.overlay.start()
         self.exposure.start(self.config.loop.realtime_priority, self.config.loop.fallback_nice)
         self._thread = threading.Thread(target=self._run, name="control-loop", daemon=True)
@@ -318,7 +320,7 @@ class ControlLoop:
     def _publish(self, t: float, state, frames: dict, step: ServoStep | None) -> None:
         prev = self._snapshot
         jseq, jtime = dict(prev.jpeg_seq), dict(prev.jpeg_time)
-        new = new_frames(frames, jseq, self.clock)  # encoded by their first reader
+        new = new_frames(frames, jseq, self.clock, self.exposure.jpegs)  # or on first read
         for name, (seq, data, t_wall) in new.items():
             self._jpegs[name], jseq[name], jtime[name] = data, seq, t_wall
         jpeg = LazyJpegs(self._jpegs)

@@ -11,6 +11,7 @@ sleep after an overrun keep a runaway loop from starving the machine.
 from __future__ import annotations
 
 import os
+import sys
 
 
 def prioritise_this_process(nice: int) -> str:
@@ -25,6 +26,15 @@ def prioritise_this_process(nice: int) -> str:
         return f"autogroup nice {nice}"
     except OSError:
         return "autogroup unchanged"
+
+
+# the GIL switch interval (5 ms by default): a thread waiting for the GIL (the control loop,
+# the web process's receive thread and event loop) gets it back within this, not 5 ms later
+GIL_SWITCH_S = 0.0005
+
+
+def shorten_gil_switch() -> None:
+    sys.setswitchinterval(min(sys.getswitchinterval(), GIL_SWITCH_S))
 
 
 def prioritise_this_thread(fifo_priority: int, nice: int) -> str:

@@ -72,11 +72,8 @@ async def send_stream(
             snap = link.snapshot() if replay is None else await asyncio.to_thread(replay.snapshot)
             if replay is not source:  # switched between live and replay: send everything
                 source, seq, jseq = replay, -1, {}
-            if snap.seq != seq:
-                seq = snap.seq
-                lease = json.dumps(dispatcher.lease_status(client))
-                await socket.send_text(f'{snap.telemetry_json()[:-1]}, "lease": {lease}}}')
-            # observers are capped, so that the operator's page is served first
+            # the frames first (the image's latency matters most); observers are capped, so
+            # that the operator's page is served first
             watching = replay is None and not dispatcher.lease_status(client)["you"]
             period = 1.0 / dispatcher.config.streams.observer_frame_rate_hz if watching else 0.0
             now = time.monotonic()
@@ -90,6 +87,10 @@ async def send_stream(
                     client.frames_sent += 1
                     client.last_frame_t[name] = now
                     await socket.send_bytes(snap.frame_message(name))
+            if snap.seq != seq:
+                seq = snap.seq
+                lease = json.dumps(dispatcher.lease_status(client))
+                await socket.send_text(f'{snap.telemetry_json()[:-1]}, "lease": {lease}}}')
             wake.clear()
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(wake.wait(), POLL_S)

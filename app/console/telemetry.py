@@ -18,15 +18,20 @@ if TYPE_CHECKING:
 
 
 def new_frames(
-    frames: dict[str, Frame], seqs: dict[str, int], clock: Callable[[], float] = time.monotonic
+    frames: dict[str, Frame],
+    seqs: dict[str, int],
+    clock: Callable[[], float] = time.monotonic,
+    encoded: dict[str, tuple[int, LazyJpeg]] | None = None,
 ) -> dict[str, tuple[int, LazyJpeg, float]]:
-    """The frames not yet published, to be JPEG-encoded off the loop (servo.camera.jpeg):
-    name -> (seq, JPEG, capture wall time [s])."""
+    """The frames not yet published, JPEG-encoded off the loop (servo.camera.jpeg; already,
+    if ``encoded`` holds the frame): name -> (seq, JPEG, capture wall time [s])."""
     out = {}
     for name, frame in frames.items():
         if seqs.get(name) != frame.seq:  # wall-clock capture time: latency, session stamps
             t_wall = time.time() - (clock() - frame.t_capture)
-            out[name] = (frame.seq, LazyJpeg(frame.image), t_wall)
+            ready = (encoded or {}).get(name)
+            data = ready[1] if ready is not None and ready[0] == frame.seq else None
+            out[name] = (frame.seq, data or LazyJpeg(frame.image), t_wall)
     return out
 
 

@@ -13,6 +13,7 @@ from app.console.access import default_origins, make_token
 from app.console.config import load_console_config
 from app.console.ipc import Endpoints
 from app.console.ipc_client import ControllerUnavailable, RemoteLink
+from app.console.realtime import shorten_gil_switch
 from app.console.scene3d import Scene3D
 from app.console.server import UVICORN_OPTIONS, create_app
 from app.console.sessions_api import Replays
@@ -62,6 +63,7 @@ def run_web(args: argparse.Namespace) -> int:
     dispatcher.scene_images["on"] = args.scene_images == "on"
     scene.images_on = lambda: dispatcher.scene_images["on"]
 
+    shorten_gil_switch()  # the scene's thread must not hold the frames back for 5 ms
     scene.start()
     signal.signal(signal.SIGTERM, lambda *_: signal.raise_signal(signal.SIGINT))
     if not args.token and TOKEN_ENV not in os.environ:

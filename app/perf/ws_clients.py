@@ -1,23 +1,32 @@
 """``microneuro perf --serve --ws-clients N``: N WebSocket clients that behave like pages (they
 read telemetry and camera frames and ack each frame, as the page's flow control does), no
 browser, against ``microneuro serve`` on loopback, for a bounded time. What the controller
-misses, what its tick costs, and what the clients received."""
+misses, what its tick costs, and what the clients received. The first client claims the
+lease (the operator) and measures each frame's capture-to-receipt latency: the console's own
+share of the image latency, without a browser's."""
 
 from __future__ import annotations
 
 import asyncio
 import json
+import struct
 import tempfile
 import time
 
+import numpy as np
 import websockets
 
 from app.perf.serve_section import _get, loop_figures
 
 
-async def _page_like(ws_url: str, origin: str, until: float, counts: list[int]) -> None:
+async def _page_like(
+    ws_url: str, origin: str, until: float, counts: list[int], latency: list[float] | None
+) -> None:
+    """``latency`` given: this client is the operator (it claims the lease) and records it."""
     try:
         async with websockets.connect(ws_url, origin=origin, max_size=2**22) as ws:
+            if latency is not None:
+                await ws.send(json.dumps({"type": "lease_claim"}))
             await ws.send(json.dumps({"type": "frames_ack", "received": 0}))
             frames = 0
             while (left := until - time.monotonic()) > 0:
@@ -26,6 +35,8 @@ async def _page_like(ws_url: str, origin: str, until: float, counts: list[int]) 
                 except TimeoutError:
                     continue
                 if isinstance(msg, bytes):
+                    if latency is not None:  # byte 0: the camera; 1-8: the capture time
+                        latency.append(time.time() - struct.unpack("<d", msg[1:9])[0])
                     frames += 1
                     await ws.send(json.dumps({"type": "frames_ack", "received": frames}))
                 else:
@@ -35,13 +46,19 @@ async def _page_like(ws_url: str, origin: str, until: float, counts: list[int]) 
         counts[2] += 1
 
 
-async def _clients(url: str, n: int, seconds: float) -> list[int]:
+async def _clients(url: str, n: int, seconds: float) -> tuple[list[int], list[float]]:
     base, _, query = url.partition("?")
     ws_url = base.replace("http://", "ws://") + "ws?" + query
     counts = [0, 0, 0]  # frames, text messages, clients that failed
+    latency: list[float] = []
     until = time.monotonic() + seconds
-    await asyncio.gather(*(_page_like(ws_url, base.rstrip("/"), until, counts) for _ in range(n)))
-    return counts
+    await asyncio.gather(
+        *(
+            _page_like(ws_url, base.rstrip("/"), until, counts, latency if k == 0 else None)
+            for k in range(n)
+        )
+    )
+    return counts, latency
 
 
 def ws_clients_benchmark(clients: int = 200, seconds: float = 20.0) -> dict:
@@ -54,7 +71,7 @@ def ws_clients_benchmark(clients: int = 200, seconds: float = 20.0) -> dict:
         time.sleep(2.0)
         h0 = _get(url, "health")
         t0 = time.monotonic()
-        frames, texts, failed = asyncio.run(_clients(url, clients, seconds))
+        (frames, texts, failed), latency = asyncio.run(_clients(url, clients, seconds))
         elapsed = time.monotonic() - t0
         h1 = _get(url, "health")
     return {
@@ -63,4 +80,11 @@ def ws_clients_benchmark(clients: int = 200, seconds: float = 20.0) -> dict:
         "frames_per_s_per_client": frames / clients / elapsed,
         "telemetry_per_s_per_client": texts / clients / elapsed,
         "clients_failed": failed,
+        "operator_latency_median_ms": _ms(latency, 50),
+        "operator_latency_p99_ms": _ms(latency, 99),
     }
+
+
+def _ms(latency_s: list[float], q: float) -> float:
+    kept = latency_s[30:]  # after the first second
+    return float(np.percentile(kept, q)) * 1e3 if kept else float("nan")
