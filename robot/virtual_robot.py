@@ -45,7 +45,11 @@ class VirtualRobot:
         self.robot = SimulatedRobot(params, config, q0)
         self.params = params
         self.rate_hz = rate_hz
-        self._srv = socket.create_server((host, port))
+        try:
+            self._srv = socket.create_server((host, port))
+        except OSError as err:
+            why = f"cannot listen on {host}:{port} ({err.strerror}): choose another --port"
+            raise OSError(why) from None
         self.port = self._srv.getsockname()[1]
         self._stop = threading.Event()
         self.silent = threading.Event()  # tests: stop sending state (a bridge gone silent)

@@ -92,13 +92,28 @@ def test_keyboard_teleop_moves_the_robot(console_url, page) -> None:
     _has_control(page)
     page.wait_for_function("document.getElementById('conn').textContent === 'connected'")
     q0 = loop.driver.read_state().setpoint.copy()
-    page.keyboard.down("Control")
+    page.keyboard.down("Shift")
     page.keyboard.down("ArrowUp")
     time.sleep(1.0)
     page.keyboard.up("ArrowUp")
-    page.keyboard.up("Control")
+    page.keyboard.up("Shift")
     assert loop.mode == "TELEOP"
     assert np.abs(loop.driver.read_state().setpoint - q0).max() > 1e-5
+
+
+def test_browser_chords_move_nothing(console_url, page) -> None:
+    """Ctrl (the old deadman) with a motion key is a browser shortcut, never motion."""
+    url, loop = console_url
+    page.goto(url)
+    _has_control(page)
+    assert "Shift" in page.inner_text("#keyhint")
+    q0 = loop.driver.read_state().setpoint.copy()
+    page.keyboard.down("Control")
+    page.keyboard.down("ArrowUp")
+    time.sleep(0.5)
+    page.keyboard.up("ArrowUp")
+    page.keyboard.up("Control")
+    assert np.abs(loop.driver.read_state().setpoint - q0).max() < 1e-9
 
 
 def test_gamepad_without_deadman_moves_nothing(console_url, page) -> None:

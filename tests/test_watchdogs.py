@@ -110,6 +110,24 @@ def test_teleop_deadman_released_or_stale_input_zero_velocity_within_one_cycle(c
     assert count.sent <= moving + 1
 
 
+@pytest.mark.parametrize("release", ["deadman", "silence"])
+def test_teleop_returns_to_hold_after_the_release_delay(console, release: str) -> None:
+    loop = console.loop
+    move = {"type": "teleop", "x": 1.0, "deadman": True}
+    loop.submit(parse_command(move))
+    paced(loop, 2)
+    assert loop.mode == "TELEOP"
+    if release == "deadman":
+        loop.submit(parse_command({**move, "deadman": False}))
+        delay = loop.config.watchdogs.teleop_release_hold_s
+    else:  # no input at all: stale after the timeout, then the delay
+        w = loop.config.watchdogs
+        delay = w.teleop_timeout_s + w.teleop_release_hold_s
+    k = ticks_until(loop, lambda: loop.mode == "HOLD", 60)
+    assert math.floor(delay / loop.dt) <= k <= within(delay, loop.dt) + 1, k
+    assert any("TELEOP -> HOLD" in e.text for e in loop.audit.entries())
+
+
 def test_stale_camera_frame_holds_within_one_cycle(console) -> None:
     loop = console.loop
     servo_a_tag(loop)

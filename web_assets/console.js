@@ -200,13 +200,31 @@ function setupImage() {
   });
 }
 
+// The keyboard map, the one place it is written (the page's hint is made from it). The deadman
+// is Shift: no browser reserves Shift with these keys (Ctrl+W closes the tab, Ctrl+D bookmarks),
+// and no Ctrl / Alt / Meta chord moves the robot.
+const KEYMAP = {
+  deadman: ["Shift", "Shift"], right: ["ArrowRight", "→"], left: ["ArrowLeft", "←"],
+  up: ["ArrowUp", "↑"], down: ["ArrowDown", "↓"], insert: ["w", "W"], retract: ["s", "S"],
+  extend: ["e", "E"], withdraw: ["d", "D"], estop: [" ", "Space"],
+};
+const held = (name) => state.keys.has(KEYMAP[name][0]);
+
+function keyHint() {
+  const K = (name) => `<kbd>${KEYMAP[name][1]}</kbd>`;
+  return `Hold ${K("deadman")} for motion (or a pedal key, or the deadman button): ` +
+    `${K("left")}${K("right")}${K("up")}${K("down")} move the view, ${K("insert")}/${K("retract")} ` +
+    `insertion, ${K("extend")}/${K("withdraw")} extension; ${K("estop")} is E-STOP. ` +
+    "Released for 0.5 s, the robot goes to HOLD.";
+}
+
 function teleopInput() {
-  const k = state.keys, pad = readGamepad();
-  const key = { x: (k.has("ArrowRight") ? 1 : 0) - (k.has("ArrowLeft") ? 1 : 0),
-                y: (k.has("ArrowUp") ? 1 : 0) - (k.has("ArrowDown") ? 1 : 0),
-                insertion: (k.has("w") ? 1 : 0) - (k.has("s") ? 1 : 0),
-                extension: (k.has("e") ? 1 : 0) - (k.has("d") ? 1 : 0),
-                deadman: k.has("Control") || state.deadmanButton,
+  const pad = readGamepad();
+  const key = { x: (held("right") ? 1 : 0) - (held("left") ? 1 : 0),
+                y: (held("up") ? 1 : 0) - (held("down") ? 1 : 0),
+                insertion: (held("insert") ? 1 : 0) - (held("retract") ? 1 : 0),
+                extension: (held("extend") ? 1 : 0) - (held("withdraw") ? 1 : 0),
+                deadman: held("deadman") || state.deadmanButton,
                 source: state.deadmanButton ? "screen" : "keyboard" };
   if (state.jog) return { type: "teleop", x: 0, y: 0, insertion: 0, extension: 0, ...state.jog,
                           deadman: true, speed: Number($("speed").value),
@@ -258,8 +276,10 @@ function setupControls() {
     if (held && !confirm(`${l.holder} has control. Take it over?`)) return;
     send({ type: "lease_claim", takeover: !!held });
   };
+  $("keyhint").innerHTML = keyHint();
   window.addEventListener("keydown", (ev) => {
-    if (ev.key === " ") { ev.preventDefault(); send({ type: "estop" }); return; }
+    if (ev.key === KEYMAP.estop[0]) { ev.preventDefault(); send({ type: "estop" }); return; }
+    if (ev.ctrlKey || ev.altKey || ev.metaKey) { state.keys.clear(); return; }  // a browser chord
     state.keys.add(ev.key.length === 1 ? ev.key.toLowerCase() : ev.key);
   });
   window.addEventListener("keyup", (ev) => state.keys.delete(ev.key.length === 1 ? ev.key.toLowerCase() : ev.key));

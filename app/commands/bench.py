@@ -28,8 +28,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--controller", default="mpc,ibvs", help="mpc, ibvs or both (comma list)")
     p.add_argument(
         "--jacobian",
-        choices=["analytic", "blend", "broyden"],
-        help="Jacobian update (default: the scenario's)",
+        help="Jacobian update: analytic, blend, broyden, a comma list, or all (default: each "
+        "scenario's own)",
     )
     p.add_argument("--seeds", type=int, default=1, help="plant seeds per scenario")
     p.add_argument("--json", action="store_true", help="machine-readable output")

@@ -16,14 +16,23 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rate", type=float, default=100.0, help="state messages per second")
     p.add_argument("--params", help="device parameter TOML")
     p.add_argument("--plant", help="plant-effect TOML")
+    p.add_argument(
+        "--scenario",
+        default="static",
+        help="start where the console's simulation of this scenario starts (default: %(default)s)",
+    )
     p.set_defaults(handler=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from robot.virtual_robot import VirtualRobot
+    from servo.scenarios.runner import start_q
+    from servo.scenarios.schema import load_scenario
 
+    params = load(args.params)
+    q0 = start_q(load_scenario(args.scenario), params)
     vr = VirtualRobot(
-        load(args.params), load_plant_config(args.plant), args.host, args.port, args.rate
+        params, load_plant_config(args.plant), args.host, args.port, args.rate, q0=q0
     ).start()
     print(f"virtual robot on tcp://{args.host}:{vr.port} (Ctrl-C stops it)", flush=True)
     try:

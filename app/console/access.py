@@ -21,6 +21,7 @@ import collections
 import hmac
 import itertools
 import secrets
+import socket
 import threading
 import time
 from collections.abc import Callable
@@ -44,6 +45,18 @@ def pick_token(token: str | None, authorization: str | None, x_token: str | None
     if authorization and authorization.lower().startswith("bearer "):
         return authorization[7:].strip()
     return x_token
+
+
+def check_port_free(host: str, port: int, what: str, option: str) -> None:
+    """A clear error if ``host:port`` is taken (before anything starts or prints a URL)."""
+    try:
+        with socket.create_server((host, port)):
+            pass
+    except OSError as err:
+        raise OSError(
+            f"{what}: {host}:{port} is in use or not available ({err.strerror}): choose another "
+            f"with {option}"
+        ) from None
 
 
 def default_origins(host: str, port: int) -> set[str]:

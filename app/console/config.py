@@ -41,6 +41,7 @@ class StreamsConfig(_C):
 
 class WatchdogConfig(_C):
     teleop_timeout_s: Pos
+    teleop_release_hold_s: Pos
     bridge_silence_s: Pos
     tracking_error_max_m: Pos
     tracking_error_time_s: Pos

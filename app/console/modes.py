@@ -43,7 +43,9 @@ TRANSITIONS: tuple[Transition, ...] = (
     Transition(H, S, frozenset({OP}), "a click on a target (tag or textured patch)"),
     Transition(T, S, frozenset({OP}), "a click while jogging"),
     Transition(S, T, frozenset({OP}), "stick motion aborts servoing"),
-    Transition(T, H, frozenset({OP, WD}), "operator HOLD, lease change, web process silent"),
+    Transition(
+        T, H, frozenset({OP, WD}), "operator HOLD, deadman released, lease change, web silent"
+    ),
     Transition(S, H, frozenset({OP, WD}), "operator HOLD, lease change, a servo watchdog"),
     *(
         Transition(m, E, frozenset({OP, FAULT}), "E-STOP, a robot fault, an internal error")

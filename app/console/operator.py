@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from app.console.messages import Aux, Click, Command, Desired, EStop, Hold, Path, Reset, Teleop
-from app.console.modes import Mode
+from app.console.modes import Actor, Mode
 from app.console.state import DrawnPath, OperatorInput
 from app.console.teleop import teleop_increment
 from robot.params import MM
@@ -66,6 +66,7 @@ class CommandHandler:
                 lp.enter(
                     Mode.TELEOP, "operator input" + (" aborted SERVO" if lp.mode == "SERVO" else "")
                 )
+                lp.state.teleop_idle_since_s = None
 
     def _fresh_frame(self):
         """The inner camera's latest frame if fresh enough to servo on, else None (refused)."""
@@ -112,13 +113,22 @@ class CommandHandler:
 
     def teleop_step(self, t: float, setpoint: np.ndarray) -> None:
         """One tick of TELEOP: motion only with the deadman held and input fresher than the
-        timeout; otherwise nothing is sent and the driver holds (zero velocity)."""
-        lp = self.loop
-        if lp.state.operator is None:
+        timeout; otherwise nothing is sent and the driver holds (zero velocity), and after
+        ``teleop_release_hold_s`` of that the loop returns to HOLD."""
+        lp, st = self.loop, self.loop.state
+        cmd = None if st.operator is None else st.operator.command
+        stale = st.operator is None or t - st.operator.t_s > lp.watchdogs.teleop_timeout_s
+        if cmd is None or not cmd.deadman or stale:
+            st.teleop_idle_since_s = t if st.teleop_idle_since_s is None else st.teleop_idle_since_s
+            if t - st.teleop_idle_since_s > lp.watchdogs.teleop_release_hold_s:
+                why = "no operator input" if stale else "deadman released"
+                lp.enter(
+                    Mode.HOLD,
+                    f"{why} for {lp.watchdogs.teleop_release_hold_s:.1f} s",
+                    Actor.WATCHDOG,
+                )
             return
-        cmd, t_in = lp.state.operator.command, lp.state.operator.t_s
-        if not cmd.deadman or t - t_in > lp.watchdogs.teleop_timeout_s:
-            return
+        st.teleop_idle_since_s = None
         depth = lp.servo.scenario.jacobian.desired_depth_mm * MM
         dq = teleop_increment(cmd, setpoint, lp.params, lp.model, depth, lp.dt)
         safe = lp.safety.filter(setpoint, setpoint + dq, lp.dt)

@@ -18,6 +18,7 @@ import numpy as np
 import viser
 import viser.transforms as vtf
 
+from app.console.access import check_port_free
 from app.console.config import SceneConfig
 from app.console.link import ControllerLink
 from robot import kinematics as K
@@ -52,8 +53,9 @@ class Scene3D:
         port: int = 8080,
     ) -> None:
         self.link, self.params, self.world = link, params, world
+        check_port_free(host, port, "the 3-D scene", "--viser-port")  # viser would move on
         self.server = viser.ViserServer(host=host, port=port, verbose=False)
-        self.port = self.server.get_port()  # viser moves to the next free port silently
+        self.port = self.server.get_port()
         # one ring per notch unit is smooth enough on screen and keeps bone updates cheap
         self.mesh = RobotMesh(params, subdivisions=1)
         self.config = config

@@ -37,4 +37,5 @@ class LoopState:
     path: DrawnPath | None = None
     aux: AuxState = field(default_factory=AuxState)
     operator: OperatorInput | None = None
+    teleop_idle_since_s: float | None = None  # TELEOP without a held deadman since (loop time)
     last_command: CommandRecord | None = None  # the last command sent to the driver

@@ -14,11 +14,12 @@ import sys
 import tempfile
 import threading
 import time
+import urllib.request
 from pathlib import Path
 
 from app.commands import console_args
 from app.commands.web import WEB_ARGS
-from app.console.access import make_token
+from app.console.access import check_port_free, make_token
 from app.console.config import load_console_config
 from app.console.controller_main import READY
 from app.console.web_main import TOKEN_ENV
@@ -46,6 +47,14 @@ def _die_with_parent() -> None:
         ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
     except (OSError, AttributeError):  # not Linux: the child outlives a killed supervisor
         pass
+
+
+class StartupFailed(Exception):
+    """A child exited during start-up; it printed its own one-line reason."""
+
+    def __init__(self, code: int) -> None:
+        super().__init__(code)
+        self.code = code
 
 
 class Supervisor:
@@ -85,8 +94,8 @@ class Supervisor:
         assert proc.stdout is not None
         while time.monotonic() < end:
             line = proc.stdout.readline()
-            if not line:  # it exited: its error line went to stderr already
-                raise ValueError(f"the controller did not start (exit code {proc.wait()})")
+            if not line:  # it exited: its one error line went to stderr already
+                raise StartupFailed(proc.wait() or 1)
             print(line.rstrip(), flush=True)
             if line.startswith(READY):
                 threading.Thread(target=self._relay, args=(proc,), daemon=True).start()
@@ -118,12 +127,37 @@ class Supervisor:
         self._restarts.append(now)
         return True
 
+    def _wait_for_web(self, web: subprocess.Popen) -> None:
+        """Until the web process answers on its port (its one error line, if it exits)."""
+        a = self.args
+        url = f"http://{a.host}:{a.port}/api/config?token={self.token}"
+        end = time.monotonic() + START_TIMEOUT_S
+        while time.monotonic() < end and not self._stop.is_set():
+            if web.poll() is not None:
+                raise StartupFailed(web.returncode or 1)
+            try:
+                with urllib.request.urlopen(url, timeout=1):
+                    return
+            except OSError:
+                time.sleep(POLL_S)
+        raise ValueError(f"the web process did not answer within {START_TIMEOUT_S:.0f} s")
+
     def run(self) -> int:
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: self._stop.set())
-        controller = self.start_controller()
+        a = self.args  # taken ports fail here, before anything starts or any URL is printed
+        check_port_free(a.host, a.port, "the console", "--port")
+        check_port_free("127.0.0.1", a.viser_port, "the 3-D scene", "--viser-port")
+        try:
+            controller = self.start_controller()
+        except StartupFailed as failed:
+            return failed.code
         web = self.start_web()
-        a = self.args
+        try:
+            self._wait_for_web(web)
+        except StartupFailed as failed:
+            stop_process(controller)
+            return failed.code
         print(
             f"MicroNeuro Console: open http://{a.host}:{a.port}/?token={self.token}  "
             f"(controller pid {controller.pid}, web pid {web.pid})",

@@ -55,6 +55,7 @@ class Watchdogs:
 
     tracking: TrackingWatchdog
     teleop_timeout_s: float
+    teleop_release_hold_s: float
     web_link: WebLinkWatchdog
 
     @classmethod
@@ -62,5 +63,6 @@ class Watchdogs:
         return cls(
             TrackingWatchdog(c.tracking_error_max_m, Persistence(c.tracking_error_time_s)),
             c.teleop_timeout_s,
+            c.teleop_release_hold_s,
             WebLinkWatchdog(c.web_silence_s),
         )

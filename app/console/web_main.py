@@ -9,7 +9,7 @@ import os
 import signal
 from pathlib import Path
 
-from app.console.access import default_origins, make_token
+from app.console.access import check_port_free, default_origins, make_token
 from app.console.config import load_console_config
 from app.console.ipc import Endpoints
 from app.console.ipc_client import ControllerUnavailable, RemoteLink
@@ -29,6 +29,7 @@ TOKEN_ENV = "MICRONEURO_TOKEN"  # how `serve` hands the token over (not on the c
 def run_web(args: argparse.Namespace) -> int:
     import uvicorn
 
+    check_port_free(args.host, args.port, "the console", "--port")
     params = load(args.params)
     scenario = load_scenario(args.scenario)
     config = load_console_config(args.console_config)

@@ -110,7 +110,7 @@ def _steer(page, url: str, until: float) -> tuple[float, list[float]]:
     keys = ("ArrowRight", "ArrowUp", "ArrowLeft", "ArrowDown")
     q = np.array(_get(url, "state")["q"])
     travel, k, scene_hz = 0.0, 0, []
-    page.keyboard.down("Control")  # the deadman
+    page.keyboard.down("Shift")  # the deadman
     while (left := until - time.monotonic()) > 0:
         page.keyboard.down(keys[k % 4])
         time.sleep(min(1.5, left))
@@ -119,5 +119,5 @@ def _steer(page, url: str, until: float) -> tuple[float, list[float]]:
         hz = _get(url, "health")["scene_hz"]
         scene_hz += [] if hz is None else [hz]
         travel, q, k = travel + float(np.abs(q_now - q).sum()), q_now, k + 1
-    page.keyboard.up("Control")
+    page.keyboard.up("Shift")
     return travel, scene_hz

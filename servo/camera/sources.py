@@ -140,6 +140,9 @@ class OpenCVCamera:
         self._cap: cv2.VideoCapture | None = None
 
         def _open() -> None:
+            # OpenCV's own warnings about a device or file it cannot open would only repeat,
+            # in its words, the one error raised below
+            cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
             cap = cv2.VideoCapture(source)
             self._cap = cap
             opened.set()

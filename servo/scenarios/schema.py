@@ -119,6 +119,11 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     """A shipped scenario by name (``static``) or a TOML file by path."""
     p = Path(name_or_path)
     if not p.suffix and not p.exists():
+        if str(name_or_path) not in shipped():
+            raise ValueError(
+                f"no scenario {str(name_or_path)!r}: the shipped ones are {', '.join(shipped())}"
+                " (or give a TOML file's path)"
+            )
         p = DATA / f"{name_or_path}.toml"
     return scenario_from_dict(read_toml(p), str(p))
 
