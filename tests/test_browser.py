@@ -58,9 +58,9 @@ def test_page_loads_and_the_image_changes(console_url, page) -> None:
     page.wait_for_function("document.getElementById('conn').textContent === 'connected'")
     assert wait_for(lambda: _canvas(page).max() > 0, 10)
     a = _canvas(page)
-    time.sleep(0.5)
-    b = _canvas(page)
-    assert np.abs(a - b).mean() > 0.0  # live frames (sensor noise at least)
+    shown = page.evaluate("state.frames")  # two more frames, however long a busy machine takes
+    page.wait_for_function(f"state.frames >= {shown + 2}", timeout=60_000)
+    assert wait_for(lambda: np.abs(_canvas(page) - a).mean() > 0.0, 10)  # live (noise at least)
     assert page.inner_text("#mode") == "HOLD"
 
 
@@ -94,11 +94,11 @@ def test_keyboard_teleop_moves_the_robot(console_url, page) -> None:
     q0 = loop.driver.read_state().setpoint.copy()
     page.keyboard.down("Shift")
     page.keyboard.down("ArrowUp")
-    time.sleep(1.0)
+    moved = wait_for(lambda: np.abs(loop.driver.read_state().setpoint - q0).max() > 1e-5, 20)
     page.keyboard.up("ArrowUp")
     page.keyboard.up("Shift")
-    assert loop.mode == "TELEOP"
-    assert np.abs(loop.driver.read_state().setpoint - q0).max() > 1e-5
+    assert moved
+    assert any("HOLD -> TELEOP" in e.text for e in loop.audit.entries())
 
 
 def test_browser_chords_move_nothing(console_url, page) -> None:

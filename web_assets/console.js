@@ -131,8 +131,7 @@ function renderStatus() {
     ["irrigation / suction", `${t.aux.irrigation ? "on" : "off"} / ${t.aux.suction ? "on" : "off"}`],
   ];
   setIfChanged($("status"), "innerHTML", rows.map(([k, v]) => `<tr><td>${esc(k)}</td><td>${esc(v)}</td></tr>`).join(""));
-  setIfChanged($("events"), "innerHTML", (t.events || []).slice().reverse()
-    .map((e) => `<li class="${esc(e.kind)}">${e.t.toFixed(1)} s ${esc(e.kind)}: ${esc(e.text)}</li>`).join(""));
+  renderEvents(t);
   drawPlot(t.errors || []);
 }
 
@@ -149,18 +148,55 @@ function renderLease(lease) {
   if (!lease.holder && !lease.stale && !state.autoClaimed) { state.autoClaimed = true; send({ type: "lease_claim" }); }
 }
 
+// the tracking error over the last 150 measured frames (5 s at 30 Hz), with its axes and the
+// maximum permissible error labelled
 function drawPlot(errors) {
   const c = $("plot"), ctx = c.getContext("2d");
-  ctx.fillStyle = "#000"; ctx.fillRect(0, 0, c.width, c.height);
-  const top = 120, y = (v) => c.height - (Math.min(v, top) / top) * c.height;
-  ctx.strokeStyle = "#f33"; ctx.beginPath(); ctx.moveTo(0, y(30)); ctx.lineTo(c.width, y(30)); ctx.stroke();
-  ctx.strokeStyle = "#0f0"; ctx.beginPath();
-  errors.forEach((v, i) => { const x = (i / 150) * c.width; i ? ctx.lineTo(x, y(v)) : ctx.moveTo(x, y(v)); });
-  ctx.stroke();
+  const L = 40, B = 20, T = 8, R = 8, w = c.width - L - R, h = c.height - T - B;
+  const top = 120, mpe = (state.cfg && state.cfg.mpe_px) || 30;
+  const y = (v) => T + h - (Math.min(v, top) / top) * h, x = (i) => L + (i / 149) * w;
+  ctx.fillStyle = "#111"; ctx.fillRect(0, 0, c.width, c.height);
+  ctx.font = "11px sans-serif"; ctx.fillStyle = "#aaa"; ctx.strokeStyle = "#333";
+  ctx.textAlign = "right"; ctx.textBaseline = "middle";
+  for (const v of [0, 30, 60, 90, 120]) {
+    ctx.beginPath(); ctx.moveTo(L, y(v)); ctx.lineTo(L + w, y(v)); ctx.stroke();
+    ctx.fillText(`${v}`, L - 4, y(v));
+  }
+  ctx.save(); ctx.translate(10, T + h / 2); ctx.rotate(-Math.PI / 2); ctx.textAlign = "center";
+  ctx.fillText("error [px]", 0, 0); ctx.restore();
+  ctx.textAlign = "left"; ctx.textBaseline = "top"; ctx.fillText("5 s ago", L, T + h + 4);
+  ctx.textAlign = "right"; ctx.fillText("now", L + w, T + h + 4);
+  ctx.strokeStyle = "#f33"; ctx.beginPath(); ctx.moveTo(L, y(mpe)); ctx.lineTo(L + w, y(mpe)); ctx.stroke();
+  ctx.fillStyle = "#f66"; ctx.textBaseline = "bottom"; ctx.fillText(`MPE ${mpe} px`, L + w, y(mpe) - 2);
+  ctx.strokeStyle = "#3f3"; ctx.lineWidth = 1.5; ctx.beginPath();
+  const shown = errors.slice(-150), off = 150 - shown.length;
+  shown.forEach((v, i) => (i ? ctx.lineTo(x(off + i), y(v)) : ctx.moveTo(x(off + i), y(v))));
+  ctx.stroke(); ctx.lineWidth = 1;
 }
 
+// Events in one time base, the session's (the controller's clock since it started; the
+// page's own notes are stamped with the latest telemetry's time); the newest mode changes
+// and alarms are pinned at the top, whatever came after them
+const SAFETY_KINDS = ["mode", "alarm"];
 function addEvent(text) {
-  const li = document.createElement("li"); li.textContent = text; $("events").prepend(li);
+  const t = state.tel ? state.tel.t : 0;
+  (state.pageEvents = state.pageEvents || []).push({ t, kind: "page", text });
+  state.pageEvents = state.pageEvents.slice(-12);
+  if (state.tel) renderEvents(state.tel);
+}
+
+function clock(seconds) {
+  const m = Math.floor(seconds / 60), s = seconds - 60 * m;
+  return `${String(m).padStart(2, "0")}:${s.toFixed(1).padStart(4, "0")}`;
+}
+
+function renderEvents(t) {
+  const all = [...(t.events || []), ...(state.pageEvents || [])].sort((a, b) => b.t - a.t);
+  const pinned = all.filter((e) => SAFETY_KINDS.includes(e.kind)).slice(0, 3);
+  const rest = all.filter((e) => !pinned.includes(e)).slice(0, 12);
+  const li = (e, cls) => `<li class="ev-${esc(e.kind)} ${cls}">${clock(e.t)} ${esc(e.kind)}: ${esc(e.text)}</li>`;
+  setIfChanged($("events"), "innerHTML",
+    pinned.map((e) => li(e, "pinned")).join("") + rest.map((e) => li(e, "")).join(""));
 }
 
 function imagePoint(canvas, ev) {

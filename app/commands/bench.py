@@ -20,6 +20,7 @@ from servo.scenarios.bench import ScenarioResult, run_scenario
 from servo.scenarios.metrics import PAPER
 from servo.scenarios.runner import FRAME_S
 from servo.scenarios.schema import load_scenario, shipped
+from servo.scenarios.world import check_targets
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -112,14 +113,14 @@ def print_table(report: list[dict]) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.seeds < 1:
         raise ValueError("--seeds must be at least 1")
-    load(args.params)  # a bad parameter file fails before any work starts
     names = args.scenarios or shipped()
     controllers = [c.strip() for c in args.controller.split(",") if c.strip()]
     for c in controllers:
         if c not in ("mpc", "ibvs"):
             raise ValueError(f"--controller: unknown controller {c!r} (mpc or ibvs)")
-    for name in names:
-        load_scenario(name)  # a bad scenario fails before any work starts
+    params = load(args.params)
+    for name in names:  # a bad scenario fails before any work starts
+        check_targets(load_scenario(name), params)
     updates: list[str | None] = [None]  # None: each scenario's own
     if args.jacobian:
         updates = (

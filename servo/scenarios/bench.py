@@ -12,6 +12,7 @@ from robot.params import RobotParams
 from servo.scenarios import metrics as M
 from servo.scenarios.runner import Trace, Trial
 from servo.scenarios.schema import Scenario
+from servo.scenarios.world import check_targets
 
 
 class TrialObserver(Protocol):
@@ -20,6 +21,10 @@ class TrialObserver(Protocol):
     def __call__(self, *args: object) -> None: ...
 
     def close(self) -> None: ...
+
+
+# breaches and safety: the summary reports the worst trial, never an average that hides one
+WORST_OF_TRIALS = ("limit_violation_mm", "out_of_bounds_frames", "lost_frames", "alarms")
 
 
 @dataclass
@@ -48,6 +53,7 @@ def run_scenario(
     -> an observer, e.g. ``sessions.bench_record.recorders_in(DIR, ...)``, each trial
     is recorded there as a session (replayable in the console). ``wall_clock``: judge solves
     late by the measured time (the default charges a simulated compute time: runner.py)."""
+    check_targets(scenario, params)
     ctrl = controller or scenario.controller.kind
     upd = jacobian or scenario.jacobian.update
     trials: list[tuple[str, int, str | None]] = []
@@ -76,14 +82,14 @@ def run_scenario(
         elif scenario.trajectory is not None:
             m = {f"rmse_{letter}_px": M.cair_metrics(tr)["rmse_px"]}
         else:
-            m = M.biopsy_metrics(tr)
+            m = M.biopsy_metrics(tr, scenario.disturbances)
         per.append({**m, **M.safety_metrics(tr)})
     keys = sorted({k for m in per for k in m})
     summary: dict[str, float] = {}
     for k in keys:
         vals = np.array([m[k] for m in per if k in m], float)
-        if k in ("limit_violation_mm", "out_of_bounds_frames", "lost_frames"):
-            summary[k] = float(np.max(vals))
+        if k in WORST_OF_TRIALS or k.startswith(("disturbance_", "over_mpe", "longest_", "max_")):
+            summary[k] = float(np.max(vals))  # the worst trial (NaN: one never recovered)
         elif k == "time_s":  # a marker never captured counts as the full duration
             summary[k] = float(np.mean(np.nan_to_num(vals, nan=duration_s or scenario.duration_s)))
         else:

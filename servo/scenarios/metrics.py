@@ -35,14 +35,49 @@ def static_metrics(trace: Trace, capture_px: float) -> dict[str, float]:
     }
 
 
+def _runs(flags: np.ndarray) -> list[tuple[int, int]]:
+    """(start, length) of each run of True in ``flags``."""
+    edges = np.diff(np.concatenate([[0], flags.astype(int), [0]]))
+    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    return [(int(a), int(b - a)) for a, b in zip(starts, ends, strict=True)]
+
+
+def after_capture_metrics(err: np.ndarray, k: int | None, period_s: float) -> dict[str, float]:
+    """Everything after the capture frame ``k``, breaches included: the frames over the MPE
+    (a lost target counts as over), the longest such run, the time over, the worst error, SD
+    and RMSE of what was seen. Taken over the last seconds only, a run that went over the MPE
+    at every stroke reversal looked steady."""
+    if k is None:
+        nan = float("nan")
+        keys = ("over_mpe_frames", "longest_over_mpe_frames", "over_mpe_s", "max_after_capture_px")
+        return {
+            **dict.fromkeys(keys, nan),
+            "sd_after_capture_px": nan,
+            "rmse_after_capture_px": nan,
+        }
+    after = err[k:]
+    over = ~(np.nan_to_num(after, nan=np.inf) < MPE_PX)
+    runs = _runs(over)
+    seen = after[np.isfinite(after)]
+    return {
+        "over_mpe_frames": float(over.sum()),
+        "longest_over_mpe_frames": float(max((n for _, n in runs), default=0)),
+        "over_mpe_s": float(over.sum()) * period_s,
+        "max_after_capture_px": float(np.nanmax(np.nan_to_num(after, nan=np.inf))),
+        "sd_after_capture_px": float(np.std(seen)) if len(seen) else float("nan"),
+        "rmse_after_capture_px": float(np.sqrt(np.mean(seen**2))) if len(seen) else float("nan"),
+    }
+
+
 def dynamic_metrics(trace: Trace) -> dict[str, float]:
+    """Capture: the first frame under the MPE (the paper's); then the whole rest of the run."""
     err = np.asarray(trace.error_px)
-    k = _stays_below(err, MPE_PX)
-    after = err[k:] if k is not None else err[:0]
+    under = np.flatnonzero(np.nan_to_num(err, nan=np.inf) < MPE_PX)
+    k = int(under[0]) if len(under) else None
     return {
         "capture_s": float("nan") if k is None else k * trace.period_s,
-        "lowest_px": float(np.nanmin(err)),
-        "sd_after_capture_px": float(np.nanstd(after)) if len(after) else float("nan"),
+        "lowest_px": float(np.nanmin(err)) if np.isfinite(err).any() else float("nan"),
+        **after_capture_metrics(err, k, trace.period_s),
     }
 
 
@@ -51,32 +86,56 @@ def cair_metrics(trace: Trace) -> dict[str, float]:
     return {"rmse_px": float(np.sqrt(np.nanmean(err**2))) if len(err) else float("nan")}
 
 
-def biopsy_metrics(trace: Trace) -> dict[str, float]:
-    """Frames (control steps) from the first frame over the MPE after the disturbance begins
-    until the error is back under it; 0 if it never went over."""
+def disturbance_recovery(
+    err: np.ndarray, t: np.ndarray, start_s: float, until_s: float, period_s: float
+) -> dict[str, float]:
+    """One disturbance from ``start_s`` to ``until_s`` (the next one's start, or the end):
+    steps from the first frame over the MPE until the error is back under it (0 if it never
+    went over; NaN if it never came back), the peak, and the time back under."""
+    window = (t >= start_s) & (t < until_s)
+    e = np.nan_to_num(err[window], nan=np.inf)  # a lost target counts as over the MPE
+    if not len(e):
+        return {"recovery_steps": float("nan"), "peak_px": float("nan"), "back_s": float("nan")}
+    over = np.flatnonzero(e >= MPE_PX)
+    if not len(over):
+        steps, back = 0.0, 0.0
+    else:
+        below = np.flatnonzero(e[over[0] :] < MPE_PX)
+        steps = float(below[0]) if len(below) else float("nan")
+        back = (over[0] + steps) * period_s if len(below) else float("nan")
+    return {"recovery_steps": steps, "peak_px": float(np.max(e)), "back_s": back}
+
+
+def biopsy_metrics(trace: Trace, disturbances: list | None = None) -> dict[str, float]:
+    """Every disturbance gets its own recovery (``disturbances``: the scenario's, each with
+    ``start_s``); the headline figures are the worst of them."""
     raw = np.asarray(trace.error_px)
-    err = np.nan_to_num(raw, nan=np.inf)  # a lost target counts as over the MPE
+    t = np.asarray(trace.t)
     disturbed = np.asarray(trace.disturbed)
-    if not disturbed.any():
+    end = t[-1] if len(t) else float("-inf")  # a short run may end before a disturbance
+    starts = sorted(d.start_s for d in disturbances or [] if d.start_s <= end)
+    if not starts and disturbed.any():
+        starts = [float(t[int(np.argmax(disturbed))])]
+    if not starts:
         return {
             "recovery_steps": float("nan"),
             "max_error_px": float(np.nanmax(raw)),
             "rms_disturbed_px": float("nan"),
             "lost_disturbed_frames": 0.0,
         }
-    start = int(np.argmax(disturbed))
-    over = np.nonzero(err[start:] >= MPE_PX)[0]
-    if len(over) == 0:
-        steps = 0.0
-    else:
-        first = start + int(over[0])
-        back = np.nonzero(err[first:] < MPE_PX)[0]
-        steps = float(back[0]) if len(back) else float("nan")
+    out: dict[str, float] = {}
+    ends = [*starts[1:], float("inf")]
+    windows = zip(starts, ends, strict=True)
+    per = [disturbance_recovery(raw, t, a, b, trace.period_s) for a, b in windows]
+    for i, r in enumerate(per, start=1):
+        out |= {f"disturbance_{i}_{k}": v for k, v in r.items()}
+    steps = np.array([r["recovery_steps"] for r in per])
     during = raw[disturbed]
     return {
-        "recovery_steps": steps,
-        "max_error_px": float(np.nanmax(raw[start:])),
-        "rms_disturbed_px": float(np.sqrt(np.nanmean(during**2))),
+        **out,
+        "recovery_steps": float("nan") if np.isnan(steps).any() else float(steps.max()),
+        "max_error_px": float(np.nanmax(raw[t >= starts[0]])),
+        "rms_disturbed_px": float(np.sqrt(np.nanmean(during**2))) if len(during) else float("nan"),
         "lost_disturbed_frames": float(np.isnan(during).sum()),
     }
 

@@ -23,6 +23,18 @@ from servo.render.textures import TexturedPlane, board_texture
 from servo.scenarios.schema import Scenario
 
 
+def check_targets(scenario: Scenario, params: RobotParams) -> None:
+    """A target that is not on the scenario's board is an error (the bench would average
+    over trials that never saw it)."""
+    ids = sorted(m.tag_id for m in make_board(scenario, params).markers)
+    missing = sorted(set(scenario.targets) - set(ids))
+    if missing:
+        raise ValueError(
+            f"scenario {scenario.name!r}: targets {missing} are not on its {scenario.board!r} "
+            f"board (its tags: {ids})"
+        )
+
+
 def make_board(scenario: Scenario, params: RobotParams) -> Board:
     if scenario.board == "static_circle":
         return static_circle_board(params)

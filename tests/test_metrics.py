@@ -1,0 +1,79 @@
+"""The bench's metrics on hand-made traces whose answers are known: breaches after capture
+are counted over the whole run, every disturbance gets its own recovery, and a target that is
+not on the board is refused."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from robot.params import RobotParams
+from servo.scenarios import metrics as M
+from servo.scenarios.bench import run_scenario
+from servo.scenarios.runner import Trace
+from servo.scenarios.schema import load_scenario
+
+DT = 1 / 30
+
+
+def trace_of(error_px: list[float], disturbed: list[bool] | None = None) -> Trace:
+    tr = Trace(period_s=DT)
+    tr.error_px = list(map(float, error_px))
+    tr.t = list(np.arange(len(error_px)) * DT)
+    tr.disturbed = disturbed or [False] * len(error_px)
+    return tr
+
+
+def test_breaches_at_every_reversal_are_counted_after_capture() -> None:
+    # captured at frame 10; then over the MPE for 5 frames at each of three "reversals", and
+    # calm (2 px) at the end: the last seconds alone would look steady
+    err = [100.0] * 10 + ([2.0] * 40 + [45.0] * 5) * 3 + [2.0] * 90
+    m = M.dynamic_metrics(trace_of(err))
+    assert m["capture_s"] == pytest.approx(10 * DT)
+    assert m["over_mpe_frames"] == 15 and m["longest_over_mpe_frames"] == 5
+    assert m["over_mpe_s"] == pytest.approx(15 * DT)
+    assert m["max_after_capture_px"] == 45.0
+    after = np.array(err[10:])
+    assert m["sd_after_capture_px"] == pytest.approx(after.std())
+    assert m["rmse_after_capture_px"] == pytest.approx(np.sqrt(np.mean(after**2)))
+
+
+def test_a_lost_target_after_capture_counts_as_over() -> None:
+    m = M.dynamic_metrics(trace_of([50.0, 5.0, np.nan, np.nan, 5.0]))
+    assert m["over_mpe_frames"] == 2 and m["longest_over_mpe_frames"] == 2
+
+
+def test_never_captured() -> None:
+    m = M.dynamic_metrics(trace_of([50.0] * 20))
+    assert np.isnan(m["capture_s"]) and np.isnan(m["over_mpe_frames"])
+
+
+@dataclass
+class Push:
+    start_s: float
+
+
+def test_each_disturbance_gets_its_own_recovery() -> None:
+    # first push at frame 30: over for 4 frames (peak 40); second at frame 90: 14 frames
+    err = [5.0] * 30 + [40.0] * 4 + [5.0] * 56 + [60.0] * 14 + [5.0] * 40
+    disturbed = [30 <= k < 40 or 90 <= k < 110 for k in range(len(err))]
+    m = M.biopsy_metrics(trace_of(err, disturbed), [Push(30 * DT), Push(90 * DT)])
+    assert m["disturbance_1_recovery_steps"] == 4 and m["disturbance_1_peak_px"] == 40.0
+    assert m["disturbance_2_recovery_steps"] == 14 and m["disturbance_2_peak_px"] == 60.0
+    assert m["disturbance_2_back_s"] == pytest.approx(14 * DT)
+    assert m["recovery_steps"] == 14  # the worst, not the first
+    assert m["max_error_px"] == 60.0
+
+
+def test_a_disturbance_never_recovered_is_nan_not_zero() -> None:
+    err = [5.0] * 30 + [60.0] * 30
+    m = M.biopsy_metrics(trace_of(err, [k >= 30 for k in range(60)]), [Push(30 * DT)])
+    assert np.isnan(m["recovery_steps"])
+
+
+def test_targets_not_on_the_board_are_refused(params: RobotParams) -> None:
+    scenario = load_scenario("static").model_copy(update={"targets": [0, 41, 42]})
+    with pytest.raises(ValueError, match=r"targets \[41, 42\] are not on its"):
+        run_scenario(scenario, params, "mpc", duration_s=0.1)
