@@ -163,6 +163,7 @@ def test_replay_seek_changes_the_image_and_the_3d_pose(page, tmp_path) -> None:
             loop.submit(parse_command({"type": "hold"}))
             assert wait_for(lambda: loop.mode == "HOLD", 3)
             page.goto(url)
+            page.click("#sessions-panel summary")  # a folded panel
             page.click("#sessions-refresh")
             page.locator("[data-open]").first.click()
             page.wait_for_selector("#replay-bar:not([hidden])")
@@ -283,3 +284,28 @@ def test_perf_serve_runs_end_to_end_for_a_moment() -> None:
     # not asserted: with two CPU hogs beside it the page sent none in 6 s (see the note in
     # docs/console.md); idle it steers
     assert res["internal_errors"] == 0 and res["scene_hz_median"] > 0
+
+
+@pytest.mark.parametrize("size", [(1600, 1000), (1920, 1080)])
+def test_the_console_fits_one_screen(console_url, page, size) -> None:
+    """The inner image (the largest view), the sheath camera, the 3-D scene, the mode banner
+    and E-STOP lie inside the window with no scrolling."""
+    url, _ = console_url
+    page.set_viewport_size({"width": size[0], "height": size[1]})
+    page.goto(url)
+    page.wait_for_function("document.getElementById('conn').textContent === 'connected'")
+    boxes = {
+        sel: page.locator(sel).bounding_box()
+        for sel in ("#cam-inner", "#cam-sheath", "#scene", "#mode", "#estop", "#status")
+    }
+    for sel, b in boxes.items():
+        assert b is not None and b["width"] > 0, sel
+        assert b["x"] >= 0 and b["y"] >= 0, (sel, b)
+        assert b["x"] + b["width"] <= size[0] + 1 and b["y"] + b["height"] <= size[1] + 1, (
+            sel,
+            b,
+        )
+    inner, sheath = boxes["#cam-inner"], boxes["#cam-sheath"]
+    assert inner["width"] * inner["height"] > 2 * sheath["width"] * sheath["height"]
+    assert boxes["#scene"]["height"] > 250
+    assert page.evaluate("document.documentElement.scrollHeight") <= size[1]
