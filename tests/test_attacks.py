@@ -258,3 +258,36 @@ def test_a_state_outside_the_limits_is_a_fault_within_a_cycle(params) -> None:
     finally:
         robot.stop.set()
         drv.close()
+
+
+# 2. connections that never send a request ------------------------------------------------------
+def test_idle_connections_are_closed_and_capped(tmp_path: Path) -> None:
+    import socket
+
+    bounds = tmp_path / "bounds.toml"
+    bounds.write_text("[access]\nheader_timeout_s = 1.0\nmax_connections = 300\n")
+    with serve_process("--scenario", "static", "--console-config", str(bounds)) as (_, url):
+        port = int(url.split(":")[2].split("/")[0])
+        idle = []
+        for k in range(600):  # twice the cap: idle, or headers half sent, no token
+            s = socket.create_connection(("127.0.0.1", port), timeout=10)
+            if k % 2:
+                s.sendall(b"GET /api/health HTTP/1.1\r\nHost: 127.0.0.1\r\n")  # never finished
+            idle.append(s)
+        t0 = time.monotonic()
+        health = get(api_url(url, "health"))  # a new connection with the token gets in
+        answered_s = time.monotonic() - t0
+        assert health["controller_up"] and answered_s < 1.0, answered_s
+        time.sleep(2.0)  # past the header deadline
+        still_open = 0
+        for s in idle:
+            s.settimeout(0.5)
+            try:
+                still_open += s.recv(1) != b""
+            except TimeoutError:
+                still_open += 1
+            except OSError:
+                pass  # reset: closed
+            s.close()
+        assert still_open == 0, f"{still_open} of {len(idle)} idle connections still open"
+        assert get(api_url(url, "health"))["internal_errors"] == 0

@@ -166,7 +166,7 @@ def test_serve_prints_the_url_and_stops_on_ctrl_c() -> None:
         assert cfg["image_size"] == [710, 710] and cfg["viser_url"].startswith("http://127.0.0.1")
         proc.send_signal(signal.SIGINT)
         assert proc.wait(timeout=15) == 0
-        assert url in proc.stdout.read()
+        assert url in proc.printed  # printed once the web process answered
 
 
 def test_aux_commands_reach_the_driver_and_the_image(console) -> None:

@@ -66,6 +66,8 @@ class AccessConfig(_C):
     rate_limit_per_s: Pos
     rate_burst: Annotated[int, Field(ge=1)]
     refusal_summary_s: Pos
+    header_timeout_s: Pos
+    max_connections: Annotated[int, Field(ge=16, le=100_000)]
 
 
 class ConsoleConfig(_C):

@@ -23,7 +23,7 @@ from app.console.access import default_origins, make_token
 from app.console.dispatch import Dispatcher
 from app.console.link import LocalLink
 from app.console.loop import ControlLoop
-from app.console.server import UVICORN_OPTIONS, create_app
+from app.console.server import create_app, uvicorn_options
 from app.console.sessions_api import Recording, Replays
 from app.console.supervisor import stop_process
 
@@ -88,10 +88,23 @@ def serve_process(*extra: str) -> Iterator[tuple[subprocess.Popen, str]]:
         text=True,
     )
     url = f"http://127.0.0.1:{port}/?token={token}"
+    printed: list[str] = []  # serve's output up to its URL line (``proc.printed``)
+
+    def read_until_the_url() -> None:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            printed.append(line)
+            if url in line:
+                return
+
+    reader = threading.Thread(target=read_until_the_url, daemon=True)
+    reader.start()
     try:
-        up = wait_for(lambda: _answers(api_url(url, "config")) or proc.poll() is not None, 60, 0.25)
+        reader.join(60)  # serve prints its URL once the web process answers
+        up = url in "".join(printed) and _answers(api_url(url, "config"))
         if not up or proc.poll() is not None:
-            raise RuntimeError(f"the console did not come up: {proc.stdout.read()}")
+            raise RuntimeError(f"the console did not come up: {''.join(printed)}")
+        proc.printed = "".join(printed)  # type: ignore[attr-defined]
         yield proc, url
     finally:  # serve stops its web process and controller; killed, the kernel stops them
         stop_process(proc)
@@ -193,7 +206,8 @@ def serving(
         viser_url=viser_url,
         origins=default_origins("127.0.0.1", port),
     )
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, **UVICORN_OPTIONS))
+    options = uvicorn_options(loop.config)
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, **options))
     thread = threading.Thread(target=server.run, daemon=True)
     if start_loop:
         loop.start()

@@ -43,6 +43,7 @@ from pydantic import BaseModel
 
 from app.console.access import pick_token, token_ok
 from app.console.config import ConsoleConfig
+from app.console.connections import guarded_protocol
 from app.console.dispatch import Dispatcher
 from app.console.edge import BodyGuard, HostGuard
 from app.console.gate import error_reply
@@ -61,6 +62,12 @@ FRAME_ACK = '"frames_ack"'
 # permessage-deflate: JPEG frames do not compress, and deflating 40 of them a second per page
 # costs both ends CPU for nothing
 UVICORN_OPTIONS = {"log_level": "warning", "ws_max_size": 2**16, "ws_per_message_deflate": False}
+
+
+def uvicorn_options(config: ConsoleConfig) -> dict:
+    """uvicorn's settings: the message cap, and the connection bounds (connections.py)."""
+    a = config.access
+    return {**UVICORN_OPTIONS, "http": guarded_protocol(a.header_timeout_s, a.max_connections)}
 
 
 class ErrorReply(BaseModel):

@@ -139,8 +139,9 @@ class Supervisor:
                 with urllib.request.urlopen(url, timeout=1):
                     return
             except OSError:
-                time.sleep(POLL_S)
-        raise ValueError(f"the web process did not answer within {START_TIMEOUT_S:.0f} s")
+                time.sleep(POLL_S / 4)
+        if not self._stop.is_set():  # stopped meanwhile (Ctrl-C): an ordinary shutdown
+            raise ValueError(f"the web process did not answer within {START_TIMEOUT_S:.0f} s")
 
     def run(self) -> int:
         for sig in (signal.SIGINT, signal.SIGTERM):
@@ -158,6 +159,10 @@ class Supervisor:
         except StartupFailed as failed:
             stop_process(controller)
             return failed.code
+        if self._stop.is_set():
+            stop_process(web)
+            stop_process(controller)
+            return 0
         print(
             f"MicroNeuro Console: open http://{a.host}:{a.port}/?token={self.token}  "
             f"(controller pid {controller.pid}, web pid {web.pid})",

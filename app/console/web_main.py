@@ -15,7 +15,7 @@ from app.console.ipc import Endpoints
 from app.console.ipc_client import ControllerUnavailable, RemoteLink
 from app.console.realtime import shorten_gil_switch
 from app.console.scene3d import Scene3D
-from app.console.server import UVICORN_OPTIONS, create_app
+from app.console.server import create_app, uvicorn_options
 from app.console.sessions_api import Replays
 from app.console.streams import StreamMonitor
 from robot.params import load
@@ -70,7 +70,7 @@ def run_web(args: argparse.Namespace) -> int:
     if not args.token and TOKEN_ENV not in os.environ:
         print(f"MicroNeuro Console: open http://{args.host}:{args.port}/?token={token}", flush=True)
     try:
-        uvicorn.run(app, host=args.host, port=args.port, **UVICORN_OPTIONS)
+        uvicorn.run(app, host=args.host, port=args.port, **uvicorn_options(config))
     finally:
         scene.stop()
         link.close()
