@@ -9,11 +9,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from robot.params import load
 from servo.scenarios.bench import ScenarioResult, run_scenario
@@ -141,11 +143,22 @@ def run(args: argparse.Namespace) -> int:
     if args.jobs < 1:
         raise ValueError("--jobs must be at least 1")
     t0 = time.perf_counter()
-    if args.jobs == 1:
-        results = [_task(t) for t in tasks]
-    else:
-        with ProcessPoolExecutor(args.jobs) as pool:
-            results = list(pool.map(_task, tasks))
+    # a progress bar on stderr (the table or the JSON stay alone on stdout); off when piped
+    progress = tqdm(
+        total=len(tasks), desc="bench", unit="run", file=sys.stderr, leave=False, disable=None
+    )
+    with progress:
+        if args.jobs == 1:
+            results = []
+            for t in tasks:
+                results.append(_task(t))
+                progress.update()
+        else:
+            with ProcessPoolExecutor(args.jobs) as pool:
+                results = []
+                for r in pool.map(_task, tasks):
+                    results.append(r)
+                    progress.update()
     wall = time.perf_counter() - t0
     simulated = sum(len(tr.t) for r in results for tr in r.traces.values()) * FRAME_S
     report = []
