@@ -221,7 +221,12 @@ def test_huge_token_less_bodies_cost_the_controller_nothing(tmp_path: Path) -> N
     ipc = tmp_path / "ipc"
     try:
         assert wait_for(lambda: _connectable(robot_port), 30)
+        # one teleop command puts it in TELEOP; the deadman's own return to HOLD (input stale
+        # for 0.75 s) is pushed past the test, which is about the attack, not the deadman
+        slow_release = tmp_path / "slow_release.toml"
+        slow_release.write_text("[watchdogs]\nteleop_release_hold_s = 600.0\n")
         extra = ("--scenario", "static", "--robot", f"tcp://127.0.0.1:{robot_port}")
+        extra += ("--console-config", str(slow_release))
         with controller_process(ipc, *extra):
             port, token = free_port(), secrets.token_urlsafe(12)
             web = start_web_process(ipc, port, token, "--scenario", "static")

@@ -41,6 +41,7 @@ def loop_figures(h0: dict, h1: dict, elapsed: float) -> dict:
 def serve_benchmark(
     seconds: float = 20.0, clients: int = 3, scene: bool = True, serve_args: tuple = ()
 ) -> dict:
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
     from playwright.sync_api import sync_playwright
 
     from app.console.harness import CHROMIUM_ARGS, chromium_path, serve_process
@@ -61,11 +62,19 @@ def serve_benchmark(
             pg.goto(url if scene else url + "&noscene=1", wait_until="domcontentloaded")
         for pg in pages:
             pg.wait_for_function(CONNECTED, timeout=PAGE_TIMEOUT_MS)
-        pages[0].wait_for_function(IN_CONTROL, timeout=PAGE_TIMEOUT_MS)  # it steers
+        try:  # it steers; a page starved of CPU for minutes is reported, not waited for
+            pages[0].wait_for_function(IN_CONTROL, timeout=PAGE_TIMEOUT_MS)
+            in_control = True
+        except PlaywrightTimeout:
+            in_control = False
         time.sleep(4.0)  # warm-up: pages loaded, the scene's meshes sent
         frames0 = [pg.evaluate("state.frames || 0") for pg in pages]
         h0, t0 = _get(url, "health"), time.monotonic()
-        travel, scene_hz = _steer(pages[0], url, t0 + seconds)
+        if in_control:
+            travel, scene_hz = _steer(pages[0], url, t0 + seconds)
+        else:
+            time.sleep(seconds)
+            travel, scene_hz = 0.0, []
         h1, elapsed = _get(url, "health"), time.monotonic() - t0
         audit = _get(url, "audit")  # the latest 100 entries
         totals = [pg.evaluate("state.frames || 0") for pg in pages]
@@ -78,6 +87,7 @@ def serve_benchmark(
     return {
         "clients": clients,
         "scene": scene,
+        "operator_in_control": in_control,  # the first page claimed the lease in time
         "loop_scheduling": h1["scheduling"],
         **loop_figures(h0, h1, elapsed),
         "latency_median_ms": float(np.median(lat_ms)) if len(lat_ms) else float("nan"),
