@@ -38,6 +38,10 @@ def origin(url: str) -> str:
 def reply(ws, message: str | bytes) -> dict:
     """Send one message; the next JSON reply (telemetry and frames skipped)."""
     ws.send(message)
+    return next_reply(ws)
+
+
+def next_reply(ws) -> dict:
     while True:
         got = ws.recv(timeout=10)
         if isinstance(got, str) and (msg := json.loads(got))["type"] in ("ack", "error"):
@@ -128,14 +132,17 @@ def test_floods_are_summarised_and_cannot_push_an_estop_out(served) -> None:
                 connect(bad).close()
         for _ in range(200):
             post(url.replace("token=", "token=wrong"), b"{}")
-        time.sleep(0.5)  # the worker threads answer the last invalid messages
+        time.sleep(1.2)  # past the summary window: the next refusal reports the count
+        ws.send('{"type": "teleop", "x": "faster"}')  # its error names it: wait for that one
+        while "faster" not in next_reply(ws).get("error", ""):
+            pass
         telemetry = next_telemetry(ws)
     assert any("ESTOP" in e["text"] for e in telemetry["events"]), telemetry["events"]
     audit = get(api_url(url, "audit") + "&n=100")
     assert any("-> ESTOP" in e["text"] for e in audit)
     refused = [e for e in audit if e["kind"] == "refused"]
     assert len(refused) < 20, [e["text"] for e in refused]  # summarised, not 700 entries
-    assert any("more like it" in e["text"] for e in refused) or len(refused) <= 3
+    assert any("more like it" in e["text"] for e in refused), [e["text"] for e in refused]
     # reset for the other tests
     with connect(ws_url(url), origin=origin(url)) as ws:
         reply(ws, '{"type": "reset"}')

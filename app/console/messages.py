@@ -72,7 +72,9 @@ class Teleop(_Msg):
     extension: Unit = 0.0
     deadman: bool = False
     speed: Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)] = 0.5
-    steering_mode: Annotated[int, Field(ge=1, le=2)] = 2  # strict: true and 1.0 are not 1
+    # strict: true and 1.0 are not 1 (the schema says enum [1, 2]: JSON Schema's integers
+    # would include 1.0)
+    steering_mode: Annotated[int, Field(ge=1, le=2, json_schema_extra={"enum": [1, 2]})] = 2
     # where the input came from, and a gamepad's raw state (for the session record)
     source: Literal["gamepad", "keyboard", "screen"] | None = None
     axes: Annotated[list[Unit], Field(max_length=16)] | None = None
