@@ -45,12 +45,17 @@ class Client:
     """One connected page or REST caller."""
 
     id: str
-    rate_key: str = ""  # whose rate limit it draws on (its own id if empty)
+    shared_limit: str | None = None  # a rate limit it shares with others (REST callers)
     replay: Replay | None = None
     outbox: collections.deque = field(default_factory=lambda: collections.deque(maxlen=OUTBOX_MAX))
     frames_sent: int = 0
     frames_acked: int | None = None  # None: the client does no flow control
     last_frame_t: dict[str, float] = field(default_factory=dict)  # camera -> monotonic [s]
+
+    @property
+    def rate_key(self) -> str:
+        """Whose rate limit its messages draw on."""
+        return self.shared_limit or self.id
 
     def may_send_frame(self) -> bool:
         return self.frames_acked is None or self.frames_sent - self.frames_acked < FRAME_WINDOW
@@ -92,7 +97,7 @@ class Dispatcher:
                 oldest = self._rest.pop(next(iter(self._rest)))
             self.disconnect(oldest)
         client = self.connect(name)
-        client.rate_key = "rest"
+        client.shared_limit = "rest"
         with self._lock:
             self._rest[name] = client
         return client
@@ -122,7 +127,7 @@ class Dispatcher:
         try:
             msg = parse_message(data)
         except CommandError as err:  # rate-limited like a valid message; summarised
-            if not self.limiter.allow(client.rate_key or client.id):
+            if not self.limiter.allow(client.rate_key):
                 return error_reply("rate_limited", None, "rate limit: slow down")
             self.refusals.audit(
                 self.link.audit, client.id, "invalid", f"invalid message: {str(err)[:300]}"
@@ -131,7 +136,7 @@ class Dispatcher:
         if isinstance(msg, FramesAck):  # flow control, not a command: no audit, no reply
             client.frames_acked = min(int(msg.received), client.frames_sent)
             return None
-        if not isinstance(msg, EStop) and not self.limiter.allow(client.rate_key or client.id):
+        if not isinstance(msg, EStop) and not self.limiter.allow(client.rate_key):
             self.refusals.audit(self.link.audit, client.id, "rate", f"{msg.type}: rate limit")
             return error_reply("rate_limited", msg.type, "rate limit: slow down")
         try:
