@@ -267,8 +267,9 @@ TestLeaseProtocol.settings = settings(
 
 
 def test_viser_through_the_authenticated_proxy(console) -> None:
-    """The 3-D scene reached through the backend (a real server on loopback): token, then
-    cookie, and Origin checked; viser's messages relayed."""
+    """The 3-D scene reached through the backend (a real server on loopback): the token in
+    the path and the Origin checked; viser's messages relayed; viser's own port admits only
+    the proxy (its key), and closes anyone else before sending anything."""
     import threading
     import urllib.error
     import urllib.request
@@ -276,12 +277,13 @@ def test_viser_through_the_authenticated_proxy(console) -> None:
     import uvicorn
     import viser
     from helpers import wait_for
-    from websockets.exceptions import InvalidStatus
+    from websockets.exceptions import ConnectionClosed, InvalidStatus
     from websockets.sync.client import connect
 
     from app.console.harness import free_port
     from app.console.link import LocalLink
     from app.console.scene3d import Scene3D
+    from app.console.viser_proxy import KEY_HEADER, SceneUpstream
 
     loop = console.loop
     scene = Scene3D(
@@ -289,27 +291,36 @@ def test_viser_through_the_authenticated_proxy(console) -> None:
     )
     port = free_port()
     origin = f"http://127.0.0.1:{port}"
-    app = local_app(loop, TOKEN, origins={origin}, viser_proxy_port=scene.port)
+    upstream = SceneUpstream(scene.port, scene.proxy_key)
+    app = local_app(loop, TOKEN, origins={origin}, scene=upstream, hosts={"127.0.0.1"})
     server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()
+    proto = [f"viser-v{viser.__version__}"]  # what viser's own client asks for
     try:
         assert wait_for(lambda: server.started, 10)
-        with pytest.raises(urllib.error.HTTPError) as err:
-            urllib.request.urlopen(f"{origin}/viser/", timeout=5)
-        assert err.value.code == 401
-        with urllib.request.urlopen(f"{origin}/viser/?token={TOKEN}", timeout=5) as r:
+        for path in ("/viser/", "/viser/wrong/"):
+            with pytest.raises(urllib.error.HTTPError) as err:
+                urllib.request.urlopen(f"{origin}{path}", timeout=5)
+            assert err.value.code in (401, 404)
+        with urllib.request.urlopen(f"{origin}/viser/{TOKEN}/", timeout=5) as r:
             assert r.status == 200 and "<html" in r.read().decode().lower()
-            assert "microneuro_token" in r.headers["set-cookie"]
-            assert "HttpOnly" in r.headers["set-cookie"]
-        ws_url, cookie = f"ws://127.0.0.1:{port}/viser", {"Cookie": f"microneuro_token={TOKEN}"}
-        proto = [f"viser-v{viser.__version__}"]  # what viser's own client asks for
         kw = {"origin": origin, "open_timeout": 5, "subprotocols": proto}
-        with connect(ws_url, additional_headers=cookie, **kw) as ws:
+        with connect(f"ws://127.0.0.1:{port}/viser/{TOKEN}", **kw) as ws:
             assert len(ws.recv(timeout=10)) > 0  # viser's scene, relayed
-        for headers, org in ((None, origin), (cookie, "http://evil.example")):
+        for path, org in ((f"/viser/{TOKEN}x", origin), (f"/viser/{TOKEN}", "http://evil.example")):
             with pytest.raises(InvalidStatus):  # refused before accept()
-                connect(ws_url, additional_headers=headers, origin=org, open_timeout=5)
+                connect(f"ws://127.0.0.1:{port}{path}", origin=org, open_timeout=5)
+        # viser's own port: without the key, closed before its first message
+        with connect(f"ws://127.0.0.1:{scene.port}", subprotocols=proto, open_timeout=5) as ws:
+            with pytest.raises(ConnectionClosed) as closed:
+                ws.recv(timeout=10)
+        assert closed.value.rcvd is not None and closed.value.rcvd.code == 1008
+        headers = {KEY_HEADER: scene.proxy_key}
+        with connect(
+            f"ws://127.0.0.1:{scene.port}", subprotocols=proto, additional_headers=headers
+        ) as ws:
+            assert len(ws.recv(timeout=10)) > 0
     finally:
         server.should_exit = True
         thread.join(timeout=5)

@@ -8,22 +8,26 @@ import json
 import os
 import time
 import urllib.error
+import urllib.parse
 import urllib.request
 from collections.abc import Iterator
 from pathlib import Path
 
+import psutil
 import pytest
-from websockets.exceptions import ConnectionClosed, InvalidStatus
+import viser
+from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidStatus
 from websockets.sync.client import connect
 
 from app.console.harness import api_url, serve_process
 
 
 @pytest.fixture(scope="module")
-def served(tmp_path_factory) -> Iterator[tuple[str, Path]]:
+def served(tmp_path_factory) -> Iterator[tuple[str, Path, int]]:
+    """(the page's URL with the token, the sessions directory, serve's pid)."""
     sessions = tmp_path_factory.mktemp("sessions")
-    with serve_process("--scenario", "static", "--sessions-dir", str(sessions)) as (_, url):
-        yield url, sessions
+    with serve_process("--scenario", "static", "--sessions-dir", str(sessions)) as (proc, url):
+        yield url, sessions, proc.pid
 
 
 def ws_url(url: str) -> str:
@@ -73,7 +77,7 @@ def post(url: str, body: bytes, **headers: str) -> tuple[int, dict]:
 
 # 6. strict messages ----------------------------------------------------------------------------
 def test_booleans_numbers_and_duplicate_keys_are_errors(served) -> None:
-    url, _ = served
+    url, _, _ = served
     mode = get(api_url(url, "state"))["mode"]
     with connect(ws_url(url), origin=origin(url), max_size=2**22) as ws:
         for bad, named in [
@@ -94,7 +98,7 @@ def test_booleans_numbers_and_duplicate_keys_are_errors(served) -> None:
 
 
 def test_invalid_utf8_closes_1007_without_a_traceback(served) -> None:
-    url, _ = served
+    url, _, _ = served
     with connect(ws_url(url), origin=origin(url)) as ws:
         ws.send(b"\xff\xfe", text=True)  # a text frame that is not UTF-8
         with pytest.raises(ConnectionClosed):
@@ -106,7 +110,7 @@ def test_invalid_utf8_closes_1007_without_a_traceback(served) -> None:
 
 # 8. the Host header ------------------------------------------------------------------------------
 def test_a_foreign_host_header_is_refused_on_http_and_websocket(served) -> None:
-    url, _ = served
+    url, _, _ = served
     port = int(url.split(":")[2].split("/")[0])
     token = url.partition("token=")[2]
     conn = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
@@ -120,8 +124,56 @@ def test_a_foreign_host_header_is_refused_on_http_and_websocket(served) -> None:
 
 
 # 3. the audit trail keeps what matters -----------------------------------------------------------
+def listening_ports(pid: int) -> set[int]:
+    """Every TCP port a process and its children listen on (``ss -ltnp``)."""
+    root = psutil.Process(pid)
+    return {
+        c.laddr.port
+        for p in (root, *root.children(recursive=True))
+        for c in p.net_connections("tcp")
+        if c.status == psutil.CONN_LISTEN
+    }
+
+
+def admitted_data(ws_address: str, **options: object) -> bool:
+    """A raw WebSocket client (viser's subprotocol): whether anything came before the close."""
+    proto = [f"viser-v{viser.__version__}"]
+    try:
+        with connect(ws_address, subprotocols=proto, open_timeout=5, **options) as ws:
+            ws.recv(timeout=10)
+            return True
+    except (InvalidHandshake, ConnectionClosed, OSError):
+        return False
+
+
+def test_no_port_gives_the_scene_or_an_image_without_the_token(served) -> None:
+    """#13.4: on every port the process tree listens on, a client without the token gets no
+    scene message and no image; with the token, through /viser/<token>, it gets the scene."""
+    url, _, pid = served
+    token, web = url.split("token=")[1], urllib.parse.urlsplit(url).port
+    ports = listening_ports(pid)
+    assert web in ports and len(ports) >= 2, ports  # the backend and viser's own port
+    bundle = (Path(viser.__file__).parent / "client" / "build" / "index.html").read_bytes()
+    for port in ports:
+        for path in ("/", "/ws", "/viser", f"/viser/{token}x", "/viser/"):
+            assert not admitted_data(f"ws://127.0.0.1:{port}{path}"), (port, path)
+        for path in ("/", "/api/state", f"/viser/{token}x/", "/index.html"):
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{port}{path}", timeout=10) as r:
+                    body = r.read()
+            except urllib.error.HTTPError as err:
+                assert err.code in (401, 403, 404), (port, path, err.code)
+                continue
+            assert b"\xff\xd8\xff" not in body, (port, path)  # no JPEG
+            assert b"telemetry" not in body and b"detections" not in body, (port, path)
+            if port != web:  # viser's port: only its generic client, the same for any install
+                assert body == bundle, (port, path)
+    # the positive control: with the token, the scene does come through the backend
+    assert admitted_data(f"ws://127.0.0.1:{web}/viser/{token}", origin=origin(url))
+
+
 def test_floods_are_summarised_and_cannot_push_an_estop_out(served) -> None:
-    url, _ = served
+    url, _, _ = served
     with connect(ws_url(url), origin=origin(url), max_size=2**22) as ws:
         assert reply(ws, '{"type": "estop"}')["type"] == "ack"
         for _ in range(300):  # a token holder's invalid messages
@@ -152,7 +204,7 @@ def test_floods_are_summarised_and_cannot_push_an_estop_out(served) -> None:
 def test_a_new_client_id_per_request_does_not_escape_the_rate_limit(served) -> None:
     from app.console.config import load_console_config
 
-    url, _ = served
+    url, _, _ = served
     access = load_console_config().access
     t0 = time.monotonic()
     codes = [post(url, b'{"type": "hold"}', **{"X-Client-Id": f"id-{k}"})[0] for k in range(300)]
@@ -167,7 +219,7 @@ def test_a_new_client_id_per_request_does_not_escape_the_rate_limit(served) -> N
 
 # 9. the sessions directory ------------------------------------------------------------------------
 def test_symlinks_and_control_characters_in_session_names_are_refused(served) -> None:
-    url, sessions = served
+    url, sessions, _ = served
     secret = sessions.parent / "outside.mcap"
     secret.write_bytes(b"\x89MCAP0\r\nnot yours")
     os.symlink(secret, sessions / "link.mcap")

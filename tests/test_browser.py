@@ -205,13 +205,18 @@ def test_replay_seek_changes_the_image_and_the_3d_pose(page, tmp_path) -> None:
 
 def test_the_scene_is_embedded_under_the_other_loopback_name(page) -> None:
     """127.0.0.1 <-> localhost: another site, so the scene's WebGL runs in its own renderer
-    process and never stalls the camera views; the page still gets its frames."""
+    process and never stalls the camera views; the scene comes through /viser/<token>/ and
+    the page still gets its frames."""
+    from app.console.viser_proxy import SceneUpstream
+
     console = build_console(load(), load_scenario("static"))
     port = 9  # nothing listens there: only the iframe's address is checked
-    with serving(console.loop, viser_url=f"http://127.0.0.1:{port}") as url:
+    with serving(console.loop, scene=SceneUpstream(port, "key")) as url:
         page.goto(url)
         page.wait_for_function("document.getElementById('scene').src !== ''")
-        assert page.evaluate("document.getElementById('scene').src") == f"http://localhost:{port}/"
+        token, backend = url.split("token=")[1], url.split("/?")[0]
+        expected = f"{backend.replace('127.0.0.1', 'localhost')}/viser/{token}/"
+        assert page.evaluate("document.getElementById('scene').src") == expected
         page.wait_for_function("(state.frames || 0) > 5")
 
 

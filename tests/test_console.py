@@ -163,7 +163,7 @@ def test_serve_prints_the_url_and_stops_on_ctrl_c() -> None:
     with serve_process("--scenario", "static") as (proc, url):
         with urllib.request.urlopen(api_url(url, "config"), timeout=5) as r:
             cfg = json.loads(r.read())
-        assert cfg["image_size"] == [710, 710] and cfg["viser_url"].startswith("http://127.0.0.1")
+        assert cfg["image_size"] == [710, 710] and cfg["viser_url"] == "/viser/"
         proc.send_signal(signal.SIGINT)
         assert proc.wait(timeout=15) == 0
         assert url in proc.printed  # printed once the web process answered

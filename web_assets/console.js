@@ -322,20 +322,20 @@ function setupControls() {
   window.addEventListener("blur", () => state.keys.clear());
 }
 
-// The scene on loopback under the page's other loopback name (127.0.0.1 <-> localhost) is
-// another site, so the browser renders it in its own process: its WebGL never stalls the
-// camera views. Through the backend (/viser/) it shares the page's process.
-function sceneUrl(url) {
-  if (url.startsWith("/")) return withToken(url);
-  const u = new URL(url);
+// The 3-D scene comes through the backend, /viser/<token>/ (viser's client opens its
+// WebSocket at its page's path, so the token rides there). On loopback it is loaded under the
+// page's other loopback name (127.0.0.1 <-> localhost): another site, so the browser renders
+// it in its own process and its WebGL never stalls the camera views.
+function sceneUrl(prefix) {
+  const u = new URL(`${prefix}${encodeURIComponent(TOKEN)}/`, location.href);
   const twin = { "127.0.0.1": "localhost", localhost: "127.0.0.1" }[u.hostname];
-  if (twin && u.hostname === location.hostname) u.hostname = twin;
+  if (twin) u.hostname = twin;
   return u.href;
 }
 
 async function main() {
   state.cfg = await (await fetch(withToken("/api/config"))).json();
-  const scene = state.cfg.viser_url;  // viser itself on loopback, or /viser/ through the backend
+  const scene = state.cfg.viser_url;  // /viser/: the scene through the backend
   const noScene = new URLSearchParams(location.search).has("noscene");  // ?noscene: images only
   if (scene && !noScene) $("scene").src = sceneUrl(scene);
   setupControls(); setupGamepadPanel(); setupImage(); connect(); requestAnimationFrame(frame);

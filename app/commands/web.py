@@ -22,14 +22,6 @@ WEB_ARGS: list[tuple[tuple[str, ...], dict]] = [
             "help": "another browser origin allowed to open the WebSocket (e.g. https://host:port)",
         },
     ),
-    (
-        ("--viser-proxy",),
-        {
-            "action": "store_true",
-            "help": "serve the 3-D scene through the backend under /viser (on by default when "
-            "--host is not loopback; viser itself always binds to 127.0.0.1)",
-        },
-    ),
     (("--scene-images",), {"choices": ["on", "off"], "default": "on"}),
 ]
 

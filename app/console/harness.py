@@ -26,6 +26,7 @@ from app.console.loop import ControlLoop
 from app.console.server import create_app, uvicorn_options
 from app.console.sessions_api import Recording, Replays
 from app.console.supervisor import stop_process
+from app.console.viser_proxy import SceneUpstream
 
 # headless, as root and offline (the machine notes: background networking must be off)
 CHROMIUM_ARGS = [
@@ -189,11 +190,11 @@ def serving(
     start_loop: bool = True,
     recording: Recording | None = None,
     replays: Replays | None = None,
-    viser_url: str | None = None,
+    scene: SceneUpstream | None = None,
 ) -> Iterator[str]:
     """The backend for ``loop`` on 127.0.0.1:<free port>; yields the page's URL (with the
-    access token: ``api_url(url, "state")`` builds the others). ``viser_url``: the 3-D scene
-    the page embeds."""
+    access token: ``api_url(url, "state")`` builds the others). ``scene``: the 3-D scene
+    the page embeds (through ``/viser/<token>/``)."""
     import uvicorn
 
     port = free_port()
@@ -203,7 +204,7 @@ def serving(
         token,
         recording,
         replays,
-        viser_url=viser_url,
+        scene=scene,
         origins=default_origins("127.0.0.1", port),
     )
     options = uvicorn_options(loop.config)

@@ -21,6 +21,7 @@ import viser.transforms as vtf
 from app.console.access import check_port_free
 from app.console.config import SceneConfig
 from app.console.link import ControllerLink
+from app.console.viser_proxy import admit_only_the_proxy, make_scene_key
 from robot import kinematics as K
 from robot.meshes import RobotMesh, default_phantom
 from robot.params import RobotParams
@@ -56,6 +57,10 @@ class Scene3D:
         check_port_free(host, port, "the 3-D scene", "--viser-port")  # viser would move on
         self.server = viser.ViserServer(host=host, port=port, verbose=False)
         self.port = self.server.get_port()
+        # only the backend's /viser proxy, which knows this key, gets the scene
+        self.proxy_key = make_scene_key()
+        self.refused: Callable[[str], None] = lambda _: None  # for the audit summary
+        admit_only_the_proxy(self.server, self.proxy_key, lambda text: self.refused(text))
         # one ring per notch unit is smooth enough on screen and keeps bone updates cheap
         self.mesh = RobotMesh(params, subdivisions=1)
         self.config = config

@@ -51,7 +51,7 @@ from app.console.link import ControllerLink
 from app.console.messages import MAX_MESSAGE_BYTES, CommandError, Message, strict_loads
 from app.console.sessions_api import Replays
 from app.console.streams import Wakeups, send_stream
-from app.console.viser_proxy import mount_viser_proxy
+from app.console.viser_proxy import PREFIX, SceneUpstream, mount_viser_proxy
 from sessions.jsonio import finite
 
 ASSETS = Path(__file__).resolve().parent.parent.parent / "web_assets"
@@ -87,10 +87,9 @@ def create_app(
     link: ControllerLink,
     token: str,
     config: ConsoleConfig,
-    viser_url: str | None = None,
+    scene: SceneUpstream | None = None,
     replays: Replays | None = None,
     origins: set[str] | None = None,
-    viser_proxy_port: int | None = None,
     scene_rate: Callable[[], float] | None = None,
     event_loop_beat_s: float | None = None,
     hosts: Iterable[str] = (),
@@ -98,8 +97,8 @@ def create_app(
     """``origins``: the allowed Origins of a browser's WebSocket handshake (the console's own
     by default); a handshake without an Origin (not a browser) needs only the token.
     ``scene_rate``: () -> the 3-D scene's current update rate [Hz], for ``/api/health``.
-    ``viser_proxy_port``: serve the 3-D scene on that loopback port through ``/viser``
-    (authenticated), and point the page there instead of ``viser_url``.
+    ``scene``: viser's loopback port and the key its guard admits; the page gets it through
+    ``/viser/<token>/`` (authenticated), never viser's port itself.
     ``event_loop_beat_s``: tell the link every so often that the event loop runs (its
     heartbeat to the controller stops when it hangs)."""
 
@@ -178,7 +177,7 @@ def create_app(
         return {
             "image_size": list(i.image_size),
             "mpe_px": i.mpe_px,
-            "viser_url": viser_url,
+            "viser_url": None if scene is None else PREFIX + "/",  # the page adds its token
             "centre": list(i.centre),
         }
 
@@ -228,15 +227,14 @@ def create_app(
         return link.audit_tail(n)
 
     app.include_router(api)
-    if viser_proxy_port is not None:
+    if scene is not None:
         mount_viser_proxy(
             app,
-            viser_proxy_port,
+            scene,
             token,
             origins or set(),
             lambda text: dispatcher.refusals.audit(link.audit, "?", "scene", text),
         )
-        viser_url = "/viser/"  # the page adds its token
 
     @app.websocket("/ws")
     async def ws(socket: WebSocket) -> None:

@@ -18,6 +18,7 @@ from app.console.scene3d import Scene3D
 from app.console.server import create_app, uvicorn_options
 from app.console.sessions_api import Replays
 from app.console.streams import StreamMonitor
+from app.console.viser_proxy import SceneUpstream
 from robot.params import load
 from servo.scenarios.schema import load_scenario
 from servo.scenarios.world import World
@@ -42,23 +43,21 @@ def run_web(args: argparse.Namespace) -> int:
         link, params, World.build(scenario, params), config.scene, "127.0.0.1", args.viser_port
     )
     scene.replay_source = replays.active_replay
-    viser_url = f"http://127.0.0.1:{scene.port}"
-    proxied = args.viser_proxy or args.host not in ("127.0.0.1", "localhost")
     token = args.token or os.environ.get(TOKEN_ENV) or make_token(config.access.token_bytes)
     origins = default_origins(args.host, args.port) | set(args.allow_origin)
     app = create_app(
         link,
         token,
         config,
-        viser_url,
+        SceneUpstream(scene.port, scene.proxy_key),
         replays,
         origins,
-        scene.port if proxied else None,
         scene_rate=lambda: scene.rate_hz,
         event_loop_beat_s=config.link.heartbeat_period_s,
         hosts={args.host},
     )
     dispatcher = app.state.dispatcher
+    scene.refused = lambda text: dispatcher.refusals.audit(link.audit, "?", "scene", text)
     scene.keeping_up = StreamMonitor(link, dispatcher).keeping_up
     # patient images stay out of the 3-D scene with a real camera, unless the operator asks
     dispatcher.scene_images["on"] = args.scene_images == "on"
