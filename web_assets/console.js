@@ -333,11 +333,27 @@ function sceneUrl(prefix) {
   return u.href;
 }
 
+// Below ~576 px wide viser lays itself out for a phone (its panels a sheet over the scene):
+// the scene keeps a layout width of SCENE_MIN_PX and is zoomed out to fit its box (the
+// browser then renders it at the box's own pixel size, so it costs no more to draw).
+const SCENE_MIN_PX = 640;
+function fitScene() {
+  const frame = $("scene"), box = frame.parentElement.getBoundingClientRect();
+  const zoom = Math.min(1, box.width / SCENE_MIN_PX);
+  Object.assign(frame.style, {
+    zoom: String(zoom), flex: "none",
+    width: `${Math.floor(box.width / zoom)}px`, height: `${Math.floor(box.height / zoom)}px`,
+  });
+}
+
 async function main() {
   state.cfg = await (await fetch(withToken("/api/config"))).json();
   const scene = state.cfg.viser_url;  // /viser/: the scene through the backend
   const noScene = new URLSearchParams(location.search).has("noscene");  // ?noscene: images only
-  if (scene && !noScene) $("scene").src = sceneUrl(scene);
+  if (scene && !noScene) {
+    new ResizeObserver(fitScene).observe($("scene").parentElement);
+    $("scene").src = sceneUrl(scene);
+  }
   setupControls(); setupGamepadPanel(); setupImage(); connect(); requestAnimationFrame(frame);
 }
 main();

@@ -21,6 +21,7 @@ import viser.transforms as vtf
 from app.console.access import check_port_free
 from app.console.config import SceneConfig
 from app.console.link import ControllerLink
+from app.console.scene_views import FRUSTUM_SCALE_M, OVERVIEW, ViewPresets
 from app.console.viser_proxy import admit_only_the_proxy, make_scene_key
 from robot import kinematics as K
 from robot.meshes import RobotMesh, default_phantom
@@ -29,13 +30,24 @@ from servo.scenarios.world import World
 from sessions.replay import Replay
 
 PHANTOM_COLOURS = {
-    "brain": ((230, 190, 190), 0.12),
+    "brain": ((230, 190, 190), 0.07),  # a hint of the brain: the robot shows through
     "lateral_ventricle_right": ((120, 170, 240), 0.35),
     "lateral_ventricle_left": ((120, 170, 240), 0.35),
     "third_ventricle": ((120, 170, 240), 0.35),
     "foramen_of_monro": ((250, 220, 90), 0.6),
-    "pineal_region": ((240, 120, 80), 0.7),
+    "pineal_region": ((200, 90, 230), 0.45),  # the biopsy target: violet, unlike the robot
     "burr_hole": ((200, 200, 200), 0.5),
+}
+
+
+# opaque and saturated, one colour per segment, none like the phantom's or the background
+ROBOT_COLOURS = {
+    "rigid_tube": (200, 205, 215),
+    "sheath": (0, 170, 255),  # the outer, proximal bending segment
+    "endoscope": (255, 170, 0),  # the inner, distal segment
+    "tip_housing": (245, 245, 245),
+    "inner_camera": (30, 30, 30),
+    "sheath_camera": (30, 30, 30),
 }
 
 
@@ -77,14 +89,21 @@ class Scene3D:
         self._thread = threading.Thread(target=self._run, name="scene3d", daemon=True)
 
     def _build(self) -> None:
-        # the robot is millimetres across: start the view near its tip, not a metre away
-        tip = self._frames()["sheath"][-1, :3, 3]
+        # dark, no viser branding; viser's own panel folded away: the scene is the point
+        self.server.gui.configure_theme(dark_mode=True, show_logo=False, show_share_button=False)
+        self.server.gui.main_panel.minimize()
+        self._latest = self._frames()
+        self.views = ViewPresets(self.server, self._centreline, lambda: self._camera_pose("sheath"))
+        start = self.views.pose(OVERVIEW)  # the robot in the anatomy, from the side
         cam = self.server.initial_camera
-        cam.look_at = tuple(tip)
-        cam.position = tuple(tip + np.array([0.06, -0.05, -0.04]))
-        cam.up = (0.0, -1.0, 0.0)
+        cam.look_at, cam.position = tuple(start.look_at), tuple(start.position)
+        cam.up = tuple(start.up)
         cam.near = 0.001
         s = self.server.scene
+        s.add_light_ambient("/lights/ambient", intensity=0.6)  # nothing in the scene is in shade
+        # no shadow maps: they add nothing in a translucent phantom, and a browser without a GPU
+        # re-renders them for seconds after every camera move or resize
+        s.configure_default_lights(cast_shadow=False)
         if self.world.scenario.board == "pineal":
             for name, mesh in default_phantom().meshes("base").items():
                 colour, opacity = PHANTOM_COLOURS[name]
@@ -111,14 +130,7 @@ class Scene3D:
         self.bones = {}
         topo = self.mesh.topologies
         frames = self._frames()
-        colours = {
-            "rigid_tube": (160, 160, 170),
-            "sheath": (90, 160, 230),
-            "endoscope": (240, 200, 90),
-            "tip_housing": (60, 60, 60),
-            "inner_camera": (20, 20, 20),
-            "sheath_camera": (20, 20, 20),
-        }
+        colours = ROBOT_COLOURS
         for body, t in topo.items():
             rest = frames[body]
             weights = np.zeros((t.n_vertices, t.rings))
@@ -139,11 +151,18 @@ class Scene3D:
                 f"/cameras/{name}",
                 fov=np.deg2rad(113),
                 aspect=1.0,
-                scale=0.004,
+                scale=FRUSTUM_SCALE_M,
+                thickness=1.5,  # px: viser's default is 20 mm thick in world units
+                thickness_units="screen",
                 color=(255, 80, 80),
             )
             for name in ("inner", "sheath")
         }
+
+    def _centreline(self) -> np.ndarray:
+        """The robot's centreline, base to tip [m] (N, 3), as last shown."""
+        f = self._latest
+        return np.vstack([f[b][:, :3, 3] for b in ("rigid_tube", "sheath", "endoscope")])
 
     def _frames(self, replay: Replay | None = None) -> dict[str, np.ndarray]:
         """Ring frames: the plant's true shape live in simulation; the model's shape at the
@@ -164,7 +183,8 @@ class Scene3D:
 
     def update(self, with_images: bool) -> None:
         replay = self.replay_source()
-        frames = self._frames(replay)
+        frames = self._latest = self._frames(replay)
+        self.views.follow()
         snap = self.link.snapshot() if replay is None else replay.snapshot()
         with self.server.atomic():
             for body, (handle, _) in self.bones.items():

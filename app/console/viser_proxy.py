@@ -34,6 +34,10 @@ from app.console.access import token_ok
 PREFIX = "/viser"
 KEY_HEADER = "x-microneuro-scene-key"
 FORWARD_HEADERS = ("content-type", "cache-control", "etag", "last-modified")
+# viser's client raises toasts (e.g. "Software WebGL rendering detected") over the top-left of
+# the scene; the console's own status and events say what the operator needs, so the scene's
+# page comes without them (Mantine's notification container, viser 1.1.1)
+SCENE_STYLE = b"<style>.mantine-Notifications-root{display:none!important}</style>"
 WS_POLICY = status.WS_1008_POLICY_VIOLATION
 
 
@@ -92,6 +96,10 @@ def mount_viser_proxy(
         if not token_ok(given, token):
             raise HTTPException(status.HTTP_401_UNAUTHORIZED, "missing or wrong access token")
         code, body, headers = await asyncio.to_thread(_fetch, path)
+        if any(
+            k.lower() == "content-type" and v.startswith("text/html") for k, v in headers.items()
+        ):
+            body = body.replace(b"</head>", SCENE_STYLE + b"</head>", 1)
         return Response(body, status_code=code, headers=headers)
 
     @app.websocket(PREFIX + "/{given}")
