@@ -77,3 +77,54 @@ def test_targets_not_on_the_board_are_refused(params: RobotParams) -> None:
     scenario = load_scenario("static").model_copy(update={"targets": [0, 41, 42]})
     with pytest.raises(ValueError, match=r"targets \[41, 42\] are not on its"):
         run_scenario(scenario, params, "mpc", duration_s=0.1)
+
+
+def test_the_worst_seed_is_named_and_a_never_captured_seed_is_the_worst() -> None:
+    from servo.scenarios.bench import ScenarioResult, over_seeds
+
+    def result(seed: int, **m: float) -> ScenarioResult:
+        return ScenarioResult("static", "mpc", "broyden", seed, m)
+
+    nan = float("nan")
+    summary = over_seeds(
+        [
+            result(100, time_s=0.4, realtime_factor=5.0),
+            result(101, time_s=nan, realtime_factor=2.0),  # never captured
+            result(102, time_s=0.9, realtime_factor=6.0),
+        ]
+    )
+    assert summary.median["time_s"] == pytest.approx(0.65)  # of the seeds that captured
+    assert np.isnan(summary.worst["time_s"]) and summary.worst_seed["time_s"] == 101
+    # more is better for the real-time factor: its worst is the smallest
+    assert summary.worst["realtime_factor"] == 2.0 and summary.worst_seed["realtime_factor"] == 101
+
+
+@pytest.mark.parametrize(
+    ("text", "seeds"),
+    [("3", [0, 1, 2]), ("100-102", [100, 101, 102]), ("7,3,11", [7, 3, 11]), ("5-5", [5])],
+)
+def test_seeds_on_the_command_line(text: str, seeds: list[int]) -> None:
+    from app.commands.bench import parse_seeds
+
+    assert parse_seeds(text) == seeds
+
+
+@pytest.mark.parametrize("text", ["0", "x", "4-2", "1,1", "-3", "1-100000", "2.5"])
+def test_bad_seeds_are_refused(text: str) -> None:
+    import argparse
+
+    from app.commands.bench import parse_seeds
+
+    with pytest.raises(argparse.ArgumentTypeError):
+        parse_seeds(text)
+
+
+def test_the_scenario_file_names_its_seeds_and_a_plant_seed_is_an_error() -> None:
+    from servo.scenarios.schema import ScenarioError, scenario_from_dict
+
+    base = load_scenario("static").model_dump()
+    assert scenario_from_dict({**base, "seeds": [100, 101]}).seeds == [100, 101]
+    with pytest.raises(ScenarioError, match="seeds"):
+        scenario_from_dict({**base, "plant": {"seed": 3}})
+    with pytest.raises(ScenarioError, match="seeds"):
+        scenario_from_dict({**base, "seeds": []})

@@ -3,6 +3,7 @@ what to do, a non-zero exit, no traceback, and no URL of a server that is not li
 
 from __future__ import annotations
 
+import json
 import os
 import socket
 import subprocess
@@ -90,3 +91,20 @@ def test_version_and_the_readme_bench_command() -> None:
         "bench", "static", "--jacobian", "all", "--controller", "mpc", "--short", "0.3", "--json"
     )
     assert done.returncode == 0, done.stderr
+
+
+def test_bench_json_carries_every_seed_and_the_worst(tmp_path: Path) -> None:
+    """A scenario file's own seeds are what runs; the JSON has each seed's metrics, the
+    median and the worst seed."""
+    from servo.scenarios.schema import DATA
+
+    mine = tmp_path / "mine.toml"
+    mine.write_text("seeds = [100, 102]\n" + (DATA / "static.toml").read_text())
+    done = microneuro("bench", str(mine), "--controller", "mpc", "--short", "0.5", "--json")
+    assert done.returncode == 0, done.stderr
+    (row,) = json.loads(done.stdout)["results"]
+    assert row["seeds"] == [100, 102] and [p["seed"] for p in row["per_seed"]] == [100, 102]
+    errors = [p["metrics"]["terminal_error_px"] for p in row["per_seed"]]
+    assert row["worst"]["terminal_error_px"] == max(errors)
+    assert row["worst_seed"]["terminal_error_px"] == row["seeds"][errors.index(max(errors))]
+    assert microneuro("bench", "static", "--seeds", "4-2").returncode == 2  # argparse's error

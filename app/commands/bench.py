@@ -14,11 +14,10 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-import numpy as np
 from tqdm import tqdm
 
 from robot.params import load
-from servo.scenarios.bench import ScenarioResult, run_scenario
+from servo.scenarios.bench import ScenarioResult, over_seeds, run_scenario
 from servo.scenarios.metrics import PAPER
 from servo.scenarios.runner import FRAME_S
 from servo.scenarios.schema import load_scenario, shipped
@@ -34,7 +33,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="Jacobian update: analytic, blend, broyden, a comma list, or all (default: each "
         "scenario's own)",
     )
-    p.add_argument("--seeds", type=int, default=1, help="plant seeds per scenario")
+    p.add_argument(
+        "--seeds",
+        type=parse_seeds,
+        help="plant seeds: N (the first N: 0..N-1), A-B (A to B), or a,b,c (default: each "
+        "scenario's own 'seeds' list)",
+    )
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.add_argument("--plots", type=Path, help="write PNG figures here")
     p.add_argument("--short", type=float, help="cut every trial to this many seconds")
@@ -74,14 +78,26 @@ def _task(args: tuple) -> ScenarioResult:
     )
 
 
-def _median(results: list[ScenarioResult]) -> dict[str, float]:
-    """Median over seeds of each metric (NaN where no seed has a value)."""
-    keys = sorted({k for r in results for k in r.metrics})
-    out = {}
-    for k in keys:
-        vals = np.array([r.metrics.get(k, np.nan) for r in results], float)
-        out[k] = float(np.median(vals[np.isfinite(vals)])) if np.isfinite(vals).any() else np.nan
-    return out
+SEEDS_MAX = 1000
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``--seeds``: ``5`` -> 0..4, ``100-104`` -> 100..104, ``3,7,11`` -> those."""
+    try:
+        if "," in text:
+            seeds = [int(s) for s in text.split(",") if s.strip()]
+        elif "-" in text.strip()[1:]:
+            a, b = (int(s) for s in text.split("-", 1))
+            seeds = list(range(a, b + 1)) if b - a < SEEDS_MAX else []
+        else:
+            seeds = list(range(int(text))) if int(text) <= SEEDS_MAX else []
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not N, A-B or a,b,c: {text!r}") from None
+    if not seeds or min(seeds) < 0 or len(seeds) > SEEDS_MAX or len(set(seeds)) < len(seeds):
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: 1 to {SEEDS_MAX} different seeds, none negative"
+        )
+    return seeds
 
 
 # the paper's figure that each of our metrics compares with
@@ -93,28 +109,35 @@ PAPER_KEY = {
 }
 
 
+def _cell(row: dict | None, key: str) -> str:
+    """``median (worst)`` over the seeds; the value alone for one seed."""
+    if row is None or key not in row["median"]:
+        return f"{'-':>26s}"
+    median, worst = row["median"][key], row["worst"][key]
+    if len(row["seeds"]) == 1:
+        return f"{median:26.2f}"
+    text = f"{median:.2f} ({worst:.2f} s{row['worst_seed'][key]})"
+    return f"{text:>26s}"
+
+
 def print_table(report: list[dict]) -> None:
     """One row per metric, the controllers (and Jacobian updates) side by side, the paper's
-    reported number last."""
+    reported number last. Each cell: the median over seeds, then the worst seed's value and
+    which seed that was."""
     columns = [(r["controller"], r["jacobian"]) for r in report]
     columns = list(dict.fromkeys(columns))
-    head = "".join(f"{c + ' (' + j + ')':>22s}" for c, j in columns)
-    print(f"{'scenario':9s}{'metric (median over seeds)':30s}{head}{'paper':>10s}")
+    head = "".join(f"{c + ' (' + j + ')':>26s}" for c, j in columns)
+    print(f"{'scenario':9s}{'metric: median (worst seed)':30s}{head}{'paper':>10s}")
     for name in dict.fromkeys(r["scenario"] for r in report):
         rows = {(r["controller"], r["jacobian"]): r for r in report if r["scenario"] == name}
         keys = sorted({k for r in rows.values() for k in r["median"]})
         for k in keys:
-            cells = "".join(
-                f"{rows[c]['median'].get(k, float('nan')) if c in rows else float('nan'):22.2f}"
-                for c in columns
-            )
+            cells = "".join(_cell(rows.get(c), k) for c in columns)
             paper = next(iter(rows.values()))["paper"].get(PAPER_KEY.get(k, k))
             print(f"{name:9s}{k:30s}{cells}{'' if paper is None else f'{paper:10.2f}'}")
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.seeds < 1:
-        raise ValueError("--seeds must be at least 1")
     names = args.scenarios or shipped()
     controllers = [c.strip() for c in args.controller.split(",") if c.strip()]
     for c in controllers:
@@ -138,7 +161,7 @@ def run(args: argparse.Namespace) -> int:
         for n in names
         for c in controllers
         for u in updates
-        for seed in range(args.seeds)
+        for seed in (args.seeds or load_scenario(n).seeds)
     ]
     if args.jobs < 1:
         raise ValueError("--jobs must be at least 1")
@@ -170,12 +193,16 @@ def run(args: argparse.Namespace) -> int:
                 for r, t in zip(results, tasks, strict=True)
                 if t[0] == name and t[1] == ctrl and t[3] == upd
             ]
+            seeds = over_seeds(mine)
             row = {
                 "scenario": sc.name,
                 "controller": ctrl,
                 "jacobian": mine[0].jacobian,
-                "seeds": args.seeds,
-                "median": _median(mine),
+                "seeds": [r.seed for r in mine],
+                "median": seeds.median,
+                "worst": seeds.worst,
+                "worst_seed": seeds.worst_seed,
+                "per_seed": [{"seed": r.seed, "metrics": r.metrics} for r in mine],
                 "paper": PAPER.get(sc.name, {}),
             }
             report.append(row)

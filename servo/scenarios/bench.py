@@ -95,3 +95,32 @@ def run_scenario(
         else:
             summary[k] = float(np.nanmean(vals)) if np.isfinite(vals).any() else float("nan")
     return ScenarioResult(scenario.name, ctrl, upd, seed, summary, traces)
+
+
+# the metrics where more is better; for every other one a larger value (or NaN: never
+# captured, never recovered) is the worse
+HIGHER_IS_BETTER = frozenset({"realtime_factor"})
+
+
+@dataclass(frozen=True)
+class OverSeeds:
+    """One scenario, controller and Jacobian update over its seeds: per metric the median
+    (of the seeds that have a value), the worst seed's value and that seed."""
+
+    median: dict[str, float]
+    worst: dict[str, float]
+    worst_seed: dict[str, int]
+
+
+def over_seeds(results: list[ScenarioResult]) -> OverSeeds:
+    keys = sorted({k for r in results for k in r.metrics})
+    seeds = np.array([r.seed for r in results])
+    median, worst, worst_seed = {}, {}, {}
+    for k in keys:
+        vals = np.array([r.metrics.get(k, np.nan) for r in results], float)
+        finite = np.isfinite(vals)
+        median[k] = float(np.median(vals[finite])) if finite.any() else float("nan")
+        sign = -1.0 if k in HIGHER_IS_BETTER else 1.0
+        i = int(np.argmax(np.where(finite, sign * vals, np.inf)))  # NaN: the worst there is
+        worst[k], worst_seed[k] = float(vals[i]), int(seeds[i])
+    return OverSeeds(median, worst, worst_seed)

@@ -8,7 +8,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from robot.params import ParamsError, format_validation_error, read_toml
 
@@ -91,7 +91,8 @@ class Scenario(_S):
     name: str
     description: str = ""
     duration_s: Positive
-    seed: Annotated[int, Field(ge=0)] = 0
+    # the plant seeds ``microneuro bench`` runs by default (``--seeds`` overrides them)
+    seeds: Annotated[list[Annotated[int, Field(ge=0)]], Field(min_length=1)] = [0]
     camera: Literal["inner", "sheath"] = "inner"
     board: Literal["static_circle", "linear_guide", "cair", "pineal"]
     targets: Annotated[list[Annotated[int, Field(ge=0, le=586)]], Field(min_length=1)]
@@ -99,13 +100,20 @@ class Scenario(_S):
     features: Literal["centre", "corners"] = "centre"  # one point (the paper) or four
     capture_px: Positive = 10.0  # "done" when the error stays below this
     start: Start = Start()
-    plant: dict[str, Any] = {}  # overrides of robot/plant.toml
+    plant: dict[str, Any] = {}  # overrides of robot/plant.toml (its seed comes from ``seeds``)
     camera_box_mm: Annotated[list[Finite], Field(min_length=6, max_length=6)] | None = None
     motion: Motion | None = None
     trajectory: Trajectory | None = None
     disturbances: list[Disturbance] = []
     controller: Controller = Controller()
     jacobian: JacobianCfg = JacobianCfg()
+
+    @field_validator("plant")
+    @classmethod
+    def _no_plant_seed(cls, plant: dict[str, Any]) -> dict[str, Any]:
+        if "seed" in plant:  # each trial sets it: an override here would be silently lost
+            raise ValueError("no 'seed' here: the plant's seeds are the scenario's 'seeds' list")
+        return plant
 
 
 def scenario_from_dict(data: dict[str, Any], source: str = "<dict>") -> Scenario:
