@@ -350,3 +350,35 @@ def test_idle_connections_are_closed_and_capped(tmp_path: Path) -> None:
             s.close()
         assert still_open == 0, f"{still_open} of {len(idle)} idle connections still open"
         assert get(api_url(url, "health"))["internal_errors"] == 0
+
+
+def test_repeated_log_lines_are_counted_not_printed_each() -> None:
+    """#13.2: a flood of the same error prints once, then once per window with its count;
+    the filter's memory stays bounded whatever the flood's variety."""
+    import logging
+
+    from app.console.log_summary import RepeatSummary
+
+    now = [0.0]
+    summary = RepeatSummary(window_s=10.0, max_kinds=8, clock=lambda: now[0])
+    printed: list[str] = []
+    handler = logging.Handler()
+    handler.emit = lambda record: printed.append(record.getMessage())  # type: ignore[method-assign]
+    log = logging.getLogger("test.flood")
+    log.addHandler(handler)
+    log.addFilter(summary)
+    log.propagate = False
+    try:
+        for _ in range(20_000):
+            log.error("accept failed: %s", "Too many open files")
+        assert printed == ["accept failed: Too many open files"]
+        now[0] = 10.5
+        log.error("accept failed: %s", "Too many open files")
+        assert printed[-1] == (
+            "accept failed: Too many open files (and 19999 more like it in the last 10 s)"
+        )
+        for i in range(100):  # 100 different messages: the filter remembers at most 8 kinds
+            log.error(f"peer {i} reset")
+        assert len(summary._seen) <= 8 and len(printed) == 102
+    finally:
+        log.removeHandler(handler)

@@ -13,6 +13,7 @@ from app.console.access import check_port_free, default_origins, make_token
 from app.console.config import load_console_config
 from app.console.ipc import Endpoints
 from app.console.ipc_client import ControllerUnavailable, RemoteLink
+from app.console.log_summary import summarise_repeats
 from app.console.realtime import shorten_gil_switch
 from app.console.scene3d import Scene3D
 from app.console.server import create_app, uvicorn_options
@@ -69,7 +70,16 @@ def run_web(args: argparse.Namespace) -> int:
     if not args.token and TOKEN_ENV not in os.environ:
         print(f"MicroNeuro Console: open http://{args.host}:{args.port}/?token={token}", flush=True)
     try:
-        uvicorn.run(app, host=args.host, port=args.port, **uvicorn_options(config))
+        server = uvicorn.Server(
+            uvicorn.Config(app, host=args.host, port=args.port, **uvicorn_options(config))
+        )
+        summarise_repeats()  # after uvicorn's Config has set its loggers up
+        try:
+            server.run()
+        except KeyboardInterrupt:  # SIGINT/SIGTERM: uvicorn re-raises it after shutting down
+            pass
+        if not server.started:
+            return 3  # uvicorn's start-up failure (it printed why)
     finally:
         scene.stop()
         link.close()
