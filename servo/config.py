@@ -8,7 +8,7 @@ import tomllib
 from pathlib import Path
 from typing import Annotated, Any
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from robot.params import format_validation_error
 
@@ -32,9 +32,21 @@ class ServoWatchdogConfig(_C):
     limit_push_min_m: Pos
 
 
+class AnatomyConfig(_C):
+    wall_margin_mm: Pos
+    wall_stop_mm: Pos
+
+    @model_validator(mode="after")
+    def _stop_inside_margin(self) -> AnatomyConfig:
+        if self.wall_stop_mm >= self.wall_margin_mm:
+            raise ValueError("wall_stop_mm must be below wall_margin_mm")
+        return self
+
+
 class ServoConfig(_C):
     tick: TickConfig
     watchdogs: ServoWatchdogConfig
+    anatomy: AnatomyConfig
 
     @property
     def period_s(self) -> float:

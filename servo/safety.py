@@ -1,6 +1,7 @@
 """The safety layer every actuator command passes on its way to the driver, whatever made it
 (MPC, IBVS, teleoperation): finite values only, zero-sum cables, actuator and bend limits,
-rate limits, and an optional workspace box for the camera.
+rate limits, an optional workspace box for the camera, and an optional virtual fixture at the
+ventricle walls for the tip (``WallFixture``).
 
 ``SafetyLayer.filter(q_now, q_cmd, dt)`` returns the command that may be sent and what was
 changed, with reasons. A non-finite command is replaced by holding ``q_now``.
@@ -14,6 +15,7 @@ import numpy as np
 
 from robot import kinematics as K
 from robot.kinematics.ik import clamp_xi
+from robot.meshes.clearance import RobotClearance
 from robot.params import RobotParams
 
 
@@ -30,12 +32,48 @@ class SafeCommand:
     limit_clip_m: float = 0.0
 
 
+@dataclass(frozen=True)
+class WallFixture:
+    """A virtual fixture at the ventricle walls for the inner endoscope's tip: a step that
+    brings the tip closer than ``margin_m`` is scaled down in proportion to what is left
+    above ``stop_m``, and one that would bring it closer than ``stop_m`` is not taken. Steps
+    away from the wall are free, so the operator can always back out."""
+
+    clearance: RobotClearance
+    margin_m: float
+    stop_m: float
+
+    def scale(self, q_now: np.ndarray, q_next: np.ndarray) -> tuple[float, str | None]:
+        """(the fraction of the step to take, the reason when it is less than all). A step
+        that would cross the stop is cut where it meets it (the clearance taken as linear
+        along one step, then checked), or not taken if even that would cross it."""
+        step = q_next - q_now
+        axial, cables = step[[0, 4]], step[[1, 2, 3, 5, 6, 7]]
+        if axial.max() <= 0.0 and axial.min() < 0.0 and np.abs(cables).max() <= 1e-12:
+            return 1.0, None  # withdrawing along the track
+        now, nxt = self.clearance.at(q_now).tip_m, self.clearance.at(q_next).tip_m
+        if nxt >= now or nxt >= self.margin_m:
+            return 1.0, None
+        slow = float(np.clip((now - self.stop_m) / (self.margin_m - self.stop_m), 0.0, 1.0))
+        if nxt >= self.stop_m:
+            return slow, WALL_SLOW
+        fraction = min(slow, max(0.0, (now - self.stop_m) / (now - nxt)))
+        if fraction > 0 and self.clearance.at(q_now + fraction * step).tip_m < self.stop_m:
+            fraction = 0.0
+        return fraction, WALL_STOP
+
+
+WALL_STOP = "tip at the ventricle wall"
+WALL_SLOW = "slowed near the ventricle wall"
+
+
 @dataclass
 class SafetyLayer:
     params: RobotParams
     rate_scale: float = 1.0  # fraction of the actuator speed limits allowed
     workspace_min: np.ndarray | None = None  # (3,) camera position box, base frame [m]
     workspace_max: np.ndarray | None = None
+    wall: WallFixture | None = None  # the ventricle walls (scenarios with the phantom)
 
     def limits_at(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per-actuator box at configuration q: the device limits, with the endoscope's cables
@@ -100,6 +138,12 @@ class SafetyLayer:
                     (*reasons, "camera would leave the workspace box"),
                     limit_clip_m,
                 )
+        if self.wall is not None:
+            fraction, why = self.wall.scale(q_now, q)
+            if why is not None:
+                reasons.append(why)
+                limited |= np.abs(q - q_now) > 1e-12
+                q = q_now + fraction * (q - q_now)
         return SafeCommand(q, False, limited, tuple(reasons), limit_clip_m)
 
     def _box_distance(self, q: np.ndarray) -> float:

@@ -18,7 +18,8 @@ import numpy as np
 from robot.driver import RobotState
 from servo.camera.sources import Frame
 from servo.config import ServoConfig
-from servo.safety import CommandRecord
+from servo.safety import WALL_STOP, CommandRecord
+from servo.scenarios.world import wall_fixture
 from servo.visual_servo import ServoStep, VisualServo
 from servo.watchdogs import ServoWatchdogs
 
@@ -35,6 +36,8 @@ class ServoTick:
     def __init__(self, servo: VisualServo, config: ServoConfig) -> None:
         self.servo = servo
         self.period_s = config.period_s
+        # the servo's commands meet the same virtual fixture at the walls as the operator's
+        servo.safety.wall = wall_fixture(servo.scenario, servo.params, config.anatomy)
         self.watchdogs = ServoWatchdogs.from_config(config.watchdogs, self.period_s)
 
     def start(self) -> None:
@@ -63,4 +66,7 @@ class ServoTick:
             return ServoOutcome(step, pause=problem)  # nothing is sent
         send = CommandRecord("servo", step.requested, step.command, step.reasons)
         short = not step.error_px < self.servo.scenario.capture_px  # "done" tolerance
-        return ServoOutcome(step, send, pause=wd.limit.update(step.limit_clip_m, short, t))
+        at_wall = wd.wall.update(WALL_STOP in step.reasons, short, t)
+        return ServoOutcome(
+            step, send, pause=wd.limit.update(step.limit_clip_m, short, t) or at_wall
+        )

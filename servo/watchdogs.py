@@ -115,11 +115,29 @@ class LimitWatchdog:
 
 
 @dataclass
+class WallWatchdog:
+    """The servo held at the ventricle wall by the safety layer's fixture (its steps refused
+    there), short of its goal, for longer than the bound: alarm and pause. The target cannot
+    be reached from here without touching the wall; the operator must choose another way."""
+
+    persistence: Persistence
+
+    def update(self, at_wall: bool, short_of_goal: bool, t: float) -> str | None:
+        if self.persistence.update(at_wall and short_of_goal, t):
+            return (
+                f"tip held at the ventricle wall short of the target for more than "
+                f"{self.persistence.bound_s:.1f} s: it cannot be reached without touching it"
+            )
+        return None
+
+
+@dataclass
 class ServoWatchdogs:
     camera: CameraWatchdog
     target_lost: TargetLostWatchdog
     solver: SolverWatchdog
     limit: LimitWatchdog
+    wall: WallWatchdog
 
     @classmethod
     def from_config(cls, c: ServoWatchdogConfig, period_s: float) -> ServoWatchdogs:
@@ -128,6 +146,7 @@ class ServoWatchdogs:
             TargetLostWatchdog(c.target_lost_frames),
             SolverWatchdog(c.solver_failures_max),
             LimitWatchdog(Persistence(c.limit_hold_s), c.limit_push_min_m),
+            WallWatchdog(Persistence(c.limit_hold_s)),
         )
 
     def reset(self) -> None:
@@ -135,3 +154,4 @@ class ServoWatchdogs:
         self.target_lost.reset()
         self.solver.reset()
         self.limit.persistence.reset()
+        self.wall.persistence.reset()

@@ -7,7 +7,8 @@ from __future__ import annotations
 import numpy as np
 
 from robot.driver import AuxState
-from robot.params import RobotParams
+from robot.meshes.clearance import ClearanceReading
+from robot.params import MM, RobotParams
 from servo.readouts import MM_PER_PX, detection_dicts, predicted_camera_path
 from servo.vision.apriltag import Detection
 from servo.visual_servo import ServoStep
@@ -29,9 +30,13 @@ def tick_telemetry(
     loop_hz: float | None,
     missed: int,
     image_age_ms: float | None,
+    clearance: ClearanceReading | None = None,
+    limits: tuple[str, ...] = (),
 ) -> dict:
     """``detections``: this tick's, or the dicts of an earlier tick's message (the overlay
-    runs at 5 Hz). Returns the message as a dict (validated against ``TelemetryMsg``)."""
+    runs at 5 Hz); ``limits``: what the safety layer changed in a teleoperation command
+    (shown among the active constraints). Returns the message as a dict (validated against
+    ``TelemetryMsg``)."""
     err = float("nan") if step is None else step.error_px
     seen = bool(np.isfinite(err))
     dets = detections if not detections or isinstance(detections[0], dict) else None
@@ -48,10 +53,11 @@ def tick_telemetry(
         predicted_tip=None if step is None else predicted_camera_path(step.predicted_q, params),
         solve_ms=None if step is None else step.solve_time_s * 1e3,
         status=None if step is None else str(step.status),
-        active=[] if step is None else list(step.active),
+        active=[*([] if step is None else step.active), *limits],
         loop_hz=loop_hz,
         missed=missed,
         image_age_ms=image_age_ms,
+        wall_mm=None if clearance is None else [clearance.tip_m / MM, clearance.body_m / MM],
         detections=dets if dets is not None else detection_dicts(detections),  # type: ignore[arg-type]
         aux={
             "illumination": aux.illumination,

@@ -87,7 +87,9 @@ def test_click_on_tissue_servos_the_patch(params: RobotParams) -> None:
     loop = build_console(params, load_scenario("biopsy")).loop
     _tick(loop, 3)
     tag = loop.snapshot().telemetry["detections"][0]["centre"]
-    click = {"type": "click", "x": 355.0 + 110.0, "y": 355.0 - 60.0}  # tissue, away from the tag
+    # tissue, away from the tag, reachable without nearing the wall (to the right the servo
+    # would swing the tip into it: test_anatomy.py)
+    click = {"type": "click", "x": 355.0, "y": 355.0 - 110.0}
     assert np.hypot(click["x"] - tag[0], click["y"] - tag[1]) > 80
     loop.submit(parse_command(click))
     _tick(loop, 60)

@@ -115,6 +115,13 @@ function setIfChanged(el, prop, value) {
   el[prop] = value;
 }
 
+// the inner endoscope tip's clearance to the ventricle walls (scenarios with the phantom)
+function wallText(wall) {
+  if (!wall) return "- (no anatomy)";
+  const tip = wall[0];
+  return tip < 0 ? `IN TISSUE (${(-tip).toFixed(1)} mm)` : `${tip.toFixed(1)} mm (tip)`;
+}
+
 function renderStatus() {
   const t = state.tel;
   const mode = state.controllerDown ? "CONTROLLER DOWN" : t.mode;
@@ -126,6 +133,7 @@ function renderStatus() {
     ["loop rate", `${fmt(t.loop_hz)} Hz (missed ${t.missed})`],
     ["solve time", `${fmt(t.solve_ms, 2)} ms (${t.status || "-"})`],
     ["image latency", `${fmt(t.image_age_ms)} ms`],
+    ["distance to wall", wallText(t.wall_mm)],
     ["active constraints", (t.active || []).join(", ") || "-"],
     ["illumination", fmt(t.aux.illumination, 2)],
     ["irrigation / suction", `${t.aux.irrigation ? "on" : "off"} / ${t.aux.suction ? "on" : "off"}`],

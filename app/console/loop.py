@@ -44,7 +44,7 @@ from servo.camera.model import CameraModel, default_camera
 from servo.camera.sources import CameraSource
 from servo.safety import CommandRecord, SafetyLayer
 from servo.scenarios.schema import Scenario
-from servo.scenarios.world import sample_path
+from servo.scenarios.world import robot_clearance, sample_path, wall_fixture
 from servo.tick import ServoTick
 from servo.visual_servo import ServoStep, VisualServo
 from sessions.tap import AuditEntry, TickRecord
@@ -84,7 +84,12 @@ class ControlLoop:
             self.servo.controller.budget = self.servo.controller.budget.simulated()
         self.servo_tick = ServoTick(self.servo, self.config.servo)
         self.overlay = TagOverlay(self.model)  # the tags shown outside SERVO
-        self.safety = SafetyLayer(params)
+        # the robot's distance to the ventricle walls (None: no anatomy in this scenario)
+        self.clearance = robot_clearance(scenario, params)
+        # teleoperation's virtual fixture at the walls (the servo tick sets the servo's own)
+        self.safety = SafetyLayer(
+            params, wall=wall_fixture(scenario, params, self.config.servo.anatomy)
+        )
         self.watchdogs = Watchdogs.from_config(self.config.watchdogs)
         self.handler = CommandHandler(self)
         self.audit = AuditLog(sink=self._to_recorder)

@@ -46,6 +46,8 @@ def build_telemetry(
 ) -> dict:
     """The telemetry message of one tick (``detections`` None: the previous tick's)."""
     inner = frames.get("inner")
+    last = loop.state.last_command
+    teleop = last if last is not None and last.source == "teleop" else None
     return tick_telemetry(
         t=t,
         mode=loop.mode,
@@ -60,4 +62,6 @@ def build_telemetry(
         loop_hz=loop.rate_hz,
         missed=loop.missed,
         image_age_ms=None if inner is None else (loop.clock() - inner.t_capture) * 1e3,
+        clearance=None if loop.clearance is None else loop.clearance.at(state.q),
+        limits=teleop.reasons if loop.mode == "TELEOP" and teleop is not None else (),
     )

@@ -122,6 +122,14 @@ class Phantom:
             return [e.transformed(self.base_from_world) for e in out]
         return out
 
+    def tract(self, radius: float) -> Cylinder:
+        """The access tract through the brain, base frame: from outside the burr hole along
+        the trajectory to the foramen of Monro, ``radius`` wide (the sheath made it)."""
+        fm = self.foramen_of_monro
+        return Cylinder(
+            self.to_base(self.burr_hole.p0), self.to_base(0.5 * (fm.p0 + fm.p1)), radius
+        )
+
     def to_base(self, p_world: np.ndarray) -> np.ndarray:
         p = np.asarray(p_world, float)
         t = self.base_from_world

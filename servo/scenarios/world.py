@@ -14,12 +14,16 @@ from robot.meshes import (
     static_circle_board,
 )
 from robot.meshes.boards import CAIR_LETTERS_MM, CAIR_OFFSETS_MM, Board
+from robot.meshes.clearance import RobotClearance
+from robot.meshes.phantom import Ellipsoid
 from robot.params import (
     MM,  # metres per millimetre
     RobotParams,
 )
+from servo.config import AnatomyConfig
 from servo.render.renderer import Scene
 from servo.render.textures import TexturedPlane, board_texture
+from servo.safety import WallFixture
 from servo.scenarios.schema import Scenario
 
 
@@ -80,6 +84,31 @@ def path_duration(points: np.ndarray, speed: float) -> float:
     return float(np.linalg.norm(np.diff(points, axis=0), axis=1).sum() / speed)
 
 
+def cavities_of(scenario: Scenario) -> list[Ellipsoid]:
+    """The fluid-filled spaces around the robot, base frame (none: a bench board in air)."""
+    return default_phantom().cavities("base") if scenario.board == "pineal" else []
+
+
+def robot_clearance(scenario: Scenario, params: RobotParams) -> RobotClearance | None:
+    """The robot's distance to the walls in this scenario's anatomy (None: no anatomy): the
+    cavities and the tract the sheath made (as wide as the sheath)."""
+    cavities = cavities_of(scenario)
+    if not cavities:
+        return None
+    tract = default_phantom().tract(params.sheath.outer_radius)
+    return RobotClearance(params, cavities, [tract])
+
+
+def wall_fixture(
+    scenario: Scenario, params: RobotParams, anatomy: AnatomyConfig
+) -> WallFixture | None:
+    """The tip's virtual fixture at this scenario's walls (None: no anatomy)."""
+    clearance = robot_clearance(scenario, params)
+    if clearance is None:
+        return None
+    return WallFixture(clearance, anatomy.wall_margin_mm * MM, anatomy.wall_stop_mm * MM)
+
+
 @dataclass
 class World:
     """Everything outside the robot for one trial."""
@@ -94,8 +123,8 @@ class World:
     def build(cls, scenario: Scenario, params: RobotParams, letter: str | None = None) -> World:
         board = make_board(scenario, params)
         plane = board_texture(board)
-        cavities = default_phantom().cavities("base") if scenario.board == "pineal" else []
-        return cls(scenario, board, plane, Scene(planes=[plane], cavities=cavities), letter)
+        scene = Scene(planes=[plane], cavities=cavities_of(scenario))
+        return cls(scenario, board, plane, scene, letter)
 
     def update(self, t: float) -> None:
         """Move the board to where the guide has it at time t."""

@@ -1,0 +1,118 @@
+"""How far the robot is from the ventricle walls: signed distances to the fluid-filled spaces
+(the phantom's cavities, ellipsoids in the base frame), positive inside.
+
+For one ellipsoid with semi-axes a (in its own frame, point p) the nearest surface point is
+x_i = a_i^2 p_i / (a_i^2 + t), with t the root of F(t) = sum_i (a_i p_i / (a_i^2 + t))^2 - 1
+(the Lagrange condition of min |x - p| on the surface). F decreases monotonically for
+t > -min(a)^2, so the root is bracketed: in (-min(a)^2, 0] for a point inside, in
+[0, max(a) |p|] outside; bisection with a fixed number of steps solves it for every point at
+once (no per-point loop), to below a micrometre.
+
+The access tract the sheath made through the brain (a capped cylinder) is free space too.
+The union: a point inside several spaces is at least as far from the union's wall as the
+largest of its distances (that ball lies in one space): a lower bound, which is the safe
+side. A point outside all of them is in tissue, at minus its distance to the nearest one.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from robot import kinematics as K
+from robot.meshes.phantom import Cylinder, Ellipsoid
+from robot.meshes.robot_mesh import RobotMesh
+from robot.params import RobotParams
+
+BISECTIONS = 36  # the bracket (~1e-4 m^2 in t) halved 36 times: well below a micrometre
+_DEGENERATE_M = 1e-9  # a point exactly on a principal plane: nudged (the medial ridge)
+
+
+def _signed(p: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """Signed distances for points p (K, N, 3) in the frames of K ellipsoids with semi-axes
+    a (K, 1, 3): all K x N roots bisected together."""
+    p = np.where(np.abs(p) < _DEGENERATE_M, _DEGENERATE_M, p)
+    inside = ((p / a) ** 2).sum(-1) <= 1.0
+    a2 = a**2
+    lo = np.where(inside, -a2.min(-1) * (1 - 1e-12), 0.0)
+    hi = np.where(inside, 0.0, a.max(-1) * np.linalg.norm(p, axis=-1))
+    for _ in range(BISECTIONS):
+        t = 0.5 * (lo + hi)
+        f = ((a * p / (a2 + t[..., None])) ** 2).sum(-1) - 1.0
+        lo, hi = np.where(f > 0, t, lo), np.where(f > 0, hi, t)
+    x = a2 * p / (a2 + 0.5 * (lo + hi)[..., None])
+    d = np.linalg.norm(x - p, axis=-1)
+    return np.where(inside, d, -d)
+
+
+def _local(cavities: list[Ellipsoid], points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    pts = np.atleast_2d(np.asarray(points, float))
+    p = np.stack([(pts - e.centre) @ e.rotation for e in cavities])
+    a = np.stack([np.asarray(e.semi_axes, float) for e in cavities])[:, None, :]
+    return p, a
+
+
+def ellipsoid_distance(e: Ellipsoid, points: np.ndarray) -> np.ndarray:
+    """Signed distance [m] from points (N, 3) to the ellipsoid's surface, positive inside."""
+    return _signed(*_local([e], points))[0]
+
+
+def cylinder_distance(c: Cylinder, points: np.ndarray) -> np.ndarray:
+    """Signed distance [m] to a capped cylinder's surface, positive inside."""
+    pts = np.atleast_2d(np.asarray(points, float))
+    axis = c.p1 - c.p0
+    length = float(np.linalg.norm(axis))
+    along = (pts - c.p0) @ (axis / length)
+    radial = np.linalg.norm(pts - c.p0 - along[:, None] * (axis / length), axis=-1)
+    to_side, to_cap = c.radius - radial, np.minimum(along, length - along)
+    inside = np.minimum(to_side, to_cap)
+    outside = np.hypot(np.maximum(-to_side, 0.0), np.maximum(-to_cap, 0.0))
+    return np.where(inside > 0, inside, -outside)
+
+
+def union_distance(
+    cavities: list[Ellipsoid], points: np.ndarray, tracts: Sequence[Cylinder] = ()
+) -> np.ndarray:
+    """Signed distance [m] to the wall of the union of the cavities (and the access tracts),
+    positive inside (a lower bound there)."""
+    d = _signed(*_local(cavities, points)).max(axis=0)
+    for c in tracts:
+        d = np.maximum(d, cylinder_distance(c, points))
+    return d
+
+
+@dataclass(frozen=True)
+class ClearanceReading:
+    """Clearances [m] from the robot's surface to the nearest wall (negative: in tissue)."""
+
+    tip_m: float  # the inner endoscope's tip (the camera end)
+    body_m: float  # every ring of the bending segments and the tip, the smallest
+
+    @property
+    def smallest_m(self) -> float:
+        return min(self.tip_m, self.body_m)
+
+
+class RobotClearance:
+    """The robot's clearance from the walls at a configuration q (8,): the ring centres of
+    the bending segments and the tip housing, less their outer radii, against the cavities
+    and the access tract the sheath came in by."""
+
+    def __init__(
+        self, params: RobotParams, cavities: list[Ellipsoid], tracts: Sequence[Cylinder] = ()
+    ) -> None:
+        if not cavities:
+            raise ValueError("RobotClearance needs at least one cavity")
+        self.params, self.cavities, self.tracts = params, cavities, tuple(tracts)
+        self.mesh = RobotMesh(params, subdivisions=1)
+        r_s, r_e = params.sheath.outer_radius, params.endoscope.outer_radius
+        self._bodies = (("sheath", r_s), ("endoscope", r_e), ("tip_housing", r_e))
+
+    def at(self, q: np.ndarray) -> ClearanceReading:
+        frames = self.mesh.ring_frames_phi(K.configuration(np.asarray(q, float), self.params))
+        points = np.vstack([frames[b][:, :3, 3] for b, _ in self._bodies])
+        radii = np.concatenate([np.full(len(frames[b]), r) for b, r in self._bodies])
+        d = union_distance(self.cavities, points, self.tracts) - radii
+        return ClearanceReading(tip_m=float(d[-1]), body_m=float(d.min()))
