@@ -117,3 +117,10 @@ def test_no_anatomy_no_fixture(params: RobotParams) -> None:
     loop = build_console(params, load_scenario("static"), clock=SimClock()).loop
     assert cavities_of(load_scenario("static")) == [] and loop.clearance is None
     assert loop.safety.wall is None
+
+
+def test_the_tip_turns_amber_inside_the_margin_and_red_at_the_stop() -> None:
+    from app.console.scene3d import AT_WALL, CLEAR, NEAR_WALL, proximity_colour
+
+    shown = [proximity_colour(d, 0.5, 2.0) for d in (3.0, 2.0, 1.0, 0.5, -1.0)]
+    assert shown == [CLEAR, CLEAR, NEAR_WALL, AT_WALL, AT_WALL]

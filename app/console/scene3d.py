@@ -45,10 +45,19 @@ ROBOT_COLOURS = {
     "rigid_tube": (200, 205, 215),
     "sheath": (0, 170, 255),  # the outer, proximal bending segment
     "endoscope": (255, 170, 0),  # the inner, distal segment
-    "tip_housing": (245, 245, 245),
+    "tip_housing": (245, 245, 245),  # its proximity colour when near a wall: below
     "inner_camera": (30, 30, 30),
     "sheath_camera": (30, 30, 30),
 }
+
+
+CLEAR, NEAR_WALL, AT_WALL = (245, 245, 245), (255, 190, 0), (255, 40, 40)
+
+
+def proximity_colour(tip_mm: float, stop_mm: float, margin_mm: float) -> tuple[int, int, int]:
+    """The tip housing's colour by its clearance to the ventricle wall: white when clear,
+    amber inside the fixture's margin (motion toward the wall slowed), red at the stop."""
+    return CLEAR if tip_mm >= margin_mm else NEAR_WALL if tip_mm > stop_mm else AT_WALL
 
 
 def _wxyz(rot: np.ndarray) -> np.ndarray:
@@ -83,6 +92,9 @@ class Scene3D:
         self.replay_source: Callable[[], Replay | None] = lambda: None
         self.shown_q: np.ndarray | None = None  # the actuators the robot mesh shows
         self.images_on: Callable[[], bool] = lambda: True  # camera images on the frustums
+        # (stop, margin) [mm] of the wall fixture: the tip's proximity colour (None: none)
+        self.wall_bounds_mm: tuple[float, float] | None = None
+        self._tip_colour = ROBOT_COLOURS["tip_housing"]
         self._stop = threading.Event()
         self._sent: dict[str, np.ndarray] = {}  # per body: the bone poses last sent
         self._build()
@@ -193,6 +205,7 @@ class Scene3D:
                 for i in self._moved(body, quats, f[:, :3, 3]):  # a still robot costs nothing
                     handle.bones[i].wxyz = quats[i]
                     handle.bones[i].position = f[i, :3, 3]
+            self._show_proximity(snap.telemetry.get("wall_mm"))
             path = snap.telemetry.get("predicted_tip")
             if path and len(path) >= 2:
                 if self.predicted is None:
@@ -216,6 +229,14 @@ class Scene3D:
                         np.frombuffer(jpeg, np.uint8), cv2.IMREAD_REDUCED_COLOR_4
                     )  # decoded at 1/4 size
                     fr.image = img[..., ::-1]
+
+    def _show_proximity(self, wall_mm: list[float] | None) -> None:
+        colour = ROBOT_COLOURS["tip_housing"]
+        if wall_mm is not None and self.wall_bounds_mm is not None:
+            colour = proximity_colour(wall_mm[0], *self.wall_bounds_mm)
+        if colour != self._tip_colour:  # sent only on a change
+            self.bones["tip_housing"][0].color = colour
+            self._tip_colour = colour
 
     def _moved(self, body: str, quats: np.ndarray, positions: np.ndarray) -> np.ndarray:
         """Indices of the bones of ``body`` that moved since they were last sent (all bones

@@ -44,6 +44,8 @@ def run_web(args: argparse.Namespace) -> int:
         link, params, World.build(scenario, params), config.scene, "127.0.0.1", args.viser_port
     )
     scene.replay_source = replays.active_replay
+    anatomy = config.servo.anatomy
+    scene.wall_bounds_mm = (anatomy.wall_stop_mm, anatomy.wall_margin_mm)
     token = args.token or os.environ.get(TOKEN_ENV) or make_token(config.access.token_bytes)
     origins = default_origins(args.host, args.port) | set(args.allow_origin)
     app = create_app(
