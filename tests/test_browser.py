@@ -370,3 +370,23 @@ def test_the_scene_shows_the_robot_in_view_at_both_screen_sizes(tmp_path) -> Non
         page.mouse.click(box["x"] + x * zoom, box["y"] + y * zoom)
         assert wait_for(lambda: sheath_px(60) > 3 * overview, 60, poll=1.0), overview
         browser.close()
+
+
+def test_insertion_into_the_wall_is_stopped_and_the_page_says_so(page) -> None:
+    """Holding Shift+W (insertion) in the biopsy phantom: the status table's distance to the
+    wall turns red with the fixture's reason, and the robot stays out of the tissue."""
+    console = build_console(load(), load_scenario("biopsy"))
+    with serving(console.loop) as url:
+        page.goto(url)
+        _has_control(page)
+        page.keyboard.down("Shift")
+        page.keyboard.down("w")
+        try:
+            page.wait_for_selector("#status tr.alarm", timeout=20_000)
+            row = page.inner_text("#status tr.alarm")
+            assert "distance to wall" in row and "IN TISSUE" not in row
+            assert "tip at the ventricle wall" in page.inner_text("#status")
+        finally:
+            page.keyboard.up("w")
+            page.keyboard.up("Shift")
+        assert _telemetry(console.loop)["wall_mm"][0] > 0.4

@@ -122,6 +122,13 @@ function wallText(wall) {
   return tip < 0 ? `IN TISSUE (${(-tip).toFixed(1)} mm)` : `${tip.toFixed(1)} mm (tip)`;
 }
 
+// red at the wall (the fixture stops motion toward it), amber while it slows it
+function wallClass(t) {
+  const active = t.active || [];
+  if ((t.wall_mm && t.wall_mm[0] < 0) || active.includes("tip at the ventricle wall")) return "alarm";
+  return active.includes("slowed near the ventricle wall") ? "warn" : "";
+}
+
 function renderStatus() {
   const t = state.tel;
   const mode = state.controllerDown ? "CONTROLLER DOWN" : t.mode;
@@ -133,12 +140,12 @@ function renderStatus() {
     ["loop rate", `${fmt(t.loop_hz)} Hz (missed ${t.missed})`],
     ["solve time", `${fmt(t.solve_ms, 2)} ms (${t.status || "-"})`],
     ["image latency", `${fmt(t.image_age_ms)} ms`],
-    ["distance to wall", wallText(t.wall_mm)],
+    ["distance to wall", wallText(t.wall_mm), wallClass(t)],
     ["active constraints", (t.active || []).join(", ") || "-"],
     ["illumination", fmt(t.aux.illumination, 2)],
     ["irrigation / suction", `${t.aux.irrigation ? "on" : "off"} / ${t.aux.suction ? "on" : "off"}`],
   ];
-  setIfChanged($("status"), "innerHTML", rows.map(([k, v]) => `<tr><td>${esc(k)}</td><td>${esc(v)}</td></tr>`).join(""));
+  setIfChanged($("status"), "innerHTML", rows.map(([k, v, cls]) => `<tr class="${cls || ""}"><td>${esc(k)}</td><td>${esc(v)}</td></tr>`).join(""));
   renderEvents(t);
   drawPlot(t.errors || []);
 }
