@@ -144,3 +144,17 @@ def test_simulated_driver_is_a_robot_driver(params: RobotParams, plant_config: P
     with pytest.raises(ValueError):
         drv.command(np.array([np.inf] * 8))
     assert drv.health().ok
+
+
+def test_a_cable_offset_bias_scales_every_rho(params: RobotParams, plant_config: PlantConfig):
+    """A systematic rho error (the scenario's plant bias) on top of a zero spread: every
+    cable's rho is the nominal one times 1 + bias, for any seed."""
+    from robot.plant.truth import draw_truth
+
+    over = {"geometry_errors": {"cable_offset_pct": 0.0, "cable_offset_bias_pct": 10.0}}
+    for seed in (0, 7):
+        truth = draw_truth(params, plant_config.with_overrides({**over, "seed": seed}))
+        assert truth.sheath.rho == pytest.approx(np.full(3, 1.1 * params.sheath.cable_offset))
+        assert truth.endoscope.rho == pytest.approx(
+            np.full(3, 1.1 * params.endoscope.cable_offset)
+        )

@@ -56,6 +56,7 @@ class Mechanics(_S):
 class GeometryErrors(_S):
     enabled: bool
     cable_offset_pct: Annotated[float, Field(ge=0, le=30, allow_inf_nan=False)]
+    cable_offset_bias_pct: Annotated[float, Field(ge=-30, le=30, allow_inf_nan=False)]
     length_mm: Annotated[float, Field(ge=0, le=5, allow_inf_nan=False)]
     cable_angle_deg: Annotated[float, Field(ge=0, le=30, allow_inf_nan=False)]
     inner_roll_deg: Annotated[float, Field(ge=0, le=45, allow_inf_nan=False)]

@@ -45,7 +45,10 @@ def draw_truth(params: RobotParams, cfg: PlantConfig) -> PlantTruth:
     def segment(
         rho: float, n: int, ei_nmm2: float, max_curv: float, extra_bearing: float
     ) -> SegmentModel:
-        rho_true = rho * (1.0 + u(ge.cable_offset_pct / 100.0, 3))
+        # a systematic error (every cable of every robot, e.g. a wrong rho in the datasheet:
+        # the curvature per unit of cable pull scales by 1 / (1 + bias)) plus the spread
+        bias = ge.cable_offset_bias_pct / 100.0 if ge.enabled else 0.0
+        rho_true = rho * (1.0 + bias + u(ge.cable_offset_pct / 100.0, 3))
         bearing = CABLE_BEARINGS_RAD + u(ge.cable_angle_deg * DEG, 3) + extra_bearing
         spread = rng.uniform(-1.0, 1.0, n) * mech.stiffness_spread_pct / 100.0
         weight = 1.0 + (spread if mech.stiffness_spread_enabled else 0.0 * spread)
