@@ -155,6 +155,4 @@ def test_a_cable_offset_bias_scales_every_rho(params: RobotParams, plant_config:
     for seed in (0, 7):
         truth = draw_truth(params, plant_config.with_overrides({**over, "seed": seed}))
         assert truth.sheath.rho == pytest.approx(np.full(3, 1.1 * params.sheath.cable_offset))
-        assert truth.endoscope.rho == pytest.approx(
-            np.full(3, 1.1 * params.endoscope.cable_offset)
-        )
+        assert truth.endoscope.rho == pytest.approx(np.full(3, 1.1 * params.endoscope.cable_offset))
