@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -57,7 +58,8 @@ class CalibrationResult:
         return float(np.mean(list(self.per_image_px.values())))
 
 
-def calibrate(images: list[Path], board: BoardSpec, name: str = "camera") -> CalibrationResult:
+def calibrate(images: Iterable[Path], board: BoardSpec, name: str = "camera") -> CalibrationResult:
+    """``images``: any iterable of paths, read once in order (e.g. wrapped in a progress bar)."""
     obj, img_pts, used, skipped = [], [], [], []
     size: tuple[int, int] | None = None
     for path in images:

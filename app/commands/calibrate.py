@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
+
+from tqdm import tqdm
 
 from servo.calibration import BoardSpec, calibrate
 from servo.camera.rosyaml import save_camera
@@ -19,7 +22,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    result = calibrate(args.images, BoardSpec.parse(args.board), args.name)
+    # a progress bar on stderr while the corners are searched (on a terminal only)
+    images = tqdm(args.images, desc="calibrate", unit="image", file=sys.stderr, disable=None)
+    result = calibrate(images, BoardSpec.parse(args.board), args.name)
     for path, err in result.per_image_px.items():
         print(f"  {path}: {err:.3f} px")
     for s in result.skipped:

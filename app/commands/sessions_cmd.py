@@ -6,8 +6,11 @@ import argparse
 import base64
 import csv
 import json
+import sys
 from pathlib import Path
 from typing import Any
+
+from tqdm import tqdm
 
 from sessions.library import DEFAULT_DIR, SessionLibrary
 from sessions.reader import SessionError, info, iter_messages, recover, verify
@@ -113,7 +116,11 @@ def _export(args: argparse.Namespace) -> int:
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     rows: dict[str, list[dict[str, Any]]] = {}
-    for topic, ns, data in iter_messages(args.file):
+    # a progress bar on stderr (on a terminal only): a long session holds ~100k messages
+    messages = tqdm(
+        iter_messages(args.file), desc="export", unit="msg", file=sys.stderr, disable=None
+    )
+    for topic, ns, data in messages:
         msg = json.loads(data)
         name = topic.strip("/").replace("/", "_")
         if topic.endswith(IMAGE_SUFFIX):
