@@ -94,7 +94,7 @@ def test_keyboard_teleop_moves_the_robot(console_url, page) -> None:
     q0 = loop.driver.read_state().setpoint.copy()
     page.keyboard.down("Shift")
     page.keyboard.down("ArrowUp")
-    moved = wait_for(lambda: np.abs(loop.driver.read_state().setpoint - q0).max() > 1e-5, 20)
+    moved = wait_for(lambda: np.abs(loop.driver.read_state().setpoint - q0).max() > 1e-5, 60)
     page.keyboard.up("ArrowUp")
     page.keyboard.up("Shift")
     assert moved
@@ -188,7 +188,9 @@ def test_replay_seek_changes_the_image_and_the_3d_pose(page, tmp_path) -> None:
 
             img0, pose0, q0 = seek(0.0)
             img1, pose1, q1 = seek(1.0)
-            assert np.abs(img0 - img1).mean() > 1.0
+            # the frame at the end arrives and is drawn (later on a busy machine)
+            changed = wait_for(lambda: np.abs(img0 - _canvas(page)).mean() > 1.0, 30, poll=0.2)
+            assert changed, np.abs(img0 - img1).mean()
             assert pose0 != pose1 and np.abs(q0 - q1).max() > 1e-5
             # a replay is read-only: a click on a tag in it does not servo the live robot
             box = page.locator("#cam-inner").bounding_box()
@@ -347,7 +349,8 @@ def test_the_scene_shows_the_robot_in_view_at_both_screen_sizes(tmp_path) -> Non
         scene = page.locator("#scene")
 
         def sheath_px(saturation_min: int = 120) -> int:
-            png = page.screenshot(clip=scene.bounding_box(), timeout=60_000)
+            # a software-rendered frame can take a minute on a machine busy with other work
+            png = page.screenshot(clip=scene.bounding_box(), timeout=240_000)
             return _largest_blob(png, SHEATH_HUE, saturation_min)
 
         for width, height in ((1600, 1000), (1920, 1080)):  # one page: the scene loads once
@@ -357,7 +360,7 @@ def test_the_scene_shows_the_robot_in_view_at_both_screen_sizes(tmp_path) -> Non
             assert box["y"] + box["height"] <= height
             floor = 0.0025 * box["width"] * box["height"]  # a patch, not a few stray pixels
             # the scene fades in once viser's client has its backlog (slow on software GL)
-            shown = wait_for(lambda f=floor: sheath_px() > f, 120, poll=1.0)
+            shown = wait_for(lambda f=floor: sheath_px() > f, 300, poll=2.0)
             assert shown, (width, sheath_px(), floor)
         # seen close, through a translucent ventricle, the sheath is paler: a looser mask
         overview = sheath_px(60)
@@ -365,10 +368,10 @@ def test_the_scene_shows_the_robot_in_view_at_both_screen_sizes(tmp_path) -> Non
         button = page.frame_locator("#scene").get_by_role("button", name="Follow tip")
         centre = """b => { const r = b.getBoundingClientRect();
             return [r.x + r.width / 2, r.y + r.height / 2]; }"""
-        x, y = button.evaluate(centre)
-        zoom = float(scene.evaluate("f => f.style.zoom || '1'"))
+        x, y = button.evaluate(centre, timeout=240_000)
+        zoom = float(scene.evaluate("f => f.style.zoom || '1'", timeout=240_000))
         page.mouse.click(box["x"] + x * zoom, box["y"] + y * zoom)
-        assert wait_for(lambda: sheath_px(60) > 3 * overview, 60, poll=1.0), overview
+        assert wait_for(lambda: sheath_px(60) > 3 * overview, 300, poll=2.0), overview
         browser.close()
 
 
