@@ -36,8 +36,11 @@ class SafeCommand:
 class WallFixture:
     """A virtual fixture at the ventricle walls for the inner endoscope's tip: a step that
     brings the tip closer than ``margin_m`` is scaled down in proportion to what is left
-    above ``stop_m``, and one that would bring it closer than ``stop_m`` is not taken. Steps
-    away from the wall are free, so the operator can always back out."""
+    above ``stop_m``, and one that would cross ``stop_m`` is cut where it meets it. Steps
+    away from the wall are free, and so is a pure withdrawal (insertion and extension only
+    decreasing, no cable moving): the tip then retreats along the track the body came in by,
+    which may be narrower than the margin (the foramen of Monro leaves the endoscope ~1.4 mm),
+    so the operator can always back out."""
 
     clearance: RobotClearance
     margin_m: float

@@ -19,7 +19,7 @@ from robot.driver import RobotState
 from servo.camera.sources import Frame
 from servo.config import ServoConfig
 from servo.safety import WALL_STOP, CommandRecord
-from servo.scenarios.world import wall_fixture
+from servo.scenarios.world import robot_clearance, wall_fixture
 from servo.visual_servo import ServoStep, VisualServo
 from servo.watchdogs import ServoWatchdogs
 
@@ -37,7 +37,8 @@ class ServoTick:
         self.servo = servo
         self.period_s = config.period_s
         # the servo's commands meet the same virtual fixture at the walls as the operator's
-        servo.safety.wall = wall_fixture(servo.scenario, servo.params, config.anatomy)
+        clearance = robot_clearance(servo.scenario, servo.params)
+        servo.safety.wall = wall_fixture(clearance, config.anatomy)
         self.watchdogs = ServoWatchdogs.from_config(config.watchdogs, self.period_s)
 
     def start(self) -> None:

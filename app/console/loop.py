@@ -88,7 +88,7 @@ class ControlLoop:
         self.clearance = robot_clearance(scenario, params)
         # teleoperation's virtual fixture at the walls (the servo tick sets the servo's own)
         self.safety = SafetyLayer(
-            params, wall=wall_fixture(scenario, params, self.config.servo.anatomy)
+            params, wall=wall_fixture(self.clearance, self.config.servo.anatomy)
         )
         self.watchdogs = Watchdogs.from_config(self.config.watchdogs)
         self.handler = CommandHandler(self)

@@ -99,11 +99,8 @@ def robot_clearance(scenario: Scenario, params: RobotParams) -> RobotClearance |
     return RobotClearance(params, cavities, [tract])
 
 
-def wall_fixture(
-    scenario: Scenario, params: RobotParams, anatomy: AnatomyConfig
-) -> WallFixture | None:
-    """The tip's virtual fixture at this scenario's walls (None: no anatomy)."""
-    clearance = robot_clearance(scenario, params)
+def wall_fixture(clearance: RobotClearance | None, anatomy: AnatomyConfig) -> WallFixture | None:
+    """The tip's virtual fixture at the walls ``clearance`` measures (None: no anatomy)."""
     if clearance is None:
         return None
     return WallFixture(clearance, anatomy.wall_margin_mm * MM, anatomy.wall_stop_mm * MM)
