@@ -51,7 +51,7 @@ ROBOT_COLOURS = {
 }
 
 
-CLEAR, NEAR_WALL, AT_WALL = (245, 245, 245), (255, 190, 0), (255, 40, 40)
+CLEAR, NEAR_WALL, AT_WALL = ROBOT_COLOURS["tip_housing"], (255, 190, 0), (255, 40, 40)
 
 
 def proximity_colour(tip_mm: float, stop_mm: float, margin_mm: float) -> tuple[int, int, int]:
@@ -94,7 +94,7 @@ class Scene3D:
         self.images_on: Callable[[], bool] = lambda: True  # camera images on the frustums
         # (stop, margin) [mm] of the wall fixture: the tip's proximity colour (None: none)
         self.wall_bounds_mm: tuple[float, float] | None = None
-        self._tip_colour = ROBOT_COLOURS["tip_housing"]
+        self._tip_colour = CLEAR
         self._stop = threading.Event()
         self._sent: dict[str, np.ndarray] = {}  # per body: the bone poses last sent
         self._build()
@@ -142,7 +142,6 @@ class Scene3D:
         self.bones = {}
         topo = self.mesh.topologies
         frames = self._frames()
-        colours = ROBOT_COLOURS
         for body, t in topo.items():
             rest = frames[body]
             weights = np.zeros((t.n_vertices, t.rings))
@@ -154,7 +153,7 @@ class Scene3D:
                 bone_wxyzs=np.array([_wxyz(f[:3, :3]) for f in rest]),
                 bone_positions=rest[:, :3, 3],
                 skin_weights=weights,
-                color=colours[body],
+                color=ROBOT_COLOURS[body],
             )
             self.bones[body] = (handle, rest)
         self.predicted = None  # the MPC's planned camera path, drawn when servoing
@@ -231,7 +230,7 @@ class Scene3D:
                     fr.image = img[..., ::-1]
 
     def _show_proximity(self, wall_mm: list[float] | None) -> None:
-        colour = ROBOT_COLOURS["tip_housing"]
+        colour = CLEAR
         if wall_mm is not None and self.wall_bounds_mm is not None:
             colour = proximity_colour(wall_mm[0], *self.wall_bounds_mm)
         if colour != self._tip_colour:  # sent only on a change
