@@ -125,7 +125,7 @@ class SafetyLayer:
         step = self.params.qdot_max * self.rate_scale * max(dt, 0.0)
         delta = q - q_now
         over = np.abs(delta) / np.maximum(step, 1e-15)
-        if over.max() > 1.0:
+        if over.max() > 1.0 + 1e-9:  # a step of exactly the limit (rounding) is within it
             reasons.append("rate limit")
             limited |= over > 1.0
             q = q_now + delta / over.max()

@@ -173,7 +173,7 @@ class TelemetryMsg(_Model):
     built in one place (sessions/telemetry.py) for the live loop and the bench recording."""
 
     t: float  # the loop's time since it started [s]
-    mode: Literal["HOLD", "TELEOP", "SERVO", "ESTOP"]
+    mode: Literal["HOLD", "TELEOP", "SERVO", "RETRACT", "ESTOP"]
     q: Vec  # measured actuators [m]
     desired: Vec  # the desired point [px]
     path: list[Vec] | None  # a drawn path [px], if any

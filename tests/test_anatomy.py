@@ -124,3 +124,115 @@ def test_the_tip_turns_amber_inside_the_margin_and_red_at_the_stop() -> None:
 
     shown = [proximity_colour(d, 0.5, 2.0) for d in (3.0, 2.0, 1.0, 0.5, -1.0)]
     assert shown == [CLEAR, CLEAR, NEAR_WALL, AT_WALL, AT_WALL]
+
+
+def _biopsy_loop(params: RobotParams, overrides: str | None = None, tmp_path=None):
+    from app.console.config import load_console_config
+
+    config = None
+    if overrides is not None:
+        path = tmp_path / "console.toml"
+        path.write_text(overrides)
+        config = load_console_config(path)
+    return build_console(params, load_scenario("biopsy"), config=config, clock=SimClock()).loop
+
+
+def _run(loop, n: int, **move: float) -> dict:
+    """n ticks; with ``move``, full-speed teleop input held each tick."""
+    for _ in range(n):
+        if move:
+            msg = {"type": "teleop", "deadman": True, "speed": 1.0, **move}
+            loop.submit(parse_command(msg))
+        loop.clock.advance(loop.dt)
+        loop.tick()
+    return loop.snapshot().telemetry
+
+
+def _retract(loop, bound_ticks: int = 600) -> tuple[dict, list[float]]:
+    """Press "retract to safe" and tick until it ends; the true tip's clearances on the way."""
+    loop.submit(parse_command({"type": "retract"}))
+    tel, true_tip = _run(loop, 1), []
+    assert loop.mode == "RETRACT", [e.text for e in loop.audit.entries()][-3:]
+    for _ in range(bound_ticks):
+        tel = _run(loop, 1)
+        true_tip.append(_tip_in_cavities(loop))
+        if loop.mode != "RETRACT":
+            break
+    return tel, true_tip
+
+
+def test_retract_to_safe_retraces_the_way_in_until_the_tip_is_clear(params, tmp_path) -> None:
+    """The view swung toward one wall, then insertion held into another: "retract to safe"
+    backs out along the robot's own trail until the tip is retract_clear_mm from the walls
+    (above the margin), staying in the fluid, and holds. The biopsy's third ventricle leaves
+    the tip at most ~1.6 mm, so this test narrows the margins to what that anatomy allows
+    (with the default 2 mm margin nothing there is "clear": the next test)."""
+    loop = _biopsy_loop(
+        params,
+        "[servo.anatomy]\nwall_margin_mm = 1.0\nwall_stop_mm = 0.4\nretract_clear_mm = 1.3\n",
+        tmp_path,
+    )
+    anatomy = loop.config.servo.anatomy
+    _run(loop, 90, y=1.0)
+    tel = _run(loop, 300, insertion=1.0)
+    assert tel["wall_mm"][0] < anatomy.wall_margin_mm and WALL_STOP in tel["active"]
+    tel, true_tip = _retract(loop)
+    assert loop.mode == "HOLD" and min(true_tip) > 0
+    setpoint = loop.driver.read_state().setpoint
+    assert loop.clearance.at(setpoint).tip_m >= anatomy.retract_clear_mm * MM - 1e-9
+    tel = _run(loop, round(0.5 / loop.dt))  # the plant settles: the measured tip is clear too
+    assert tel["wall_mm"][0] > anatomy.wall_margin_mm
+    texts = [e.text for e in loop.audit.entries()]
+    assert any("RETRACT -> HOLD: retract to safe done: tip" in t for t in texts)
+    assert not any("could not clear" in t for t in texts)
+
+
+def test_retract_that_cannot_clear_the_margin_ends_where_the_trail_began(params) -> None:
+    """Default margins: nowhere on the way in was the tip 2.5 mm clear, so the retraction
+    retraces the whole trail to the start pose and raises an alarm that says so."""
+    loop = _biopsy_loop(params)
+    q_start = loop.driver.read_state().setpoint.copy()
+    _run(loop, 150, insertion=1.0)
+    _, true_tip = _retract(loop)
+    assert loop.mode == "HOLD" and min(true_tip) > 0
+    setpoint = loop.driver.read_state().setpoint
+    spacing = loop.config.servo.anatomy.trail_spacing_mm * MM
+    assert np.abs(setpoint - q_start).max() <= spacing
+    alarms = [e.text for e in loop.audit.entries() if e.kind == "alarm"]
+    assert alarms and "could not clear the wall: back where the trail began" in alarms[-1]
+
+
+def test_stick_motion_takes_over_from_a_retraction_and_estop_stops_it(params) -> None:
+    loop = _biopsy_loop(params)
+    _run(loop, 60, insertion=1.0)
+    loop.submit(parse_command({"type": "retract"}))
+    _run(loop, 2)
+    assert loop.mode == "RETRACT"
+    _run(loop, 1, x=0.5)
+    assert loop.mode == "TELEOP" and loop.state.retraction is None
+    loop.submit(parse_command({"type": "retract"}))
+    _run(loop, 2)
+    loop.submit(parse_command({"type": "estop"}))
+    _run(loop, 1)  # E-STOP holds where the robot is
+    q = loop.driver.read_state().setpoint.copy()
+    _run(loop, 10)
+    assert loop.mode == "ESTOP" and np.array_equal(loop.driver.read_state().setpoint, q)
+
+
+def test_retract_needs_an_anatomy(params) -> None:
+    loop = build_console(params, load_scenario("static"), clock=SimClock()).loop
+    loop.submit(parse_command({"type": "retract"}))
+    _run(loop, 2)
+    assert loop.mode == "HOLD"
+    assert "no anatomy" in [e.text for e in loop.audit.entries() if e.kind == "refused"][-1]
+
+
+def test_the_trail_is_thinned_and_bounded() -> None:
+    from servo.retract import RetractTrail
+
+    trail = RetractTrail(spacing_m=0.99e-4, capacity=5)
+    for k in range(100):  # 10 um steps: one point per 0.1 mm
+        trail.offer(np.full(8, k * 1e-5))
+    assert len(trail) == 5 and trail.newest(1)[0] == pytest.approx(np.full(8, 9e-4))
+    trail.drop_newest(10)  # where the trail begins is kept
+    assert len(trail) == 1 and trail.newest(3)[0] == pytest.approx(np.full(8, 5e-4))

@@ -9,10 +9,15 @@ import pytest
 from helpers import wait_for
 
 from app.console.factory import build_console
-from app.console.harness import CHROMIUM_ARGS, chromium_path, serving
+from app.console.harness import CHROMIUM_ARGS, PAGE_TIMEOUT_MS, chromium_path, serving
 from app.console.messages import parse_command
 from robot.params import load
 from servo.scenarios.schema import load_scenario
+
+
+# a wait for what the page makes happen (its input reaching the loop, its drawing): bounded
+# like any Playwright action (PAGE_TIMEOUT_MS), since a starved page is slow, not wrong
+PAGE_WAIT_S = PAGE_TIMEOUT_MS / 1000
 
 
 @pytest.fixture()
@@ -29,6 +34,7 @@ def page():
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=chromium_path(), args=CHROMIUM_ARGS)
         pg = browser.new_page(viewport={"width": 1400, "height": 1000})
+        pg.set_default_timeout(PAGE_TIMEOUT_MS)
         yield pg
         browser.close()
 
@@ -56,11 +62,13 @@ def test_page_loads_and_the_image_changes(console_url, page) -> None:
     url, _ = console_url
     page.goto(url)
     page.wait_for_function("document.getElementById('conn').textContent === 'connected'")
-    assert wait_for(lambda: _canvas(page).max() > 0, 10)
+    assert wait_for(lambda: _canvas(page).max() > 0, PAGE_WAIT_S)
     a = _canvas(page)
     shown = page.evaluate("state.frames")  # two more frames, however long a busy machine takes
-    page.wait_for_function(f"state.frames >= {shown + 2}", timeout=60_000)
-    assert wait_for(lambda: np.abs(_canvas(page) - a).mean() > 0.0, 10)  # live (noise at least)
+    page.wait_for_function(f"state.frames >= {shown + 2}")
+    assert wait_for(
+        lambda: np.abs(_canvas(page) - a).mean() > 0.0, PAGE_WAIT_S
+    )  # live (noise at least)
     assert page.inner_text("#mode") == "HOLD"
 
 
@@ -73,10 +81,10 @@ def test_click_on_a_tag_servos_it_then_estop_latches(console_url, page) -> None:
     box = page.locator("#cam-inner").bounding_box()
     scale = box["width"] / 710
     page.mouse.click(box["x"] + tag["centre"][0] * scale, box["y"] + tag["centre"][1] * scale)
-    assert wait_for(lambda: loop.mode == "SERVO", 5), _telemetry(loop)["events"]
-    assert wait_for(lambda: (_telemetry(loop).get("error_px") or 1e9) < 30.0, 15)
+    assert wait_for(lambda: loop.mode == "SERVO", PAGE_WAIT_S), _telemetry(loop)["events"]
+    assert wait_for(lambda: (_telemetry(loop).get("error_px") or 1e9) < 30.0, PAGE_WAIT_S)
     page.keyboard.press(" ")  # the E-STOP key
-    assert wait_for(lambda: loop.mode == "ESTOP", 3)
+    assert wait_for(lambda: loop.mode == "ESTOP", PAGE_WAIT_S)
     q = loop.driver.read_state().setpoint.copy()
     time.sleep(0.5)
     assert np.array_equal(loop.driver.read_state().setpoint, q)  # no motion
@@ -94,7 +102,9 @@ def test_keyboard_teleop_moves_the_robot(console_url, page) -> None:
     q0 = loop.driver.read_state().setpoint.copy()
     page.keyboard.down("Shift")
     page.keyboard.down("ArrowUp")
-    moved = wait_for(lambda: np.abs(loop.driver.read_state().setpoint - q0).max() > 1e-5, 60)
+    moved = wait_for(
+        lambda: np.abs(loop.driver.read_state().setpoint - q0).max() > 1e-5, PAGE_WAIT_S
+    )
     page.keyboard.up("ArrowUp")
     page.keyboard.up("Shift")
     assert moved
@@ -132,8 +142,10 @@ def test_gamepad_without_deadman_moves_nothing(console_url, page) -> None:
     assert loop.mode == "HOLD"
     assert np.array_equal(loop.driver.read_state().setpoint, q0)
     page.evaluate("window.__pad.buttons[0] = { pressed: true, value: 1 }")  # deadman held
-    assert wait_for(lambda: loop.mode == "TELEOP", 3)
-    assert wait_for(lambda: np.abs(loop.driver.read_state().setpoint - q0).max() > 1e-5, 3)
+    assert wait_for(lambda: loop.mode == "TELEOP", PAGE_WAIT_S)
+    assert wait_for(
+        lambda: np.abs(loop.driver.read_state().setpoint - q0).max() > 1e-5, PAGE_WAIT_S
+    )
 
 
 def test_replay_seek_changes_the_image_and_the_3d_pose(page, tmp_path) -> None:
@@ -161,7 +173,7 @@ def test_replay_seek_changes_the_image_and_the_3d_pose(page, tmp_path) -> None:
             time.sleep(2.5)  # the robot servos: the image and the pose change
             recording.stop()
             loop.submit(parse_command({"type": "hold"}))
-            assert wait_for(lambda: loop.mode == "HOLD", 3)
+            assert wait_for(lambda: loop.mode == "HOLD", PAGE_WAIT_S)
             page.goto(url)
             page.click("#sessions-panel summary")  # a folded panel
             page.click("#sessions-refresh")
@@ -189,7 +201,9 @@ def test_replay_seek_changes_the_image_and_the_3d_pose(page, tmp_path) -> None:
             img0, pose0, q0 = seek(0.0)
             img1, pose1, q1 = seek(1.0)
             # the frame at the end arrives and is drawn (later on a busy machine)
-            changed = wait_for(lambda: np.abs(img0 - _canvas(page)).mean() > 1.0, 30, poll=0.2)
+            changed = wait_for(
+                lambda: np.abs(img0 - _canvas(page)).mean() > 1.0, PAGE_WAIT_S, poll=0.2
+            )
             assert changed, np.abs(img0 - img1).mean()
             assert pose0 != pose1 and np.abs(q0 - q1).max() > 1e-5
             # a replay is read-only: a click on a tag in it does not servo the live robot
@@ -255,7 +269,9 @@ def test_gamepad_mapping_is_learned_calibrated_and_kept_per_device(console_url, 
     time.sleep(1.0)  # deadman held, stick at rest: nothing moves
     assert np.array_equal(loop.driver.read_state().setpoint, q0)
     page.evaluate("window.__pad.axes[4] = 0.9")  # now push up: the robot moves
-    assert wait_for(lambda: np.abs(loop.driver.read_state().setpoint - q0).max() > 1e-5, 3)
+    assert wait_for(
+        lambda: np.abs(loop.driver.read_state().setpoint - q0).max() > 1e-5, PAGE_WAIT_S
+    )
     page.evaluate("window.__pad.axes[4] = 0; window.__pad.buttons[7] = {pressed: false, value: 0}")
     # the mapping belongs to this device: a reload brings it back
     page.reload()
@@ -273,10 +289,10 @@ def test_right_click_sets_the_desired_point(console_url, page) -> None:
     box = page.locator("#cam-inner").bounding_box()
     scale = 710 / box["width"]  # canvas pixels per CSS pixel
     page.mouse.click(box["x"] + 200 / scale, box["y"] + 300 / scale, button="right")
-    assert wait_for(lambda: np.allclose(loop.state.desired_px, [200, 300], atol=2), 3)
+    assert wait_for(lambda: np.allclose(loop.state.desired_px, [200, 300], atol=2), PAGE_WAIT_S)
     assert loop.mode == "HOLD"  # a right-click starts nothing
     page.click("#desired-centre")
-    assert wait_for(lambda: np.allclose(loop.state.desired_px, loop.model.centre), 3)
+    assert wait_for(lambda: np.allclose(loop.state.desired_px, loop.model.centre), PAGE_WAIT_S)
 
 
 def test_perf_serve_runs_end_to_end_for_a_moment() -> None:
@@ -345,6 +361,7 @@ def test_the_scene_shows_the_robot_in_view_at_both_screen_sizes(tmp_path) -> Non
     with serve_process(*scene_args) as (_, url), sync_playwright() as p:
         browser = p.chromium.launch(executable_path=chromium_path(), args=CHROMIUM_ARGS)
         page = browser.new_page(viewport={"width": 1600, "height": 1000})
+        page.set_default_timeout(PAGE_TIMEOUT_MS)
         page.goto(url)
         scene = page.locator("#scene")
 
@@ -385,7 +402,7 @@ def test_insertion_into_the_wall_is_stopped_and_the_page_says_so(page) -> None:
         page.keyboard.down("Shift")
         page.keyboard.down("w")
         try:
-            page.wait_for_selector("#status tr.alarm", timeout=20_000)
+            page.wait_for_selector("#status tr.alarm")
             row = page.inner_text("#status tr.alarm")
             assert "distance to wall" in row and "IN TISSUE" not in row
             assert "tip at the ventricle wall" in page.inner_text("#status")

@@ -12,6 +12,7 @@ import pytest
 from fastapi.testclient import TestClient
 from helpers import serve_process, wait_for
 
+from app.console.clock import SimClock
 from app.console.factory import build_console
 from app.console.harness import api_url, local_app, local_dispatcher, serving
 from app.console.messages import CommandError, parse_command
@@ -21,11 +22,14 @@ from servo.scenarios.schema import load_scenario
 
 @pytest.fixture()
 def console(params: RobotParams):
-    return build_console(params, load_scenario("static"))
+    """Ticked by hand in simulated time: a frame's age is counted in ticks, so a busy machine
+    (a tick taking 70 ms of wall time) changes nothing."""
+    return build_console(params, load_scenario("static"), clock=SimClock())
 
 
 def _tick(loop, n: int = 1) -> None:
     for _ in range(n):
+        loop.clock.advance(loop.dt)
         loop.tick()
 
 
@@ -84,7 +88,7 @@ def test_click_away_from_tags_is_refused(console) -> None:
 
 
 def test_click_on_tissue_servos_the_patch(params: RobotParams) -> None:
-    loop = build_console(params, load_scenario("biopsy")).loop
+    loop = build_console(params, load_scenario("biopsy"), clock=SimClock()).loop
     _tick(loop, 3)
     tag = loop.snapshot().telemetry["detections"][0]["centre"]
     # tissue, away from the tag, reachable without nearing the wall (to the right the servo
@@ -115,21 +119,21 @@ def test_teleop_needs_the_deadman(console) -> None:
     assert np.abs(loop.driver.read_state().setpoint - q0).max() > 1e-5
     # stale input (no fresh message for more than 250 ms): no motion
     q1 = loop.driver.read_state().setpoint.copy()
-    time.sleep(0.3)
+    loop.clock.advance(0.3)  # 300 ms of the loop's time without a message
     _tick(loop, 3)
     assert np.array_equal(loop.driver.read_state().setpoint, q1)
 
 
 def test_rest_and_websocket(console) -> None:
     client = TestClient(local_app(console.loop, "secret"), headers={"X-Token": "secret"})
-    console.loop.tick()
+    _tick(console.loop)
     assert client.get("/").status_code == 200
     assert "MicroNeuro" in client.get("/").text
     assert client.get("/api/state").json()["mode"] == "HOLD"
     bad = client.post("/api/command", json={"type": "teleop", "x": 9})
     assert bad.status_code == 422 and "teleop.x" in bad.json()["detail"]
     assert client.post("/api/command", json={"type": "estop"}).json()["accepted"]
-    console.loop.tick()
+    _tick(console.loop)
     assert client.get("/api/state").json()["mode"] == "ESTOP"
     assert "/api/command" in client.get("/openapi.json").json()["paths"]
     with client.websocket_connect("/ws?token=secret") as ws:
@@ -143,7 +147,7 @@ def test_rest_and_websocket(console) -> None:
         ws.send_text('{"type": "reset"}')
         got_frame = False
         for _ in range(50):
-            console.loop.tick()
+            _tick(console.loop)
             msg = ws.receive()
             if msg.get("bytes"):
                 assert msg["bytes"][0] in (0, 1) and msg["bytes"][9:11] == b"\xff\xd8"  # JPEG
@@ -154,7 +158,7 @@ def test_rest_and_websocket(console) -> None:
 
 def test_real_server_on_loopback(console) -> None:
     with serving(console.loop, start_loop=False) as url:
-        console.loop.tick()
+        _tick(console.loop)
         with urllib.request.urlopen(api_url(url, "state"), timeout=5) as r:
             assert json.loads(r.read())["mode"] == "HOLD"
 
@@ -225,7 +229,8 @@ def test_a_page_that_acks_frames_has_at_most_the_window_in_flight(console) -> No
     assert not any("frames_ack" in k for k in kinds)  # not a command: not in the audit trail
 
 
-def test_the_loop_thread_asks_for_real_time_scheduling(console) -> None:
+def test_the_loop_thread_asks_for_real_time_scheduling(params: RobotParams) -> None:
+    console = build_console(params, load_scenario("static"))  # its thread: the real clock
     console.loop.start()
     try:
         time.sleep(0.2)

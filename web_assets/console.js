@@ -4,7 +4,7 @@
 
 // fresh: decoded frames not yet shown; overlayDirty: the inner overlay needs redrawing
 const state = { tel: null, fresh: {}, cfg: null, ws: null, deadmanButton: false, keys: new Set(),
-                drawing: null, lastTeleopSent: 0, overlayDirty: false, statusDrawn: 0, received: 0 };
+                drawing: null, overlayDirty: false, statusDrawn: 0, received: 0 };
 const STATUS_PERIOD_MS = 100;  // the status table and plot: 10 Hz is as fast as anyone reads
 const $ = (id) => document.getElementById(id);
 // text from the server (event texts quote what clients sent) is never markup
@@ -295,20 +295,25 @@ function frame(now) {
   if (state.tel && state.tel !== state.statusOf && now - state.statusDrawn >= STATUS_PERIOD_MS) {
     renderStatus(); state.statusOf = state.tel; state.statusDrawn = now;
   }
+  requestAnimationFrame(frame);
+}
+
+// Operator input goes out on its own timer, not with the drawing: a page whose drawing is slow
+// (software rendering on a busy machine draws a few frames a second) still sends fresh input
+// every 40 ms while moving, well inside the backend's 250 ms deadman timeout.
+const TELEOP_SEND_MS = 40;
+function sendTeleop() {
   const input = teleopInput();
   const moving = input.deadman && (input.x || input.y || input.insertion || input.extension);
-  // fresh input while moving (the backend's deadman watchdog wants it at least every 250 ms)
-  if (!replaying() && (moving || state.wasMoving) && now - state.lastTeleopSent > 40) {
-    send(input); state.lastTeleopSent = now;
-  }
+  if (!replaying() && (moving || state.wasMoving)) send(input);  // the last one says "stopped"
   state.wasMoving = moving;
-  requestAnimationFrame(frame);
 }
 
 function setupControls() {
   $("estop").onclick = () => send({ type: "estop" });
   $("reset").onclick = () => send({ type: "reset" });
   $("hold").onclick = () => send({ type: "hold" });
+  $("retract").onclick = () => send({ type: "retract" });
   const dm = $("deadman");
   dm.onmousedown = () => { state.deadmanButton = true; };
   dm.onmouseup = dm.onmouseleave = () => { state.deadmanButton = false; };
@@ -321,10 +326,18 @@ function setupControls() {
   $("irrigation").onchange = (e) => send({ type: "aux", irrigation: e.target.checked });
   $("suction").onchange = (e) => send({ type: "aux", suction: e.target.checked });
   $("scene-images").onchange = (e) => send({ type: "scene_images", on: e.target.checked });
+  // taking control from another operator asks twice on the button itself (a confirm() dialog
+  // would freeze the camera views while it is open)
   $("claim").onclick = () => {
     const l = state.lease || {};
     const held = l.holder && !l.stale && !l.you;
-    if (held && !confirm(`${l.holder} has control. Take it over?`)) return;
+    const btn = $("claim");
+    if (held && !btn.dataset.armed) {
+      btn.dataset.armed = "1"; btn.textContent = `Take over from ${l.holder}?`;
+      setTimeout(() => { delete btn.dataset.armed; btn.textContent = "Take control"; }, 5000);
+      return;
+    }
+    delete btn.dataset.armed; btn.textContent = "Take control";
     send({ type: "lease_claim", takeover: !!held });
   };
   $("keyhint").innerHTML = keyHint();
@@ -370,5 +383,6 @@ async function main() {
     $("scene").src = sceneUrl(scene);
   }
   setupControls(); setupGamepadPanel(); setupImage(); connect(); requestAnimationFrame(frame);
+  setInterval(sendTeleop, TELEOP_SEND_MS);
 }
 main();

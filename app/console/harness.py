@@ -41,6 +41,12 @@ CHROMIUM_ARGS = [
 ]
 
 
+# how long a Playwright action or wait on a page may take before it counts as hung: not a
+# timing check (the tests wait for events) but a bound a software-rendering Chromium beside
+# two CPU-bound processes needs (one click measured 30+ s there, a scene frame a minute)
+PAGE_TIMEOUT_MS = 180_000
+
+
 def chromium_path() -> str:
     return shutil.which("chromium") or "/usr/bin/chromium"
 

@@ -16,6 +16,7 @@ import queue
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import replace
 
 import numpy as np
 
@@ -37,11 +38,12 @@ from app.console.state import LoopState
 from app.console.telemetry import build_telemetry, new_frames
 from app.console.watchdogs import Watchdogs
 from robot.driver import RobotDriver
-from robot.params import RobotParams
+from robot.params import MM, RobotParams
 from robot.simulated_driver import SimulatedRobot
 from servo.camera.jpeg import LazyJpeg, LazyJpegs
 from servo.camera.model import CameraModel, default_camera
 from servo.camera.sources import CameraSource
+from servo.retract import RetractTrail
 from servo.safety import CommandRecord, SafetyLayer
 from servo.scenarios.schema import Scenario
 from servo.scenarios.world import robot_clearance, sample_path, wall_fixture
@@ -87,9 +89,13 @@ class ControlLoop:
         # the robot's distance to the ventricle walls (None: no anatomy in this scenario)
         self.clearance = robot_clearance(scenario, params)
         # teleoperation's virtual fixture at the walls (the servo tick sets the servo's own)
-        self.safety = SafetyLayer(
-            params, wall=wall_fixture(self.clearance, self.config.servo.anatomy)
-        )
+        anatomy = self.config.servo.anatomy
+        self.safety = SafetyLayer(params, wall=wall_fixture(self.clearance, anatomy))
+        # "retract to safe" retraces the setpoints' trail, slower and without the fixture
+        self.retract_safety = replace(self.safety, wall=None, rate_scale=anatomy.retract_speed)
+        self.trail = None
+        if self.clearance is not None:
+            self.trail = RetractTrail(anatomy.trail_spacing_mm * MM, anatomy.trail_points)
         self.watchdogs = Watchdogs.from_config(self.config.watchdogs)
         self.handler = CommandHandler(self)
         self.audit = AuditLog(sink=self._to_recorder)
@@ -221,6 +227,10 @@ class ControlLoop:
             step = self._servo_step(t, state, inner)
         elif self.mode == "TELEOP":
             self.handler.teleop_step(t, state.setpoint)
+        elif self.mode == "RETRACT":
+            self.handler.retract_step(state.setpoint)
+        if self.trail is not None and self.mode != "RETRACT":
+            self.trail.offer(state.setpoint)
         # HOLD and ESTOP: the driver holds its last setpoint (ESTOP stopped it on entry)
         self._publish(t, state, frames, step)
         self.command_log = self.operator_log = None
@@ -247,7 +257,7 @@ class ControlLoop:
             return
         problem = self.watchdogs.web_link.update(time.monotonic() - self.web_heartbeat())
         self.link_state = "silent" if problem else "alive"
-        if problem is not None and self.mode in ("TELEOP", "SERVO"):
+        if problem is not None and self.mode in ("TELEOP", "SERVO", "RETRACT"):
             self._pause(problem)
 
     def _fault(self, reason: str) -> None:
@@ -314,6 +324,8 @@ class ControlLoop:
             self.event("refused", f"{self.mode} -> {mode} by the {by}: not an allowed transition")
             return False
         self.event("mode", f"{self.mode} -> {mode}: {reason}")
+        if self.mode == Mode.RETRACT:
+            self.state.retraction = None  # a retraction ends with its mode
         self.state.mode = Mode(mode)
         return True
 

@@ -37,6 +37,12 @@ class Hold(_Msg):
     reason: Annotated[str, Field(max_length=200)] | None = None
 
 
+class Retract(_Msg):
+    """Retract to safe: back out the way the robot came until the tip is clear of the walls."""
+
+    type: Literal["retract"]
+
+
 class Click(_Msg):
     """Click on a camera image: servo the tag under or nearest it to the desired point."""
 
@@ -90,9 +96,10 @@ class Aux(_Msg):
     suction: bool | None = None
 
 
-ROBOT_COMMANDS = (EStop, Reset, Hold, Click, Desired, Path, Teleop, Aux)  # what the loop takes
+ROBOT_COMMANDS = (EStop, Reset, Hold, Retract, Click, Desired, Path, Teleop, Aux)  # the loop's
 Command = Annotated[
-    EStop | Reset | Hold | Click | Desired | Path | Teleop | Aux, Field(discriminator="type")
+    EStop | Reset | Hold | Retract | Click | Desired | Path | Teleop | Aux,
+    Field(discriminator="type"),
 ]
 _ADAPTER: TypeAdapter[Any] = TypeAdapter(Command)
 MAX_MESSAGE_BYTES = 64 * 1024

@@ -5,6 +5,8 @@ refuses (and audits) any transition that is not in the table.
 HOLD: the robot holds its setpoint (start-up, after a reset, after any pause).
 TELEOP: the operator jogs the view (deadman held, input fresh).
 SERVO: visual servoing to a clicked target.
+RETRACT: "retract to safe": the robot retraces its own trail until the tip is clear of the
+walls (servo/retract.py), then HOLD.
 ESTOP: latched; nothing moves until a reset, which goes to HOLD, never back to motion.
 """
 
@@ -18,6 +20,7 @@ class Mode(StrEnum):
     HOLD = "HOLD"
     TELEOP = "TELEOP"
     SERVO = "SERVO"
+    RETRACT = "RETRACT"
     ESTOP = "ESTOP"
 
 
@@ -35,7 +38,7 @@ class Transition:
     why: str
 
 
-H, T, S, E = Mode.HOLD, Mode.TELEOP, Mode.SERVO, Mode.ESTOP
+H, T, S, R, E = Mode.HOLD, Mode.TELEOP, Mode.SERVO, Mode.RETRACT, Mode.ESTOP
 OP, WD, FAULT = Actor.OPERATOR, Actor.WATCHDOG, Actor.FAULT
 
 TRANSITIONS: tuple[Transition, ...] = (
@@ -47,9 +50,12 @@ TRANSITIONS: tuple[Transition, ...] = (
         T, H, frozenset({OP, WD}), "operator HOLD, deadman released, lease change, web silent"
     ),
     Transition(S, H, frozenset({OP, WD}), "operator HOLD, lease change, a servo watchdog"),
+    *(Transition(m, R, frozenset({OP}), "retract to safe") for m in (H, T, S)),
+    Transition(R, T, frozenset({OP}), "stick motion aborts the retraction"),
+    Transition(R, H, frozenset({OP, WD}), "clear of the wall, trail used up, operator HOLD"),
     *(
         Transition(m, E, frozenset({OP, FAULT}), "E-STOP, a robot fault, an internal error")
-        for m in (H, T, S)
+        for m in (H, T, S, R)
     ),
     Transition(E, H, frozenset({OP}), "reset by the lease holder (never back to motion)"),
 )

@@ -8,11 +8,23 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from app.console.messages import Aux, Click, Command, Desired, EStop, Hold, Path, Reset, Teleop
+from app.console.messages import (
+    Aux,
+    Click,
+    Command,
+    Desired,
+    EStop,
+    Hold,
+    Path,
+    Reset,
+    Retract,
+    Teleop,
+)
 from app.console.modes import Actor, Mode
 from app.console.state import DrawnPath, OperatorInput
 from app.console.teleop import teleop_increment
 from robot.params import MM
+from servo.retract import Retract as Retraction
 from servo.safety import CommandRecord
 
 if TYPE_CHECKING:
@@ -52,6 +64,8 @@ class CommandHandler:
         if isinstance(c, Hold):
             lp.enter(Mode.HOLD, f"operator HOLD{': ' + c.reason if c.reason else ''}")
             lp.driver.stop()
+        elif isinstance(c, Retract):
+            self._retract()
         elif isinstance(c, Click):
             self._click(c)
         elif isinstance(c, Path):
@@ -62,11 +76,43 @@ class CommandHandler:
             lp.state.operator = OperatorInput(c, t)
             lp.operator_log = c.model_dump(exclude={"type"})
             moving = c.deadman and (abs(c.x) + abs(c.y) + abs(c.insertion) + abs(c.extension) > 0)
-            if moving and lp.mode in ("HOLD", "SERVO"):
-                lp.enter(
-                    Mode.TELEOP, "operator input" + (" aborted SERVO" if lp.mode == "SERVO" else "")
-                )
+            if moving and lp.mode in ("HOLD", "SERVO", "RETRACT"):
+                aborted = f" aborted {lp.mode}" if lp.mode != "HOLD" else ""
+                lp.enter(Mode.TELEOP, "operator input" + aborted)
                 lp.state.teleop_idle_since_s = None
+
+    def _retract(self) -> None:
+        lp = self.loop
+        if lp.clearance is None or lp.trail is None:
+            lp.event("refused", "retract to safe: this scenario has no anatomy to be clear of")
+            return
+        clear_m = lp.config.servo.anatomy.retract_clear_mm * MM
+        lp.state.retraction = Retraction(lp.trail, lp.clearance, clear_m)
+        if not lp.enter(
+            Mode.RETRACT, f"retract to safe (until the tip is {clear_m / MM:.1f} mm clear)"
+        ):
+            lp.state.retraction = None
+
+    def retract_step(self, setpoint: np.ndarray) -> None:
+        """One tick of RETRACT: one tick's travel back along the trail, through the safety
+        layer at the retraction's speed; the wall fixture is not applied (every trail point
+        is a pose the robot held). Done: HOLD at the point reached (not ``stop()``, which
+        would hold the lagging measured pose), with an alarm if the tip is still not clear."""
+        lp = self.loop
+        retraction = lp.state.retraction
+        assert retraction is not None  # set with the mode, cleared when it is left
+        step_max = lp.params.qdot_max * lp.retract_safety.rate_scale * lp.dt
+        step = retraction.step(setpoint, step_max)
+        if step.q_target is None:
+            lp.enter(Mode.HOLD, f"retract to safe done: {step.done}", Actor.WATCHDOG)
+            if not step.clear:
+                lp.event("alarm", f"retract to safe could not clear the wall: {step.done}")
+            return
+        safe = lp.retract_safety.filter(setpoint, step.q_target, lp.dt)
+        lp.driver.command(safe.q)
+        lp.command_log = lp.state.last_command = CommandRecord(
+            "retract", step.q_target, safe.q, safe.reasons
+        )
 
     def _fresh_frame(self):
         """The inner camera's latest frame if fresh enough to servo on, else None (refused)."""

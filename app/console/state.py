@@ -10,6 +10,7 @@ import numpy as np
 from app.console.messages import Teleop
 from app.console.modes import Mode
 from robot.driver import AuxState
+from servo.retract import Retract
 from servo.safety import CommandRecord
 
 
@@ -39,3 +40,4 @@ class LoopState:
     operator: OperatorInput | None = None
     teleop_idle_since_s: float | None = None  # TELEOP without a held deadman since (loop time)
     last_command: CommandRecord | None = None  # the last command sent to the driver
+    retraction: Retract | None = None  # the retraction under way (RETRACT only)

@@ -15,7 +15,6 @@ import numpy as np
 
 CONNECTED = "document.getElementById('conn').textContent === 'connected'"
 IN_CONTROL = "document.getElementById('lease').textContent === 'you have control'"
-PAGE_TIMEOUT_MS = 120_000  # a page's start on a busy machine (software WebGL, the scene)
 
 
 def _get(page_url: str, route: str) -> dict:
@@ -44,7 +43,7 @@ def serve_benchmark(
     from playwright.sync_api import TimeoutError as PlaywrightTimeout
     from playwright.sync_api import sync_playwright
 
-    from app.console.harness import CHROMIUM_ARGS, chromium_path, serve_process
+    from app.console.harness import CHROMIUM_ARGS, PAGE_TIMEOUT_MS, chromium_path, serve_process
 
     with (
         tempfile.TemporaryDirectory() as sessions_dir,
