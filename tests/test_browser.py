@@ -14,7 +14,6 @@ from app.console.messages import parse_command
 from robot.params import load
 from servo.scenarios.schema import load_scenario
 
-
 # a wait for what the page makes happen (its input reaching the loop, its drawing): bounded
 # like any Playwright action (PAGE_TIMEOUT_MS), since a starved page is slow, not wrong
 PAGE_WAIT_S = PAGE_TIMEOUT_MS / 1000
