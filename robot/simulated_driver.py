@@ -7,6 +7,7 @@ import threading
 import numpy as np
 
 from robot.driver import ActuatorLimits, AuxState, DriverHealth, RobotState
+from robot.meshes.clearance import Walls
 from robot.params import RobotParams
 from robot.plant import Plant, PlantConfig, PlantState
 
@@ -18,9 +19,13 @@ class SimulatedRobot:
     """
 
     def __init__(
-        self, params: RobotParams, config: PlantConfig, q0: np.ndarray | None = None
+        self,
+        params: RobotParams,
+        config: PlantConfig,
+        q0: np.ndarray | None = None,
+        walls: Walls | None = None,
     ) -> None:
-        self.plant = Plant(params, config, q0)
+        self.plant = Plant(params, config, q0, walls)
         self._limits = ActuatorLimits.from_params(params)
         self._setpoint = self.plant.state.motor_q.copy()
         self._lock = threading.Lock()

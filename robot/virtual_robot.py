@@ -27,6 +27,7 @@ from robot.bridge import (
     encode,
 )
 from robot.driver import AuxState
+from robot.meshes.clearance import Walls
 from robot.params import RobotParams
 from robot.plant import PlantConfig
 from robot.simulated_driver import SimulatedRobot
@@ -41,8 +42,9 @@ class VirtualRobot:
         port: int = 0,
         rate_hz: float = 100.0,
         q0: np.ndarray | None = None,
+        walls: Walls | None = None,
     ) -> None:
-        self.robot = SimulatedRobot(params, config, q0)
+        self.robot = SimulatedRobot(params, config, q0, walls)
         self.params = params
         self.rate_hz = rate_hz
         try:

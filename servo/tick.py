@@ -67,7 +67,9 @@ class ServoTick:
             return ServoOutcome(step, pause=problem)  # nothing is sent
         send = CommandRecord("servo", step.requested, step.command, step.reasons)
         short = not step.error_px < self.servo.scenario.capture_px  # "done" tolerance
-        at_wall = wd.wall.update(WALL_STOP in step.reasons, short, t)
+        # held at the wall: by the fixture's cut, or by the controller's own wall constraint
+        held = WALL_STOP in step.reasons or "wall" in step.active
+        at_wall = wd.wall.update(held, short, t)
         return ServoOutcome(
             step, send, pause=wd.limit.update(step.limit_clip_m, short, t) or at_wall
         )

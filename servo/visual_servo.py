@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -192,6 +193,7 @@ class VisualServo:
             self._started = True
         lo, hi = self.safety.limits_at(hold)
         motion = self.estimator.motion
+        wall = self._wall_at(hold)
         out = self.controller.step(
             ServoInput(
                 q=hold,
@@ -208,6 +210,7 @@ class VisualServo:
                 camera_jacobian=motion.position_jacobian,
                 camera_lo=None if self.box is None else self.box[:3],
                 camera_hi=None if self.box is None else self.box[3:],
+                **wall,
             )
         )
         safe = self.safety.filter(hold, hold + out.dq, dt)
@@ -231,6 +234,20 @@ class VisualServo:
             self.estimator.weight if self.estimator.mode == "blend" else None,
             safe.limit_clip_m,
         )
+
+    def _wall_at(self, q: np.ndarray) -> dict[str, Any]:
+        """The nearest wall for the controller's constraint (ServoInput's wall fields): the
+        tip's clearance and the wall's normal there, and the fixture's stop distance to keep."""
+        fixture = self.safety.wall
+        if fixture is None:
+            return {}
+        reading = fixture.clearance.at(q)
+        normal = fixture.clearance.walls.normal(reading.tip_point)
+        return {
+            "wall_clearance_m": reading.tip_m,
+            "wall_normal": normal,
+            "wall_keep_m": fixture.stop_m,
+        }
 
     def in_output_box(self, image_points: np.ndarray) -> bool:
         pts = np.asarray(image_points, float).reshape(-1, 2)

@@ -47,7 +47,7 @@ def test_the_union_is_never_farther_than_the_truth() -> None:
 def _tip_in_cavities(loop) -> float:
     """The plant's true tip (not the model's) against the walls [m] (negative: in tissue)."""
     tip = loop.driver.plant.state.frames["inner_tip"][:3, 3]
-    return float(union_distance(loop.clearance.cavities, tip[None])[0])
+    return float(loop.clearance.walls.distance(tip[None])[0])
 
 
 def test_holding_insertion_stops_the_tip_before_the_wall_and_backing_out_is_free(
@@ -91,26 +91,33 @@ def test_holding_insertion_stops_the_tip_before_the_wall_and_backing_out_is_free
 
 def test_servoing_to_a_patch_behind_the_wall_stops_the_tip_and_pauses(params: RobotParams) -> None:
     """A tissue patch to the right can only be centred by swinging the tip into the third
-    ventricle's wall: the servo's steps are cut at the stop distance and, held there short of
-    the target for limit_hold_s, SERVO pauses with an alarm that says why."""
+    ventricle's wall: the MPC's own wall constraint holds its plan at the stop distance (the
+    fixture behind it), it slides along the wall as far as it can, and held there short of the
+    target for limit_hold_s, SERVO pauses with an alarm that says why (the wall, or the bend
+    limit the slide ends at)."""
     loop = build_console(params, load_scenario("biopsy"), clock=SimClock()).loop
     stop_m = loop.config.servo.anatomy.wall_stop_mm * MM
 
+    planned_at_the_wall = False
+
     def ticks(n: int) -> list[float]:
+        nonlocal planned_at_the_wall
         tips = []
         for _ in range(n):
             loop.clock.advance(loop.dt)
             loop.tick()
-            tips.append(loop.snapshot().telemetry["wall_mm"][0] * MM)
+            tel = loop.snapshot().telemetry
+            tips.append(tel["wall_mm"][0] * MM)
+            planned_at_the_wall |= "wall" in (tel.get("active") or [])
         return tips
 
     ticks(3)
     loop.submit(parse_command({"type": "click", "x": 465.0, "y": 295.0}))
     tips = ticks(round(3.0 / loop.dt))
     assert min(tips) >= stop_m - 0.05 * MM and _tip_in_cavities(loop) > 0
-    assert loop.mode == "HOLD"
+    assert loop.mode == "HOLD" and planned_at_the_wall
     alarms = [e.text for e in loop.audit.entries() if e.kind == "alarm"]
-    assert alarms and "ventricle wall" in alarms[-1]
+    assert alarms and ("ventricle wall" in alarms[-1] or "against its limit" in alarms[-1])
 
 
 def test_no_anatomy_no_fixture(params: RobotParams) -> None:
@@ -236,3 +243,23 @@ def test_the_trail_is_thinned_and_bounded() -> None:
     assert len(trail) == 5 and trail.newest(1)[0] == pytest.approx(np.full(8, 9e-4))
     trail.drop_newest(10)  # where the trail begins is kept
     assert len(trail) == 1 and trail.newest(3)[0] == pytest.approx(np.full(8, 5e-4))
+
+
+def test_without_the_fixture_the_plant_keeps_the_tip_out_and_the_drives_stall(params) -> None:
+    """The virtual fixture taken away, ten seconds of insertion: the plant's own contact keeps
+    the true tip within max_indentation_mm of the wall, the image stays an image, and the
+    stalled drive's tracking error is what stops the robot (E-STOP, the dVRK's check)."""
+    loop = _biopsy_loop(params)
+    loop.safety.wall = None
+    limit = loop.driver.plant.config.contact.max_indentation_mm * MM
+    deepest, brightness = 0.0, []
+    for _ in range(round(10.0 / loop.dt)):
+        _run(loop, 1, insertion=1.0)
+        deepest = max(deepest, loop.driver.plant.state.indentation_m)
+        image = cv2.imdecode(np.frombuffer(loop.snapshot().jpeg["inner"], np.uint8), 0)
+        brightness.append(float(image.mean()))
+    assert 0 < deepest <= limit + 1e-9
+    assert min(brightness) > 0.5 * brightness[0]
+    assert loop.mode == "ESTOP"
+    alarms = [e.text for e in loop.audit.entries() if e.kind == "alarm"]
+    assert alarms and alarms[0].startswith("tracking error")

@@ -393,7 +393,9 @@ def test_the_scene_shows_the_robot_in_view_at_both_screen_sizes(tmp_path) -> Non
 
 def test_insertion_into_the_wall_is_stopped_and_the_page_says_so(page) -> None:
     """Holding Shift+W (insertion) in the biopsy phantom: the status table's distance to the
-    wall turns red with the fixture's reason, and the robot stays out of the tissue."""
+    wall turns red with the fixture's reason, and the robot stays out of the tissue; the
+    header's "Retract to safe" backs it out to where it started (the default margin cannot
+    be cleared in this ventricle: the event list says so)."""
     console = build_console(load(), load_scenario("biopsy"))
     with serving(console.loop) as url:
         page.goto(url)
@@ -408,4 +410,10 @@ def test_insertion_into_the_wall_is_stopped_and_the_page_says_so(page) -> None:
         finally:
             page.keyboard.up("w")
             page.keyboard.up("Shift")
+        page.click("#retract")
+        page.wait_for_function(
+            "document.getElementById('events').textContent.includes('retract to safe done')"
+        )
+        assert console.loop.mode == "HOLD"
+        assert "could not clear the wall" in page.inner_text("#events")
         assert _telemetry(console.loop)["wall_mm"][0] > 0.4

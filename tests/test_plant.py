@@ -156,3 +156,35 @@ def test_a_cable_offset_bias_scales_every_rho(params: RobotParams, plant_config:
         truth = draw_truth(params, plant_config.with_overrides({**over, "seed": seed}))
         assert truth.sheath.rho == pytest.approx(np.full(3, 1.1 * params.sheath.cable_offset))
         assert truth.endoscope.rho == pytest.approx(np.full(3, 1.1 * params.endoscope.cable_offset))
+
+
+def test_the_tip_stalls_at_a_wall_and_feels_its_force(params: RobotParams, plant_config):
+    """Insertion 20 mm past a ventricle wall, set directly (no controller, no fixture): the
+    plant's drives stall where the tip indents the wall by max_indentation_mm, the wall's
+    force is the spring's along the wall's normal (out of the tissue), and every step is
+    within the bound. Without the walls the same command puts the tip far into tissue."""
+    from servo.scenarios.runner import start_q
+    from servo.scenarios.schema import load_scenario
+    from servo.scenarios.world import walls_of
+
+    scenario = load_scenario("biopsy")
+    q0, walls = start_q(scenario, params), walls_of(scenario, params)
+    target = q0 + np.r_[0.020, np.zeros(7)]
+    limit = plant_config.contact.max_indentation_mm * 1e-3
+    touching = Plant(params, plant_config, q0, walls)
+    through = Plant(params, plant_config, q0)
+    deepest = 0.0
+    for _ in range(90):  # 3 s at 30 Hz: the stage alone would go all the way
+        deepest = max(deepest, touching.step(target, 1 / 30).indentation_m)
+        through.step(target, 1 / 30)
+    st = touching.state
+    assert st.stalled and 0.5 * limit < deepest <= limit + 1e-9
+    assert st.motor_q[0] < target[0] - 0.005  # the stage stopped well short of its setpoint
+    k = plant_config.contact.wall_stiffness_N_per_mm * 1e3
+    assert np.linalg.norm(st.contact_force) == pytest.approx(k * st.indentation_m)
+    tip = st.frames["inner_tip"][:3, 3]
+    pushed = tip + 1e-4 * st.contact_force / np.linalg.norm(st.contact_force)
+    assert walls.distance(pushed[None])[0] > walls.distance(tip[None])[0]  # out of the tissue
+    free_tip = through.state.frames["inner_tip"][:3, 3]
+    assert walls.distance(free_tip[None])[0] < -0.005  # no walls: 5 mm and more into tissue
+    assert through.state.indentation_m == 0.0 and not through.state.stalled

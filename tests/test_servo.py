@@ -185,3 +185,32 @@ def test_a_solve_is_late_by_the_clock_on_the_robot_and_by_simulated_time_in_the_
     bench = robot.simulated(0.0015)
     assert not bench.late(5.0)  # a busy machine changes nothing
     assert ComputeBudget(0.001).simulated(0.0015).late(0.0)  # a budget below the model: late
+
+
+def test_the_mpc_plans_short_of_the_wall(params: RobotParams) -> None:
+    """The wall rows (beyond the paper): with a wall across the camera's unconstrained path,
+    every predicted step keeps the tip's linearised clearance d + n^T J_p sum u >= keep where
+    the free plan went through it (it may slide along the wall instead), and "wall" is
+    reported active once the step about to be taken meets it."""
+    inp = _example_input(params)
+    free = VisualMPC(2, camera_box=False)
+    free.budget = free.budget.simulated()
+    free.reset(inp.features)
+    out = free.step(inp)
+    jp = inp.camera_jacobian
+    travel = jp @ out.predicted_dq[-1]  # where the free plan takes the camera [m]
+    normal = -travel / np.linalg.norm(travel)  # a wall facing it
+    reach = float(np.linalg.norm(travel))
+    for clearance in (0.5 * reach, 0.5e-3 + 1e-6):  # in its way; already at the wall
+        walled = VisualMPC(2, camera_box=False)
+        walled.budget = walled.budget.simulated()
+        walled.reset(inp.features)
+        keep = 0.5e-3
+        w = {"wall_clearance_m": keep + clearance, "wall_normal": normal, "wall_keep_m": keep}
+        got = walled.step(ServoInput(**{**inp.__dict__, **w}))
+        assert got.status == "ok"
+        ahead = keep + clearance + (jp @ got.predicted_dq.T).T @ normal  # each step's clearance
+        assert ahead.min() >= keep - 1e-7
+        assert keep + clearance + travel @ normal < keep  # the free plan crossed it
+    assert "wall" in got.active  # at the wall: the first step is held by it
+    assert "wall" not in out.active

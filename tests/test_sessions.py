@@ -16,6 +16,7 @@ from helpers import serve_process
 from mcap.reader import make_reader
 
 from app.cli import main as cli
+from app.console.clock import SimClock
 from app.console.factory import build_console
 from app.console.harness import api_url, local_dispatcher
 from app.console.messages import parse_command
@@ -60,22 +61,27 @@ PAD_INPUT = {
 def recorded(tmp_path_factory, params: RobotParams) -> tuple[Path, Spy]:
     """A short simulated run: HOLD, a click on a tag (SERVO), an E-STOP; ticked by hand."""
     scenario = load_scenario("static")
-    console = build_console(params, scenario)
+    console = build_console(params, scenario, clock=SimClock())  # a frame's age in ticks
     loop = console.loop
     cams = {n: c.model for n, c in loop.cameras.items()}
+
+    def tick() -> None:
+        loop.clock.advance(loop.dt)
+        loop.tick()
+
     path = tmp_path_factory.mktemp("rec") / "run.mcap"
     spy = Spy(SessionWriter(path, params, session_metadata(params, scenario, cams, "test")))
     loop.recorder = spy
     loop.submit(parse_command(PAD_INPUT))  # a gamepad at rest, deadman released: no motion
     for _ in range(3):
-        loop.tick()
+        tick()
     tag = loop.snapshot().telemetry["detections"][0]
     loop.submit(parse_command({"type": "click", "x": tag["centre"][0], "y": tag["centre"][1]}))
     for _ in range(40):
-        loop.tick()
+        tick()
     loop.submit(parse_command({"type": "estop"}))
     for _ in range(5):
-        loop.tick()
+        tick()
     loop.recorder = None
     spy.writer.close()
     return path, spy

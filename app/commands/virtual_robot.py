@@ -19,7 +19,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--scenario",
         default="static",
-        help="start where the console's simulation of this scenario starts (default: %(default)s)",
+        help="start where the console's simulation of this scenario starts, in its anatomy "
+        "(default: %(default)s)",
     )
     p.set_defaults(handler=run)
 
@@ -28,12 +29,13 @@ def run(args: argparse.Namespace) -> int:
     from robot.virtual_robot import VirtualRobot
     from servo.scenarios.runner import start_q
     from servo.scenarios.schema import load_scenario
+    from servo.scenarios.world import walls_of
 
     params = load(args.params)
-    q0 = start_q(load_scenario(args.scenario), params)
-    vr = VirtualRobot(
-        params, load_plant_config(args.plant), args.host, args.port, args.rate, q0=q0
-    ).start()
+    scenario = load_scenario(args.scenario)
+    q0, walls = start_q(scenario, params), walls_of(scenario, params)
+    plant = load_plant_config(args.plant)
+    vr = VirtualRobot(params, plant, args.host, args.port, args.rate, q0=q0, walls=walls).start()
     print(f"virtual robot on tcp://{args.host}:{vr.port} (Ctrl-C stops it)", flush=True)
     try:
         while True:

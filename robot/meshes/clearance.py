@@ -17,7 +17,7 @@ side. A point outside all of them is in tissue, at minus its distance to the nea
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -83,12 +83,37 @@ def union_distance(
     return d
 
 
+NORMAL_STEP_M = 1e-5  # the finite-difference step of the wall normal (10 um)
+
+
+@dataclass(frozen=True)
+class Walls:
+    """An anatomy's free space: its cavities and the access tracts between them (base frame)."""
+
+    cavities: tuple[Ellipsoid, ...]
+    tracts: tuple[Cylinder, ...] = ()
+
+    def distance(self, points: np.ndarray) -> np.ndarray:
+        """Signed distance [m] of points (N, 3) to the walls, positive in the free space."""
+        return union_distance(list(self.cavities), points, self.tracts)
+
+    def normal(self, point: np.ndarray) -> np.ndarray:
+        """The unit direction (3,) in which the distance grows fastest at ``point``: out of
+        the tissue, into the free space (forward differences, one evaluation for all four)."""
+        p = np.asarray(point, float)
+        d = self.distance(np.vstack([p, p + NORMAL_STEP_M * np.eye(3)]))
+        grad = d[1:] - d[0]
+        norm = float(np.linalg.norm(grad))
+        return grad / norm if norm > 0 else np.zeros(3)
+
+
 @dataclass(frozen=True)
 class ClearanceReading:
     """Clearances [m] from the robot's surface to the nearest wall (negative: in tissue)."""
 
     tip_m: float  # the inner endoscope's tip (the camera end)
     body_m: float  # every ring of the bending segments and the tip, the smallest
+    tip_point: np.ndarray = field(default_factory=lambda: np.zeros(3))  # the tip, base [m]
 
     @property
     def smallest_m(self) -> float:
@@ -100,12 +125,10 @@ class RobotClearance:
     the bending segments and the tip housing, less their outer radii, against the cavities
     and the access tract the sheath came in by."""
 
-    def __init__(
-        self, params: RobotParams, cavities: list[Ellipsoid], tracts: Sequence[Cylinder] = ()
-    ) -> None:
-        if not cavities:
+    def __init__(self, params: RobotParams, walls: Walls) -> None:
+        if not walls.cavities:
             raise ValueError("RobotClearance needs at least one cavity")
-        self.params, self.cavities, self.tracts = params, cavities, tuple(tracts)
+        self.params, self.walls = params, walls
         self.mesh = RobotMesh(params, subdivisions=1)
         r_s, r_e = params.sheath.outer_radius, params.endoscope.outer_radius
         self._bodies = (("sheath", r_s), ("endoscope", r_e), ("tip_housing", r_e))
@@ -114,5 +137,5 @@ class RobotClearance:
         frames = self.mesh.ring_frames_phi(K.configuration(np.asarray(q, float), self.params))
         points = np.vstack([frames[b][:, :3, 3] for b, _ in self._bodies])
         radii = np.concatenate([np.full(len(frames[b]), r) for b, r in self._bodies])
-        d = union_distance(self.cavities, points, self.tracts) - radii
-        return ClearanceReading(tip_m=float(d[-1]), body_m=float(d.min()))
+        d = self.walls.distance(points) - radii
+        return ClearanceReading(float(d[-1]), float(d.min()), points[-1].copy())

@@ -68,6 +68,12 @@ class Coupling(_S):
     uncompensated_pct: Annotated[float, Field(ge=0, le=100, allow_inf_nan=False)]
 
 
+class Contact(_S):
+    enabled: bool
+    wall_stiffness_N_per_mm: Annotated[float, Field(gt=0, le=1e3, allow_inf_nan=False)]
+    max_indentation_mm: Annotated[float, Field(gt=0, le=5, allow_inf_nan=False)]
+
+
 class Tracker(_S):
     noise_rms_mm: Annotated[float, Field(ge=0, le=10, allow_inf_nan=False)]
 
@@ -80,6 +86,7 @@ class PlantConfig(_S):
     mechanics: Mechanics
     geometry_errors: GeometryErrors
     coupling: Coupling
+    contact: Contact
     tracker: Tracker
 
     def with_overrides(self, overrides: dict[str, Any], source: str = "overrides") -> PlantConfig:
@@ -101,6 +108,7 @@ class PlantConfig(_S):
                 },
                 "geometry_errors": {"enabled": False},
                 "coupling": {"enabled": False},
+                "contact": {"enabled": False},
                 "tracker": {"noise_rms_mm": 0.0},
             },
             "all effects off",

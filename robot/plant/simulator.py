@@ -3,14 +3,17 @@
 Per step: motors follow their setpoints (first-order lag, speed limit, travel limits), cable
 transmissions add play (backlash), the sheath's and then the endoscope's notch units find their
 quasi-static equilibrium (robot/plant/mechanics.py) under cable tension, friction, gravity,
-a tip load and disturbances, and the unit arcs are chained into the true shape. Encoders read
+a tip load, disturbances and the walls' contact force, and the unit arcs are chained into the
+true shape. Given an anatomy's walls, a step that would indent the wall deeper than
+``[contact] max_indentation_mm`` is cut where it reaches it (the drives stall). Encoders read
 the motor positions (quantised). Nothing here is visible to a controller but through
 ``measured_q`` and the sensors (camera images, the EM tracker).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -20,6 +23,9 @@ from robot.plant.config import PlantConfig
 from robot.plant.disturbance import TipDisturbance
 from robot.plant.mechanics import SegmentModel, hard_stop, solve_segment
 from robot.plant.truth import PlantTruth, draw_truth
+
+if TYPE_CHECKING:  # robot.meshes draws the plant's state: a type only, no import cycle
+    from robot.meshes.clearance import Walls
 
 _CABLES_S = slice(1, 4)
 _CABLES_E = slice(5, 8)
@@ -54,16 +60,36 @@ class PlantState:
     tensions: np.ndarray  # (6,) motor-side cable tensions [N]
     slack: np.ndarray  # (6,) bool
     frames: dict[str, np.ndarray] = field(default_factory=dict)  # named true frames
+    indentation_m: float = 0.0  # how deep the tip presses into a wall [m]
+    contact_force: np.ndarray = field(default_factory=lambda: np.zeros(3))  # on the tip [N]
+    stalled: bool = False  # the last step was cut at the wall
+
+
+@dataclass(frozen=True)
+class _Saved:
+    """The plant's evolving state before a step (to cut a step that the wall stops)."""
+
+    motor: np.ndarray
+    eff: np.ndarray
+    pull_prev: np.ndarray
+    direction: np.ndarray
+    bends: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]  # sheath, endo, their loads
+    state: PlantState
 
 
 class Plant:
     """The simulated robot. ``step(setpoint, dt)`` advances it; ``state`` is the truth."""
 
     def __init__(
-        self, params: RobotParams, config: PlantConfig, q0: np.ndarray | None = None
+        self,
+        params: RobotParams,
+        config: PlantConfig,
+        q0: np.ndarray | None = None,
+        walls: Walls | None = None,
     ) -> None:
         self.params = params
         self.config = config
+        self.walls = walls if config.contact.enabled else None  # None: nothing to touch
         self.truth: PlantTruth = draw_truth(params, config)
         self.disturbances: list[TipDisturbance] = []
         self.tip_force_extra = np.zeros(3)  # base frame [N], set by an external hook
@@ -97,9 +123,12 @@ class Plant:
         n_sub = max(1, int(np.ceil(dt / MAX_SUBSTEP_S)))
         h = dt / n_sub
         for _ in range(n_sub):
+            before = self._save() if self.walls is not None else None
             self._advance_actuators(h)
             self._t += h
             self._solve()
+            if before is not None:
+                self._stall_at_the_wall(before)
         return self.state
 
     @property
@@ -114,6 +143,54 @@ class Plant:
         return np.round(self._motor / res) * res
 
     # ---- internals ----------------------------------------------------------------------
+    def _save(self) -> _Saved:
+        bends = (self._bends_s, self._bends_e, self._ext_s, self._ext_e)
+        return _Saved(
+            self._motor.copy(),
+            self._eff.copy(),
+            self._pull_prev.copy(),
+            self._direction.copy(),
+            tuple(b.copy() for b in bends),  # type: ignore[arg-type]
+            self._state,
+        )
+
+    def _restore(self, s: _Saved) -> None:
+        self._motor, self._eff = s.motor.copy(), s.eff.copy()
+        self._pull_prev, self._direction = s.pull_prev.copy(), s.direction.copy()
+        self._bends_s, self._bends_e, self._ext_s, self._ext_e = (b.copy() for b in s.bends)
+        self._state = s.state
+
+    def _stall_at_the_wall(self, before: _Saved) -> None:
+        """A step that pressed the tip deeper than the limit is cut where it reaches it (the
+        indentation taken as linear along the step, then checked; not taken if even that is
+        too deep). Steps that lift the tip off, or press no deeper, are free."""
+        limit = self.config.contact.max_indentation_mm * MM
+        was, now = before.state.indentation_m, self._state.indentation_m
+        if now <= max(limit, was + 1e-12):
+            return
+        fraction = float(np.clip((limit - was) / (now - was), 0.0, 1.0))
+        motor, eff = self._motor, self._eff
+        self._restore(before)
+        if fraction > 0.0:
+            self._motor = before.motor + fraction * (motor - before.motor)
+            self._eff = before.eff + fraction * (eff - before.eff)
+            self._solve()
+            if self._state.indentation_m <= max(limit, was + 1e-12):
+                self._state = replace(self._state, stalled=True)
+                return
+            self._restore(before)
+        self._state = replace(self._state, t=self._t, stalled=True)
+
+    def _contact(self, tip: np.ndarray) -> tuple[float, np.ndarray]:
+        """(the tip's indentation into a wall [m], the wall's force on it, base frame [N])."""
+        if self.walls is None:
+            return 0.0, np.zeros(3)
+        depth = self.params.endoscope.outer_radius - float(self.walls.distance(tip[None])[0])
+        if depth <= 0.0:
+            return 0.0, np.zeros(3)
+        k = self.config.contact.wall_stiffness_N_per_mm * 1e3  # [N/m]
+        return depth, k * depth * self.walls.normal(tip)
+
     def _advance_actuators(self, h: float) -> None:
         act, p = self.config.actuators, self.params
         err = self._setpoint - self._motor
@@ -199,6 +276,7 @@ class Plant:
             "inner_camera": inner[-1] @ cam_i,
             "sheath_camera": sheath[-1] @ cam_s,
         }
+        indentation, contact_force = self._contact(inner[-1, :3, 3])
         self._state = PlantState(
             t=self._t,
             motor_q=self._motor.copy(),
@@ -208,6 +286,8 @@ class Plant:
             tensions=np.concatenate([sol_s.tensions, sol_e.tensions]),
             slack=np.concatenate([sol_s.slack, sol_e.slack]),
             frames=frames,
+            indentation_m=indentation,
+            contact_force=contact_force,
         )
         self._update_loads(sheath, inner, ls / ns, le / ne)
 
@@ -216,6 +296,7 @@ class Plant:
         mech, tr = self.config.mechanics, self.truth
         tip_rot = inner[-1, :3, :3]
         force = np.array(mech.tip_load_N, float) + self.tip_force_extra
+        force = force + self._state.contact_force
         for d in self.disturbances:
             force = force + tip_rot @ d.force_tip_frame(self._t)
         frames = np.concatenate([sheath[:-1], inner[:-1]])  # unit base frames (K, 4, 4)

@@ -52,6 +52,12 @@ class ServoInput:
     camera_jacobian: np.ndarray | None = None  # (3, 8) d p_cam / d q
     camera_lo: np.ndarray | None = None  # (3,) camera box (eq. cameraconstraint)
     camera_hi: np.ndarray | None = None
+    # the ventricle wall nearest the tip (scenarios with an anatomy), linearised at q like the
+    # camera box: the tip's clearance [m], the wall's unit normal (3,) out of the tissue, and
+    # the clearance to keep [m]; the camera's position Jacobian stands for the tip's
+    wall_clearance_m: float | None = None
+    wall_normal: np.ndarray | None = None
+    wall_keep_m: float | None = None
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,11 @@ weight R and a rate weight S on the change of u between steps:
 
 subject to eq. (actuatorconstraint) q_lo <= q + sum u <= q_hi, the actuator rate limits on
 each u, eq. (outputconstrain) on the predicted feature y + e, and eq. (cameraconstraint)
-linearised through the camera Jacobian: p_lo <= p + J_p sum u <= p_hi.
+linearised through the camera Jacobian: p_lo <= p + J_p sum u <= p_hi. Beyond the paper,
+the ventricle wall (scenarios with an anatomy), linearised the same way at the tip's nearest
+wall point, with n its normal out of the tissue and d the tip's clearance:
+d + n^T J_p sum u >= d_keep at every step of the horizon (the safety layer's fixture stays
+behind it as the guard; the plan itself no longer aims into the wall).
 
 The QP is condensed (U = u(0..Np-1) with Nc = Np) and solved with DAQP through
 ``casadi.conic``: the solver is built once for the problem's fixed sparsity, each step only
@@ -73,11 +77,13 @@ class VisualMPC:
         n, nu = self.s.horizon, 8
         self.nu = nu
         self.nv = n * nu
-        # constraint rows: cumulative actuators (8n), outputs (nf n), camera box (3n)
+        # constraint rows: cumulative actuators (8n), outputs (nf n), camera box (3n), the
+        # wall (n; inactive, -inf, where there is none)
         self.rows_q = nu * n
         self.rows_y = n_features * n
         self.rows_p = 3 * n if camera_box else 0
-        self.na = self.rows_q + self.rows_y + self.rows_p
+        self.rows_w = n
+        self.na = self.rows_q + self.rows_y + self.rows_p + self.rows_w
         self._lower = np.kron(np.tril(np.ones((n, n))), np.eye(nu))  # (8n, 8n) cumulative sum
         # DAQP (a dual active-set solver made for MPC) solved these dense QPs fastest among
         # CasADi's plugins here (qpOASES about 1.3x, proxqp 2x, HiGHS 3.5x, OSQP 30x slower)
@@ -112,6 +118,7 @@ class VisualMPC:
         q, q_lo, q_hi, rate = sym("q", nu), sym("q_lo", nu), sym("q_hi", nu), sym("rate", nu)
         y_lo, y_hi, u_prev = sym("y_lo", nf), sym("y_hi", nf), sym("u_prev", nu)
         p, jp, p_lo, p_hi = sym("p", 3), sym("Jp", 3, nu), sym("p_lo", 3), sym("p_hi", 3)
+        wall_n, wall_lo = sym("wall_n", 3), sym("wall_lo", 1)  # normal; keep - clearance [m]
         tril = ca.DM(np.tril(np.ones((n, n))))
         ones = ca.DM.ones(n, 1)
         e = feat - model  # predictive error
@@ -142,6 +149,9 @@ class VisualMPC:
             rows.append(ca.kron(tril, jp))
             lba.append(ca.kron(ones, ca.fmin(p_lo, p) - p))
             uba.append(ca.kron(ones, ca.fmax(p_hi, p) - p))
+        rows.append(ca.kron(tril, wall_n.T @ jp))  # n^T J_p sum u >= keep - d
+        lba.append(ca.kron(ones, wall_lo))
+        uba.append(ca.DM.ones(n, 1) * 1e9)
         outs = [
             h,
             g,
@@ -152,6 +162,7 @@ class VisualMPC:
             ca.kron(ones, rate),
         ]
         ins = [b, model, feat, goal, q, q_lo, q_hi, rate, y_lo, y_hi, u_prev, p, jp, p_lo, p_hi]
+        ins += [wall_n, wall_lo]
         return ca.Function(
             "visual_mpc_qp",
             ins,
@@ -172,6 +183,8 @@ class VisualMPC:
                 "Jp",
                 "p_lo",
                 "p_hi",
+                "wall_n",
+                "wall_lo",
             ],
             list(QP_KEYS),
         )
@@ -201,7 +214,15 @@ class VisualMPC:
             np.zeros((3, 8)) if inp.camera_jacobian is None else inp.camera_jacobian / MM_PER_M,
             -big if inp.camera_lo is None else inp.camera_lo,
             big if inp.camera_hi is None else inp.camera_hi,
+            *self._wall_args(inp),
         ]
+
+    @staticmethod
+    def _wall_args(inp: ServoInput) -> tuple[np.ndarray, float]:
+        """(the wall's normal, keep - clearance [m]); no wall: a row that cannot bind."""
+        if inp.wall_normal is None or inp.wall_clearance_m is None or inp.wall_keep_m is None:
+            return np.zeros(3), -1e9
+        return np.asarray(inp.wall_normal, float), inp.wall_keep_m - inp.wall_clearance_m
 
     def qp(self, inp: ServoInput) -> dict[str, np.ndarray]:
         """The condensed QP's numbers for this step, as numpy (tests, the naive solve)."""
@@ -250,6 +271,7 @@ class VisualMPC:
         rows = [cum.ravel(), (cum @ b_mm.T).ravel()]
         if self.camera_box:
             rows.append((cum @ args[12].T).ravel())
+        rows.append(cum @ args[12].T @ args[15])  # the wall rows
         act = np.concatenate(rows)
         lo, hi = np.asarray(lba).ravel(), np.asarray(uba).ravel()
         tol = 1e-6
@@ -257,7 +279,10 @@ class VisualMPC:
         groups = (
             ("actuator", 0, self.rows_q),
             ("image", self.rows_q, self.rows_q + self.rows_y),
-            ("camera box", self.rows_q + self.rows_y, self.na),
+            ("camera box", self.rows_q + self.rows_y, self.na - self.rows_w),
+            # the wall: only when the step about to be taken meets it (a plan that reaches it
+            # at the horizon's end is still on its way, not held there)
+            ("wall", self.na - self.rows_w, self.na - self.rows_w + 1),
         )
         for name, a0, a1 in groups:
             if a1 > a0 and np.any(

@@ -26,7 +26,7 @@ from servo.camera.sources import SimulatedCamera
 from servo.config import ServoConfig, default_servo_config
 from servo.render.renderer import EndoscopeRenderer, RenderSettings
 from servo.scenarios.schema import Scenario
-from servo.scenarios.world import World
+from servo.scenarios.world import World, walls_of
 from servo.tick import ServoTick
 from servo.visual_servo import VisualServo
 
@@ -77,10 +77,11 @@ def start_q(scenario: Scenario, params: RobotParams) -> np.ndarray:
 def simulated_robot(
     scenario: Scenario, params: RobotParams, seed: int, q0: np.ndarray | None = None
 ) -> SimulatedRobot:
-    """The scenario's plant (its overrides, its disturbances) at its start or at ``q0``: the
-    bench's and the simulated console's."""
+    """The scenario's plant (its overrides, its disturbances, its anatomy's walls) at its start
+    or at ``q0``: the bench's and the simulated console's."""
     cfg = load_plant_config().with_overrides(scenario.plant).with_overrides({"seed": seed})
-    robot = SimulatedRobot(params, cfg, start_q(scenario, params) if q0 is None else q0)
+    q = start_q(scenario, params) if q0 is None else q0
+    robot = SimulatedRobot(params, cfg, q, walls_of(scenario, params))
     for d in scenario.disturbances:
         robot.plant.disturbances.append(
             ForcepsDisturbance(d.start_s, d.duration_s, d.push_N, d.shake_N, d.shake_hz, seed=seed)

@@ -14,7 +14,7 @@ from robot.meshes import (
     static_circle_board,
 )
 from robot.meshes.boards import CAIR_LETTERS_MM, CAIR_OFFSETS_MM, Board
-from robot.meshes.clearance import RobotClearance
+from robot.meshes.clearance import RobotClearance, Walls
 from robot.meshes.phantom import Ellipsoid
 from robot.params import (
     MM,  # metres per millimetre
@@ -89,14 +89,19 @@ def cavities_of(scenario: Scenario) -> list[Ellipsoid]:
     return default_phantom().cavities("base") if scenario.board == "pineal" else []
 
 
-def robot_clearance(scenario: Scenario, params: RobotParams) -> RobotClearance | None:
-    """The robot's distance to the walls in this scenario's anatomy (None: no anatomy): the
-    cavities and the tract the sheath made (as wide as the sheath)."""
-    cavities = cavities_of(scenario)
-    if not cavities:
+def walls_of(scenario: Scenario, params: RobotParams) -> Walls | None:
+    """This scenario's anatomy (None: a bench board in air): the cavities and the tract the
+    sheath made (as wide as the sheath)."""
+    if scenario.board != "pineal":
         return None
-    tract = default_phantom().tract(params.sheath.outer_radius)
-    return RobotClearance(params, cavities, [tract])
+    phantom = default_phantom()
+    return Walls(tuple(phantom.cavities("base")), (phantom.tract(params.sheath.outer_radius),))
+
+
+def robot_clearance(scenario: Scenario, params: RobotParams) -> RobotClearance | None:
+    """The robot's distance to the walls in this scenario's anatomy (None: no anatomy)."""
+    walls = walls_of(scenario, params)
+    return None if walls is None else RobotClearance(params, walls)
 
 
 def wall_fixture(clearance: RobotClearance | None, anatomy: AnatomyConfig) -> WallFixture | None:
