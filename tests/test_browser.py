@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -345,6 +346,16 @@ def _largest_blob(png: bytes, hue: int, saturation_min: int = 120) -> int:
     return int(stats[1:, cv2.CC_STAT_AREA].max()) if n > 1 else 0
 
 
+def _within_screenshots(seen: Callable[[], bool], screenshots: int = 90) -> bool:
+    """Whether ``seen`` (which takes a screenshot) holds within so many screenshots, 2 s
+    apart: a bound counted in the page's frames, whatever the machine's load."""
+    for _ in range(screenshots):
+        if seen():
+            return True
+        time.sleep(2.0)
+    return False
+
+
 SHEATH_HUE = 101  # scene3d.ROBOT_COLOURS["sheath"] (0, 170, 255), lit: 200 degrees
 
 
@@ -375,8 +386,9 @@ def test_the_scene_shows_the_robot_in_view_at_both_screen_sizes(tmp_path) -> Non
             assert box is not None and box["x"] + box["width"] <= width
             assert box["y"] + box["height"] <= height
             floor = 0.0025 * box["width"] * box["height"]  # a patch, not a few stray pixels
-            # the scene fades in once viser's client has its backlog (slow on software GL)
-            shown = wait_for(lambda f=floor: sheath_px() > f, 300, poll=2.0)
+            # the scene fades in once viser's client has its backlog (slow on software GL):
+            # counted in screenshots (each waits for a drawn frame), not in seconds
+            shown = _within_screenshots(lambda f=floor: sheath_px() > f)
             assert shown, (width, sheath_px(), floor)
         # seen close, through a translucent ventricle, the sheath is paler: a looser mask
         overview = sheath_px(60)
@@ -387,7 +399,7 @@ def test_the_scene_shows_the_robot_in_view_at_both_screen_sizes(tmp_path) -> Non
         x, y = button.evaluate(centre, timeout=240_000)
         zoom = float(scene.evaluate("f => f.style.zoom || '1'", timeout=240_000))
         page.mouse.click(box["x"] + x * zoom, box["y"] + y * zoom)
-        assert wait_for(lambda: sheath_px(60) > 3 * overview, 300, poll=2.0), overview
+        assert _within_screenshots(lambda: sheath_px(60) > 3 * overview), overview
         browser.close()
 
 

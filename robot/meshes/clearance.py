@@ -27,6 +27,8 @@ from robot.meshes.robot_mesh import RobotMesh
 from robot.params import RobotParams
 
 BISECTIONS = 36  # the bracket (~1e-4 m^2 in t) halved 36 times: well below a micrometre
+# (Newton's method after fewer bisections was tried: near a principal plane the root sits
+# within 1e-7 of the pole at -min(a)^2, where Newton from the bracket crawls; bisection does not)
 _DEGENERATE_M = 1e-9  # a point exactly on a principal plane: nudged (the medial ridge)
 
 
@@ -83,6 +85,7 @@ def union_distance(
     return d
 
 
+RECENT_READINGS = 4  # configurations whose clearance RobotClearance remembers
 NORMAL_STEP_M = 1e-5  # the finite-difference step of the wall normal (10 um)
 
 
@@ -129,11 +132,23 @@ class RobotClearance:
         if not walls.cavities:
             raise ValueError("RobotClearance needs at least one cavity")
         self.params, self.walls = params, walls
+        self._recent: dict[bytes, ClearanceReading] = {}
         self.mesh = RobotMesh(params, subdivisions=1)
         r_s, r_e = params.sheath.outer_radius, params.endoscope.outer_radius
         self._bodies = (("sheath", r_s), ("endoscope", r_e), ("tip_housing", r_e))
 
     def at(self, q: np.ndarray) -> ClearanceReading:
+        """The clearance at q; the last few configurations are remembered (a tick asks at the
+        same setpoint for the fixture and for the controller's wall constraint)."""
+        q = np.asarray(q, float)
+        key = q.tobytes()
+        if key not in self._recent:
+            if len(self._recent) >= RECENT_READINGS:
+                self._recent.pop(next(iter(self._recent)))  # the oldest
+            self._recent[key] = self._measure(q)
+        return self._recent[key]
+
+    def _measure(self, q: np.ndarray) -> ClearanceReading:
         frames = self.mesh.ring_frames_phi(K.configuration(np.asarray(q, float), self.params))
         points = np.vstack([frames[b][:, :3, 3] for b, _ in self._bodies])
         radii = np.concatenate([np.full(len(frames[b]), r) for b, r in self._bodies])
