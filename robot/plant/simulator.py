@@ -90,6 +90,7 @@ class Plant:
         self.params = params
         self.config = config
         self.walls = walls if config.contact.enabled else None  # None: nothing to touch
+        self._last_contact: tuple[bytes, tuple[float, np.ndarray]] | None = None
         self.truth: PlantTruth = draw_truth(params, config)
         self.disturbances: list[TipDisturbance] = []
         self.tip_force_extra = np.zeros(3)  # base frame [N], set by an external hook
@@ -185,6 +186,14 @@ class Plant:
         """(the tip's indentation into a wall [m], the wall's force on it, base frame [N])."""
         if self.walls is None:
             return 0.0, np.zeros(3)
+        key = tip.tobytes()  # a resting robot's tip does not move: measured once
+        if self._last_contact is not None and self._last_contact[0] == key:
+            return self._last_contact[1]
+        self._last_contact = (key, self._contact_at(tip))
+        return self._last_contact[1]
+
+    def _contact_at(self, tip: np.ndarray) -> tuple[float, np.ndarray]:
+        assert self.walls is not None
         depth = self.params.endoscope.outer_radius - float(self.walls.distance(tip[None])[0])
         if depth <= 0.0:
             return 0.0, np.zeros(3)
