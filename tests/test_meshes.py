@@ -112,7 +112,7 @@ def test_boards(params: RobotParams) -> None:
     for board in (
         static,
         linear_guide_board(params),
-        cair_board(params),
+        cair_board(params, (np.array([[0.0, 0.0], [1e-3, 2e-3]]),)),
         pineal_marker_board(default_phantom()),
     ):
         assert board.mesh().is_watertight

@@ -214,3 +214,30 @@ def test_the_mpc_plans_short_of_the_wall(params: RobotParams) -> None:
         assert keep + clearance + travel @ normal < keep  # the free plan crossed it
     assert "wall" in got.active  # at the wall: the first step is held by it
     assert "wall" not in out.active
+
+
+def test_paths_are_data_the_letters_and_a_scenario_s_own(tmp_path: Path, params) -> None:
+    """The CAIR letters come from data/letters.toml (the image path of C is the paper's
+    letter, 6 mm tall at 14 px/mm, at its place in the word); a scenario may bring its own
+    polylines, with an origin; an unknown name is an error naming it and the shipped ones."""
+    from servo.scenarios.world import letter_path, make_board
+
+    cair = load_scenario("cair")
+    c = letter_path(cair, "C")
+    assert c[0] == pytest.approx([355 + (2.0 - 7.5) * 14, 355 - 3.0 * 14])
+    assert np.ptp(c[:, 1]) == pytest.approx(6.0 * 14)
+    text = (Path(load_scenario.__code__.co_filename).parent / "data" / "cair.toml").read_text()
+    own = text.replace('paths = ["C", "A", "I", "R"]', 'paths = ["Z", "C"]\norigin_px = [300, 300]')
+    own += "\n[trajectory.polylines.Z]\npoints_mm = [[-2, -2], [2, -2], [-2, 2], [2, 2]]\n"
+    path = tmp_path / "z.toml"
+    path.write_text(own)
+    sc = load_scenario(path)
+    assert letter_path(sc, "Z")[0] == pytest.approx([300 - 28, 300 - 28])
+    assert len(make_board(sc, params).strokes) == 2  # the board prints what is followed
+    res = run_scenario(sc, params, "mpc", seed=0, duration_s=4.0, max_trials=2)
+    assert {"rmse_Z_px", "rmse_C_px"} <= set(res.metrics)
+    path.write_text(text.replace('paths = ["C", "A", "I", "R"]', 'paths = ["C", "Q"]'))
+    with pytest.raises(
+        ScenarioError, match=r"\['Q'\] are neither.*shipped: \['A', 'C', 'I', 'R'\]"
+    ):
+        load_scenario(path)

@@ -96,34 +96,16 @@ def linear_guide_board(params: RobotParams) -> Board:
     )
 
 
-# Key points of the letters C, A, I, R in board millimetres (x right, y down), 6 mm tall.
-CAIR_LETTERS_MM: dict[str, np.ndarray] = {
-    "C": np.array([[2.0, -3.0], [0.0, -3.0], [-1.0, -2.0], [-1.0, 2.0], [0.0, 3.0], [2.0, 3.0]]),
-    "A": np.array([[-1.5, 3.0], [0.0, -3.0], [1.5, 3.0], [0.75, 0.0], [-0.75, 0.0]]),
-    "I": np.array([[-1.0, -3.0], [1.0, -3.0], [0.0, -3.0], [0.0, 3.0], [-1.0, 3.0], [1.0, 3.0]]),
-    "R": np.array(
-        [[-1.0, 3.0], [-1.0, -3.0], [1.0, -3.0], [1.5, -1.5], [1.0, 0.0], [-1.0, 0.0], [1.5, 3.0]]
-    ),
-}
-CAIR_OFFSETS_MM = {"C": -7.5, "A": -2.5, "I": 2.5, "R": 7.5}
-
-
-def cair_letters(scale: float = 1.0) -> dict[str, np.ndarray]:
-    """The letters' key points on the board [m], each letter centred at its own offset."""
-    return {
-        k: (v * scale + np.array([CAIR_OFFSETS_MM[k], 0.0])) * MM
-        for k, v in CAIR_LETTERS_MM.items()
-    }
-
-
-def cair_board(params: RobotParams) -> Board:
-    """Experiment 3: a board printed with CAIR and one marker whose image follows the letters."""
+def cair_board(params: RobotParams, strokes: tuple[np.ndarray, ...]) -> Board:
+    """Experiment 3: a board printed with ``strokes`` (polylines on the board [m], (N, 2):
+    the letters CAIR in the paper, servo/scenarios/paths/letters.toml) and one marker whose
+    image follows them."""
     return Board(
         "cair",
         _facing_camera(_plane_ahead(params)),
         (40 * MM, 40 * MM),
         (Marker(20, np.zeros(2)),),
-        tuple(cair_letters().values()),
+        strokes,
     )
 
 

@@ -48,7 +48,7 @@ def run_scenario(
     recorders: Callable[[str, Trial], TrialObserver] | None = None,
     wall_clock: bool = False,
 ) -> ScenarioResult:
-    """All trials of ``scenario`` (six markers, four letters, ...); ``duration_s`` and
+    """All trials of ``scenario`` (six markers, a trial per path, ...); ``duration_s`` and
     ``max_trials`` shorten it (the test suite's short form). With ``recorders`` (label, trial)
     -> an observer, e.g. ``sessions.bench_record.recorders_in(DIR, ...)``, each trial
     is recorded there as a session (replayable in the console). ``wall_clock``: judge solves
@@ -58,7 +58,7 @@ def run_scenario(
     upd = jacobian or scenario.jacobian.update
     trials: list[tuple[str, int, str | None]] = []
     if scenario.trajectory is not None:
-        trials = [(f"letter {x}", scenario.targets[0], x) for x in scenario.trajectory.letters]
+        trials = [(f"path {x}", scenario.targets[0], x) for x in scenario.trajectory.paths]
     else:
         trials = [(f"marker {t}", t, None) for t in scenario.targets]
     trials = trials[:max_trials] if max_trials else trials

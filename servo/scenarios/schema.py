@@ -5,10 +5,11 @@ Units are part of the key names (mm, deg, s, px). See servo/scenarios/data/*.tom
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from robot.params import ParamsError, format_validation_error, read_toml
 
@@ -17,7 +18,8 @@ Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNeg = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 Pixel2 = Annotated[list[Finite], Field(min_length=2, max_length=2)]
 
-DATA = Path(__file__).with_name("data")
+DATA = Path(__file__).with_name("data")  # the shipped scenarios
+PATHS = Path(__file__).with_name("paths") / "letters.toml"  # the shipped paths
 
 
 class ScenarioError(ParamsError):
@@ -48,13 +50,51 @@ class Motion(_S):
     start_offset_mm: Finite = 0.0  # where on the stroke the board starts (0: centre)
 
 
-class Trajectory(_S):
-    """The desired point follows the letters' key points in the image."""
+class Polyline(_S):
+    """A path: key points in board millimetres (x right, y down) around its own centre;
+    ``offset_mm`` places it on the board (the image: times ``px_per_mm``, from ``origin_px``)."""
 
-    letters: list[Literal["C", "A", "I", "R"]]
-    px_per_mm: Positive = 14.0  # letter size in the image
+    points_mm: Annotated[list[Pixel2], Field(min_length=2, max_length=500)]
+    offset_mm: Pixel2 = [0.0, 0.0]
+
+
+PathName = Annotated[str, Field(pattern=r"^[A-Za-z0-9_]{1,16}$")]
+
+
+@functools.cache
+def shipped_paths() -> dict[str, Polyline]:
+    """The letters C, A, I, R (paths/letters.toml), the form a scenario's own paths take."""
+    data = read_toml(PATHS)
+    try:
+        return {k: Polyline.model_validate(v) for k, v in data.items()}
+    except ValidationError as err:
+        raise ScenarioError(f"letters.toml: {format_validation_error(err)}") from None
+
+
+class Trajectory(_S):
+    """The desired point runs along paths in the image, one trial each (experiment 3: the
+    letters). A name is the scenario's own (``polylines``) or a shipped letter."""
+
+    paths: Annotated[list[PathName], Field(min_length=1, max_length=26)]
+    polylines: dict[PathName, Polyline] = {}  # this scenario's own paths
+    px_per_mm: Positive = 14.0  # path size in the image
     speed_px_s: Positive = 25.0
     settle_s: NonNeg = 3.0  # time at the first key point before the path starts
+    origin_px: Pixel2 | None = None  # where the board's origin falls (default: desired_px)
+
+    @model_validator(mode="after")
+    def _paths_known(self) -> Trajectory:
+        known = {**shipped_paths(), **self.polylines}
+        unknown = [p for p in self.paths if p not in known]
+        if unknown:
+            raise ValueError(
+                f"paths {unknown} are neither in [trajectory.polylines] nor shipped "
+                f"(shipped: {sorted(shipped_paths())})"
+            )
+        return self
+
+    def polyline(self, name: str) -> Polyline:
+        return self.polylines.get(name) or shipped_paths()[name]
 
 
 class Disturbance(_S):

@@ -13,7 +13,7 @@ from robot.meshes import (
     pineal_marker_board,
     static_circle_board,
 )
-from robot.meshes.boards import CAIR_LETTERS_MM, CAIR_OFFSETS_MM, Board
+from robot.meshes.boards import Board
 from robot.meshes.clearance import RobotClearance, Walls
 from robot.meshes.phantom import Ellipsoid
 from robot.params import (
@@ -44,8 +44,10 @@ def make_board(scenario: Scenario, params: RobotParams) -> Board:
         return static_circle_board(params)
     if scenario.board == "linear_guide":
         return linear_guide_board(params)
-    if scenario.board == "cair":
-        return cair_board(params)
+    if scenario.board == "cair":  # printed with the paths its trajectory follows
+        names = ["C", "A", "I", "R"] if scenario.trajectory is None else scenario.trajectory.paths
+        strokes = tuple(board_path_mm(scenario, n) * MM for n in names)
+        return cair_board(params, strokes)
     return pineal_marker_board(default_phantom())
 
 
@@ -61,12 +63,21 @@ def guide_offset(scenario: Scenario, t: float) -> float:
     return (pos - half) * MM
 
 
-def letter_path(scenario: Scenario, letter: str) -> np.ndarray:
-    """Key points of one letter in the image [px], around the desired point."""
+def board_path_mm(scenario: Scenario, name: str) -> np.ndarray:
+    """One path's key points on the board [mm] (N, 2), at its place (as printed there)."""
     tr = scenario.trajectory
-    # each letter at its place in the word, as printed on the board
-    pts = (CAIR_LETTERS_MM[letter] + [CAIR_OFFSETS_MM[letter], 0.0]) * tr.px_per_mm
-    return pts + np.asarray(scenario.desired_px)
+    assert tr is not None, "a path needs the scenario's [trajectory]"
+    poly = tr.polyline(name)
+    return np.asarray(poly.points_mm, float) + np.asarray(poly.offset_mm, float)
+
+
+def letter_path(scenario: Scenario, letter: str) -> np.ndarray:
+    """Key points of one path in the image [px]: the board's millimetres times px_per_mm,
+    from the trajectory's origin (the desired point unless it says otherwise)."""
+    tr = scenario.trajectory
+    assert tr is not None
+    origin = scenario.desired_px if tr.origin_px is None else tr.origin_px
+    return board_path_mm(scenario, letter) * tr.px_per_mm + np.asarray(origin, float)
 
 
 def sample_path(points: np.ndarray, speed: float, t: float) -> np.ndarray:
