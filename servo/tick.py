@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from robot.driver import RobotState
+from robot.meshes.clearance import RobotClearance
 from servo.camera.sources import Frame
 from servo.config import ServoConfig
 from servo.safety import WALL_STOP, CommandRecord
@@ -33,11 +34,16 @@ class ServoOutcome:
 
 
 class ServoTick:
-    def __init__(self, servo: VisualServo, config: ServoConfig) -> None:
+    def __init__(
+        self, servo: VisualServo, config: ServoConfig, clearance: RobotClearance | None = None
+    ) -> None:
+        """``clearance``: the robot's distance to the walls, shared with the caller (the
+        console's loop measures it too); built from the scenario when not given."""
         self.servo = servo
         self.period_s = config.period_s
         # the servo's commands meet the same virtual fixture at the walls as the operator's
-        clearance = robot_clearance(servo.scenario, servo.params)
+        if clearance is None:
+            clearance = robot_clearance(servo.scenario, servo.params)
         servo.safety.wall = wall_fixture(clearance, config.anatomy)
         self.watchdogs = ServoWatchdogs.from_config(config.watchdogs, self.period_s)
 

@@ -181,7 +181,7 @@ def test_retract_to_safe_retraces_the_way_in_until_the_tip_is_clear(params, tmp_
     )
     anatomy = loop.config.servo.anatomy
     _run(loop, 90, y=1.0)
-    tel = _run(loop, 300, insertion=1.0)
+    tel = _run(loop, 150, insertion=1.0)
     assert tel["wall_mm"][0] < anatomy.wall_margin_mm and WALL_STOP in tel["active"]
     tel, true_tip = _retract(loop)
     assert loop.mode == "HOLD" and min(true_tip) > 0

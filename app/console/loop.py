@@ -84,10 +84,10 @@ class ControlLoop:
         )
         if isinstance(clock, SimClock):  # simulated time: solves are charged simulated time
             self.servo.controller.budget = self.servo.controller.budget.simulated()
-        self.servo_tick = ServoTick(self.servo, self.config.servo)
         self.overlay = TagOverlay(self.model)  # the tags shown outside SERVO
         # the robot's distance to the ventricle walls (None: no anatomy in this scenario)
         self.clearance = robot_clearance(scenario, params)
+        self.servo_tick = ServoTick(self.servo, self.config.servo, self.clearance)
         # teleoperation's virtual fixture at the walls (the servo tick sets the servo's own)
         anatomy = self.config.servo.anatomy
         self.safety = SafetyLayer(params, wall=wall_fixture(self.clearance, anatomy))
