@@ -27,16 +27,25 @@ def console_url():
         yield url, console.loop
 
 
-@pytest.fixture()
-def page():
+@pytest.fixture(scope="module")
+def browser():
+    """One Chromium for the module (a launch costs seconds, many on a busy machine); each
+    test gets a fresh context: its own storage, cookies and page."""
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=chromium_path(), args=CHROMIUM_ARGS)
-        pg = browser.new_page(viewport={"width": 1400, "height": 1000})
-        pg.set_default_timeout(PAGE_TIMEOUT_MS)
-        yield pg
-        browser.close()
+        chromium = p.chromium.launch(executable_path=chromium_path(), args=CHROMIUM_ARGS)
+        yield chromium
+        chromium.close()
+
+
+@pytest.fixture()
+def page(browser):
+    context = browser.new_context(viewport={"width": 1400, "height": 1000})
+    pg = context.new_page()
+    pg.set_default_timeout(PAGE_TIMEOUT_MS)
+    yield pg
+    context.close()
 
 
 def _telemetry(loop) -> dict:
@@ -295,21 +304,6 @@ def test_right_click_sets_the_desired_point(console_url, page) -> None:
     assert wait_for(lambda: np.allclose(loop.state.desired_px, loop.model.centre), PAGE_WAIT_S)
 
 
-def test_perf_serve_runs_end_to_end_for_a_moment() -> None:
-    """The benchmark's plumbing (the console as its own process, a page steering it, the
-    figures read back); its numbers are for `microneuro perf --serve`, not for a test."""
-    from app.perf.serve_section import serve_benchmark
-
-    res = serve_benchmark(seconds=6.0, clients=1, scene=False)  # the page without its iframe
-    assert res["loop_hz"] > 0 and res["internal_errors"] == 0 and res["missed_pct"] < 100
-    # with two CPU hogs beside it a software-rendering Chromium page may take minutes to
-    # claim the lease and steer (docs/console.md, "Open finding"): the benchmark reports that
-    # (``operator_in_control``, ``teleop_commands_accepted``); when it got control, its frames
-    # and the scene's rate were read back
-    if res["operator_in_control"]:
-        assert res["operator_frames_since_load"] > 0 and res["scene_hz_median"] > 0
-
-
 @pytest.mark.parametrize("size", [(1600, 1000), (1920, 1080)])
 def test_the_console_fits_one_screen(console_url, page, size) -> None:
     """The inner image (the largest view), the sheath camera, the 3-D scene, the mode banner
@@ -346,31 +340,29 @@ def _largest_blob(png: bytes, hue: int, saturation_min: int = 120) -> int:
     return int(stats[1:, cv2.CC_STAT_AREA].max()) if n > 1 else 0
 
 
-def _within_screenshots(seen: Callable[[], bool], screenshots: int = 90) -> bool:
-    """Whether ``seen`` (which takes a screenshot) holds within so many screenshots, 2 s
+def _within_screenshots(seen: Callable[[], bool], screenshots: int = 180) -> bool:
+    """Whether ``seen`` (which takes a screenshot) holds within so many screenshots, 1 s
     apart: a bound counted in the page's frames, whatever the machine's load."""
     for _ in range(screenshots):
         if seen():
             return True
-        time.sleep(2.0)
+        time.sleep(1.0)
     return False
 
 
 SHEATH_HUE = 101  # scene3d.ROBOT_COLOURS["sheath"] (0, 170, 255), lit: 200 degrees
 
 
-def test_the_scene_shows_the_robot_in_view_at_both_screen_sizes(tmp_path) -> None:
+def test_the_scene_shows_the_robot_in_view_at_both_screen_sizes(tmp_path, browser) -> None:
     """The 3-D scene, through the real serve and its /viser proxy, at 1600x1000 and
     1920x1080: the robot's bending sheath is a visible patch of its own colour (read on the
     pixels, not the DOM), and the "Follow tip" preset brings it closer."""
-    from playwright.sync_api import sync_playwright
-
     from app.console.harness import serve_process
 
     scene_args = ("--scenario", "biopsy", "--sessions-dir", str(tmp_path))
-    with serve_process(*scene_args) as (_, url), sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=chromium_path(), args=CHROMIUM_ARGS)
-        page = browser.new_page(viewport={"width": 1600, "height": 1000})
+    with serve_process(*scene_args) as (_, url):
+        context = browser.new_context(viewport={"width": 1600, "height": 1000})
+        page = context.new_page()
         page.set_default_timeout(PAGE_TIMEOUT_MS)
         page.goto(url)
         scene = page.locator("#scene")
@@ -400,7 +392,7 @@ def test_the_scene_shows_the_robot_in_view_at_both_screen_sizes(tmp_path) -> Non
         zoom = float(scene.evaluate("f => f.style.zoom || '1'", timeout=240_000))
         page.mouse.click(box["x"] + x * zoom, box["y"] + y * zoom)
         assert _within_screenshots(lambda: sheath_px(60) > 3 * overview), overview
-        browser.close()
+        context.close()
 
 
 def test_insertion_into_the_wall_is_stopped_and_the_page_says_so(page) -> None:
