@@ -343,7 +343,12 @@ def test_insertion_into_the_wall_is_stopped_and_the_page_says_so(page) -> None:
             page.wait_for_selector("#status tr.alarm")
             row = page.inner_text("#status tr.alarm")
             assert "distance to wall" in row and "IN TISSUE" not in row
-            assert "tip at the ventricle wall" in page.inner_text("#status")
+            # the cut shows while a step is being cut: wait for it (a starved page's input,
+            # and so the cutting, comes in bursts), do not sample one moment
+            page.wait_for_function(
+                "document.getElementById('status').textContent"
+                ".includes('tip at the ventricle wall')"
+            )
         finally:
             page.keyboard.up("w")
             page.keyboard.up("Shift")
