@@ -3,9 +3,9 @@
 Why the way it came, and not straight back along the insertion axis (what the issue first
 asked for): the sheath and the endoscope are bent inside the ventricles. Pulling the insertion
 stage back with the bends held translates the bent tip parallel to the axis, off the track the
-body came in by: in the biopsy phantom, 11 mm of pure withdrawal from the third ventricle
-drives the model's tip 0.1 mm into tissue and 18 mm of it 3.5 mm in (docs/console.md,
-"Anatomy"). Every pose the robot has held is one the anatomy let it reach, so the trail of its
+body came in by: in the biopsy phantom, from where 10 s of insertion stopped the tip, 11.5 mm
+of pure withdrawal drives the model's tip 0.1 mm into tissue and 18.5 mm of it 3.5 mm in
+(docs/console.md, "Anatomy"). Every pose the robot has held is one the anatomy let it reach, so the trail of its
 own setpoints is a path known to fit: retracing it, newest first, undoes the last motions in
 reverse (an insertion is withdrawn, a bend that swung the tip to the wall swings it back).
 
