@@ -5,9 +5,10 @@ asked for): the sheath and the endoscope are bent inside the ventricles. Pulling
 stage back with the bends held translates the bent tip parallel to the axis, off the track the
 body came in by: in the biopsy phantom, from where 10 s of insertion stopped the tip, 11.5 mm
 of pure withdrawal drives the model's tip 0.1 mm into tissue and 18.5 mm of it 3.5 mm in
-(docs/console.md, "Anatomy"). Every pose the robot has held is one the anatomy let it reach, so the trail of its
-own setpoints is a path known to fit: retracing it, newest first, undoes the last motions in
-reverse (an insertion is withdrawn, a bend that swung the tip to the wall swings it back).
+(docs/console.md, "Anatomy"). Every pose the robot has held is one the anatomy let it reach,
+so the trail of its own setpoints is a path known to fit: retracing it, newest first, undoes
+the last motions in reverse (an insertion is withdrawn, a bend that swung the tip to the wall
+swings it back).
 
 ``RetractTrail`` keeps the setpoints, thinned to one per ``spacing_m`` of actuator travel and
 bounded in length (the oldest are dropped: the trail then starts later, never elsewhere).
