@@ -4,6 +4,7 @@ server on a free loopback port)."""
 from __future__ import annotations
 
 import json
+import subprocess
 import time
 import urllib.request
 
@@ -13,6 +14,7 @@ from fastapi.testclient import TestClient
 from helpers import serve_process, wait_for
 
 from app.console.clock import SimClock
+from app.console.config import load_console_config
 from app.console.factory import build_console
 from app.console.harness import api_url, local_app, local_dispatcher, serving
 from app.console.messages import CommandError, parse_command
@@ -171,7 +173,14 @@ def test_serve_prints_the_url_and_stops_on_ctrl_c() -> None:
             cfg = json.loads(r.read())
         assert cfg["image_size"] == [710, 710] and cfg["viser_url"] == "/viser/"
         proc.send_signal(signal.SIGINT)
-        assert proc.wait(timeout=15) == 0
+        # serve's bound: each child gets its time to stop, then is killed (a killed controller
+        # makes the exit code 1); 10 s more for serve's own kills and exit on a busy machine
+        link = load_console_config().link
+        try:
+            code = proc.wait(timeout=link.web_stop_s + link.controller_stop_s + 10.0)
+        except subprocess.TimeoutExpired:
+            code = None
+        assert code == 0, "".join(proc.output)  # what it printed: who hung, and where
         assert url in proc.printed  # printed once the web process answered
 
 

@@ -56,6 +56,9 @@ class LinkConfig(_C):
     request_timeout_s: Pos
     publish_queue: Annotated[int, Field(ge=1, le=1000)]
     web_restarts_per_minute: Annotated[int, Field(ge=0, le=100)]
+    web_stop_s: Pos
+    controller_stop_s: Pos
+    stop_report_s: Pos
 
 
 class AccessConfig(_C):

@@ -16,6 +16,7 @@ from app.console.gate import CommandGate
 from app.console.ipc import Endpoints
 from app.console.ipc_server import ControllerServer
 from app.console.link import controller_info
+from app.console.realtime import report_if_stopping_takes
 from app.console.sessions_api import Recording
 from robot.params import load
 from servo.scenarios.schema import load_scenario
@@ -70,6 +71,7 @@ def run_controller(args: argparse.Namespace) -> int:
         while not stop.wait(0.5):
             pass
     finally:  # the loop stops the driver (hold), the session file is closed properly
+        report_if_stopping_takes(config.link.stop_report_s)
         server.stop()
         recording.close()
         loop.stop()

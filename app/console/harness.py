@@ -95,23 +95,26 @@ def serve_process(*extra: str) -> Iterator[tuple[subprocess.Popen, str]]:
         text=True,
     )
     url = f"http://127.0.0.1:{port}/?token={token}"
-    printed: list[str] = []  # serve's output up to its URL line (``proc.printed``)
+    # all of serve's output, read as it comes (a pipe nobody reads fills and blocks serve):
+    # ``proc.printed`` is the text up to its URL line, ``proc.output`` the list of every line
+    output: list[str] = []
+    url_printed = threading.Event()
 
-    def read_until_the_url() -> None:
+    def read_everything() -> None:
         assert proc.stdout is not None
         for line in proc.stdout:
-            printed.append(line)
+            output.append(line)
             if url in line:
-                return
+                url_printed.set()
 
-    reader = threading.Thread(target=read_until_the_url, daemon=True)
-    reader.start()
+    threading.Thread(target=read_everything, daemon=True).start()
     try:
-        reader.join(60)  # serve prints its URL once the web process answers
-        up = url in "".join(printed) and _answers(api_url(url, "config"))
+        url_printed.wait(60)  # serve prints its URL once the web process answers
+        up = url_printed.is_set() and _answers(api_url(url, "config"))
         if not up or proc.poll() is not None:
-            raise RuntimeError(f"the console did not come up: {''.join(printed)}")
-        proc.printed = "".join(printed)  # type: ignore[attr-defined]
+            raise RuntimeError(f"the console did not come up: {''.join(output)}")
+        proc.printed = "".join(output)  # type: ignore[attr-defined]
+        proc.output = output  # type: ignore[attr-defined]
         yield proc, url
     finally:  # serve stops its web process and controller; killed, the kernel stops them
         stop_process(proc)

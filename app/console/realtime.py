@@ -10,6 +10,7 @@ sleep after an overrun keep a runaway loop from starving the machine.
 
 from __future__ import annotations
 
+import faulthandler
 import os
 import sys
 
@@ -50,3 +51,10 @@ def prioritise_this_thread(fifo_priority: int, nice: int) -> str:
         return f"nice {nice} (no real-time scheduling allowed)"
     except (OSError, AttributeError):
         return "normal priority (neither real-time scheduling nor a raised nice value allowed)"
+
+
+def report_if_stopping_takes(seconds: float) -> None:
+    """Called when a process begins to stop: if it is still stopping ``seconds`` later, every
+    thread's stack goes to stderr, so a shutdown that hangs says where (``serve`` kills it
+    when its own wait runs out)."""
+    faulthandler.dump_traceback_later(seconds, exit=False, file=sys.stderr)

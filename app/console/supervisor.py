@@ -29,13 +29,16 @@ START_TIMEOUT_S = 120.0  # the controller's start-up (meshes, renderer, first fr
 POLL_S = 0.2
 
 
-def stop_process(proc: subprocess.Popen, timeout_s: float = 15.0) -> None:
-    """SIGTERM (a controller closes its session file), then SIGKILL if it does not stop."""
+def stop_process(proc: subprocess.Popen, timeout_s: float = 15.0, name: str = "") -> None:
+    """SIGTERM (a controller closes its session file), then SIGKILL if it does not stop
+    within ``timeout_s`` (said on stderr when ``name`` is given)."""
     if proc.poll() is None:
         proc.terminate()
         try:
             proc.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
+            if name:
+                print(f"the {name} did not stop within {timeout_s:g} s: killed", file=sys.stderr)
             proc.kill()
             proc.wait(timeout=10)
 
@@ -143,6 +146,14 @@ class Supervisor:
         if not self._stop.is_set():  # stopped meanwhile (Ctrl-C): an ordinary shutdown
             raise ValueError(f"the web process did not answer within {START_TIMEOUT_S:.0f} s")
 
+    def _stop_controller(self, controller: subprocess.Popen) -> None:
+        stop_process(controller, self.config.link.controller_stop_s, "controller")
+
+    def _stop_all(self, web: subprocess.Popen, controller: subprocess.Popen) -> None:
+        """The pages first, then the robot's side; each within its bound (console.toml)."""
+        stop_process(web, self.config.link.web_stop_s, "web process")
+        self._stop_controller(controller)
+
     def run(self) -> int:
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: self._stop.set())
@@ -157,11 +168,10 @@ class Supervisor:
         try:
             self._wait_for_web(web)
         except StartupFailed as failed:
-            stop_process(controller)
+            self._stop_controller(controller)
             return failed.code
         if self._stop.is_set():
-            stop_process(web)
-            stop_process(controller)
+            self._stop_all(web, controller)
             return 0
         print(
             f"MicroNeuro Console: open http://{a.host}:{a.port}/?token={self.token}  "
@@ -186,8 +196,7 @@ class Supervisor:
                     print(f"web process exited ({web.returncode}): restarting", file=sys.stderr)
                     web = self.start_web()
         finally:
-            for proc in (web, controller):  # the pages first, then the robot's side
-                stop_process(proc)
+            self._stop_all(web, controller)
             if self._own_ipc:
                 shutil.rmtree(self.ipc, ignore_errors=True)
         return 0 if controller.returncode in (0, None, -signal.SIGTERM) else 1

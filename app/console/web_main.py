@@ -14,7 +14,7 @@ from app.console.config import load_console_config
 from app.console.ipc import Endpoints
 from app.console.ipc_client import ControllerUnavailable, RemoteLink
 from app.console.log_summary import summarise_repeats
-from app.console.realtime import shorten_gil_switch
+from app.console.realtime import report_if_stopping_takes, shorten_gil_switch
 from app.console.scene3d import Scene3D
 from app.console.server import create_app, uvicorn_options
 from app.console.sessions_api import Replays
@@ -30,6 +30,11 @@ TOKEN_ENV = "MICRONEURO_TOKEN"  # how `serve` hands the token over (not on the c
 
 def run_web(args: argparse.Namespace) -> int:
     import uvicorn
+
+    class _StoppingServer(uvicorn.Server):
+        def handle_exit(self, sig: int, frame: object) -> None:  # Ctrl-C, SIGTERM
+            report_if_stopping_takes(config.link.stop_report_s)
+            super().handle_exit(sig, frame)  # type: ignore[arg-type]
 
     check_port_free(args.host, args.port, "the console", "--port")
     params = load(args.params)
@@ -72,7 +77,7 @@ def run_web(args: argparse.Namespace) -> int:
     if not args.token and TOKEN_ENV not in os.environ:
         print(f"MicroNeuro Console: open http://{args.host}:{args.port}/?token={token}", flush=True)
     try:
-        server = uvicorn.Server(
+        server = _StoppingServer(
             uvicorn.Config(app, host=args.host, port=args.port, **uvicorn_options(config))
         )
         summarise_repeats()  # after uvicorn's Config has set its loggers up
