@@ -44,7 +44,7 @@ class CameraWatchdog:
     def update(self, frame_age_s: float | None) -> str | None:
         if frame_age_s is None:
             return "no camera frame"
-        if frame_age_s > self.max_age_s:
+        if frame_age_s > self.max_age_s * (1.0 + 1e-9):  # exactly the bound (rounding): within
             return f"camera frame {frame_age_s * 1e3:.0f} ms old (bound {self.max_age_s * 1e3:.0f})"
         return None
 

@@ -16,9 +16,8 @@ from robot.driver import RobotDriver
 from robot.params import RobotParams
 from robot.simulated_driver import SimulatedRobot
 from servo.camera.model import default_camera
-from servo.camera.sources import OpenCVCamera, SimulatedCamera, parse_source
-from servo.render.renderer import EndoscopeRenderer, RenderSettings
-from servo.scenarios.runner import simulated_robot
+from servo.camera.sources import OpenCVCamera, parse_source
+from servo.scenarios.runner import simulated_camera, simulated_robot
 from servo.scenarios.schema import Scenario
 from servo.scenarios.world import World
 
@@ -70,12 +69,8 @@ def build_console(
                 q = driver.read_state().q  # a bridged robot: the model's camera
                 return K.camera_pose(K.configuration(q, params), params, cam)
 
-            sources[name] = SimulatedCamera(
-                default_camera(name),
-                world.scene,
-                pose,
-                EndoscopeRenderer(model, RenderSettings(seed=seed)),
-                clock=clock,
+            sources[name] = simulated_camera(
+                scenario, default_camera(name), world.scene, pose, seed, clock=clock
             )
         else:
             sources[name] = OpenCVCamera(parse_source(spec), default_camera(name))

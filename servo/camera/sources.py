@@ -49,6 +49,8 @@ class SimulatedCamera:
     """Renders the scene from a pose given by ``pose_fn()`` (base <- camera) on each ``grab``.
 
     ``latency_frames = 1`` delivers the previous frame (a one-frame pipeline delay).
+    ``dropped_fraction``: that share of the frames (drawn from ``drop_seed``) is lost on its
+    way; the newest frame that arrived stays the one delivered, older by a period each time.
     """
 
     def __init__(
@@ -59,30 +61,43 @@ class SimulatedCamera:
         renderer: EndoscopeRenderer | None = None,
         latency_frames: int = 0,
         clock: Callable[[], float] = time.monotonic,
+        dropped_fraction: float = 0.0,
+        drop_seed: int = 0,
     ) -> None:
         self.model = model
         self.scene = scene
         self.pose_fn = pose_fn
         self.renderer = renderer or EndoscopeRenderer(model)
         self.latency_frames = latency_frames
+        self.dropped_fraction = dropped_fraction
         self.illumination = 1.0
         self._clock = clock
-        self._queue: list[Frame] = []
+        self._drops = np.random.default_rng(drop_seed)
+        self._queue: list[Frame | None] = []  # captured, on their way (None: lost)
+        self._delivered: Frame | None = None
         self._seq = 0
         self._last_pose: np.ndarray | None = None
         self._state: SourceState = "ok"
 
     def grab(self, at: float | None = None) -> Frame:
         """Render a new frame of the scene as it is now (the simulated shutter), stamped
-        ``at`` (the simulated time it shows; default: the clock's now)."""
+        ``at`` (the simulated time it shows; default: the clock's now), and return the newest
+        that has arrived."""
         pose = np.asarray(self.pose_fn(), float)
         motion = self._image_motion(pose)
-        image = self.renderer.render(pose, self.scene, motion, self.illumination)
-        self._last_pose = pose
+        self._last_pose = pose  # the shutter opened, whether or not the frame arrives
         self._seq += 1
-        self._queue.append(Frame(image, self._clock() if at is None else at, self._seq))
+        lost = self.dropped_fraction > 0 and self._drops.random() < self.dropped_fraction
+        if lost and self._delivered is not None:  # (the very first frame always arrives)
+            self._queue.append(None)  # not rendered: nobody would see it
+        else:
+            image = self.renderer.render(pose, self.scene, motion, self.illumination)
+            self._queue.append(Frame(image, self._clock() if at is None else at, self._seq))
         self._queue = self._queue[-(self.latency_frames + 1) :]
-        return self._queue[0]
+        if (arrived := self._queue[0]) is not None:  # (the first frame, until one arrives)
+            self._delivered = arrived
+        assert self._delivered is not None
+        return self._delivered
 
     def _image_motion(self, pose: np.ndarray) -> np.ndarray | None:
         """Image motion of the view centre since the last frame [px]."""
@@ -97,7 +112,7 @@ class SimulatedCamera:
         return self.model.project(p[None])[0] - self.model.centre
 
     def latest(self) -> Frame | None:
-        return self._queue[0] if self._queue else None
+        return self._delivered
 
     @property
     def state(self) -> SourceState:

@@ -36,6 +36,7 @@ class RenderSettings:
     noise_sigma: float = 2.0  # sensor noise [grey levels]
     vignetting: float = 0.35  # brightness lost at the rim of the field
     exposure: float = 0.5  # fraction of the frame period the shutter is open (motion blur)
+    gain: float = 1.0  # the sensor's gain: brightness x nominal (< 1 under-, > 1 over-exposed)
     grey: bool = False  # one channel (headless runs: the detector reads grey anyway)
     seed: int = 0
 
@@ -285,7 +286,8 @@ class EndoscopeRenderer:
         for plane in scene.planes:
             self._plane(cam_pose, plane, img, dist)
         level = st.illumination if illumination is None else float(np.clip(illumination, 0, 1))
-        falloff = np.clip((st.reference_distance / np.maximum(dist, 1e-4)) ** 2, 0.0, 1.6) * level
+        falloff = np.clip((st.reference_distance / np.maximum(dist, 1e-4)) ** 2, 0.0, 1.6)
+        falloff *= level * st.gain
         light = cv2.resize(
             falloff.reshape(COARSE, COARSE).astype(np.float32),
             (s.width, s.height),

@@ -24,7 +24,7 @@ from robot.simulated_driver import SimulatedRobot
 from servo.camera.model import CameraModel, default_camera
 from servo.camera.sources import SimulatedCamera
 from servo.config import ServoConfig, default_servo_config
-from servo.render.renderer import EndoscopeRenderer, RenderSettings
+from servo.render.renderer import EndoscopeRenderer, RenderSettings, Scene
 from servo.scenarios.schema import Scenario
 from servo.scenarios.world import World, walls_of
 from servo.tick import ServoTick
@@ -89,6 +89,25 @@ def simulated_robot(
     return robot
 
 
+def simulated_camera(
+    scenario: Scenario,
+    model: CameraModel,
+    scene: Scene,
+    pose_fn: Callable[[], np.ndarray],
+    seed: int,
+    grey: bool = False,
+    clock: Callable[[], float] = time.monotonic,
+) -> SimulatedCamera:
+    """A simulated camera with the scenario's camera effects (latency, lost frames, noise,
+    blur, gain): the bench's and the simulated console's."""
+    fx = scenario.camera_effects
+    settings = fx.render_settings(RenderSettings(seed=seed, grey=grey))
+    renderer = EndoscopeRenderer(model, settings)
+    return SimulatedCamera(
+        model, scene, pose_fn, renderer, fx.latency_frames, clock, fx.dropped_fraction, seed
+    )
+
+
 @dataclass
 class Trial:
     """One trial of a scenario: one target (and, for CAIR, one letter)."""
@@ -123,12 +142,13 @@ class Trial:
         cam_key = f"{sc.camera}_camera"
         # headless, the bench renders grey (what the detector reads); the console renders
         # colour, and so does the bench with ``colour`` (a run then matches the console's)
-        settings = RenderSettings(seed=self.seed, grey=not self.colour)
-        camera = SimulatedCamera(
+        camera = simulated_camera(
+            sc,
             self.camera_model,
             world.scene,
             lambda: robot.plant.state.frames[cam_key],
-            EndoscopeRenderer(self.camera_model, settings),
+            self.seed,
+            grey=not self.colour,
         )
         tag_sizes = {m.tag_id: m.size for m in world.board.markers}
         servo = VisualServo(
@@ -155,12 +175,12 @@ class Trial:
             t = k * dt
             world.update(t + self.t_offset_s)
             state = robot.read_state()
-            frame = camera.grab()
+            frame = camera.grab(at=t)  # the newest frame that has arrived, stamped when shot
             if k < n_hold:  # before the click: the robot holds, the world goes on
                 robot.advance(dt)
                 continue
             goal = world.goal(t) if self.goal_fn is None else self.goal_fn(t)
-            out = tick.run(t, frame, 0.0, state, goal) if servoing else None
+            out = tick.run(t, frame, t - frame.t_capture, state, goal) if servoing else None
             step = None if out is None else out.step
             if self.observer is not None and out is not None and step is not None:
                 self.observer(t, state, frame.image, out, goal, self.target)

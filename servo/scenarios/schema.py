@@ -5,6 +5,7 @@ Units are part of the key names (mm, deg, s, px). See servo/scenarios/data/*.tom
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -12,11 +13,13 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from robot.params import ParamsError, format_validation_error, read_toml
+from servo.render.renderer import RenderSettings
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNeg = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 Pixel2 = Annotated[list[Finite], Field(min_length=2, max_length=2)]
+Fraction = Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)]
 
 DATA = Path(__file__).with_name("data")  # the shipped scenarios
 PATHS = Path(__file__).with_name("paths") / "letters.toml"  # the shipped paths
@@ -106,6 +109,24 @@ class Disturbance(_S):
     shake_hz: Positive = 3.0
 
 
+class CameraEffects(_S):
+    """What the simulated camera adds, in the bench and the simulated console alike. A key
+    left out keeps the renderer's default (servo/render/renderer.py ``RenderSettings``)."""
+
+    latency_frames: Annotated[int, Field(ge=0, le=30)] = 0  # frames from shutter to the tick
+    dropped_fraction: Annotated[float, Field(ge=0, le=0.9, allow_inf_nan=False)] = 0.0
+    noise_sigma: Annotated[float, Field(ge=0, le=60, allow_inf_nan=False)] | None = None  # grey
+    exposure: Fraction | None = None  # the shutter's share of the frame period: motion blur
+    gain: Annotated[float, Field(gt=0, le=4, allow_inf_nan=False)] | None = None  # brightness
+    vignetting: Fraction | None = None  # brightness lost at the rim of the field
+
+    def render_settings(self, base: RenderSettings) -> RenderSettings:
+        keys = ("noise_sigma", "exposure", "gain", "vignetting")
+        return dataclasses.replace(
+            base, **{k: v for k in keys if (v := getattr(self, k)) is not None}
+        )
+
+
 class Controller(_S):
     kind: Literal["mpc", "ibvs"] = "mpc"
     horizon: Annotated[int, Field(ge=1, le=40)] = 10
@@ -134,6 +155,7 @@ class Scenario(_S):
     # the plant seeds ``microneuro bench`` runs by default (``--seeds`` overrides them)
     seeds: Annotated[list[Annotated[int, Field(ge=0)]], Field(min_length=1)] = [0]
     camera: Literal["inner", "sheath"] = "inner"
+    camera_effects: CameraEffects = CameraEffects()
     board: Literal["static_circle", "linear_guide", "cair", "pineal"]
     targets: Annotated[list[Annotated[int, Field(ge=0, le=586)]], Field(min_length=1)]
     desired_px: Pixel2 = [355.0, 355.0]

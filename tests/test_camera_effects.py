@@ -1,0 +1,117 @@
+"""A scenario's camera effects: latency, lost frames, noise, blur and gain, in the bench's
+simulated camera and the console's alike."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from app.console.factory import build_console
+from robot import kinematics as K
+from robot.meshes import static_circle_board
+from robot.params import RobotParams
+from servo.camera.model import default_camera
+from servo.camera.sources import SimulatedCamera
+from servo.render.renderer import EndoscopeRenderer, RenderSettings, Scene
+from servo.render.textures import board_texture
+from servo.scenarios.runner import Trial
+from servo.scenarios.schema import ScenarioError, load_scenario, scenario_from_dict
+
+EFFECTS = {
+    "latency_frames": 2,
+    "dropped_fraction": 0.2,
+    "noise_sigma": 5.0,
+    "exposure": 0.8,
+    "gain": 0.5,
+    "vignetting": 0.1,
+}
+
+
+def _static(**effects: float) -> dict:
+    return {**load_scenario("static").model_dump(), "camera_effects": effects}
+
+
+def test_the_keys_round_trip_and_left_out_keys_keep_the_renderer_s_defaults() -> None:
+    sc = scenario_from_dict(_static(**EFFECTS))
+    assert sc.camera_effects.model_dump() == EFFECTS
+    settings = sc.camera_effects.render_settings(RenderSettings(seed=3))
+    assert (settings.noise_sigma, settings.exposure, settings.gain, settings.vignetting) == (
+        5.0,
+        0.8,
+        0.5,
+        0.1,
+    )
+    assert settings.seed == 3
+    default = scenario_from_dict(_static(latency_frames=1)).camera_effects
+    assert default.render_settings(RenderSettings()) == RenderSettings()
+
+
+@pytest.mark.parametrize(
+    "key, value",
+    [
+        ("latency_frames", -1),
+        ("latency_frames", 1.5),
+        ("dropped_fraction", 1.0),
+        ("noise_sigma", -2.0),
+        ("exposure", 1.5),
+        ("gain", 0.0),
+        ("vignetting", float("nan")),
+        ("motion_blur", 1.0),
+    ],
+)
+def test_a_bad_value_names_its_key(key: str, value: float) -> None:
+    with pytest.raises(ScenarioError, match=f"camera_effects.{key}"):
+        scenario_from_dict(_static(**{key: value}))
+
+
+def _camera(params: RobotParams, **kw: float) -> SimulatedCamera:
+    cam = default_camera()
+    scene = Scene(planes=[board_texture(static_circle_board(params))])
+    pose = K.camera_pose(np.zeros(6), params)
+    renderer = EndoscopeRenderer(cam, RenderSettings(noise_sigma=0.0, exposure=0.0))
+    return SimulatedCamera(cam, scene, lambda: pose, renderer, **kw)  # type: ignore[arg-type]
+
+
+def test_lost_frames_leave_the_newest_that_arrived(params: RobotParams) -> None:
+    sim = _camera(params, dropped_fraction=0.3, drop_seed=7)
+    delivered = [sim.grab(at=k * 0.1) for k in range(200)]
+    seqs = np.array([f.seq for f in delivered])
+    assert seqs[0] == 1 and np.all(np.diff(seqs) >= 0)
+    repeated = float(np.mean(np.diff(seqs) == 0))
+    assert 0.2 < repeated < 0.4  # about the lost share, drawn from the seed
+    assert sim.latest() is delivered[-1]
+    again = _camera(params, dropped_fraction=0.3, drop_seed=7)
+    assert [again.grab().seq for _ in range(200)] == list(seqs)  # seeded: the same losses
+    # an older frame is older by the time it shows: the console's and the bench's age
+    ages = np.array([k * 0.1 - f.t_capture for k, f in enumerate(delivered)])
+    np.testing.assert_allclose(ages[np.diff(seqs, prepend=0) > 0], 0.0, atol=1e-12)
+    assert ages.max() >= 0.2
+
+
+def test_gain_scales_the_brightness(params: RobotParams) -> None:
+    cam = default_camera()
+    scene = Scene(planes=[board_texture(static_circle_board(params))])
+    pose = K.camera_pose(np.zeros(6), params)
+    nominal = EndoscopeRenderer(cam, RenderSettings(noise_sigma=0.0)).render(pose, scene)
+    dark = EndoscopeRenderer(cam, RenderSettings(noise_sigma=0.0, gain=0.5)).render(pose, scene)
+    assert dark.mean() == pytest.approx(0.5 * nominal.mean(), rel=0.05)
+
+
+def test_the_bench_judges_latency_by_the_frame_s_age(params: RobotParams) -> None:
+    """Two frames late is within the camera watchdog's bound (servo.toml, 2 periods): the
+    marker is still brought in. Three is over it: SERVO pauses, as it would in the console."""
+    late = scenario_from_dict(_static(latency_frames=2))
+    trace = Trial(late, params, target=0).run(duration_s=4.0)
+    assert not trace.alarms and np.nanmin(trace.error_px[-10:]) < late.capture_px
+    too_late = scenario_from_dict(_static(latency_frames=3))
+    trace = Trial(too_late, params, target=0).run(duration_s=1.0)
+    assert len(trace.alarms) == 1 and "camera frame 100 ms old" in trace.alarms[0][1]
+
+
+def test_the_simulated_console_shows_the_scenario_s_effects(params: RobotParams) -> None:
+    sc = scenario_from_dict(_static(**EFFECTS))
+    console = build_console(params, sc)
+    for cam in console.loop.cameras.values():
+        assert isinstance(cam, SimulatedCamera)
+        assert (cam.latency_frames, cam.dropped_fraction) == (2, 0.2)
+        assert cam.renderer.settings.gain == 0.5 and cam.renderer.settings.noise_sigma == 5.0
