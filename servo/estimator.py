@@ -15,6 +15,7 @@ from typing import Literal
 
 import numpy as np
 
+from robot import kinematics as K
 from robot.params import RobotParams
 from servo.camera.model import CameraModel
 from servo.jacobian import (
@@ -23,6 +24,7 @@ from servo.jacobian import (
     CameraMotion,
     camera_motion,
     image_jacobian,
+    measured_image_jacobian,
 )
 
 UpdateMode = Literal["analytic", "blend", "broyden"]
@@ -40,6 +42,9 @@ class JacobianEstimator:
     forgetting: float = 0.98  # D decays each step: what hysteresis taught it fades
     max_innovation: float = 1.0  # skip updates whose residual exceeds this times |J dq|
     weight: float = 0.0  # the blend's w (recorded for the console and sessions)
+    # the tracker's J_hat(0) of the inner tip (3, 8), base frame, eq. (jhat0), measured at
+    # the configuration the run starts from: the first estimate's translation (blend, broyden)
+    initial_tip_jacobian: np.ndarray | None = None
     _blend: BlendedJacobian | None = field(default=None, repr=False)
     _correction: BroydenJacobian | None = field(default=None, repr=False)
     _last_analytic: np.ndarray | None = field(default=None, repr=False)
@@ -65,15 +70,19 @@ class JacobianEstimator:
         self._last_analytic = j
         if self.mode == "analytic":
             return j
+        j0 = self._measured_start(q, feature, depth)
         if self.mode == "blend":
             if self._blend is None:
-                self._blend = BlendedJacobian(self.camera_model.fx)
+                self._blend = BlendedJacobian(self.camera_model.fx, estimate=j0)
+                if j0 is not None:
+                    return j0  # k = 0: J_hat(0) itself; eq. (analyticalJ) from k = 1
             out = self._blend.update(j, feature, goal)
             self.weight = self._blend.weight
             return out
         if self._correction is None:
+            start = np.zeros_like(j) if j0 is None else j0 - j  # what the tracker saw
             self._correction = BroydenJacobian(
-                np.zeros_like(j), alpha=self.broyden_alpha, min_step=self.broyden_min_step
+                start, alpha=self.broyden_alpha, min_step=self.broyden_min_step
             )
         d = self._correction.estimate * self.forgetting
         cap = self.max_correction * np.linalg.norm(j)
@@ -81,6 +90,23 @@ class JacobianEstimator:
             d = d * (cap / np.linalg.norm(d))
         self._correction.estimate = d
         return j + d
+
+    def _measured_start(self, q: np.ndarray, feature: np.ndarray, depth: float):
+        """The image Jacobian from the tracker's J_hat(0), on the run's first estimate only."""
+        used = self._blend is not None or self._correction is not None
+        if self.initial_tip_jacobian is None or used:
+            return None
+        fr = K.frames(K.configuration(q, self.params), self.params)
+        tip_to_camera = fr[f"{self.camera}_camera"][:3, 3] - fr["inner_tip"][:3, 3]
+        assert self.motion is not None  # analytic() ran first
+        return measured_image_jacobian(
+            self.initial_tip_jacobian,
+            self.motion,
+            tip_to_camera,
+            self.camera_model,
+            feature.reshape(-1, 2),
+            depth,
+        )
 
     def observe(self, dq: np.ndarray, ds: np.ndarray) -> None:
         """The measured actuator change and the feature change it caused (broyden only)."""

@@ -85,8 +85,11 @@ def initialise_jacobian(
 
     ``step`` (8,) are the step sizes [m]; ``wait(seconds)`` lets the device move (real time on
     hardware, ``driver.advance`` in simulation); ``is_safe(q)`` bounds where the procedure may
-    go. It refuses to start from, or step into, an unsafe configuration, and always returns the
-    robot to where it started.
+    go. An actuator at a limit (the insertion stage fully back, as in the paper's experiments)
+    has one side only: its column is that side's difference (eq. jhat0 averages the two to
+    cancel asymmetric errors; with one there is nothing to average). It refuses to start from
+    an unsafe configuration or when neither side of an actuator is safe, and always returns
+    the robot to where it started.
     """
     step = np.asarray(step, float)
     lim = driver.limits
@@ -94,35 +97,57 @@ def initialise_jacobian(
     safe = is_safe or (lambda q: bool(np.all(q >= lim.q_min) and np.all(q <= lim.q_max)))
     if not safe(q0):
         raise ValueError("Jacobian initialisation refused: the start configuration is not safe")
-    for sign in (1.0, -1.0):
-        for i in range(8):
+    sides = np.zeros((2, 8), bool)  # [+, -] x actuator: the steps the procedure may take
+    for i in np.flatnonzero(step):
+        for k, sign in enumerate((1.0, -1.0)):
             q = q0.copy()
             q[i] += sign * step[i]
-            if not safe(q):
-                raise ValueError(
-                    f"Jacobian initialisation refused: step {sign:+.0f} dq[{i}] "
-                    "leaves the safe region"
-                )
-    cols = {1.0: np.zeros((3, 8)), -1.0: np.zeros((3, 8))}
+            sides[k, i] = safe(q)
+        if not sides[:, i].any():
+            raise ValueError(
+                f"Jacobian initialisation refused: both steps of dq[{i}] leave the safe region"
+            )
+    cols = np.zeros((2, 3, 8))
     try:
         driver.command(q0)
         wait(settle_s)
-        for i in range(8):
-            if step[i] == 0.0:
-                continue
-            for sign in (1.0, -1.0):
-                driver.command(q0)
-                wait(settle_s)
-                p0 = read_tip()
-                q = q0.copy()
-                q[i] += sign * step[i]
-                driver.command(q)
-                wait(settle_s)
-                cols[sign][:, i] = (read_tip() - p0) / (sign * step[i])  # eq. (j+)
+        for i, k in zip(*np.nonzero(sides.T), strict=True):  # each actuator's + then -
+            sign = 1.0 - 2.0 * k
+            driver.command(q0)
+            wait(settle_s)
+            p0 = read_tip()
+            q = q0.copy()
+            q[i] += sign * step[i]
+            driver.command(q)
+            wait(settle_s)
+            cols[k, :, i] = (read_tip() - p0) / (sign * step[i])  # eq. (j+), and J_-
     finally:
         driver.command(q0)
         wait(settle_s)
-    return 0.5 * (cols[1.0] + cols[-1.0])  # eq. (jhat0)
+    return cols.sum(axis=0) / np.maximum(sides.sum(axis=0), 1)  # eq. (jhat0)
+
+
+def measured_image_jacobian(
+    j_hat0: np.ndarray,
+    motion: CameraMotion,
+    tip_to_camera: np.ndarray,
+    camera_model: CameraModel,
+    feature_px: np.ndarray,
+    depth: float | np.ndarray,
+) -> np.ndarray:
+    """Eq. (jacobian) with the translation measured: J = L_o [R^T v_cam ; dw/dq], where
+    ``j_hat0`` (3, 8) is the tracker's J_hat(0) of the *tip* (eq. jhat0, base frame) and the
+    rotation (which the position sensor cannot see) is the model's. The camera sits at
+    ``tip_to_camera`` r (3,) [m, base frame] from the tracked point, so
+    v_cam = v_tip + w x r = v_tip - [r]x w."""
+    rot = motion.pose[:3, :3]
+    w_base = rot @ motion.twist_jacobian[3:]  # (3, 8)
+    r = np.asarray(tip_to_camera, float)
+    skew = np.array([[0.0, -r[2], r[1]], [r[2], 0.0, -r[0]], [-r[1], r[0], 0.0]])
+    v_cam = rot.T @ (np.asarray(j_hat0, float) - skew @ w_base)
+    twist = np.concatenate([v_cam, motion.twist_jacobian[3:]])
+    lo = pixel_interaction_matrix(camera_model, np.atleast_2d(feature_px), depth)  # (N, 2, 6)
+    return (lo @ twist).reshape(-1, 8)
 
 
 @dataclass

@@ -101,6 +101,9 @@ class VisualServo:
     target: int | None = None
     tag_sizes: dict[int, float] = field(default_factory=dict)  # [m]; default 3 mm
     period_s: float = field(default_factory=lambda: default_servo_config().period_s)
+    # the tracker's J_hat(0) of the inner tip (eq. jhat0), measured where every run starts
+    # (the bench's trials): each run's first Jacobian estimate takes its translation
+    initial_tip_jacobian: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         sc, cm = self.scenario, self.camera_model
@@ -120,7 +123,11 @@ class VisualServo:
             self.target = target
         sc = self.scenario  # what the Broyden update learnt belongs to the last run
         self.estimator = JacobianEstimator(
-            self.params, self.camera_model, self.jacobian_update or sc.jacobian.update, sc.camera
+            self.params,
+            self.camera_model,
+            self.jacobian_update or sc.jacobian.update,
+            sc.camera,
+            initial_tip_jacobian=self.initial_tip_jacobian,
         )
         self.patch: PatchTracker | None = None
         self._last: np.ndarray | None = None

@@ -19,11 +19,12 @@ import numpy as np
 
 from robot import kinematics as K
 from robot.params import MM, RobotParams
-from robot.plant import ForcepsDisturbance, load_plant_config
+from robot.plant import EMTracker, ForcepsDisturbance, load_plant_config
 from robot.simulated_driver import SimulatedRobot
 from servo.camera.model import CameraModel, default_camera
 from servo.camera.sources import SimulatedCamera
 from servo.config import ServoConfig, default_servo_config
+from servo.jacobian import initialise_jacobian
 from servo.render.renderer import EndoscopeRenderer, RenderSettings, Scene
 from servo.scenarios.schema import Scenario
 from servo.scenarios.world import World, walls_of
@@ -89,6 +90,29 @@ def simulated_robot(
     return robot
 
 
+def tracker_jacobian(
+    scenario: Scenario, params: RobotParams, seed: int, q0: np.ndarray | None = None
+) -> np.ndarray:
+    """Eq. (j+)/(jhat0) before the trial, as the paper measures it before an experiment: the
+    EM tracker on the inner tip of the trial's plant (the same seed: the same manufacturing
+    errors), +-steps of each actuator at the start. A robot of its own, without the forceps, so
+    the trial's plant starts untouched at its own t = 0."""
+    jc = scenario.jacobian
+    robot = simulated_robot(scenario, params, seed, q0)
+    robot.plant.disturbances.clear()
+    tracker = EMTracker(robot.plant, seed=seed)
+
+    def wait(seconds: float) -> None:
+        for _ in range(round(seconds / FRAME_S)):
+            robot.advance(FRAME_S)
+
+    def read() -> np.ndarray:
+        return tracker.read(jc.tracker_samples)
+
+    steps = np.asarray(jc.tracker_steps_mm) * MM
+    return initialise_jacobian(robot, read, wait, steps, jc.tracker_settle_s)
+
+
 def simulated_camera(
     scenario: Scenario,
     model: CameraModel,
@@ -151,6 +175,9 @@ class Trial:
             grey=not self.colour,
         )
         tag_sizes = {m.tag_id: m.size for m in world.board.markers}
+        jhat0 = None
+        if sc.jacobian.initial == "tracker":
+            jhat0 = tracker_jacobian(sc, p, self.seed, self.q0)
         servo = VisualServo(
             p,
             self.camera_model,
@@ -160,6 +187,7 @@ class Trial:
             self.target,
             tag_sizes,
             period_s=dt,
+            initial_tip_jacobian=jhat0,
         )
         if not self.wall_clock:
             servo.controller.budget = servo.controller.budget.simulated()

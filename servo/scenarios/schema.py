@@ -146,6 +146,14 @@ class JacobianCfg(_S):
     update: Literal["analytic", "blend", "broyden"] = "broyden"
     depth: Literal["desired", "current"] = "desired"
     desired_depth_mm: Positive = 20.0
+    # J_hat(0): the model's, or measured by the EM tracker on the inner tip before the run
+    # (eq. j+, jhat0: +-steps of each actuator, the plant's tracker noise, plant.toml [tracker])
+    initial: Literal["model", "tracker"] = "model"
+    tracker_steps_mm: Annotated[list[Positive], Field(min_length=8, max_length=8)] = [
+        *[1.0, 0.2, 0.2, 0.2] * 2
+    ]  # insertion, sheath cables 1-3, extension, endoscope cables 1-3
+    tracker_samples: Annotated[int, Field(ge=1, le=1000)] = 64  # readings averaged per point
+    tracker_settle_s: Positive = 1.0  # after each step, before reading
 
 
 class Scenario(_S):
@@ -169,6 +177,15 @@ class Scenario(_S):
     disturbances: list[Disturbance] = []
     controller: Controller = Controller()
     jacobian: JacobianCfg = JacobianCfg()
+
+    @model_validator(mode="after")
+    def _tracker_on_the_inner_tip(self) -> Scenario:
+        if self.jacobian.initial == "tracker" and self.camera != "inner":
+            raise ValueError(
+                "jacobian.initial = 'tracker' needs camera = 'inner' (the tracker is on the "
+                "inner tip: it cannot measure the sheath camera's motion)"
+            )
+        return self
 
     @field_validator("plant")
     @classmethod
