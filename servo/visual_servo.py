@@ -166,7 +166,7 @@ class VisualServo:
     ) -> ServoStep:
         sc = self.scenario
         hold = np.asarray(setpoint, float).copy()
-        z_star = sc.jacobian.desired_depth_mm * MM
+        z_star = sc.desired_depth_m()
         if self.patch is not None:  # a markerless point clicked on the image
             detections: list[Detection] = []
             track = self.patch.update(image)

@@ -175,7 +175,7 @@ class CommandHandler:
                 )
             return
         st.teleop_idle_since_s = None
-        depth = lp.servo.scenario.jacobian.desired_depth_mm * MM
+        depth = lp.servo.scenario.desired_depth_m()
         dq = teleop_increment(cmd, setpoint, lp.params, lp.model, depth, lp.dt)
         safe = lp.safety.filter(setpoint, setpoint + dq, lp.dt)
         lp.driver.command(safe.q)

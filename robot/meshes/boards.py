@@ -22,6 +22,32 @@ from robot.params import MM, RobotParams
 
 TAG_SIZE = 3.0 * MM  # black square edge of a printed tag (the 36h11 8x8-cell border square)
 BOARD_DISTANCE = 20.0 * MM  # the paper: marker 20 mm from the camera
+BOARD_SIZE = 40.0 * MM  # the static and the letters boards' printed square, at least
+BOARD_MARGIN = 2.0 * MM  # paper kept around the outermost tag
+
+
+@dataclass(frozen=True)
+class BoardLayout:
+    """Where a planar board stands and what is printed on it (SI units); the defaults are the
+    paper's experiments. The circle keys are the static board's."""
+
+    distance: float = BOARD_DISTANCE  # from the straight robot's camera to the board [m]
+    tag_size: float = TAG_SIZE  # [m]
+    markers: int = 6  # tags on the circle, ids 0..markers-1
+    circle_radius: float = 8.0 * MM  # [m]
+    spacing_deg: float = 60.0  # between neighbouring tags on the circle
+    start_deg: float = 0.0  # the first tag's angle (0: to the right, 90: down as printed)
+
+    def circle_centres(self) -> np.ndarray:
+        """(markers, 2) tag centres on the board [m]."""
+        ang = np.deg2rad(self.start_deg + self.spacing_deg * np.arange(self.markers))
+        return self.circle_radius * np.column_stack([np.cos(ang), np.sin(ang)])
+
+    def closest_tags(self) -> float:
+        """The smallest centre-to-centre distance between two tags on the circle [m]."""
+        c = self.circle_centres()
+        d = np.linalg.norm(c[:, None] - c[None], axis=-1)
+        return float(np.min(d[np.triu_indices(len(c), 1)], initial=np.inf))
 
 
 @dataclass(frozen=True)
@@ -70,41 +96,47 @@ def _plane_ahead(params: RobotParams, distance: float = BOARD_DISTANCE) -> np.nd
     return np.array([0.0, 0.0, params.sheath_length + distance])
 
 
-def static_circle_board(params: RobotParams, radius: float = 8.0 * MM) -> Board:
-    """Experiment 1: six markers at 60 deg intervals on a printed circle."""
-    ang = np.deg2rad(np.arange(6) * 60.0)
-    markers = tuple(Marker(i, radius * np.array([np.cos(a), np.sin(a)])) for i, a in enumerate(ang))
-    circle = radius * np.column_stack(
-        [np.cos(np.linspace(0, 2 * np.pi, 97)), np.sin(np.linspace(0, 2 * np.pi, 97))]
-    )
+def static_circle_board(params: RobotParams, layout: BoardLayout | None = None) -> Board:
+    """Experiment 1: markers on a printed circle (the paper: six at 60 deg intervals, 8 mm)."""
+    lay = layout or BoardLayout()
+    centres = lay.circle_centres()
+    markers = tuple(Marker(i, c, lay.tag_size) for i, c in enumerate(centres))
+    ang = np.linspace(0, 2 * np.pi, 97)
+    circle = lay.circle_radius * np.column_stack([np.cos(ang), np.sin(ang)])
+    side = max(BOARD_SIZE, 2 * (lay.circle_radius + lay.tag_size + BOARD_MARGIN))
     return Board(
         "static_circle",
-        _facing_camera(_plane_ahead(params)),
-        (40 * MM, 40 * MM),
+        _facing_camera(_plane_ahead(params, lay.distance)),
+        (side, side),
         markers,
         (circle,),
     )
 
 
-def linear_guide_board(params: RobotParams) -> Board:
+def linear_guide_board(params: RobotParams, layout: BoardLayout | None = None) -> Board:
     """Experiment 2: one marker on a linear guide (the scenario moves the board's pose)."""
+    lay = layout or BoardLayout()
+    side = max(12 * MM, lay.tag_size + 2 * BOARD_MARGIN)
     return Board(
         "linear_guide",
-        _facing_camera(_plane_ahead(params)),
-        (12 * MM, 12 * MM),
-        (Marker(10, np.zeros(2)),),
+        _facing_camera(_plane_ahead(params, lay.distance)),
+        (side, side),
+        (Marker(10, np.zeros(2), lay.tag_size),),
     )
 
 
-def cair_board(params: RobotParams, strokes: tuple[np.ndarray, ...]) -> Board:
+def cair_board(
+    params: RobotParams, strokes: tuple[np.ndarray, ...], layout: BoardLayout | None = None
+) -> Board:
     """Experiment 3: a board printed with ``strokes`` (polylines on the board [m], (N, 2):
     the letters CAIR in the paper, servo/scenarios/paths/letters.toml) and one marker whose
     image follows them."""
+    lay = layout or BoardLayout()
     return Board(
         "cair",
-        _facing_camera(_plane_ahead(params)),
-        (40 * MM, 40 * MM),
-        (Marker(20, np.zeros(2)),),
+        _facing_camera(_plane_ahead(params, lay.distance)),
+        (BOARD_SIZE, BOARD_SIZE),
+        (Marker(20, np.zeros(2), lay.tag_size),),
         strokes,
     )
 

@@ -10,9 +10,11 @@ import functools
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from robot.params import ParamsError, format_validation_error, read_toml
+from robot.meshes.boards import BoardLayout
+from robot.params import MM, ParamsError, format_validation_error, read_toml
 from servo.render.renderer import RenderSettings
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
@@ -109,6 +111,33 @@ class Disturbance(_S):
     shake_hz: Positive = 3.0
 
 
+class BoardCfg(_S):
+    """The planar boards' layout, in mm and degrees. A key left out keeps the paper's
+    (robot/meshes/boards.py ``BoardLayout``); the circle keys are the static board's."""
+
+    distance_mm: Annotated[float, Field(ge=5, le=80, allow_inf_nan=False)] | None = None
+    tag_size_mm: Annotated[float, Field(ge=1, le=10, allow_inf_nan=False)] | None = None
+    markers: Annotated[int, Field(ge=1, le=36)] | None = None  # ids 0..markers-1
+    circle_radius_mm: Annotated[float, Field(ge=0, le=30, allow_inf_nan=False)] | None = None
+    spacing_deg: Annotated[float, Field(gt=0, le=360, allow_inf_nan=False)] | None = None
+    start_deg: Finite | None = None  # the first tag's angle (0: right, 90: down as printed)
+
+    def layout(self) -> BoardLayout:
+        given = self.model_dump(exclude_none=True)
+        si = {k.removesuffix("_mm"): v * MM if k.endswith("_mm") else v for k, v in given.items()}
+        return dataclasses.replace(BoardLayout(), **si)
+
+    @model_validator(mode="after")
+    def _tags_apart(self) -> BoardCfg:
+        lay = self.layout()
+        if lay.closest_tags() < np.sqrt(2) * lay.tag_size:  # two tags would overlap
+            raise ValueError(
+                f"tags {lay.closest_tags() / MM:.1f} mm apart overlap ({lay.tag_size / MM:g} mm "
+                "tags): raise circle_radius_mm or spacing_deg, or lower markers or tag_size_mm"
+            )
+        return self
+
+
 class CameraEffects(_S):
     """What the simulated camera adds, in the bench and the simulated console alike. A key
     left out keeps the renderer's default (servo/render/renderer.py ``RenderSettings``)."""
@@ -145,7 +174,7 @@ class Controller(_S):
 class JacobianCfg(_S):
     update: Literal["analytic", "blend", "broyden"] = "broyden"
     depth: Literal["desired", "current"] = "desired"
-    desired_depth_mm: Positive = 20.0
+    desired_depth_mm: Positive | None = None  # z* (default: the board's distance)
     # J_hat(0): the model's, or measured by the EM tracker on the inner tip before the run
     # (eq. j+, jhat0: +-steps of each actuator, the plant's tracker noise, plant.toml [tracker])
     initial: Literal["model", "tracker"] = "model"
@@ -165,6 +194,7 @@ class Scenario(_S):
     camera: Literal["inner", "sheath"] = "inner"
     camera_effects: CameraEffects = CameraEffects()
     board: Literal["static_circle", "linear_guide", "cair", "pineal"]
+    board_layout: BoardCfg = BoardCfg()  # a planar board's (the pineal's place is anatomy)
     targets: Annotated[list[Annotated[int, Field(ge=0, le=586)]], Field(min_length=1)]
     desired_px: Pixel2 = [355.0, 355.0]
     features: Literal["centre", "corners"] = "centre"  # one point (the paper) or four
@@ -177,6 +207,20 @@ class Scenario(_S):
     disturbances: list[Disturbance] = []
     controller: Controller = Controller()
     jacobian: JacobianCfg = JacobianCfg()
+
+    @model_validator(mode="after")
+    def _layout_on_a_planar_board(self) -> Scenario:
+        if self.board == "pineal" and self.board_layout != BoardCfg():
+            raise ValueError(
+                "board_layout: the pineal marker's place is the phantom's, not a layout's"
+            )
+        return self
+
+    def desired_depth_m(self) -> float:
+        """z* of eq. (jacobian): the scenario's, else the board's distance (the tag sits
+        there when the servo is done)."""
+        z = self.jacobian.desired_depth_mm
+        return self.board_layout.layout().distance if z is None else z * MM
 
     @model_validator(mode="after")
     def _tracker_on_the_inner_tip(self) -> Scenario:

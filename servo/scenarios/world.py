@@ -40,14 +40,15 @@ def check_targets(scenario: Scenario, params: RobotParams) -> None:
 
 
 def make_board(scenario: Scenario, params: RobotParams) -> Board:
+    layout = scenario.board_layout.layout()
     if scenario.board == "static_circle":
-        return static_circle_board(params)
+        return static_circle_board(params, layout)
     if scenario.board == "linear_guide":
-        return linear_guide_board(params)
+        return linear_guide_board(params, layout)
     if scenario.board == "cair":  # printed with the paths its trajectory follows
         names = ["C", "A", "I", "R"] if scenario.trajectory is None else scenario.trajectory.paths
         strokes = tuple(board_path_mm(scenario, n) * MM for n in names)
-        return cair_board(params, strokes)
+        return cair_board(params, strokes, layout)
     return pineal_marker_board(default_phantom())
 
 
