@@ -95,8 +95,17 @@ def test_imc_rejects_a_constant_offset(params: RobotParams) -> None:
 def test_ibvs_and_adaptive_gain(params: RobotParams) -> None:
     g = AdaptiveGain(4.0, 1.0, 0.05)
     assert g(0.0) == pytest.approx(4.0) and g(1e6) == pytest.approx(1.0)
-    err = _offset_loop(IBVSController(gain=g), params)
-    assert np.isfinite(err)
+    gains = np.array([g(e) for e in (0.0, 10.0, 50.0, 200.0, 1000.0)])
+    assert np.all(np.diff(gains) < 0)  # the farther from the goal, the gentler
+    assert (g(1e-3) - g(0.0)) / 1e-3 == pytest.approx(-0.05, rel=1e-3)  # slope at zero
+    # IBVS acts on the *measured* feature, so the constant offset is rejected too; with the
+    # plant 30 % weaker than the model the error decays by (1 - 0.7 lambda dt) each frame
+    inp0 = _example_input(params)
+    e0 = float(np.linalg.norm(inp0.features + np.array([12.0, -9.0]) - inp0.goal))
+    constant = _offset_loop(IBVSController(gain=1.0), params)
+    assert constant == pytest.approx(e0 * (1 - 0.7 * 1.0 * inp0.dt) ** 150, rel=0.05)
+    adaptive = _offset_loop(IBVSController(gain=g), params)
+    assert adaptive < 1e-2 * constant  # never below lambda(inf), 4 / s near the goal
 
 
 def test_mpc_holds_on_a_failed_solve(params: RobotParams) -> None:
