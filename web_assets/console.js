@@ -256,7 +256,7 @@ function setupImage() {
 // and no Ctrl / Alt / Meta chord moves the robot.
 const KEYMAP = {
   deadman: ["Shift", "Shift"], right: ["ArrowRight", "→"], left: ["ArrowLeft", "←"],
-  up: ["ArrowUp", "↑"], down: ["ArrowDown", "↓"], insert: ["w", "W"], retract: ["s", "S"],
+  up: ["ArrowUp", "↑"], down: ["ArrowDown", "↓"], insert: ["w", "W"], pullBack: ["s", "S"],
   extend: ["e", "E"], withdraw: ["d", "D"], estop: [" ", "Space"],
 };
 const held = (name) => state.keys.has(KEYMAP[name][0]);
@@ -264,7 +264,7 @@ const held = (name) => state.keys.has(KEYMAP[name][0]);
 function keyHint() {
   const K = (name) => `<kbd>${KEYMAP[name][1]}</kbd>`;
   return `Hold ${K("deadman")} for motion (or a pedal key, or the deadman button): ` +
-    `${K("left")}${K("right")}${K("up")}${K("down")} move the view, ${K("insert")}/${K("retract")} ` +
+    `${K("left")}${K("right")}${K("up")}${K("down")} move the view, ${K("insert")}/${K("pullBack")} ` +
     `insertion, ${K("extend")}/${K("withdraw")} extension; ${K("estop")} is E-STOP. ` +
     "Released for 0.5 s, the robot goes to HOLD.";
 }
@@ -273,7 +273,7 @@ function teleopInput() {
   const pad = readGamepad();
   const key = { x: (held("right") ? 1 : 0) - (held("left") ? 1 : 0),
                 y: (held("up") ? 1 : 0) - (held("down") ? 1 : 0),
-                insertion: (held("insert") ? 1 : 0) - (held("retract") ? 1 : 0),
+                insertion: (held("insert") ? 1 : 0) - (held("pullBack") ? 1 : 0),
                 extension: (held("extend") ? 1 : 0) - (held("withdraw") ? 1 : 0),
                 deadman: held("deadman") || state.deadmanButton,
                 source: state.deadmanButton ? "screen" : "keyboard" };
