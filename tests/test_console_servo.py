@@ -27,15 +27,19 @@ def test_a_click_on_the_target_holds_servo_for_the_whole_scenario(
 ) -> None:
     scenario = load_scenario(name)
     loop = build_console(params, scenario, clock=SimClock()).loop
-    # not started, the loop searches tags inline (at 5 Hz): tick until the target is shown
-    target = scenario.targets[0]
-    for _ in range(200):
-        _tick(loop)
-        tags = {d["id"]: d for d in loop.snapshot().telemetry.get("detections", [])}
-        if target in tags:
-            break
-    assert target in tags, f"tag {target} never seen"
-    x, y = tags[target]["centre"]
+    if scenario.targets:
+        # not started, the loop searches tags inline (at 5 Hz): tick until the target is shown
+        target = scenario.targets[0]
+        for _ in range(200):
+            _tick(loop)
+            tags = {d["id"]: d for d in loop.snapshot().telemetry.get("detections", [])}
+            if target in tags:
+                break
+        assert target in tags, f"tag {target} never seen"
+        x, y = tags[target]["centre"]
+    else:  # markerless: a click on the tissue point
+        _tick(loop, 3)
+        x, y = scenario.patches_px[0]
     loop.submit(parse_command({"type": "click", "x": x, "y": y}))
     errors, modes = [], set()
     for _ in range(round(scenario.duration_s / loop.dt)):

@@ -13,7 +13,7 @@ from robot.params import RobotParams
 from servo.scenarios import metrics as M
 from servo.scenarios.bench import run_scenario
 from servo.scenarios.runner import Trace
-from servo.scenarios.schema import load_scenario
+from servo.scenarios.schema import ScenarioError, load_scenario, scenario_from_dict
 
 DT = 1 / 30
 
@@ -128,3 +128,36 @@ def test_the_scenario_file_names_its_seeds_and_a_plant_seed_is_an_error() -> Non
         scenario_from_dict({**base, "plant": {"seed": 3}})
     with pytest.raises(ScenarioError, match="seeds"):
         scenario_from_dict({**base, "seeds": []})
+
+
+def test_a_markerless_trial_is_judged_by_where_the_point_really_is() -> None:
+    """The tracker says 1 px while the tissue point sits 40 px off (it drifted): the figures
+    come from the truth, and the drift is reported."""
+    n = 90
+    tr = trace_of([100.0] * 10 + [1.0] * (n - 10))  # what the tracker measured
+    goal = np.array([355.0, 355.0])
+    tr.feature = [goal + np.array([1.0, 0.0])] * n
+    tr.true_feature = [goal + np.array([40.0, 0.0])] * n
+    tr.true_error_px = [100.0] * 10 + [40.0] * (n - 10)
+    m = M.markerless_metrics(tr, capture_px=10.0)
+    assert m["patch_terminal_error_px"] == pytest.approx(40.0)
+    assert np.isnan(m["patch_time_s"])  # never really within 10 px
+    assert m["patch_drift_px"] == pytest.approx(39.0)
+    # tracked true: captured at frame 10
+    tr.true_error_px = list(tr.error_px)
+    tr.true_feature = list(tr.feature)
+    m = M.markerless_metrics(tr, capture_px=10.0)
+    assert m["patch_time_s"] == pytest.approx(10 * DT) and m["patch_drift_px"] == 0.0
+
+
+def test_the_markerless_scenario_reports_its_patches(params: RobotParams) -> None:
+    sc = load_scenario("markerless")
+    res = run_scenario(sc, params, "mpc", seed=0, duration_s=3.0, max_trials=1)
+    assert list(res.traces) == ["patch (355, 245)"]
+    assert res.metrics["patch_terminal_error_px"] < 10.0
+    assert res.metrics["patch_drift_px"] < 10.0
+    bad = sc.model_dump()
+    with pytest.raises(ScenarioError, match="at least one tag id"):
+        scenario_from_dict({**bad, "patches_px": []})
+    with pytest.raises(ScenarioError, match="patches_px"):
+        scenario_from_dict({**bad, "features": "corners"})

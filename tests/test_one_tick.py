@@ -25,19 +25,24 @@ def console_run(params: RobotParams, name: str) -> tuple[int, np.ndarray]:
     click was applied in, the error of each tick from then on)."""
     scenario = load_scenario(name)
     loop = build_console(params, scenario, seed=SEED, clock=SimClock(0.0)).loop
-    target = scenario.targets[0]
+    target = scenario.targets[0] if scenario.targets else None  # None: a markerless click
 
     def tick() -> dict:
         loop.tick()
         loop.clock.advance(loop.dt)
         return loop.snapshot().telemetry
 
-    for _ in range(200):
-        tags = {d["id"]: d for d in tick()["detections"]}
-        if target in tags:
-            break
-    assert target in tags, f"tag {target} never seen"
-    x, y = tags[target]["centre"]
+    if target is None:
+        for _ in range(3):
+            tick()
+        x, y = scenario.patches_px[0]
+    else:
+        for _ in range(200):
+            tags = {d["id"]: d for d in tick()["detections"]}
+            if target in tags:
+                break
+        assert target in tags, f"tag {target} never seen"
+        x, y = tags[target]["centre"]
     loop.submit(parse_command({"type": "click", "x": x, "y": y}))
     click_tick = loop.ticks
     errors = []
@@ -52,11 +57,12 @@ def console_run(params: RobotParams, name: str) -> tuple[int, np.ndarray]:
 def test_the_console_and_the_bench_give_the_same_errors(params: RobotParams, name: str) -> None:
     click_tick, console = console_run(params, name)
     scenario = load_scenario(name)
-    target = scenario.targets[0]
+    target = scenario.targets[0] if scenario.targets else None
+    patch = None if target is not None else tuple(scenario.patches_px[0])
     period = default_servo_config().period_s  # the console loop's too: one setting
 
     def bench(colour: bool) -> np.ndarray:
-        trial = Trial(scenario, params, target, seed=SEED, colour=colour)
+        trial = Trial(scenario, params, target, seed=SEED, colour=colour, patch_px=patch)
         trial.click_s = click_tick * period
         trace = trial.run(RUN_S)
         assert not trace.alarms, trace.alarms

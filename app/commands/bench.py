@@ -127,14 +127,16 @@ def print_table(report: list[dict]) -> None:
     columns = [(r["controller"], r["jacobian"]) for r in report]
     columns = list(dict.fromkeys(columns))
     head = "".join(f"{c + ' (' + j + ')':>26s}" for c, j in columns)
-    print(f"{'scenario':9s}{'metric: median (worst seed)':30s}{head}{'paper':>10s}")
-    for name in dict.fromkeys(r["scenario"] for r in report):
+    names = list(dict.fromkeys(r["scenario"] for r in report))
+    w = max(9, *(len(n) + 1 for n in names))  # a scenario's own file may have a long name
+    print(f"{'scenario':{w}s}{'metric: median (worst seed)':30s}{head}{'paper':>10s}")
+    for name in names:
         rows = {(r["controller"], r["jacobian"]): r for r in report if r["scenario"] == name}
         keys = sorted({k for r in rows.values() for k in r["median"]})
         for k in keys:
             cells = "".join(_cell(rows.get(c), k) for c in columns)
             paper = next(iter(rows.values()))["paper"].get(PAPER_KEY.get(k, k))
-            print(f"{name:9s}{k:30s}{cells}{'' if paper is None else f'{paper:10.2f}'}")
+            print(f"{name:{w}s}{k:30s}{cells}{'' if paper is None else f'{paper:10.2f}'}")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -31,6 +31,7 @@ class Frame:
     image: np.ndarray  # BGR uint8, the camera model's size
     t_capture: float  # time.monotonic() at capture [s]
     seq: int
+    pose: np.ndarray | None = None  # a simulated camera's true pose when shot (base <- camera)
 
 
 @runtime_checkable
@@ -92,7 +93,8 @@ class SimulatedCamera:
             self._queue.append(None)  # not rendered: nobody would see it
         else:
             image = self.renderer.render(pose, self.scene, motion, self.illumination)
-            self._queue.append(Frame(image, self._clock() if at is None else at, self._seq))
+            stamp = self._clock() if at is None else at
+            self._queue.append(Frame(image, stamp, self._seq, pose))
         self._queue = self._queue[-(self.latency_frames + 1) :]
         if (arrived := self._queue[0]) is not None:  # (the first frame, until one arrives)
             self._delivered = arrived

@@ -51,6 +51,61 @@ class Scene:
     background_distance: float = 0.08
 
 
+def wall_hits(
+    cavities: list[Ellipsoid], origin: np.ndarray, d: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Where unit rays ``d`` (N, 3) from ``origin`` leave the fluid (the union of the
+    cavities): the distance along each [m] and the cavity whose wall it is (-1: none)."""
+    # all cavities at once: rays in each ellipsoid's unit-sphere coordinates (E, N, 3)
+    cen = np.stack([e.centre for e in cavities])
+    rot = np.stack([e.rotation for e in cavities])
+    axes = np.stack([e.semi_axes for e in cavities])
+    o = ((origin - cen)[:, None, :] @ rot)[:, 0, :] / axes  # (E, 3)
+    dl = (d[None] @ rot) / axes[:, None, :]  # (E, N, 3)
+    a = (dl * dl).sum(-1)
+    b = 2 * (dl @ o[:, :, None])[..., 0]
+    c = (o * o).sum(-1)[:, None] - 1.0
+    disc = b * b - 4 * a * c
+    sq = np.sqrt(np.maximum(disc, 0.0))
+    t0 = np.where(disc > 0, (-b - sq) / (2 * a), np.inf)
+    t1 = np.where(disc > 0, (-b + sq) / (2 * a), -np.inf)
+    t_now = np.zeros(len(d))
+    hit_e = np.full(len(d), -1)
+    for _ in range(len(cavities)):  # walk on through overlapping cavities
+        inside = (t0 <= t_now + 1e-9) & (t1 > t_now)  # (E, N)
+        exit_t = np.where(inside, t1, -np.inf)
+        best = exit_t.argmax(0)
+        further = exit_t[best, np.arange(len(d))] > t_now
+        t_now = np.where(further, exit_t[best, np.arange(len(d))], t_now)
+        hit_e = np.where(further, best, hit_e)
+    return t_now, hit_e
+
+
+def surface_point(scene: Scene, cam_pose: np.ndarray, ray_cam: np.ndarray) -> np.ndarray | None:
+    """The point of the scene seen along one ray (camera frame) [m, base frame], as the
+    renderer draws it: a print in front of the camera (prints cover the walls), else the wall
+    where the ray leaves the fluid; None: the background (nothing there to follow)."""
+    rot, origin = cam_pose[:3, :3], cam_pose[:3, 3]
+    d = rot @ np.asarray(ray_cam, float)
+    d /= np.linalg.norm(d)
+    best = np.inf
+    for plane in scene.planes:
+        n, p0 = plane.pose[:3, 2], plane.pose[:3, 3]
+        if n @ (p0 - origin) <= 0 or abs(n @ d) < 1e-12:  # behind the print, or along it
+            continue
+        t = n @ (p0 - origin) / (n @ d)
+        x, y = (origin + t * d - p0) @ plane.pose[:3, :2]
+        if t > 0 and abs(x) <= plane.size[0] / 2 and abs(y) <= plane.size[1] / 2:
+            best = min(best, t)
+    if np.isfinite(best):
+        return origin + best * d
+    if scene.cavities:
+        t_wall, hit = wall_hits(scene.cavities, origin, d[None])
+        if hit[0] >= 0:
+            return origin + t_wall[0] * d
+    return None
+
+
 def _coarse_grid(model: CameraModel) -> tuple[np.ndarray, np.ndarray]:
     """Coarse pixel grid (COARSE, COARSE, 2) spanning the sensor, and its undistorted rays."""
     lin = np.linspace(0, model.width - 1, COARSE)
@@ -171,28 +226,10 @@ class EndoscopeRenderer:
         if not scene.cavities:
             np.copyto(img, self._background(scene.background_bgr))
             return dist
-        # all cavities at once: rays in each ellipsoid's unit-sphere coordinates (E, N, 3)
+        t_now, hit_e = wall_hits(scene.cavities, origin, d)
         cen = np.stack([e.centre for e in scene.cavities])
         rot = np.stack([e.rotation for e in scene.cavities])
         axes = np.stack([e.semi_axes for e in scene.cavities])
-        o = ((origin - cen)[:, None, :] @ rot)[:, 0, :] / axes  # (E, 3)
-        dl = (d[None] @ rot) / axes[:, None, :]  # (E, N, 3)
-        a = (dl * dl).sum(-1)
-        b = 2 * (dl @ o[:, :, None])[..., 0]
-        c = (o * o).sum(-1)[:, None] - 1.0
-        disc = b * b - 4 * a * c
-        sq = np.sqrt(np.maximum(disc, 0.0))
-        t0 = np.where(disc > 0, (-b - sq) / (2 * a), np.inf)
-        t1 = np.where(disc > 0, (-b + sq) / (2 * a), -np.inf)
-        t_now = np.zeros(len(d))
-        hit_e = np.full(len(d), -1)
-        for _ in range(len(scene.cavities)):  # walk on through overlapping cavities
-            inside = (t0 <= t_now + 1e-9) & (t1 > t_now)  # (E, N)
-            exit_t = np.where(inside, t1, -np.inf)
-            best = exit_t.argmax(0)
-            further = exit_t[best, np.arange(len(d))] > t_now
-            t_now = np.where(further, exit_t[best, np.arange(len(d))], t_now)
-            hit_e = np.where(further, best, hit_e)
         dist = np.where(hit_e >= 0, t_now, scene.background_distance)
         # texture coordinates: longitude / latitude on the wall hit, in metres of arc
         hit = origin + d * t_now[:, None]

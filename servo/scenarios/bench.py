@@ -56,17 +56,19 @@ def run_scenario(
     check_targets(scenario, params)
     ctrl = controller or scenario.controller.kind
     upd = jacobian or scenario.jacobian.update
-    trials: list[tuple[str, int, str | None]] = []
+    trials: list[tuple[str, int | None, str | None, tuple[float, float] | None]] = []
     if scenario.trajectory is not None:
-        trials = [(f"path {x}", scenario.targets[0], x) for x in scenario.trajectory.paths]
+        trials = [(f"path {x}", scenario.targets[0], x, None) for x in scenario.trajectory.paths]
     else:
-        trials = [(f"marker {t}", t, None) for t in scenario.targets]
+        trials = [(f"marker {t}", t, None, None) for t in scenario.targets]
+        for x, y in scenario.patches_px:
+            trials.append((f"patch ({x:g}, {y:g})", None, None, (x, y)))
     trials = trials[:max_trials] if max_trials else trials
     traces: dict[str, Trace] = {}
     per: list[dict[str, float]] = []
-    for i, (label, target, letter) in enumerate(trials):
+    for i, (label, target, letter, patch) in enumerate(trials):
         trial = Trial(scenario, params, target, letter, ctrl, seed * 100 + i, upd)
-        trial.wall_clock = wall_clock
+        trial.wall_clock, trial.patch_px = wall_clock, patch
         recorder = None if recorders is None else recorders(label, trial)
         trial.observer = recorder
         try:
@@ -75,7 +77,9 @@ def run_scenario(
             if recorder is not None:
                 recorder.close()
         traces[label] = tr
-        if scenario.board == "static_circle":
+        if patch is not None:
+            m = M.markerless_metrics(tr, scenario.capture_px)
+        elif scenario.board == "static_circle":
             m = M.static_metrics(tr, scenario.capture_px)
         elif scenario.motion is not None:
             m = M.dynamic_metrics(tr)
@@ -90,7 +94,7 @@ def run_scenario(
         vals = np.array([m[k] for m in per if k in m], float)
         if k in WORST_OF_TRIALS or k.startswith(("disturbance_", "over_mpe", "longest_", "max_")):
             summary[k] = float(np.max(vals))  # the worst trial (NaN: one never recovered)
-        elif k == "time_s":  # a marker never captured counts as the full duration
+        elif k in ("time_s", "patch_time_s"):  # never captured: the full duration
             summary[k] = float(np.mean(np.nan_to_num(vals, nan=duration_s or scenario.duration_s)))
         else:
             summary[k] = float(np.nanmean(vals)) if np.isfinite(vals).any() else float("nan")

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from servo.camera.model import MPE_PX
@@ -30,8 +32,24 @@ def static_metrics(trace: Trace, capture_px: float) -> dict[str, float]:
     tail = err[-round(1.0 / trace.period_s) :]
     k = _stays_below(err, capture_px)
     return {
-        "terminal_error_px": float(np.nanmean(tail)),
+        "terminal_error_px": float(np.nanmean(tail)) if np.isfinite(tail).any() else np.nan,
         "time_s": float("nan") if k is None else k * trace.period_s,
+    }
+
+
+def markerless_metrics(trace: Trace, capture_px: float) -> dict[str, float]:
+    """A clicked point: the static metrics on where the point really is (the trace's truth),
+    the patch tracker's drift from it over the last second, and the frames it was lost."""
+    true = dataclasses.replace(trace, error_px=trace.true_error_px)
+    static = static_metrics(true, capture_px)
+    n = round(1.0 / trace.period_s)
+    drift = np.linalg.norm(
+        np.asarray(trace.feature[-n:]) - np.asarray(trace.true_feature[-n:]), axis=1
+    )
+    return {
+        "patch_terminal_error_px": static["terminal_error_px"],
+        "patch_time_s": static["time_s"],
+        "patch_drift_px": float(np.nanmean(drift)) if np.isfinite(drift).any() else float("nan"),
     }
 
 

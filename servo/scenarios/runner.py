@@ -22,10 +22,10 @@ from robot.params import MM, RobotParams
 from robot.plant import EMTracker, ForcepsDisturbance, load_plant_config
 from robot.simulated_driver import SimulatedRobot
 from servo.camera.model import CameraModel, default_camera
-from servo.camera.sources import SimulatedCamera
+from servo.camera.sources import Frame, SimulatedCamera
 from servo.config import ServoConfig, default_servo_config
 from servo.jacobian import initialise_jacobian
-from servo.render.renderer import EndoscopeRenderer, RenderSettings, Scene
+from servo.render.renderer import EndoscopeRenderer, RenderSettings, Scene, surface_point
 from servo.scenarios.schema import Scenario
 from servo.scenarios.world import World, walls_of
 from servo.tick import ServoTick
@@ -55,6 +55,10 @@ class Trace:
     frame_s: list[float] = field(default_factory=list)  # wall time of each loop iteration
     period_s: float = FRAME_S  # one row: one tick
     alarms: list[tuple[float, str]] = field(default_factory=list)  # (t, why SERVO paused)
+    # a markerless trial's truth: where the clicked point really is in each frame (NaN in tag
+    # trials), and its distance to the goal, beside what the patch tracker measured
+    true_feature: list[np.ndarray] = field(default_factory=list)
+    true_error_px: list[float] = field(default_factory=list)
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {k: np.asarray(getattr(self, k)) for k in ("t", "error_px", "solve_s")}
@@ -138,7 +142,7 @@ class Trial:
 
     scenario: Scenario
     params: RobotParams
-    target: int
+    target: int | None  # a tag id (None: a markerless trial, ``patch_px``)
     letter: str | None = None
     controller_kind: str | None = None
     seed: int = 0
@@ -158,6 +162,23 @@ class Trial:
     config: ServoConfig = field(default_factory=default_servo_config)  # period, watchdogs
     colour: bool = False  # render colour, as the console does (slower; grey is what's read)
     click_s: float = 0.0  # the robot holds this long before the servo starts (the click)
+    patch_px: tuple[float, float] | None = None  # a markerless trial: the point clicked
+
+    def _click_patch(self, servo: VisualServo, frame: Frame, scene: Scene) -> np.ndarray | None:
+        """Start tracking the clicked point, as the console does; returns where it is in the
+        scene (the truth the trial is judged by), or None if nothing there can be tracked."""
+        px = np.asarray(self.patch_px, float)
+        if frame.pose is None or not servo.start_patch(frame.image, px):
+            return None
+        ray = np.append(self.camera_model.normalise(px[None])[0], 1.0)
+        return surface_point(scene, frame.pose, ray)
+
+    def _true_image(self, point: np.ndarray | None, frame: Frame) -> np.ndarray:
+        if point is None or frame.pose is None:
+            return np.full(2, np.nan)
+        inv = np.linalg.inv(frame.pose)
+        p_cam = inv[:3, :3] @ point + inv[:3, 3]
+        return self.camera_model.project(p_cam[None])[0] if p_cam[2] > 0 else np.full(2, np.nan)
 
     def run(self, duration_s: float | None = None) -> Trace:
         sc, p, dt = self.scenario, self.params, self.config.period_s
@@ -198,6 +219,7 @@ class Trial:
         wall0 = time.perf_counter()
         n_hold = round(self.click_s / dt)
         n = n_hold + round((duration_s or sc.duration_s) / dt)
+        clicked: np.ndarray | None = None  # a markerless trial's point in the scene
         for k in range(n):
             tf = time.perf_counter()
             t = k * dt
@@ -208,6 +230,11 @@ class Trial:
                 robot.advance(dt)
                 continue
             goal = world.goal(t) if self.goal_fn is None else self.goal_fn(t)
+            if k == n_hold and self.patch_px is not None:
+                clicked = self._click_patch(servo, frame, world.scene)
+                if clicked is None:
+                    trace.alarms.append((t, f"nothing to track at {self.patch_px} px"))
+                    servoing = False
             out = tick.run(t, frame, t - frame.t_capture, state, goal) if servoing else None
             step = None if out is None else out.step
             if self.observer is not None and out is not None and step is not None:
@@ -242,6 +269,9 @@ class Trial:
             trace.disturbed.append(
                 any(d.start_s <= t <= d.start_s + d.duration_s for d in sc.disturbances)
             )
+            truth = self._true_image(clicked, frame)
+            trace.true_feature.append(truth)
+            trace.true_error_px.append(float(np.linalg.norm(truth - goal)))
             trace.frame_s.append(time.perf_counter() - tf)
         trace.wall_s = time.perf_counter() - wall0
         return trace

@@ -195,7 +195,10 @@ class Scenario(_S):
     camera_effects: CameraEffects = CameraEffects()
     board: Literal["static_circle", "linear_guide", "cair", "pineal"]
     board_layout: BoardCfg = BoardCfg()  # a planar board's (the pineal's place is anatomy)
-    targets: Annotated[list[Annotated[int, Field(ge=0, le=586)]], Field(min_length=1)]
+    targets: Annotated[list[Annotated[int, Field(ge=0, le=586)]], Field(max_length=64)] = []
+    # markerless targets: points clicked on the first frame (tissue, print), each a trial of
+    # its own, tracked as the console tracks a click off the tags (Lucas-Kanade)
+    patches_px: Annotated[list[Pixel2], Field(max_length=20)] = []
     desired_px: Pixel2 = [355.0, 355.0]
     features: Literal["centre", "corners"] = "centre"  # one point (the paper) or four
     capture_px: Positive = 10.0  # "done" when the error stays below this
@@ -207,6 +210,17 @@ class Scenario(_S):
     disturbances: list[Disturbance] = []
     controller: Controller = Controller()
     jacobian: JacobianCfg = JacobianCfg()
+
+    @model_validator(mode="after")
+    def _something_to_servo(self) -> Scenario:
+        if not self.targets and not self.patches_px:
+            raise ValueError("targets: give at least one tag id (or a point in patches_px)")
+        if self.patches_px and (self.trajectory is not None or self.features != "centre"):
+            raise ValueError(
+                "patches_px: a markerless point is one feature held still (features = "
+                "'centre', no trajectory)"
+            )
+        return self
 
     @model_validator(mode="after")
     def _layout_on_a_planar_board(self) -> Scenario:
