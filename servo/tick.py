@@ -58,12 +58,15 @@ class ServoTick:
         frame_age_s: float | None,
         state: RobotState,
         goal_px: np.ndarray,
+        goal_ahead_px: np.ndarray | None = None,  # (Np, 2) the goal's path ahead, if known
     ) -> ServoOutcome:
         wd = self.watchdogs
         problem = wd.camera.update(frame_age_s)
         if problem is not None or frame is None:
             return ServoOutcome(None, pause=problem or "no camera frame")
-        step = self.servo.step(frame.image, state.q, state.setpoint, goal_px, self.period_s)
+        step = self.servo.step(
+            frame.image, state.q, state.setpoint, goal_px, self.period_s, goal_ahead_px
+        )
         if step.centre_px is None:  # hold while the target is out of sight
             return ServoOutcome(step, stop=True, pause=wd.target_lost.update(False))
         wd.target_lost.update(True)

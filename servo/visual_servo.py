@@ -52,6 +52,7 @@ def _mpc(scenario: Scenario, period_s: float) -> ServoController:
         insertion_weight=c.insertion_weight,
         reference_time_s=c.reference_time_s,
         frame_s=period_s,
+        preview=c.preview,
     )
     return VisualMPC(2 if scenario.features == "centre" else 8, settings, camera_box=c.camera_box)
 
@@ -163,7 +164,10 @@ class VisualServo:
         setpoint: np.ndarray,
         goal_px: np.ndarray,
         dt: float,
+        goal_ahead_px: np.ndarray | None = None,
     ) -> ServoStep:
+        """``goal_ahead_px`` (Np, 2): where the goal will be at each step of the horizon, when
+        its path is known (``ahead_times``); None: it holds."""
         sc = self.scenario
         hold = np.asarray(setpoint, float).copy()
         z_star = sc.desired_depth_m()
@@ -201,11 +205,16 @@ class VisualServo:
         lo, hi = self.safety.limits_at(hold)
         motion = self.estimator.motion
         wall = self._wall_at(hold)
+        ahead = None
+        if goal_ahead_px is not None:  # the features' goals move with the centre's
+            centre_goal = np.tile(np.asarray(goal_px, float), len(goal_s) // 2)
+            ahead = np.tile(goal_ahead_px, (1, len(goal_s) // 2)) + (goal_s - centre_goal)
         out = self.controller.step(
             ServoInput(
                 q=hold,
                 features=s,
                 goal=goal_s,
+                goal_ahead=ahead,
                 jacobian=jac,
                 dt=dt,
                 q_lo=lo,
@@ -241,6 +250,11 @@ class VisualServo:
             self.estimator.weight if self.estimator.mode == "blend" else None,
             safe.limit_clip_m,
         )
+
+    def ahead_times(self, t: float, dt: float) -> np.ndarray:
+        """The times of the horizon's steps after ``t``: where a caller samples the goal's
+        path for ``step``'s ``goal_ahead_px``."""
+        return t + dt * np.arange(1, self.scenario.controller.horizon + 1)
 
     def _wall_at(self, q: np.ndarray) -> dict[str, Any]:
         """The nearest wall for the controller's constraint (ServoInput's wall fields): the

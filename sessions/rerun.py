@@ -10,7 +10,6 @@ original in two browser tabs), and a table of both runs' figures.
 
 from __future__ import annotations
 
-import bisect
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -91,10 +90,9 @@ def rerun(
     scenario = Scenario.model_validate_json(meta["scenario_json"])
     seed = int(meta.get("plant_seed", "0"))
     seg = servo_segment(path)
-    desired_t = seg.t.tolist()
 
-    def goal(t: float) -> np.ndarray:
-        return seg.desired_px[max(bisect.bisect_right(desired_t, t) - 1, 0)]
+    def goal(t: float | np.ndarray) -> np.ndarray:  # the recorded goal at t (or at times t)
+        return np.asarray(seg.desired_px)[np.maximum(np.searchsorted(seg.t, t, "right") - 1, 0)]
 
     trial = Trial(
         scenario,

@@ -268,7 +268,8 @@ class ControlLoop:
     def _servo_step(self, t: float, state, inner) -> ServoStep | None:
         """One SERVO tick (servo/tick.py, the bench's too), acted on here."""
         age = None if inner is None else self.clock() - inner.t_capture
-        out = self.servo_tick.run(t, inner, age, state, self._goal(t))
+        ahead = self._goal(self.servo.ahead_times(t, self.dt))  # a path's: known ahead
+        out = self.servo_tick.run(t, inner, age, state, self._goal(t), ahead)
         if out.stop:
             self.driver.stop()
         if out.send is not None:
@@ -289,10 +290,12 @@ class ControlLoop:
         self.servo_tick.start()
         self.enter(Mode.SERVO, reason, Actor.OPERATOR)
 
-    def _goal(self, t: float) -> np.ndarray:
+    def _goal(self, t: float | np.ndarray) -> np.ndarray:
+        """The goal at t [px] (2,), or at each of the times t (n, 2)."""
         path = self.state.path
         if path is None:
-            return self.state.desired_px
+            held = self.state.desired_px
+            return held if np.ndim(t) == 0 else np.tile(held, (len(t), 1))
         return sample_path(path.points_px, path.speed_px_s, t - path.t_start_s)
 
     def _handle_commands(self, t: float) -> None:

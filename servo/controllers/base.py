@@ -58,6 +58,9 @@ class ServoInput:
     wall_clearance_m: float | None = None
     wall_normal: np.ndarray | None = None
     wall_keep_m: float | None = None
+    # the goal at each step of the horizon, s_G(k+1..k+Np) (Np, 2N), when the path ahead is
+    # known (a trajectory); None: the goal holds where it is
+    goal_ahead: np.ndarray | None = None
 
 
 @dataclass(frozen=True)

@@ -6,8 +6,12 @@ e(k) = s(k) - s_L(k) shifts the reference, eq. (referenceimage): s_R = s_G - e, 
 model-plant offset is rejected (the IMC property, tested).
 
 Objective, eq. (objective), tracking a reference trajectory from s_L toward s_R with time
-constant ``reference_time_s`` (0 gives the paper's step reference), plus what the paper leaves
-out: B is 2 x 8, so the sum of
+constant ``reference_time_s`` (0 gives the paper's step reference). When the goal's path ahead
+is known (a trajectory: ``ServoInput.goal_ahead``, ``preview``), the reference follows it: with
+s_R(i) = s_G(k+i) - e, y_ref(i) = s_R(i) - (s_R - s_L) a^i, a = exp(-T / T_ref), so the
+present deviation decays as before while the path's own motion is planned for instead of
+chased (the paper uses the current goal only; for a held goal the two are the same). Plus
+what the paper leaves out: B is 2 x 8, so the sum of
 ||y - s_R||^2_Q alone is a singular QP (six input directions cost nothing); we add an input
 weight R and a rate weight S on the change of u between steps:
 
@@ -57,6 +61,7 @@ class MPCSettings:
     reference_time_s: float = 0.07
     # the control period the reference trajectory assumes: the servo tick's (servo.toml)
     frame_s: float = field(default_factory=lambda: default_servo_config().period_s)
+    preview: bool = True  # follow the goal's path ahead over the horizon, when it is known
 
 
 class VisualMPC:
@@ -115,6 +120,7 @@ class VisualMPC:
         sym = ca.MX.sym  # matrix-valued nodes: dense products evaluate as such
         b = sym("B", nf, nu)  # px per mm
         model, feat, goal = sym("s_L", nf), sym("s", nf), sym("s_G", nf)
+        goals = sym("s_G_ahead", nf * n)  # s_G(k+1..k+Np), stacked
         q, q_lo, q_hi, rate = sym("q", nu), sym("q_lo", nu), sym("q_hi", nu), sym("rate", nu)
         y_lo, y_hi, u_prev = sym("y_lo", nf), sym("y_hi", nf), sym("u_prev", nu)
         p, jp, p_lo, p_hi = sym("p", 3), sym("Jp", 3, nu), sym("p_lo", 3), sym("p_hi", 3)
@@ -122,7 +128,7 @@ class VisualMPC:
         tril = ca.DM(np.tril(np.ones((n, n))))
         ones = ca.DM.ones(n, 1)
         e = feat - model  # predictive error
-        s_ref = goal - e  # eq. (referenceimage)
+        # eq. (referenceimage): s_R = s_G - e, in the reference trajectory below
         gamma = ca.kron(tril, b)  # y = x0 + Gamma U
         q_w = np.tile(np.resize(np.asarray(self.s.q_weight, float), nf), n)
         r_w = np.full(nu, float(self.s.r_weight))
@@ -138,9 +144,13 @@ class VisualMPC:
             + ca.diag(np.tile(r_w, n))
             + s_w * ca.DM(self._rate_h)
         )
-        # reference trajectory: y_ref(i) = s_L + (s_R - s_L)(1 - a^i), a = exp(-T / T_ref);
-        # T_ref = 0 is the paper's step reference (every predicted step aims at s_R)
-        g = 2 * ca.kron(tril.T @ ca.DM(self._ref_shape()), ca.mtimes([b.T, q_blk, model - s_ref]))
+        # reference trajectory: y_ref(i) = s_R(i) - (s_R - s_L) a^i, a = exp(-T / T_ref), so
+        # x0 - y_ref(i) = s - s_G(k+i) + (1 - a^i)(s_G - s); T_ref = 0 is the paper's step
+        # (every predicted step aims at s_R(i)). Gamma^T Q_bar dev = vec(B^T Q V T) with V the
+        # deviations side by side (nf, Np): (T^T (x) M) vec(V) = vec(M V T)
+        decay = ca.DM(1.0 - self._ref_shape())  # a^i
+        dev = ca.kron(ones, feat) - goals + ca.kron(decay, goal - feat)
+        g = 2 * ca.vec(ca.mtimes([b.T, q_blk, ca.reshape(dev, nf, n), tril]))
         g = g - 2 * s_w * ca.mtimes(d.T, u0)
         rows = [ca.DM(self._lower), gamma]
         lba = [ca.kron(ones, q_lo - q), ca.kron(ones, ca.fmin(y_lo, feat) - e - model)]
@@ -161,7 +171,8 @@ class VisualMPC:
             -ca.kron(ones, rate),
             ca.kron(ones, rate),
         ]
-        ins = [b, model, feat, goal, q, q_lo, q_hi, rate, y_lo, y_hi, u_prev, p, jp, p_lo, p_hi]
+        ins = [b, model, feat, goal, goals, q, q_lo, q_hi, rate, y_lo, y_hi, u_prev, p, jp]
+        ins += [p_lo, p_hi]
         ins += [wall_n, wall_lo]
         return ca.Function(
             "visual_mpc_qp",
@@ -172,6 +183,7 @@ class VisualMPC:
                 "s_L",
                 "s",
                 "s_G",
+                "s_G_ahead",
                 "q",
                 "q_lo",
                 "q_hi",
@@ -203,6 +215,7 @@ class VisualMPC:
             self.model,
             inp.features,
             inp.goal,
+            self._goals_ahead(inp),
             inp.q * MM_PER_M,
             inp.q_lo * MM_PER_M,
             inp.q_hi * MM_PER_M,
@@ -216,6 +229,15 @@ class VisualMPC:
             big if inp.camera_hi is None else inp.camera_hi,
             *self._wall_args(inp),
         ]
+
+    def _goals_ahead(self, inp: ServoInput) -> np.ndarray:
+        """s_G(k+1..k+Np) stacked: the path ahead when known and used, else the goal held."""
+        if inp.goal_ahead is None or not self.s.preview:
+            return np.tile(np.asarray(inp.goal, float), self.s.horizon)
+        ahead = np.asarray(inp.goal_ahead, float)
+        if ahead.shape != (self.s.horizon, self.nf):
+            raise ValueError(f"goal_ahead {ahead.shape}: expected ({self.s.horizon}, {self.nf})")
+        return ahead.ravel()
 
     @staticmethod
     def _wall_args(inp: ServoInput) -> tuple[np.ndarray, float]:
@@ -269,9 +291,10 @@ class VisualMPC:
         e = inp.features - self.model
         predicted = self.model + cum @ b_mm.T + e
         rows = [cum.ravel(), (cum @ b_mm.T).ravel()]
+        jp_mm, wall_n = args[self._qp_fn.index_in("Jp")], args[self._qp_fn.index_in("wall_n")]
         if self.camera_box:
-            rows.append((cum @ args[12].T).ravel())
-        rows.append(cum @ args[12].T @ args[15])  # the wall rows
+            rows.append((cum @ jp_mm.T).ravel())
+        rows.append(cum @ jp_mm.T @ wall_n)  # the wall rows
         act = np.concatenate(rows)
         lo, hi = np.asarray(lba).ravel(), np.asarray(uba).ravel()
         tol = 1e-6

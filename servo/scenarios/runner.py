@@ -154,7 +154,7 @@ class Trial:
     # a re-run of a recorded session: its start configuration, its goal over time, and the
     # session time at which this trial starts (moving boards are where they were then)
     q0: np.ndarray | None = None
-    goal_fn: Callable[[float], np.ndarray] | None = None
+    goal_fn: Callable[[float | np.ndarray], np.ndarray] | None = None  # s_G at t (or times t)
     t_offset_s: float = 0.0
     # False (the default): a solve is "late" by a simulated compute time, so a run gives the
     # same numbers on a busy machine; True: by the measured time, as on the robot
@@ -229,13 +229,16 @@ class Trial:
             if k < n_hold:  # before the click: the robot holds, the world goes on
                 robot.advance(dt)
                 continue
-            goal = world.goal(t) if self.goal_fn is None else self.goal_fn(t)
+            goal_of = world.goal if self.goal_fn is None else self.goal_fn
+            goal = goal_of(t)
             if k == n_hold and self.patch_px is not None:
                 clicked = self._click_patch(servo, frame, world.scene)
                 if clicked is None:
                     trace.alarms.append((t, f"nothing to track at {self.patch_px} px"))
                     servoing = False
-            out = tick.run(t, frame, t - frame.t_capture, state, goal) if servoing else None
+            ahead = goal_of(servo.ahead_times(t, dt))  # the path ahead (a held goal: repeated)
+            age = t - frame.t_capture
+            out = tick.run(t, frame, age, state, goal, ahead) if servoing else None
             step = None if out is None else out.step
             if self.observer is not None and out is not None and step is not None:
                 self.observer(t, state, frame.image, out, goal, self.target)

@@ -164,6 +164,7 @@ class Controller(_S):
     rate_weight: NonNeg = 50.0
     insertion_weight: NonNeg = 50.0
     reference_time_s: NonNeg = 0.07  # MPC reference trajectory (0: the paper's step)
+    preview: bool = True  # MPC: plan along the goal's path ahead when known (false: the paper)
     gain_per_s: Positive = 2.0  # IBVS constant gain, or lambda(inf) when adaptive
     adaptive_gain: bool = True  # IBVS: ViSP's vpAdaptiveGain
     gain_at_zero_per_s: Positive = 4.0

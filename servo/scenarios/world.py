@@ -81,15 +81,12 @@ def letter_path(scenario: Scenario, letter: str) -> np.ndarray:
     return board_path_mm(scenario, letter) * tr.px_per_mm + np.asarray(origin, float)
 
 
-def sample_path(points: np.ndarray, speed: float, t: float) -> np.ndarray:
-    seg = np.diff(points, axis=0)
-    lengths = np.linalg.norm(seg, axis=1)
-    s = min(speed * max(t, 0.0), lengths.sum())
-    k = int(np.searchsorted(np.cumsum(lengths), s, side="right"))
-    if k >= len(seg):
-        return points[-1].copy()
-    before = lengths[:k].sum()
-    return points[k] + seg[k] * ((s - before) / max(lengths[k], 1e-9))
+def sample_path(points: np.ndarray, speed: float, t: float | np.ndarray) -> np.ndarray:
+    """The point ``speed`` along the polyline ``points`` (K, 2) after time ``t`` (before 0:
+    its start, after its length: its end): (2,), or (n, 2) for n times."""
+    along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
+    s = np.clip(speed * np.maximum(t, 0.0), 0.0, along[-1])
+    return np.stack([np.interp(s, along, points[:, 0]), np.interp(s, along, points[:, 1])], -1)
 
 
 def path_duration(points: np.ndarray, speed: float) -> float:
@@ -157,13 +154,14 @@ class World:
         m = next(m for m in self.board.markers if m.tag_id == tag_id)
         return pose[:3, :3] @ np.append(m.centre, 0.0) + pose[:3, 3]
 
-    def goal(self, t: float) -> np.ndarray:
-        """Desired feature s_G(t) [px]."""
+    def goal(self, t: float | np.ndarray) -> np.ndarray:
+        """Desired feature s_G(t) [px]: (2,), or (n, 2) for n times (the path ahead)."""
         tr = self.scenario.trajectory
         if tr is None or self.letter is None:
-            return np.asarray(self.scenario.desired_px, float)
+            desired = np.asarray(self.scenario.desired_px, float)
+            return desired if np.ndim(t) == 0 else np.tile(desired, (len(t), 1))
         pts = letter_path(self.scenario, self.letter)
-        return sample_path(pts, tr.speed_px_s, t - tr.settle_s)
+        return sample_path(pts, tr.speed_px_s, np.asarray(t) - tr.settle_s)
 
     def following(self, t: float) -> bool:
         """True while the goal runs along a letter (where RMSE is measured)."""
