@@ -11,6 +11,7 @@ import json
 import os
 import sys
 import time
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
@@ -19,6 +20,7 @@ from tqdm import tqdm
 from robot.params import load
 from servo.scenarios.bench import ScenarioResult, over_seeds, run_scenario
 from servo.scenarios.metrics import PAPER
+from servo.scenarios.robustness import HEADLINE
 from servo.scenarios.runner import FRAME_S
 from servo.scenarios.schema import load_scenario, shipped
 from servo.scenarios.world import check_targets
@@ -38,6 +40,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         type=parse_seeds,
         help="plant seeds: N (the first N: 0..N-1), A-B (A to B), or a,b,c (default: each "
         "scenario's own 'seeds' list)",
+    )
+    p.add_argument(
+        "--robustness",
+        action="store_true",
+        help="each plant effect at both ends of its range (servo/scenarios/robustness.toml), "
+        "then all at their worst, against the MPC's floors (default: the paper's four)",
+    )
+    p.add_argument(
+        "--ranges", type=Path, help="with --robustness: the effects' ranges (TOML, as shipped)"
     )
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.add_argument("--plots", type=Path, help="write PNG figures here")
@@ -76,6 +87,28 @@ def _task(args: tuple) -> ScenarioResult:
     return run_scenario(
         scenario, params, ctrl, seed, jacobian, short, recorders=recorders, wall_clock=wall_clock
     )
+
+
+def run_tasks(fn: Callable[[tuple], ScenarioResult], tasks: list, jobs: int) -> list:
+    """``fn`` over ``tasks`` on ``jobs`` worker processes, in order, with a progress bar on
+    stderr (the table or the JSON stay alone on stdout; off when piped)."""
+    if jobs < 1:
+        raise ValueError("--jobs must be at least 1")
+    progress = tqdm(
+        total=len(tasks), desc="bench", unit="run", file=sys.stderr, leave=False, disable=None
+    )
+    results = []
+    with progress:
+        if jobs == 1:
+            for t in tasks:
+                results.append(fn(t))
+                progress.update()
+        else:
+            with ProcessPoolExecutor(jobs) as pool:
+                for r in pool.map(fn, tasks):
+                    results.append(r)
+                    progress.update()
+    return results
 
 
 SEEDS_MAX = 1000
@@ -148,6 +181,10 @@ def run(args: argparse.Namespace) -> int:
     params = load(args.params)
     for name in names:  # a bad scenario fails before any work starts
         check_targets(load_scenario(name), params)
+    if args.robustness:
+        from app.commands.bench_robustness import run_robustness
+
+        return run_robustness(args, args.scenarios or list(HEADLINE), controllers)
     updates: list[str | None] = [None]  # None: each scenario's own
     if args.jacobian:
         updates = (
@@ -165,25 +202,8 @@ def run(args: argparse.Namespace) -> int:
         for u in updates
         for seed in (args.seeds or load_scenario(n).seeds)
     ]
-    if args.jobs < 1:
-        raise ValueError("--jobs must be at least 1")
     t0 = time.perf_counter()
-    # a progress bar on stderr (the table or the JSON stay alone on stdout); off when piped
-    progress = tqdm(
-        total=len(tasks), desc="bench", unit="run", file=sys.stderr, leave=False, disable=None
-    )
-    with progress:
-        if args.jobs == 1:
-            results = []
-            for t in tasks:
-                results.append(_task(t))
-                progress.update()
-        else:
-            with ProcessPoolExecutor(args.jobs) as pool:
-                results = []
-                for r in pool.map(_task, tasks):
-                    results.append(r)
-                    progress.update()
+    results = run_tasks(_task, tasks, args.jobs)
     wall = time.perf_counter() - t0
     simulated = sum(len(tr.t) for r in results for tr in r.traces.values()) * FRAME_S
     report = []
