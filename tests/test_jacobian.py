@@ -62,19 +62,28 @@ def test_image_jacobian_matches_finite_differences(params: RobotParams) -> None:
     assert np.linalg.norm(trans[:, 1:4] - fd[:, 1:4]) > 0.3 * np.linalg.norm(fd[:, 1:4])
 
 
+STEP = np.array([1e-3, 0.2e-3, 0.2e-3, 0.2e-3, 1e-3, 0.2e-3, 0.2e-3, 0.2e-3])  # [m]
+
+
+class _Rig:
+    """A backlash-free simulated robot at Phi with the EM tracker on its tip."""
+
+    def __init__(self, params, plant_config, phi, noise_rms=None, seed: int = 0) -> None:
+        self.cfg = plant_config.with_overrides({"backlash": {"enabled": False}})
+        self.q0 = K.actuators(np.array(phi, float), params)
+        self.driver = SimulatedRobot(params, self.cfg, self.q0)
+        self.tracker = EMTracker(self.driver.plant, noise_rms=noise_rms, seed=seed)
+
+    def wait(self, seconds: float) -> None:
+        for _ in range(round(seconds * 30)):
+            self.driver.advance(1 / 30)
+
+
 def test_initialisation_recovers_the_plants_jacobian(
     params: RobotParams, plant_config: PlantConfig
 ) -> None:
-    cfg = plant_config.with_overrides({"backlash": {"enabled": False}})
-    q0 = K.actuators(np.array([0.02, 0.5, 1.0, 0.02, 0.4, 0.0]), params)
-    driver = SimulatedRobot(params, cfg, q0)
-    tracker = EMTracker(driver.plant, seed=3)
-
-    def wait(seconds: float) -> None:
-        for _ in range(round(seconds * 30)):
-            driver.advance(1 / 30)
-
-    step = np.array([1e-3, 0.2e-3, 0.2e-3, 0.2e-3, 1e-3, 0.2e-3, 0.2e-3, 0.2e-3])
+    rig = _Rig(params, plant_config, [0.02, 0.5, 1.0, 0.02, 0.4, 0.0], seed=3)
+    cfg, q0, driver, tracker, wait, step = rig.cfg, rig.q0, rig.driver, rig.tracker, rig.wait, STEP
     jhat = initialise_jacobian(driver, lambda: tracker.read(samples=64), wait, step)
     # the plant's true Jacobian, by the same +-steps on a noiseless copy
     truth = np.zeros((3, 8))
@@ -148,16 +157,8 @@ def test_an_actuator_at_its_limit_is_measured_on_its_one_side(
 ) -> None:
     """The paper's experiments start with the insertion stage and the extension fully back:
     their -steps leave the range, so their columns are J_+ alone; both sides unsafe: refused."""
-    cfg = plant_config.with_overrides({"backlash": {"enabled": False}})
-    q0 = K.actuators(np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0]), params)
-    driver = SimulatedRobot(params, cfg, q0)
-    tracker = EMTracker(driver.plant, noise_rms=0.0)
-
-    def wait(seconds: float) -> None:
-        for _ in range(round(seconds * 30)):
-            driver.advance(1 / 30)
-
-    step = np.array([1e-3, 0.2e-3, 0.2e-3, 0.2e-3, 1e-3, 0.2e-3, 0.2e-3, 0.2e-3])
+    rig = _Rig(params, plant_config, [0.0] * 6, noise_rms=0.0)
+    cfg, q0, driver, tracker, wait, step = rig.cfg, rig.q0, rig.driver, rig.tracker, rig.wait, STEP
     jhat = initialise_jacobian(driver, tracker.read, wait, step)
     plus = SimulatedRobot(params, cfg, q0)
     q = q0.copy()
