@@ -97,3 +97,16 @@ def test_the_command_runs_both_ends_then_the_worst(tmp_path: Path, capsys) -> No
     worst = next(c for c in out["cases"] if c["case"] == ALL_WORST)
     assert worst["plant"]["backlash"]["play_mm"] in (0.1, 0.3)
     assert all(math.isfinite(c["worst_seed"]["mpc"]["sd_after_capture_px"]) for c in out["cases"])
+
+
+@pytest.mark.parametrize(
+    "argv, said",
+    [
+        (["--robustness", "--jacobian", "blend"], "drop --jacobian"),
+        (["--ranges", "r.toml"], "--ranges goes with --robustness"),
+    ],
+)
+def test_options_that_do_not_go_together_are_refused(argv: list[str], said: str, capsys) -> None:
+    assert main(["bench", "static", *argv]) == 2
+    err = capsys.readouterr().err
+    assert said in err and "Traceback" not in err

@@ -181,8 +181,22 @@ def run(args: argparse.Namespace) -> int:
     params = load(args.params)
     for name in names:  # a bad scenario fails before any work starts
         check_targets(load_scenario(name), params)
+    if args.ranges is not None and not args.robustness:
+        raise ValueError("--ranges goes with --robustness")
     if args.robustness:
         from app.commands.bench_robustness import run_robustness
+
+        unused = [
+            f
+            for f, v in (
+                ("--jacobian", args.jacobian),
+                ("--plots", args.plots),
+                ("--record", args.record),
+            )
+            if v
+        ]
+        if unused:
+            raise ValueError(f"--robustness runs each scenario's own setup: drop {unused[0]}")
 
         return run_robustness(args, args.scenarios or list(HEADLINE), controllers)
     updates: list[str | None] = [None]  # None: each scenario's own
