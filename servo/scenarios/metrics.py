@@ -148,12 +148,16 @@ def biopsy_metrics(trace: Trace, disturbances: list | None = None) -> dict[str, 
     for i, r in enumerate(per, start=1):
         out |= {f"disturbance_{i}_{k}": v for k, v in r.items()}
     steps = np.array([r["recovery_steps"] for r in per])
-    during = raw[disturbed]
+    during, after = raw[disturbed], raw[t >= starts[0]]
+    seen_during = during[np.isfinite(during)]
     return {
         **out,
         "recovery_steps": float("nan") if np.isnan(steps).any() else float(steps.max()),
-        "max_error_px": float(np.nanmax(raw[t >= starts[0]])),
-        "rms_disturbed_px": float(np.sqrt(np.nanmean(during**2))) if len(during) else float("nan"),
+        # a target never seen again (paused, lost) has no peak: NaN, the worst there is
+        "max_error_px": float(np.nanmax(after)) if np.isfinite(after).any() else float("nan"),
+        "rms_disturbed_px": float(np.sqrt(np.mean(seen_during**2)))
+        if len(seen_during)
+        else float("nan"),
         "lost_disturbed_frames": float(np.isnan(during).sum()),
     }
 
