@@ -97,13 +97,13 @@ def run_robustness(args: argparse.Namespace, names: list[str], controllers: list
                     "misses": misses,
                 }
             )
-    seconds = len(first) + len(second)
+    runs = len(first) + len(second)
     if args.json:
-        print(json.dumps({"wall_s": wall, "runs": seconds, "cases": report}, indent=2))
+        print(json.dumps({"wall_s": wall, "runs": runs, "cases": report}, indent=2))
     else:
         print_robustness(report, controllers)
         held = sum(not r["misses"] for r in report)
-        print(f"{held} of {len(report)} cases hold every floor; {seconds} runs in {wall:.0f} s")
+        print(f"{held} of {len(report)} cases hold every floor; {runs} runs in {wall:.0f} s")
     return 0
 
 
