@@ -19,7 +19,7 @@ import viser
 from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidStatus
 from websockets.sync.client import connect
 
-from app.console.harness import api_url, serve_process
+from app.console.harness import api_url, serve_process, wait_for
 
 
 @pytest.fixture(scope="module")
@@ -320,35 +320,63 @@ def test_a_state_outside_the_limits_is_a_fault_within_a_cycle(params) -> None:
 
 
 # 2. connections that never send a request ------------------------------------------------------
-def test_idle_connections_are_closed_and_capped(tmp_path: Path) -> None:
+def _open_idle(port: int, n: int) -> list:
+    """``n`` connections without the token: half idle, half with headers never finished."""
     import socket
 
+    idle = []
+    for k in range(n):
+        s = socket.create_connection(("127.0.0.1", port), timeout=10)
+        if k % 2:
+            s.sendall(b"GET /api/health HTTP/1.1\r\nHost: 127.0.0.1\r\n")  # never finished
+        idle.append(s)
+    return idle
+
+
+def _closed(sockets: list) -> list[bool]:
+    """Which of ``sockets`` the server has closed (readable with nothing ever sent back: end
+    of file, or a reset), in one poll that does not wait."""
+    import select
+
+    poll = select.poll()
+    for s in sockets:
+        poll.register(s, select.POLLIN | select.POLLERR | select.POLLHUP)
+    ready = {fd for fd, _ in poll.poll(0)}
+    return [s.fileno() in ready for s in sockets]
+
+
+def test_idle_connections_over_the_cap_cannot_keep_the_token_holder_out(tmp_path: Path) -> None:
+    """The cap closes the oldest connections that sent nothing; the header deadline is a
+    minute here, so an answer within ``get``'s 10 s is the cap's doing, not the deadline's
+    (no bound on how fast: speed is ``microneuro perf``'s to measure)."""
     bounds = tmp_path / "bounds.toml"
-    bounds.write_text("[access]\nheader_timeout_s = 1.0\nmax_connections = 300\n")
+    bounds.write_text("[access]\nheader_timeout_s = 60.0\nmax_connections = 300\n")
     with serve_process("--scenario", "static", "--console-config", str(bounds)) as (_, url):
         port = int(url.split(":")[2].split("/")[0])
-        idle = []
-        for k in range(600):  # twice the cap: idle, or headers half sent, no token
-            s = socket.create_connection(("127.0.0.1", port), timeout=10)
-            if k % 2:
-                s.sendall(b"GET /api/health HTTP/1.1\r\nHost: 127.0.0.1\r\n")  # never finished
-            idle.append(s)
-        t0 = time.monotonic()
+        idle = _open_idle(port, 600)  # twice the cap
         health = get(api_url(url, "health"))  # a new connection with the token gets in
-        answered_s = time.monotonic() - t0
-        assert health["controller_up"] and answered_s < 1.0, answered_s
-        time.sleep(2.0)  # past the header deadline
-        still_open = 0
+        assert health["controller_up"]
+        oldest, newest = idle[:250], idle[-250:]
+        assert wait_for(lambda: all(_closed(oldest)), 10.0), "the oldest stay open"
+        assert not any(_closed(newest)), "the cap closed more than it needed"
         for s in idle:
-            s.settimeout(0.5)
-            try:
-                still_open += s.recv(1) != b""
-            except TimeoutError:
-                still_open += 1
-            except OSError:
-                pass  # reset: closed
             s.close()
-        assert still_open == 0, f"{still_open} of {len(idle)} idle connections still open"
+        assert get(api_url(url, "health"))["internal_errors"] == 0
+
+
+def test_connections_that_send_no_request_are_closed_at_the_header_deadline(
+    tmp_path: Path,
+) -> None:
+    bounds = tmp_path / "bounds.toml"
+    bounds.write_text("[access]\nheader_timeout_s = 1.0\n")
+    with serve_process("--scenario", "static", "--console-config", str(bounds)) as (_, url):
+        port = int(url.split(":")[2].split("/")[0])
+        idle = _open_idle(port, 40)
+        assert wait_for(lambda: all(_closed(idle)), 15.0), (
+            f"{len(idle) - sum(_closed(idle))} of {len(idle)} still open"
+        )
+        for s in idle:
+            s.close()
         assert get(api_url(url, "health"))["internal_errors"] == 0
 
 
