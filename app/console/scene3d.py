@@ -29,6 +29,8 @@ from robot.params import RobotParams
 from servo.scenarios.world import World
 from sessions.replay import Replay
 
+# (colour, opacity) per phantom part. Each translucent layer costs a full PBR fragment per
+# pixel it covers, and a browser without a GPU pays that on its CPU: see _add_phantom.
 PHANTOM_COLOURS = {
     "brain": ((230, 190, 190), 0.07),  # a hint of the brain: the robot shows through
     "lateral_ventricle_right": ((120, 170, 240), 0.35),
@@ -116,17 +118,11 @@ class Scene3D:
         # no shadow maps: they add nothing in a translucent phantom, and a browser without a GPU
         # re-renders them for seconds after every camera move or resize
         s.configure_default_lights(cast_shadow=False)
+        # no environment map (viser's default is an HDRI): it adds reflections nobody needs
+        # here, and on software WebGL it cost 2.6x the frame time of the scene without it
+        s.configure_environment_map(hdri=None)
         if self.world.scenario.board == "pineal":
-            for name, mesh in default_phantom().meshes("base").items():
-                colour, opacity = PHANTOM_COLOURS[name]
-                s.add_mesh_simple(
-                    f"/phantom/{name}",
-                    mesh.vertices,
-                    mesh.faces,
-                    color=colour,
-                    opacity=opacity,
-                    side="double",
-                )
+            self._add_phantom()
         board = self.world.board.mesh()
         s.add_mesh_simple("/targets/board", board.vertices, board.faces, color=(240, 240, 240))
         box = self.world.scenario.camera_box_mm
@@ -169,6 +165,24 @@ class Scene3D:
             )
             for name in ("inner", "sheath")
         }
+
+    def _add_phantom(self) -> None:
+        """The phantom's parts, translucent, in viser's three-tone toon material: shaded, and
+        a fraction of the standard material's cost per pixel. The ventricles show both faces
+        (seen from the tip, inside one, its walls are back faces); the brain, which fills most
+        of the view as a hint, only its outside. Measured in headless Chromium on software GL
+        (the biopsy scene at 1920x1080): 0.4 frames/s before, 2-4 after."""
+        for name, mesh in default_phantom().meshes("base").items():
+            colour, opacity = PHANTOM_COLOURS[name]
+            self.server.scene.add_mesh_simple(
+                f"/phantom/{name}",
+                mesh.vertices,
+                mesh.faces,
+                color=colour,
+                opacity=opacity,
+                material="toon3",
+                side="front" if name == "brain" else "double",
+            )
 
     def _centreline(self) -> np.ndarray:
         """The robot's centreline, base to tip [m] (N, 3), as last shown."""
