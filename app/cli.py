@@ -10,22 +10,23 @@ import sys
 from collections.abc import Sequence
 
 from robot.bridge import BridgeError
-from servo.camera.sources import CameraError
+from servo.camera import CameraError
 
-# one module per subcommand in app/commands/, each with add_parser(subparsers)
-COMMAND_MODULES = (
-    "bench",
-    "calibrate",
-    "controller",
-    "demo",
-    "params_cmd",
-    "perf",
-    "serve",
-    "sessions_cmd",
-    "virtual_robot",
-    "web",
-)
-COMMANDS = tuple(importlib.import_module(f"app.commands.{m}") for m in COMMAND_MODULES)
+# one module per subcommand in app/commands/, each with add_parser(subparsers): the command's
+# name -> its module. Only the command being run is imported (`serve` starts in a fraction of
+# the time it takes to import every command's dependencies); --help imports them all.
+COMMAND_MODULES = {
+    "bench": "bench",
+    "calibrate": "calibrate",
+    "controller": "controller",
+    "demo": "demo",
+    "params": "params_cmd",
+    "perf": "perf",
+    "serve": "serve",
+    "sessions": "sessions_cmd",
+    "virtual-robot": "virtual_robot",
+    "web": "web",
+}
 
 
 def version() -> str:
@@ -35,7 +36,8 @@ def version() -> str:
         return "(not installed)"
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
+    """The parser with every command, or with only the one ``argv`` names (its first word)."""
     parser = argparse.ArgumentParser(
         prog="microneuro",
         description="MicroNeuro Console: teleoperation and visual servoing of a dual-segment "
@@ -43,15 +45,18 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"%(prog)s {version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for module in COMMANDS:
-        module.add_parser(sub)
+    words = list(sys.argv[1:] if argv is None else argv)
+    first = words[0] if words else None
+    names = [first] if first in COMMAND_MODULES else list(COMMAND_MODULES)
+    for name in names:
+        importlib.import_module(f"app.commands.{COMMAND_MODULES[name]}").add_parser(sub)
     for command in sub.choices.values():  # every --help shows the defaults
         command.formatter_class = argparse.ArgumentDefaultsHelpFormatter
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    parser = build_parser(argv)
     args = parser.parse_args(argv)
     try:
         return int(args.handler(args) or 0)

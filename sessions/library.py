@@ -15,10 +15,10 @@ from robot.params import RobotParams
 from servo.camera.model import CameraModel
 from servo.camera.rosyaml import camera_to_dict
 from servo.scenarios.schema import Scenario
+from sessions import DEFAULT_DIR
 from sessions.jsonio import dumps
 from sessions.reader import SessionError, info
 
-DEFAULT_DIR = Path("recordings")  # relative to where the console was started
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,120}\.mcap$")
 
 

@@ -10,9 +10,21 @@ the field name says otherwise (``_px``, ``_ms``).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
+
+
+@dataclass(frozen=True)
+class AuditEntry:
+    seq: int
+    t: float  # time.monotonic() [s]
+    client: str  # "loop" for the loop's own decisions (watchdogs)
+    lease: int | None  # the lease id in force
+    kind: str  # accepted, refused, lease, mode, alarm, info
+    text: str
+
 
 Vec = list[float]
 

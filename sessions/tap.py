@@ -19,7 +19,7 @@ from scipy.spatial.transform import Rotation
 from robot import kinematics as K
 from robot.params import RobotParams
 from servo.camera.jpeg import LazyJpeg
-from sessions.schemas import stamp
+from sessions.schemas import AuditEntry, stamp
 
 FRAME_PARENTS = {  # child -> parent for /tf (the robot's chain, base frame "base")
     "sheath_base": "base",
@@ -30,16 +30,6 @@ FRAME_PARENTS = {  # child -> parent for /tf (the robot's chain, base frame "bas
 }
 LEVELS = {"accepted": 1, "lease": 2, "mode": 2, "info": 2, "refused": 3, "alarm": 4}
 Message = tuple[str, int, dict[str, Any]]  # topic, log_time [ns], JSON-able payload
-
-
-@dataclass(frozen=True)
-class AuditEntry:
-    seq: int
-    t: float  # time.monotonic() [s]
-    client: str  # "loop" for the loop's own decisions (watchdogs)
-    lease: int | None  # the lease id in force
-    kind: str  # accepted, refused, lease, mode, alarm, info
-    text: str
 
 
 @dataclass

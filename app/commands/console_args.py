@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import argparse
 
-from sessions.library import DEFAULT_DIR
+from sessions import DEFAULT_DIR
 
 # (flags, options): the world and the robot, for the controller (and the web's 3-D scene)
 WORLD_ARGS: list[tuple[tuple[str, ...], dict]] = [

@@ -4,12 +4,13 @@
   lease and recorder, at real-time priority; nothing a browser sends runs on its time.
 - ``microneuro web``: the backend, the page and the 3-D scene (no robot state).
 
-``serve`` starts the controller, waits until it is ready, starts the web process, prints the
-page's address and watches both: a web process that dies is restarted (at most
-``[link] web_restarts_per_minute``), and its pages reconnect; the robot holds meanwhile (the
-controller's web-link watchdog). A controller that dies is reported and not restarted: the
-pages show "controller down", and a bridged robot's own 200 ms hold applies. Ctrl-C or
-SIGTERM stops the web process, then the controller (which closes the session file).
+``serve`` starts the controller and the web process together (the web process waits for the
+controller's answer), prints the page's address once both answer, and watches both: a web
+process that dies is restarted (at most ``[link] web_restarts_per_minute``), and its pages
+reconnect; the robot holds meanwhile (the controller's web-link watchdog). A controller that
+dies is reported and not restarted: the pages show "controller down", and a bridged robot's
+own 200 ms hold applies. Ctrl-C or SIGTERM stops the web process, then the controller (which
+closes the session file).
 """
 
 from __future__ import annotations

@@ -12,7 +12,8 @@ from typing import Any
 
 from tqdm import tqdm
 
-from sessions.library import DEFAULT_DIR, SessionLibrary
+from sessions import DEFAULT_DIR
+from sessions.library import SessionLibrary
 from sessions.reader import SessionError, info, iter_messages, recover, verify
 
 IMAGE_SUFFIX = "/image/compressed"

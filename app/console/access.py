@@ -27,7 +27,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from sessions.tap import AuditEntry
+from sessions.schemas import AuditEntry
 
 
 def make_token(nbytes: int) -> str:

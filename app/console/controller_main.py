@@ -18,11 +18,10 @@ from app.console.ipc_server import ControllerServer
 from app.console.link import controller_info
 from app.console.realtime import report_if_stopping_takes
 from app.console.sessions_api import Recording
+from app.console.supervisor import READY
 from robot.params import load
 from servo.scenarios.schema import load_scenario
 from sessions.library import SessionLibrary, session_metadata
-
-READY = "controller ready"  # the line `serve` waits for
 
 
 def prepare_ipc_dir(path: str) -> Path:

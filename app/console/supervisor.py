@@ -16,14 +16,18 @@ import threading
 import time
 import urllib.request
 from pathlib import Path
+from typing import IO, TextIO
 
 from app.commands import console_args
 from app.commands.web import WEB_ARGS
 from app.console.access import check_port_free, make_token
 from app.console.config import load_console_config
-from app.console.controller_main import READY
-from app.console.web_main import TOKEN_ENV
 
+# the contract with the children (they import it from here; this module imports neither)
+READY = "controller ready"  # the line the controller prints once its loop runs
+TOKEN_ENV = "MICRONEURO_TOKEN"  # how `serve` hands the token over (not on the command line)
+# how long a web process started beside its controller waits for it [s] (by hand: 30 s)
+CONTROLLER_WAIT_ENV = "MICRONEURO_CONTROLLER_WAIT_S"
 PR_SET_PDEATHSIG = 1  # prctl(2): the signal a child gets when its parent dies
 START_TIMEOUT_S = 120.0  # the controller's start-up (meshes, renderer, first frames)
 POLL_S = 0.2
@@ -50,6 +54,38 @@ def _die_with_parent() -> None:
         ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
     except (OSError, AttributeError):  # not Linux: the child outlives a killed supervisor
         pass
+
+
+class HeldOutput:
+    """A child's output held back until ``release`` (then shown, the held lines first), or
+    dropped with the child by ``drop``."""
+
+    def __init__(self) -> None:
+        self._decided = threading.Event()
+        self._dropped = False
+
+    def release(self) -> None:
+        self._decided.set()
+
+    def drop(self, proc: subprocess.Popen) -> None:
+        self._dropped = True
+        self._decided.set()
+        proc.kill()
+        proc.wait()
+
+    def passes(self) -> bool:
+        self._decided.wait()
+        return not self._dropped
+
+
+def _relay(
+    stream: IO[str] | None, out: TextIO = sys.stdout, held: HeldOutput | None = None
+) -> None:
+    """A child's output, line by line, onto ours."""
+    assert stream is not None
+    for line in stream:
+        if held is None or held.passes():
+            print(line.rstrip(), file=out, flush=True)
 
 
 class StartupFailed(Exception):
@@ -81,18 +117,22 @@ class Supervisor:
         return {
             **os.environ,
             TOKEN_ENV: self.token,
+            CONTROLLER_WAIT_ENV: str(START_TIMEOUT_S),
             "PYTHONPATH": f"{root}:{path}" if path else root,
         }
 
-    def start_controller(self) -> subprocess.Popen:
+    def launch_controller(self) -> subprocess.Popen:
         specs = console_args.WORLD_ARGS + console_args.CONTROLLER_ARGS
-        proc = subprocess.Popen(
+        return subprocess.Popen(
             self._command("controller", specs),
             env=self._env(),
             preexec_fn=_die_with_parent,
             stdout=subprocess.PIPE,
             text=True,
         )
+
+    def wait_for_controller(self, proc: subprocess.Popen) -> None:
+        """Until ``proc`` prints its ready line (its stdout relayed from then on)."""
         end = time.monotonic() + START_TIMEOUT_S
         assert proc.stdout is not None
         while time.monotonic() < end:
@@ -101,25 +141,27 @@ class Supervisor:
                 raise StartupFailed(proc.wait() or 1)
             print(line.rstrip(), flush=True)
             if line.startswith(READY):
-                threading.Thread(target=self._relay, args=(proc,), daemon=True).start()
-                return proc
+                threading.Thread(target=_relay, args=(proc.stdout,), daemon=True).start()
+                return
         proc.kill()
         raise ValueError(f"the controller did not become ready within {START_TIMEOUT_S:.0f} s")
 
-    @staticmethod
-    def _relay(proc: subprocess.Popen) -> None:
-        assert proc.stdout is not None
-        for line in proc.stdout:
-            print(line.rstrip(), flush=True)
-
-    def start_web(self) -> subprocess.Popen:
+    def start_web(self, held: HeldOutput | None = None) -> subprocess.Popen:
+        """The web process; its output is held back by ``held`` (None: shown at once), so
+        that a start that fails on the controller's side says it once."""
         sim = all(v == "sim" for v in console_args.cameras(self.args.camera).values())
         words = ["--scene-images", "on" if sim else "off"]
-        return subprocess.Popen(
+        proc = subprocess.Popen(
             self._command("web", console_args.WORLD_ARGS + WEB_ARGS[:-1]) + words,
             env=self._env(),
             preexec_fn=_die_with_parent,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
         )
+        for stream, out in ((proc.stdout, sys.stdout), (proc.stderr, sys.stderr)):
+            threading.Thread(target=_relay, args=(stream, out, held), daemon=True).start()
+        return proc
 
     def _may_restart(self) -> bool:
         now = time.monotonic()
@@ -160,11 +202,20 @@ class Supervisor:
         a = self.args  # taken ports fail here, before anything starts or any URL is printed
         check_port_free(a.host, a.port, "the console", "--port")
         check_port_free("127.0.0.1", a.viser_port, "the 3-D scene", "--viser-port")
+        # both start at once (the web process waits for the controller's answer on its IPC):
+        # the console is up in the longer of the two start-ups, not in their sum
+        controller = self.launch_controller()
+        held = HeldOutput()
+        web = self.start_web(held)
         try:
-            controller = self.start_controller()
+            self.wait_for_controller(controller)
         except StartupFailed as failed:
+            held.drop(web)  # the controller said what failed, once
             return failed.code
-        web = self.start_web()
+        except ValueError:
+            held.drop(web)
+            raise
+        held.release()
         try:
             self._wait_for_web(web)
         except StartupFailed as failed:

@@ -19,13 +19,12 @@ from app.console.scene3d import Scene3D
 from app.console.server import create_app, uvicorn_options
 from app.console.sessions_api import Replays
 from app.console.streams import StreamMonitor
+from app.console.supervisor import CONTROLLER_WAIT_ENV, TOKEN_ENV
 from app.console.viser_proxy import SceneUpstream
 from robot.params import load
 from servo.scenarios.schema import load_scenario
 from servo.scenarios.world import World
 from sessions.library import SessionLibrary
-
-TOKEN_ENV = "MICRONEURO_TOKEN"  # how `serve` hands the token over (not on the command line)
 
 
 def run_web(args: argparse.Namespace) -> int:
@@ -41,7 +40,8 @@ def run_web(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
     config = load_console_config(args.console_config)
     try:
-        link = RemoteLink(Endpoints(Path(args.ipc)), config.link)
+        wait_s = float(os.environ.get(CONTROLLER_WAIT_ENV, "30"))
+        link = RemoteLink(Endpoints(Path(args.ipc)), config.link, connect_timeout_s=wait_s)
     except ControllerUnavailable as err:
         raise ValueError(str(err)) from None
     replays = Replays(SessionLibrary(Path(args.sessions_dir)))

@@ -16,14 +16,11 @@ from typing import Literal, Protocol, runtime_checkable
 import cv2
 import numpy as np
 
+from servo.camera import CameraError
 from servo.camera.model import CameraModel
 from servo.render.renderer import EndoscopeRenderer, Scene
 
 SourceState = Literal["ok", "stale", "closed", "error"]
-
-
-class CameraError(RuntimeError):
-    """A camera source could not be opened or failed."""
 
 
 @dataclass(frozen=True)
