@@ -10,7 +10,6 @@ compare directly."""
 from __future__ import annotations
 
 import json
-import math
 import os
 import secrets
 import signal
@@ -37,7 +36,6 @@ from app.console.ipc_client import RemoteLink
 from sessions.reader import load, recover, verify
 
 LINK = load_console_config().link
-DT = load_console_config().servo.period_s
 
 
 def _get(url: str) -> dict | list:
@@ -103,13 +101,21 @@ def _hold_entry(observer: RemoteLink, after: float) -> dict | None:
 
 
 def _cycles_to_hold(rig: dict, sig: signal.Signals) -> tuple[int, dict]:
+    """The controller's own ticks from the fault to its first snapshot in HOLD (counted in
+    the ticks it published, so a controller slowed by a busy machine is judged in its
+    cycles, not in seconds)."""
     observer = rig["observer"]
+    seen: list[tuple[int, str | None]] = []  # (the controller's tick count, mode) per snapshot
+    observer.on_publish.append(lambda: seen.append((observer.health()["ticks"], _mode(observer))))
+    assert wait_for(lambda: len(seen) >= 2, 5)
+    ticks_at_fault = seen[-1][0]  # the newest the observer has: never later than the fault
     t_fault = time.monotonic()
     os.kill(rig["web"].pid, sig)
-    assert wait_for(lambda: _mode(observer) == "HOLD", 5)
+    assert wait_for(lambda: any(mode == "HOLD" for _, mode in seen[-3:]), 5)
     entry = _hold_entry(observer, t_fault)
     assert entry is not None
-    return math.ceil((entry["t"] - t_fault) / DT), entry
+    ticks_at_hold = next(ticks for ticks, mode in seen if ticks > ticks_at_fault and mode == "HOLD")
+    return ticks_at_hold - ticks_at_fault, entry
 
 
 @pytest.mark.parametrize("mode", ["TELEOP", "SERVO"])
