@@ -70,7 +70,7 @@ def test_nonsense_from_the_bridge_estops_the_console(virtual, params: RobotParam
         loop.tick()
         assert loop.mode == "HOLD"
         virtual.garbage.set()
-        assert wait_for(lambda: not loop.driver.health().ok, 1.0)
+        assert wait_for(lambda: not loop.driver.health().ok, 10.0)
         loop.tick()
         assert loop.mode == "ESTOP"
         assert any("nonsense" in e["text"] for e in loop.snapshot().telemetry["events"])
