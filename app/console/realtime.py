@@ -16,11 +16,14 @@ import sys
 
 
 def prioritise_this_process(nice: int) -> str:
-    """Give the whole console (its autogroup: web server, 3-D scene, loop) ``nice`` against
-    the other sessions on the machine, the browsers included. A thread that holds the GIL and
-    is preempted by a browser stalls the real-time loop thread too (priority inversion); with
-    the console ahead of the browsers that is rare. Best effort: Linux only, lowering needs
-    root or CAP_SYS_NICE."""
+    """Give this process's session (its autogroup) ``nice`` against the other sessions on
+    the machine, the browsers included. A thread that holds the GIL and is preempted by a
+    browser stalls the real-time loop thread too (priority inversion); with the console ahead
+    of the browsers that is rare. ``serve`` starts the controller and the web process each in
+    a session of its own, so this lifts them alone: in the terminal's session it lifted
+    whatever else ran there too (two CPU-bound processes beside ``serve`` then starved the
+    browser's pages of the CPU for minutes). Best effort: Linux only, lowering needs root or
+    CAP_SYS_NICE."""
     try:
         with open("/proc/self/autogroup", "w") as f:
             f.write(str(nice))

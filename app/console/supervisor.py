@@ -106,6 +106,7 @@ class Supervisor:
         self.token = args.token or make_token(self.config.access.token_bytes)
         self._stop = threading.Event()
         self._restarts: collections.deque[float] = collections.deque()
+        self._web_relays: list[threading.Thread] = []  # the web process's output onto ours
 
     def _command(self, name: str, specs: list) -> list[str]:
         words = console_args.forward(self.args, specs)
@@ -127,6 +128,9 @@ class Supervisor:
             self._command("controller", specs),
             env=self._env(),
             preexec_fn=_die_with_parent,
+            # a session (so an autogroup) of its own: the controller's raised autogroup nice
+            # then lifts the console alone, not everything else started from this terminal
+            start_new_session=True,
             stdout=subprocess.PIPE,
             text=True,
         )
@@ -155,12 +159,19 @@ class Supervisor:
             self._command("web", console_args.WORLD_ARGS + WEB_ARGS[:-1]) + words,
             env=self._env(),
             preexec_fn=_die_with_parent,
+            # a session (so an autogroup) of its own: the controller's raised autogroup nice
+            # then lifts the console alone, not everything else started from this terminal
+            start_new_session=True,
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
         )
-        for stream, out in ((proc.stdout, sys.stdout), (proc.stderr, sys.stderr)):
-            threading.Thread(target=_relay, args=(stream, out, held), daemon=True).start()
+        self._web_relays = [
+            threading.Thread(target=_relay, args=(stream, out, held), daemon=True)
+            for stream, out in ((proc.stdout, sys.stdout), (proc.stderr, sys.stderr))
+        ]
+        for relay in self._web_relays:
+            relay.start()
         return proc
 
     def _may_restart(self) -> bool:
@@ -219,6 +230,8 @@ class Supervisor:
         try:
             self._wait_for_web(web)
         except StartupFailed as failed:
+            for relay in self._web_relays:  # its one line is said before serve exits
+                relay.join(timeout=5.0)
             self._stop_controller(controller)
             return failed.code
         if self._stop.is_set():

@@ -14,7 +14,11 @@ from app.console.config import load_console_config
 from app.console.ipc import Endpoints
 from app.console.ipc_client import ControllerUnavailable, RemoteLink
 from app.console.log_summary import summarise_repeats
-from app.console.realtime import report_if_stopping_takes, shorten_gil_switch
+from app.console.realtime import (
+    prioritise_this_process,
+    report_if_stopping_takes,
+    shorten_gil_switch,
+)
 from app.console.scene3d import Scene3D
 from app.console.server import create_app, uvicorn_options
 from app.console.sessions_api import Replays
@@ -72,6 +76,7 @@ def run_web(args: argparse.Namespace) -> int:
     scene.images_on = lambda: dispatcher.scene_images["on"]
 
     shorten_gil_switch()  # the scene's thread must not hold the frames back for 5 ms
+    prioritise_this_process(config.loop.process_nice)  # ahead of the browsers, as the controller
     scene.start()
     signal.signal(signal.SIGTERM, lambda *_: signal.raise_signal(signal.SIGINT))
     if not args.token and TOKEN_ENV not in os.environ:
