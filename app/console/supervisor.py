@@ -122,18 +122,21 @@ class Supervisor:
             "PYTHONPATH": f"{root}:{path}" if path else root,
         }
 
-    def launch_controller(self) -> subprocess.Popen:
-        specs = console_args.WORLD_ARGS + console_args.CONTROLLER_ARGS
+    def _spawn(self, command: list[str], **pipes: int) -> subprocess.Popen:
+        """A child in a session (so an autogroup) of its own: its raised autogroup nice then
+        lifts the console alone, not everything else started from this terminal."""
         return subprocess.Popen(
-            self._command("controller", specs),
+            command,
             env=self._env(),
             preexec_fn=_die_with_parent,
-            # a session (so an autogroup) of its own: the controller's raised autogroup nice
-            # then lifts the console alone, not everything else started from this terminal
             start_new_session=True,
-            stdout=subprocess.PIPE,
             text=True,
+            **pipes,
         )
+
+    def launch_controller(self) -> subprocess.Popen:
+        specs = console_args.WORLD_ARGS + console_args.CONTROLLER_ARGS
+        return self._spawn(self._command("controller", specs), stdout=subprocess.PIPE)
 
     def wait_for_controller(self, proc: subprocess.Popen) -> None:
         """Until ``proc`` prints its ready line (its stdout relayed from then on)."""
@@ -155,16 +158,10 @@ class Supervisor:
         that a start that fails on the controller's side says it once."""
         sim = all(v == "sim" for v in console_args.cameras(self.args.camera).values())
         words = ["--scene-images", "on" if sim else "off"]
-        proc = subprocess.Popen(
+        proc = self._spawn(
             self._command("web", console_args.WORLD_ARGS + WEB_ARGS[:-1]) + words,
-            env=self._env(),
-            preexec_fn=_die_with_parent,
-            # a session (so an autogroup) of its own: the controller's raised autogroup nice
-            # then lifts the console alone, not everything else started from this terminal
-            start_new_session=True,
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
-            text=True,
         )
         self._web_relays = [
             threading.Thread(target=_relay, args=(stream, out, held), daemon=True)
