@@ -31,6 +31,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         type=int,
         help="--serve: this many page-like WebSocket clients instead of browsers (e.g. 200)",
     )
+    p.add_argument("--console-config", help="--serve: console.toml overrides for serve")
+    p.add_argument(
+        "--idle-connections",
+        type=int,
+        help="--serve: this many token-less idle connections held open while the token "
+        "holder's page, /api/health and E-STOP are timed (e.g. 20000)",
+    )
     p.add_argument(
         "--ipc",
         action="store_true",
@@ -74,10 +81,17 @@ def run(args: argparse.Namespace) -> int:
         from app.perf.ws_clients import ws_clients_benchmark
 
         extra = ("--params", args.params) if args.params else ()
-        if args.clients < 1 or (args.ws_clients is not None and args.ws_clients < 1):
-            raise ValueError("--clients and --ws-clients must be at least 1")
-        if args.ws_clients is not None:
-            res = ws_clients_benchmark(args.ws_clients, args.seconds)
+        if args.console_config:
+            extra += ("--console-config", args.console_config)
+        counts = (args.ws_clients, args.idle_connections)
+        if args.clients < 1 or any(n is not None and n < 1 for n in counts):
+            raise ValueError("--clients, --ws-clients and --idle-connections must be at least 1")
+        if args.idle_connections is not None:
+            from app.perf.idle_flood import idle_flood_benchmark
+
+            res = idle_flood_benchmark(args.idle_connections, args.seconds, extra)
+        elif args.ws_clients is not None:
+            res = ws_clients_benchmark(args.ws_clients, args.seconds, extra)
         else:
             res = serve_benchmark(args.seconds, args.clients, not args.no_scene, extra)
         if args.json:

@@ -60,14 +60,26 @@ ASSETS = Path(__file__).resolve().parent.parent.parent / "web_assets"
 FRAME_ACK = '"frames_ack"'
 # uvicorn's settings for this app: client messages are small (the 64 KiB cap), and no
 # permessage-deflate: JPEG frames do not compress, and deflating 40 of them a second per page
-# costs both ends CPU for nothing
-UVICORN_OPTIONS = {"log_level": "warning", "ws_max_size": 2**16, "ws_per_message_deflate": False}
+# costs both ends CPU for nothing. uvloop: under a flood of 20,000 token-less connections
+# (`microneuro perf --serve --idle-connections 20000`) asyncio's own loop spent most of the
+# process on accepting and closing them, and the token holder's /api/health took up to
+# 0.5-1.4 s; with uvloop the same flood left it under 30 ms (docs/safety.md)
+UVICORN_OPTIONS = {
+    "loop": "uvloop",
+    "log_level": "warning",
+    "ws_max_size": 2**16,
+    "ws_per_message_deflate": False,
+}
 
 
 def uvicorn_options(config: ConsoleConfig) -> dict:
     """uvicorn's settings: the message cap, and the connection bounds (connections.py)."""
     a = config.access
-    return {**UVICORN_OPTIONS, "http": guarded_protocol(a.header_timeout_s, a.max_connections)}
+    return {
+        **UVICORN_OPTIONS,
+        "http": guarded_protocol(a.header_timeout_s, a.max_connections),
+        "backlog": a.listen_backlog,
+    }
 
 
 class ErrorReply(BaseModel):

@@ -61,12 +61,15 @@ async def _clients(url: str, n: int, seconds: float) -> tuple[list[int], list[fl
     return counts, latency
 
 
-def ws_clients_benchmark(clients: int = 200, seconds: float = 20.0) -> dict:
+def ws_clients_benchmark(clients: int = 200, seconds: float = 20.0, serve_args: tuple = ()) -> dict:
     from app.console.harness import serve_process
 
     with (
         tempfile.TemporaryDirectory() as sessions_dir,
-        serve_process("--scenario", "biopsy", "--sessions-dir", sessions_dir) as (_, url),
+        serve_process("--scenario", "biopsy", "--sessions-dir", sessions_dir, *serve_args) as (
+            _,
+            url,
+        ),
     ):
         time.sleep(2.0)
         h0 = _get(url, "health")
