@@ -108,6 +108,45 @@ def test_invalid_utf8_closes_1007_without_a_traceback(served) -> None:
     assert get(api_url(url, "health"))["internal_errors"] == 0
 
 
+# 7. every accepted command on record -----------------------------------------------------------
+def test_every_accepted_command_is_audited_with_client_lease_and_sequence(served) -> None:
+    """Recording and replay commands included: each accepted one has its own entry."""
+    url, _, _ = served
+    sent = [
+        {"type": "lease_claim"},
+        {"type": "hold"},
+        {"type": "record_start", "note": "audit"},
+        {"type": "record_note", "text": "a note"},
+        {"type": "record_stop"},
+    ]
+    with connect(ws_url(url), origin=origin(url)) as ws:
+        for body in sent:
+            msg = reply(ws, json.dumps(body))
+            assert msg["type"] == "ack", (body, msg)
+            for _ in range(5 if body["type"] == "record_start" else 0):
+                next_telemetry(ws)  # some ticks recorded: a session a replay can open
+        recorded = msg["file"]
+        for body in (
+            {"type": "replay_open", "file": recorded},
+            {"type": "replay_control", "play": True, "speed": 2.0},
+            {"type": "replay_close"},
+        ):
+            msg = reply(ws, json.dumps(body))
+            assert msg["type"] == "ack", (body, msg)
+            sent.append(body)
+    entries = get(api_url(url, "audit") + "&n=2000")
+    mine = [
+        e for e in entries if e["kind"] == "accepted" and e["text"] in {b["type"] for b in sent}
+    ]
+    client = next(e["client"] for e in entries if e["kind"] == "lease")
+    for body in sent[1:]:  # the claim is its own "lease" entry
+        entry = next((e for e in mine if e["text"] == body["type"]), None)
+        assert entry is not None, f"{body['type']} is not in the audit"
+        assert entry["client"] == client and entry["lease"] is not None, entry
+    seqs = [e["seq"] for e in mine]
+    assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
+
+
 # 8. the Host header ------------------------------------------------------------------------------
 def test_a_foreign_host_header_is_refused_on_http_and_websocket(served) -> None:
     url, _, _ = served

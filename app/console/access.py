@@ -226,6 +226,11 @@ class Lease:
                 raise LeaseError("no lease: claim the lease to command the robot")
             raise LeaseError(f"observer: {self.holder} holds the lease")
 
+    def held_by(self, client: str) -> int | None:
+        """The lease id if ``client`` holds a live lease, else None (for its audit entries)."""
+        with self._lock:
+            return self.lease_id if self.holder == client and not self.stale else None
+
     def status(self, client: str) -> dict:
         with self._lock:
             return {

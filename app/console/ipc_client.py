@@ -182,7 +182,7 @@ class RemoteLink:
         public = self._header.get("lease", {"holder": None, "lease": 0, "stale": False})
         return personal_lease(public, client)
 
-    def audit(self, kind: str, text: str, client: str, lease: int | None = None) -> None:
+    def audit(self, kind: str, text: str, client: str) -> None:
         self._request({"op": "audit", "kind": kind, "text": text, "client": client}, wait=False)
 
     def audit_tail(self, n: int) -> list[dict]:

@@ -162,7 +162,10 @@ class ControllerServer:
         elif op == "audit":  # the web side's own refusals and replay actions
             if req["kind"] not in WEB_AUDIT_KINDS:
                 raise ValueError(f"audit kind {req['kind']!r}")
-            self.loop.audit.log(req["kind"], str(req["text"])[:500], str(req["client"])[:80])
+            client = str(req["client"])[:80]  # its lease is the controller's to say
+            self.loop.audit.log(
+                req["kind"], str(req["text"])[:500], client, gate.lease.held_by(client)
+            )
         elif op == "audit_tail":
             return {"entries": audit_dicts(self.loop, max(1, min(int(req["n"]), 2000)))}
         else:

@@ -65,7 +65,7 @@ class ControllerLink(Protocol):
 
     def lease_status(self, client: str) -> dict: ...
 
-    def audit(self, kind: str, text: str, client: str, lease: int | None = None) -> None: ...
+    def audit(self, kind: str, text: str, client: str) -> None: ...  # the lease: the controller's
 
     def audit_tail(self, n: int) -> list[dict]: ...
 
@@ -135,8 +135,8 @@ class LocalLink:
     def lease_status(self, client: str) -> dict:
         return personal_lease(self.gate.lease_status(), client)
 
-    def audit(self, kind: str, text: str, client: str, lease: int | None = None) -> None:
-        self.loop.audit.log(kind, text, client, lease)
+    def audit(self, kind: str, text: str, client: str) -> None:
+        self.loop.audit.log(kind, text, client, self.gate.lease.held_by(client))
 
     def audit_tail(self, n: int) -> list[dict]:
         return audit_dicts(self.loop, n)
