@@ -112,7 +112,7 @@ def test_servoing_to_a_patch_behind_the_wall_stops_the_tip_and_pauses(params: Ro
         return tips
 
     ticks(3)
-    loop.submit(parse_command({"type": "click", "x": 465.0, "y": 295.0}))
+    loop.submit(parse_command({"type": "click", "x": 540.0, "y": 330.0}))
     tips = ticks(round(3.0 / loop.dt))
     assert min(tips) >= stop_m - 0.05 * MM and _tip_in_cavities(loop) > 0
     assert loop.mode == "HOLD" and planned_at_the_wall
@@ -263,3 +263,22 @@ def test_without_the_fixture_the_plant_keeps_the_tip_out_and_the_drives_stall(pa
     assert loop.mode == "ESTOP"
     alarms = [e.text for e in loop.audit.entries() if e.kind == "alarm"]
     assert alarms and alarms[0].startswith("tracking error")
+
+
+def test_the_biopsy_starts_with_the_body_out_of_the_tissue(params: RobotParams) -> None:
+    """The foramen of Monro opens into the third ventricle: along the line from it to the
+    floor the fluid is never a neck (one ellipsoid for the ventricle left 0.45 mm around the
+    line 8 mm below the foramen), and at the biopsy's start the whole body is in the fluid or
+    on the access tract's wall (the tract is the sheath's own width), the tip clear."""
+    from robot.meshes.phantom import default_phantom
+    from servo.scenarios.runner import start_q
+    from servo.scenarios.world import robot_clearance
+
+    phantom = default_phantom()
+    fm = phantom.to_base(0.5 * (phantom.foramen_of_monro.p0 + phantom.foramen_of_monro.p1))
+    length = 2.0 * phantom.anterior_third_ventricle.semi_axes[2]  # the foramen to the floor
+    line = fm + np.linspace(0.0, 0.8, 30)[:, None] * np.array([0.0, 0.0, length])
+    assert union_distance(phantom.cavities("base"), line).min() > 2.0 * MM
+    scenario = load_scenario("biopsy")
+    reading = robot_clearance(scenario, params).at(start_q(scenario, params))
+    assert reading.body_m > -0.02 * MM and reading.tip_m > 1.0 * MM

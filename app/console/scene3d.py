@@ -36,6 +36,7 @@ PHANTOM_COLOURS = {
     "lateral_ventricle_right": ((120, 170, 240), 0.35),
     "lateral_ventricle_left": ((120, 170, 240), 0.35),
     "third_ventricle": ((120, 170, 240), 0.35),
+    "anterior_third_ventricle": ((120, 170, 240), 0.35),
     "foramen_of_monro": ((250, 220, 90), 0.6),
     "pineal_region": ((200, 90, 230), 0.45),  # the biopsy target: violet, unlike the robot
     "burr_hole": ((200, 200, 200), 0.5),

@@ -6,6 +6,14 @@ The ventricular system is simplified to ellipsoids: two lateral ventricles, a mi
 ventricle, the right foramen of Monro (5.7 mm across, the paper's design constraint) joining
 them, and the pineal region at the posterior third ventricle, the biopsy target site.
 
+The third ventricle is two ellipsoids: its body, and its anterior part from the foramen of
+Monro down to its floor. The foramen opens straight into the third ventricle, and around
+the line from the foramen to the floor (the classic endoscopic third ventriculostomy
+trajectory) the fluid is wide open. One ellipsoid for the whole ventricle left only a 0.45 mm
+neck around that line 8 mm below the foramen, so no pose of the 5.2 mm sheath bent toward the
+pineal region kept its body out of the tissue (the biopsy start had it 2.9 mm in;
+docs/console.md, "Anatomy").
+
 The burr hole lies where the straight line from the floor of the third ventricle through the
 foramen of Monro leaves the brain (a frontal, Kocher-like entry). The robot's base frame has
 its origin at the burr hole and z along that line into the brain, with y chosen so that the
@@ -78,6 +86,7 @@ class Phantom:
     brain: Ellipsoid
     lateral_ventricles: tuple[Ellipsoid, Ellipsoid]
     third_ventricle: Ellipsoid
+    anterior_third_ventricle: Ellipsoid  # from the foramen of Monro to the floor
     foramen_of_monro: Cylinder
     pineal: np.ndarray  # (3,) centre of the pineal region [m]
     pineal_radius: float
@@ -95,6 +104,7 @@ class Phantom:
             "lateral_ventricle_right": self.lateral_ventricles[0].mesh(),
             "lateral_ventricle_left": self.lateral_ventricles[1].mesh(),
             "third_ventricle": self.third_ventricle.mesh(),
+            "anterior_third_ventricle": self.anterior_third_ventricle.mesh(),
             "foramen_of_monro": self.foramen_of_monro.mesh(),
             "pineal_region": trimesh.creation.icosphere(3, radius=self.pineal_radius),
             "burr_hole": self.burr_hole.mesh(),
@@ -117,7 +127,8 @@ class Phantom:
         x /= np.linalg.norm(x)
         rot = np.column_stack([x, np.cross(z, x), z])
         passage = Ellipsoid(0.5 * (fm.p0 + fm.p1), np.array([fm.radius, fm.radius, 9 * MM]), rot)
-        out = [*self.lateral_ventricles, self.third_ventricle, passage]
+        out = [*self.lateral_ventricles, self.third_ventricle, self.anterior_third_ventricle]
+        out.append(passage)
         if frame == "base":
             return [e.transformed(self.base_from_world) for e in out]
         return out
@@ -154,10 +165,19 @@ def default_phantom() -> Phantom:
     world_from_base[:3, :3] = np.column_stack([x, y, z])
     world_from_base[:3, 3] = burr
     fm_half = 1.5 * MM * into
+    # the anterior third ventricle: along the trajectory from the foramen to the floor, as wide
+    # as the ventricle's body (7 mm) across it, 18 mm from front to back with its centre 3 mm
+    # behind the trajectory (toward the pineal region, where the ventricle's body lies)
+    anterior = Ellipsoid(
+        0.5 * (fm + floor) + 3.0 * MM * y,
+        np.array([third.semi_axes[0], 9.0 * MM, 0.5 * np.linalg.norm(floor - fm)]),
+        world_from_base[:3, :3],
+    )
     return Phantom(
         brain=brain,
         lateral_ventricles=(lv_r, lv_l),
         third_ventricle=third,
+        anterior_third_ventricle=anterior,
         foramen_of_monro=Cylinder(fm - fm_half, fm + fm_half, 5.7 * MM / 2),
         pineal=pineal,
         pineal_radius=4.0 * MM,
