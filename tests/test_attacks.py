@@ -123,6 +123,8 @@ def test_every_accepted_command_is_audited_with_client_lease_and_sequence(served
         for body in sent:
             msg = reply(ws, json.dumps(body))
             assert msg["type"] == "ack", (body, msg)
+            if body["type"] == "lease_claim":
+                lease = msg["lease"]
             for _ in range(5 if body["type"] == "record_start" else 0):
                 next_telemetry(ws)  # some ticks recorded: a session a replay can open
         recorded = msg["file"]
@@ -138,11 +140,12 @@ def test_every_accepted_command_is_audited_with_client_lease_and_sequence(served
     mine = [
         e for e in entries if e["kind"] == "accepted" and e["text"] in {b["type"] for b in sent}
     ]
-    client = next(e["client"] for e in entries if e["kind"] == "lease")
+    client = next(e["client"] for e in entries if e["kind"] == "lease" and e["lease"] == lease)
+    mine = [e for e in mine if e["client"] == client]  # the module's other tests' are not
     for body in sent[1:]:  # the claim is its own "lease" entry
         entry = next((e for e in mine if e["text"] == body["type"]), None)
         assert entry is not None, f"{body['type']} is not in the audit"
-        assert entry["client"] == client and entry["lease"] is not None, entry
+        assert entry["lease"] == lease, entry
     seqs = [e["seq"] for e in mine]
     assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
 
@@ -358,13 +361,15 @@ def test_a_state_outside_the_limits_is_a_fault_within_a_cycle(params) -> None:
 
 
 # 2. connections that never send a request ------------------------------------------------------
-def _open_idle(port: int, n: int) -> list:
-    """``n`` connections without the token: half idle, half with headers never finished."""
+def _open_idle(port: int, n: int, source: str | None = None) -> list:
+    """``n`` connections without the token: half idle, half with headers never finished
+    (from the loopback address ``source``: the whole of 127/8 is this host)."""
     import socket
 
     idle = []
     for k in range(n):
-        s = socket.create_connection(("127.0.0.1", port), timeout=10)
+        bind = None if source is None else (source, 0)
+        s = socket.create_connection(("127.0.0.1", port), timeout=10, source_address=bind)
         if k % 2:
             s.sendall(b"GET /api/health HTTP/1.1\r\nHost: 127.0.0.1\r\n")  # never finished
         idle.append(s)
@@ -398,6 +403,24 @@ def test_idle_connections_over_the_cap_cannot_keep_the_token_holder_out(tmp_path
         assert wait_for(lambda: all(_closed(oldest)), 10.0), "the oldest stay open"
         assert not any(_closed(newest)), "the cap closed more than it needed"
         for s in idle:
+            s.close()
+        assert get(api_url(url, "health"))["internal_errors"] == 0
+
+
+def test_one_address_cannot_take_the_whole_connection_cap(tmp_path: Path) -> None:
+    """Over ``max_per_address`` waiting connections from one address, that address's oldest
+    go; another address's are not touched, and the token holder still gets in."""
+    bounds = tmp_path / "bounds.toml"
+    bounds.write_text("[access]\nheader_timeout_s = 60.0\nmax_per_address = 100\n")
+    with serve_process("--scenario", "static", "--console-config", str(bounds)) as (_, url):
+        port = int(url.split(":")[2].split("/")[0])
+        other = _open_idle(port, 50, "127.0.0.3")
+        flood = _open_idle(port, 200, "127.0.0.2")
+        assert get(api_url(url, "health"))["controller_up"]
+        assert wait_for(lambda: all(_closed(flood[:100])), 10.0), "the oldest stay open"
+        assert not any(_closed(flood[-100:])), "the cap closed more than it needed"
+        assert not any(_closed(other)), "another address's connections were closed"
+        for s in other + flood:
             s.close()
         assert get(api_url(url, "health"))["internal_errors"] == 0
 

@@ -71,6 +71,7 @@ class AccessConfig(_C):
     refusal_summary_s: Pos
     header_timeout_s: Pos
     max_connections: Annotated[int, Field(ge=16, le=100_000)]
+    max_per_address: Annotated[int, Field(ge=1, le=100_000)]
     listen_backlog: Annotated[int, Field(ge=16, le=65_535)]
 
 

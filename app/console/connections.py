@@ -10,7 +10,11 @@ open after 40 s, and 20,400 idle ones exhausted the file handles (the token hold
   (a request that arrived is judged by the token at once: edge.py, server.py);
 * at most ``max_connections`` are open (kept well under the process's file limit, so the
   accept loop never fails): a new one over the cap closes the oldest connection that has not
-  sent a request yet, so an attacker's idle connections cannot keep the token holder out.
+  sent a request yet, so an attacker's idle connections cannot keep the token holder out;
+* at most ``max_per_address`` from one address wait for their first request: a new one over
+  that closes the same address's oldest waiting connection (one remote host cannot take the
+  whole cap; on loopback every client is 127.0.0.1, the token holder's requests included,
+  and only connections that never sent one are ever closed).
 """
 
 from __future__ import annotations
@@ -31,10 +35,13 @@ def connection_cap(max_connections: int) -> int:
     return max(16, min(max_connections, limit - FD_RESERVE))
 
 
-def guarded_protocol(header_timeout_s: float, max_connections: int) -> type[H11Protocol]:
+def guarded_protocol(
+    header_timeout_s: float, max_connections: int, max_per_address: int
+) -> type[H11Protocol]:
     """An ``http=`` protocol class for ``uvicorn.Config`` with these bounds."""
     cap = connection_cap(max_connections)
     waiting: collections.OrderedDict[Any, None] = collections.OrderedDict()  # no request yet
+    waiting_from: dict[str, collections.OrderedDict[Any, None]] = {}  # ... by peer address
     closing: set[Any] = set()  # closed by us, not yet gone (connection_lost comes later)
 
     class GuardedH11Protocol(H11Protocol):
@@ -42,9 +49,13 @@ def guarded_protocol(header_timeout_s: float, max_connections: int) -> type[H11P
             super().connection_made(transport)
             self._deadline = self.loop.call_later(header_timeout_s, self._no_request)
             while len(self.connections) - len(closing) > cap and waiting:
-                oldest, _ = waiting.popitem(last=False)
-                oldest._close()
+                next(iter(waiting))._close()  # the oldest
+            peer = transport.get_extra_info("peername")
+            self._peer = str(peer[0]) if isinstance(peer, tuple) else str(peer)
+            while len(same := waiting_from.get(self._peer, {})) >= max_per_address:
+                next(iter(same))._close()  # this address's oldest
             waiting[self] = None  # the newest: never the one to go
+            waiting_from.setdefault(self._peer, collections.OrderedDict())[self] = None
 
         def data_received(self, data: bytes) -> None:
             super().data_received(data)
@@ -57,17 +68,22 @@ def guarded_protocol(header_timeout_s: float, max_connections: int) -> type[H11P
             super().connection_lost(exc)
 
         def _close(self) -> None:
-            self._deadline.cancel()
+            self._started()
             closing.add(self)
             self.transport.close()
 
         def _started(self) -> None:
+            """No longer waiting for its first request (it came, or we closed it)."""
             waiting.pop(self, None)
+            same = waiting_from.get(self._peer)
+            if same is not None:
+                same.pop(self, None)
+                if not same:
+                    del waiting_from[self._peer]  # bounded: only addresses that wait
             self._deadline.cancel()
 
         def _no_request(self) -> None:
             if self in waiting and self.transport.get_protocol() is self:
-                waiting.pop(self, None)
                 self._close()
 
     return GuardedH11Protocol

@@ -77,7 +77,7 @@ def uvicorn_options(config: ConsoleConfig) -> dict:
     a = config.access
     return {
         **UVICORN_OPTIONS,
-        "http": guarded_protocol(a.header_timeout_s, a.max_connections),
+        "http": guarded_protocol(a.header_timeout_s, a.max_connections, a.max_per_address),
         "backlog": a.listen_backlog,
     }
 
