@@ -50,6 +50,20 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--ranges", type=Path, help="with --robustness: the effects' ranges (TOML, as shipped)"
     )
+    p.add_argument(
+        "--sweep",
+        type=Path,
+        metavar="FILE",
+        help="instead: the runs of a sweep file (a grid or a random sample over scenario keys, "
+        "controllers and seeds), resumable (docs/servoing.md, Sweeps)",
+    )
+    p.add_argument(
+        "--ray",
+        metavar="auto|local|ADDRESS",
+        help="with --sweep: run on Ray (auto: the running cluster; local: start one here; "
+        "ray://HOST:PORT) instead of the local process pool (pip install -e '.[cluster]')",
+    )
+    p.add_argument("--out", type=Path, help="with --sweep: its results (default sweep-NAME)")
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.add_argument("--plots", type=Path, help="write PNG figures here")
     p.add_argument("--short", type=float, help="cut every trial to this many seconds")
@@ -173,6 +187,14 @@ def print_table(report: list[dict]) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if (args.ray or args.out) and not args.sweep:
+        raise ValueError("--ray and --out go with --sweep")
+    if args.sweep:
+        if args.jobs < 1:
+            raise ValueError("--jobs must be at least 1")
+        from app.commands.bench_sweep import run_from_args
+
+        return run_from_args(args)
     names = args.scenarios or shipped()
     controllers = [c.strip() for c in args.controller.split(",") if c.strip()]
     for c in controllers:
