@@ -57,6 +57,31 @@ def test_qp_solution_matches_an_independent_solver(params: RobotParams) -> None:
     assert np.all(np.abs(ref) <= qp["ubx"] + 1e-9)
 
 
+@pytest.mark.parametrize("case", ["as perf", "no camera box", "a wall and a path ahead"])
+def test_the_numpy_qp_is_the_casadi_one_and_its_solution_the_conic_one(params, case) -> None:
+    """The MPC's QP built in numpy by its structure equals the CasADi function it replaced
+    (to 1e-12), and DAQP called directly solves it as DAQP through casadi.conic did (1e-9)."""
+    from app.perf.servo_sections import casadi_conic_step
+
+    inp = _example_input(params)
+    if case == "a wall and a path ahead":
+        ahead = inp.goal + np.outer(np.arange(1, 11), [3.0, -2.0])
+        wall = {"wall_normal": np.array([0.0, 0.6, 0.8]), "wall_clearance_m": 0.8e-3}
+        inp = ServoInput(**{**inp.__dict__, **wall, "wall_keep_m": 0.5e-3, "goal_ahead": ahead})
+    mpc = VisualMPC(2, camera_box=case != "no camera box")
+    mpc.budget = mpc.budget.simulated()
+    mpc.reset(inp.features - np.array([4.0, -3.0]))  # a model-plant offset: e != 0
+    mpc._u_prev = np.full(8, 1e-5)  # and a previous step: the rate term's D^T u0
+    new, ref = mpc.qp(inp), mpc.reference_qp(inp)
+    for k in new:
+        np.testing.assert_allclose(new[k], ref[k], rtol=1e-12, atol=1e-12 * np.abs(ref[k]).max())
+    before = casadi_conic_step(mpc)(inp).reshape(mpc.s.horizon, 8)
+    out = mpc.step(inp)
+    assert out.status == "ok"
+    planned = np.diff(out.predicted_dq * 1e3, axis=0, prepend=0.0)
+    np.testing.assert_allclose(planned, before, atol=1e-9 * max(1.0, np.abs(before).max()))
+
+
 def _offset_loop(controller, params: RobotParams, steps: int = 150) -> float:
     """A linear plant with a 30 % wrong model (B_true = 0.7 B_model) whose measured feature
     carries a constant offset from the model's from the start (a plant-model offset)."""

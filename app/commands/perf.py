@@ -109,10 +109,14 @@ def run(args: argparse.Namespace) -> int:
     )
     by_name = {t.name: t for t in timings}
     fast, naive = (
-        by_name["mpc: solve (built once, warm)"],
+        by_name["mpc: solve (numpy QP + DAQP)"],
         by_name["mpc: naive (Opti rebuilt each step)"],
     )
     ratio = naive.median_ms / fast.median_ms
+    before = by_name["mpc: before (CasADi + conic)"]
+    from app.perf.servo_sections import mpc_same_qp
+
+    same = mpc_same_qp(params)
     if args.json:
         print(
             json.dumps(
@@ -120,6 +124,11 @@ def run(args: argparse.Namespace) -> int:
                     "machine": platform.platform(),
                     "timings": [t.as_dict() for t in timings],
                     "recording": recording_figures,
+                    "mpc": {
+                        "naive_ratio": ratio,
+                        "before_ratio": before.median_ms / fast.median_ms,
+                        **same,
+                    },
                 },
                 indent=2,
             )
@@ -129,6 +138,9 @@ def run(args: argparse.Namespace) -> int:
     for t in timings:
         print(t.row())
     print(f"naive MPC (rebuilt every step) / built once: {ratio:.1f}x (medians, same run)")
+    print(f"MPC before (CasADi + conic) / now: {before.median_ms / fast.median_ms:.1f}x")
+    for k, v in same.items():
+        print(f"{k}: {v:.2e}")
     for k, v in recording_figures.items():
         print(f"{k}: {v:.3f}")
     return 0

@@ -3,6 +3,8 @@ form, as a ratio), the safety layer, and the whole closed-loop cycle."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import casadi as ca
 import numpy as np
 
@@ -12,6 +14,7 @@ from robot.params import RobotParams
 from servo.camera.model import default_camera
 from servo.controllers.base import ServoInput
 from servo.controllers.mpc import VisualMPC
+from servo.controllers.mpc_qp import casadi_qp_function
 from servo.estimator import JacobianEstimator
 from servo.safety import SafetyLayer
 from servo.scenarios.runner import FRAME_S, Trial
@@ -58,10 +61,57 @@ def naive_opti_step(mpc: VisualMPC, inp: ServoInput) -> np.ndarray:
     return np.asarray(opti.solve().value(u)).ravel()
 
 
+def casadi_conic_step(mpc: VisualMPC) -> Callable[[ServoInput], np.ndarray]:
+    """The MPC's solve as it was before (the QP from the CasADi function, DAQP through
+    casadi.conic): U [mm] for a step, to time and to check the new path against."""
+    fn = casadi_qp_function(mpc.weights, mpc.nu)
+    dense = ca.Sparsity.dense
+    conic = ca.conic(
+        "before",
+        "daqp",
+        {"h": dense(mpc.nv, mpc.nv), "a": dense(mpc.na, mpc.nv)},
+        {"error_on_fail": False},
+    )
+
+    def solve(inp: ServoInput) -> np.ndarray:
+        h, g, a, lba, uba, lbx, ubx = fn(*mpc._qp_args(inp).as_list())
+        sol = conic(h=h, g=g, a=a, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
+        return np.asarray(sol["x"]).ravel()
+
+    return solve
+
+
+def mpc_same_qp(params: RobotParams) -> dict[str, float]:
+    """The new MPC against the one it replaced, on the perf example: the QP's numbers (max
+    relative difference) and the solution (max difference of the planned steps, mm)."""
+    inp = _example_input(params)
+    mpc = VisualMPC(2)
+    mpc.budget = mpc.budget.simulated()
+    mpc.reset(inp.features)
+    new, ref = mpc.qp(inp), mpc.reference_qp(inp)
+    qp_diff = max(
+        float(np.abs(new[k] - ref[k]).max() / max(1.0, float(np.abs(ref[k]).max()))) for k in new
+    )
+    u_before = casadi_conic_step(mpc)(inp).reshape(mpc.s.horizon, mpc.nu)
+    out = mpc.step(inp)
+    assert out.status == "ok" and out.predicted_dq is not None
+    planned = np.diff(out.predicted_dq * 1e3, axis=0, prepend=0.0)  # the steps U [mm]
+    return {
+        "mpc same QP (max rel diff)": qp_diff,
+        "mpc same solution (max |dU| mm)": float(np.abs(planned - u_before).max()),
+    }
+
+
 def servo_sections(params: RobotParams, n: int) -> list[Timing]:
     inp = _example_input(params)
     mpc = VisualMPC(2)
     mpc.reset(inp.features)
+    before = casadi_conic_step(mpc)
+
+    def fresh(solve: Callable[[ServoInput], object]) -> object:
+        mpc.reset(inp.features)
+        return solve(inp)
+
     est = JacobianEstimator(params, default_camera(), "broyden")
     safety = SafetyLayer(params)
     target = inp.q + 1e-4
@@ -71,7 +121,10 @@ def servo_sections(params: RobotParams, n: int) -> list[Timing]:
             lambda: est.estimate(inp.q, inp.features, inp.goal, 0.02),
             n,
         ),
-        time_call("mpc: solve (built once, warm)", lambda: mpc.step(inp), n),
+        # each from the measured feature (the internal model reset: repeating one input
+        # would otherwise walk the model away by a step's prediction each call)
+        time_call("mpc: solve (numpy QP + DAQP)", lambda: fresh(mpc.step), n),
+        time_call("mpc: before (CasADi + conic)", lambda: fresh(before), n),
         time_call(
             "mpc: naive (Opti rebuilt each step)",
             lambda: naive_opti_step(mpc, inp),

@@ -25,26 +25,31 @@ wall point, with n its normal out of the tissue and d the tip's clearance:
 d + n^T J_p sum u >= d_keep at every step of the horizon (the safety layer's fixture stays
 behind it as the guard; the plan itself no longer aims into the wall).
 
-The QP is condensed (U = u(0..Np-1) with Nc = Np) and solved with DAQP through
-``casadi.conic``: the solver is built once for the problem's fixed sparsity, each step only
-passes new numbers, warm-started from the shifted previous solution. Inputs are scaled to
-millimetres inside the QP for conditioning. A failed, infeasible or late solve returns no
-motion and says so.
+The QP is condensed (U = u(0..Np-1) with Nc = Np), built in numpy by its structure
+(servo/controllers/mpc_qp.py: one Kronecker product per step where a dense build multiplied
+80 x 80 matrices) and solved by DAQP, a dual active-set solver made for MPC, called directly
+from numpy. Before, CasADi built it and DAQP solved it through ``casadi.conic``: the same QP
+(``mpc_qp.casadi_qp_function``, kept as the reference; the two agree to 1e-12 and their
+solutions to 1e-9, tested) in about twice the time (``microneuro perf``: 0.4-0.9 ms now). Inputs
+are scaled to millimetres inside the QP for conditioning. A failed, infeasible or late solve
+returns no motion and says so.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 
 import casadi as ca
+import daqp
 import numpy as np
 
 from servo.config import default_servo_config
 from servo.controllers.base import BUDGET_S, ComputeBudget, ServoInput, ServoOutput
+from servo.controllers.mpc_qp import OPEN, CondensedQP, QPArgs, Weights, casadi_qp_function
 
 MM_PER_M = 1e3  # QP inputs in millimetres
-QP_KEYS = ("h", "g", "a", "lba", "uba", "lbx", "ubx")
+DAQP_OPTIMAL = 1  # DAQP's exit flag for a solved QP
 
 
 @dataclass(frozen=True)
@@ -68,12 +73,7 @@ class VisualMPC:
     name = "mpc"
 
     def __init__(
-        self,
-        n_features: int = 2,
-        settings: MPCSettings | None = None,
-        camera_box: bool = True,
-        solver: str = "daqp",
-        solver_options: dict | None = None,
+        self, n_features: int = 2, settings: MPCSettings | None = None, camera_box: bool = True
     ) -> None:
         self.s = settings or MPCSettings()
         self.budget = ComputeBudget(self.s.budget_s)  # the bench charges simulated time
@@ -89,117 +89,25 @@ class VisualMPC:
         self.rows_p = 3 * n if camera_box else 0
         self.rows_w = n
         self.na = self.rows_q + self.rows_y + self.rows_p + self.rows_w
-        self._lower = np.kron(np.tril(np.ones((n, n))), np.eye(nu))  # (8n, 8n) cumulative sum
-        # DAQP (a dual active-set solver made for MPC) solved these dense QPs fastest among
-        # CasADi's plugins here (qpOASES about 1.3x, proxqp 2x, HiGHS 3.5x, OSQP 30x slower)
-        self._solver = ca.conic(
-            "visual_mpc",
-            solver,
-            {"h": ca.Sparsity.dense(self.nv, self.nv), "a": ca.Sparsity.dense(self.na, self.nv)},
-            {"error_on_fail": False, **(solver_options or {})},
+        r_w = np.full(nu, float(self.s.r_weight))
+        r_w[[0, 4]] += self.s.insertion_weight
+        self.weights = Weights(
+            horizon=n,
+            n_features=n_features,
+            q_weight=np.resize(np.asarray(self.s.q_weight, float), n_features),
+            r_weight=r_w,
+            rate_weight=float(self.s.rate_weight),
+            decay=1.0 - self._ref_shape(),  # a^i
+            camera_box=camera_box,
         )
-        d = np.eye(self.nv) - np.eye(self.nv, k=-nu)  # u(i) - u(i-1)
-        self._rate = d
-        self._rate_h = d.T @ d
-        self._qp_fn = self._build_qp_function()
+        self.condensed = CondensedQP(self.weights, nu)
+        self._reference: ca.Function | None = None  # built when first asked for
         self.reset(np.zeros(n_features))
 
     def reset(self, features: np.ndarray) -> None:
         """Start the internal model at the measured features."""
         self.model = np.asarray(features, float).copy()  # s_L
-        self._warm = np.zeros(self.nv)
-        self._lam_x = np.zeros(self.nv)
-        self._lam_a = np.zeros(self.na)
         self._u_prev = np.zeros(self.nu)
-
-    def _build_qp_function(self) -> ca.Function:
-        """The condensed QP's matrices as one CasADi function of the step's few numbers, so
-        only small vectors cross from numpy each step (converting an 80 x 80 numpy array to
-        a CasADi matrix alone costs ~1 ms)."""
-        n, nu, nf = self.s.horizon, self.nu, self.nf
-        sym = ca.MX.sym  # matrix-valued nodes: dense products evaluate as such
-        b = sym("B", nf, nu)  # px per mm
-        model, feat, goal = sym("s_L", nf), sym("s", nf), sym("s_G", nf)
-        goals = sym("s_G_ahead", nf * n)  # s_G(k+1..k+Np), stacked
-        q, q_lo, q_hi, rate = sym("q", nu), sym("q_lo", nu), sym("q_hi", nu), sym("rate", nu)
-        y_lo, y_hi, u_prev = sym("y_lo", nf), sym("y_hi", nf), sym("u_prev", nu)
-        p, jp, p_lo, p_hi = sym("p", 3), sym("Jp", 3, nu), sym("p_lo", 3), sym("p_hi", 3)
-        wall_n, wall_lo = sym("wall_n", 3), sym("wall_lo", 1)  # normal; keep - clearance [m]
-        tril = ca.DM(np.tril(np.ones((n, n))))
-        ones = ca.DM.ones(n, 1)
-        e = feat - model  # predictive error
-        # eq. (referenceimage): s_R = s_G - e, in the reference trajectory below
-        gamma = ca.kron(tril, b)  # y = x0 + Gamma U
-        q_w = np.tile(np.resize(np.asarray(self.s.q_weight, float), nf), n)
-        r_w = np.full(nu, float(self.s.r_weight))
-        r_w[[0, 4]] += self.s.insertion_weight
-        s_w = self.s.rate_weight
-        d = ca.DM(self._rate)
-        u0 = ca.vertcat(u_prev, ca.DM.zeros(self.nv - nu))
-        # with Q_bar = I (x) Q: Gamma^T Q_bar Gamma = (T^T T) (x) (B^T Q B), and
-        # Gamma^T Q_bar (1 (x) c) = (T^T 1) (x) (B^T Q c): small products, then kron
-        q_blk = ca.diag(q_w[:nf])
-        h = 2 * (
-            ca.kron(tril.T @ tril, ca.mtimes([b.T, q_blk, b]))
-            + ca.diag(np.tile(r_w, n))
-            + s_w * ca.DM(self._rate_h)
-        )
-        # reference trajectory: y_ref(i) = s_R(i) - (s_R - s_L) a^i, a = exp(-T / T_ref), so
-        # x0 - y_ref(i) = s - s_G(k+i) + (1 - a^i)(s_G - s); T_ref = 0 is the paper's step
-        # (every predicted step aims at s_R(i)). Gamma^T Q_bar dev = vec(B^T Q V T) with V the
-        # deviations side by side (nf, Np): (T^T (x) M) vec(V) = vec(M V T)
-        decay = ca.DM(1.0 - self._ref_shape())  # a^i
-        dev = ca.kron(ones, feat) - goals + ca.kron(decay, goal - feat)
-        g = 2 * ca.vec(ca.mtimes([b.T, q_blk, ca.reshape(dev, nf, n), tril]))
-        g = g - 2 * s_w * ca.mtimes(d.T, u0)
-        rows = [ca.DM(self._lower), gamma]
-        lba = [ca.kron(ones, q_lo - q), ca.kron(ones, ca.fmin(y_lo, feat) - e - model)]
-        uba = [ca.kron(ones, q_hi - q), ca.kron(ones, ca.fmax(y_hi, feat) - e - model)]
-        if self.camera_box:
-            rows.append(ca.kron(tril, jp))
-            lba.append(ca.kron(ones, ca.fmin(p_lo, p) - p))
-            uba.append(ca.kron(ones, ca.fmax(p_hi, p) - p))
-        rows.append(ca.kron(tril, wall_n.T @ jp))  # n^T J_p sum u >= keep - d
-        lba.append(ca.kron(ones, wall_lo))
-        uba.append(ca.DM.ones(n, 1) * 1e9)
-        outs = [
-            h,
-            g,
-            ca.vertcat(*rows),
-            ca.fmin(ca.vertcat(*lba), 0),
-            ca.fmax(ca.vertcat(*uba), 0),  # u = 0 is feasible
-            -ca.kron(ones, rate),
-            ca.kron(ones, rate),
-        ]
-        ins = [b, model, feat, goal, goals, q, q_lo, q_hi, rate, y_lo, y_hi, u_prev, p, jp]
-        ins += [p_lo, p_hi]
-        ins += [wall_n, wall_lo]
-        return ca.Function(
-            "visual_mpc_qp",
-            ins,
-            outs,
-            [
-                "B",
-                "s_L",
-                "s",
-                "s_G",
-                "s_G_ahead",
-                "q",
-                "q_lo",
-                "q_hi",
-                "rate",
-                "y_lo",
-                "y_hi",
-                "u_prev",
-                "p",
-                "Jp",
-                "p_lo",
-                "p_hi",
-                "wall_n",
-                "wall_lo",
-            ],
-            list(QP_KEYS),
-        )
 
     def _ref_shape(self) -> np.ndarray:
         i = np.arange(1, self.s.horizon + 1)
@@ -207,28 +115,30 @@ class VisualMPC:
             return np.ones(self.s.horizon)
         return 1.0 - np.exp(-i * self.s.frame_s / self.s.reference_time_s)
 
-    def _qp_args(self, inp: ServoInput) -> list:
+    def _qp_args(self, inp: ServoInput) -> QPArgs:
         nf = self.nf
-        big = np.full(3, 1e9)
-        return [
-            np.asarray(inp.jacobian, float) / MM_PER_M,
-            self.model,
-            inp.features,
-            inp.goal,
-            self._goals_ahead(inp),
-            inp.q * MM_PER_M,
-            inp.q_lo * MM_PER_M,
-            inp.q_hi * MM_PER_M,
-            inp.qdot_max * inp.dt * MM_PER_M,
-            np.full(nf, -1e9) if inp.image_lo is None else np.resize(inp.image_lo, nf),
-            np.full(nf, 1e9) if inp.image_hi is None else np.resize(inp.image_hi, nf),
-            self._u_prev * MM_PER_M,
-            np.zeros(3) if inp.camera_position is None else inp.camera_position,
-            np.zeros((3, 8)) if inp.camera_jacobian is None else inp.camera_jacobian / MM_PER_M,
-            -big if inp.camera_lo is None else inp.camera_lo,
-            big if inp.camera_hi is None else inp.camera_hi,
-            *self._wall_args(inp),
-        ]
+        big = np.full(3, OPEN)
+        wall_n, wall_lo = self._wall_args(inp)
+        return QPArgs(
+            b=np.asarray(inp.jacobian, float) / MM_PER_M,
+            model=self.model,
+            feat=np.asarray(inp.features, float),
+            goal=np.asarray(inp.goal, float),
+            goals=self._goals_ahead(inp),
+            q=inp.q * MM_PER_M,
+            q_lo=inp.q_lo * MM_PER_M,
+            q_hi=inp.q_hi * MM_PER_M,
+            rate=inp.qdot_max * inp.dt * MM_PER_M,
+            y_lo=np.full(nf, -OPEN) if inp.image_lo is None else np.resize(inp.image_lo, nf),
+            y_hi=np.full(nf, OPEN) if inp.image_hi is None else np.resize(inp.image_hi, nf),
+            u_prev=self._u_prev * MM_PER_M,
+            p=np.zeros(3) if inp.camera_position is None else inp.camera_position,
+            jp=np.zeros((3, 8)) if inp.camera_jacobian is None else inp.camera_jacobian / MM_PER_M,
+            p_lo=-big if inp.camera_lo is None else inp.camera_lo,
+            p_hi=big if inp.camera_hi is None else inp.camera_hi,
+            wall_n=wall_n,
+            wall_lo=wall_lo,
+        )
 
     def _goals_ahead(self, inp: ServoInput) -> np.ndarray:
         """s_G(k+1..k+Np) stacked: the path ahead when known and used, else the goal held."""
@@ -243,60 +153,58 @@ class VisualMPC:
     def _wall_args(inp: ServoInput) -> tuple[np.ndarray, float]:
         """(the wall's normal, keep - clearance [m]); no wall: a row that cannot bind."""
         if inp.wall_normal is None or inp.wall_clearance_m is None or inp.wall_keep_m is None:
-            return np.zeros(3), -1e9
+            return np.zeros(3), -OPEN
         return np.asarray(inp.wall_normal, float), inp.wall_keep_m - inp.wall_clearance_m
 
     def qp(self, inp: ServoInput) -> dict[str, np.ndarray]:
-        """The condensed QP's numbers for this step, as numpy (tests, the naive solve)."""
-        out = self._qp_fn(*self._qp_args(inp))
+        """The condensed QP's numbers for this step (tests, the naive solve)."""
+        return asdict(self.condensed.build(self._qp_args(inp)))
+
+    def reference_qp(self, inp: ServoInput) -> dict[str, np.ndarray]:
+        """The same QP from the CasADi function the MPC used before (the reference)."""
+        if self._reference is None:
+            self._reference = casadi_qp_function(self.weights, self.nu)
+        out = self._reference(*self._qp_args(inp).as_list())
+        keys = ("h", "g", "a", "lba", "uba", "lbx", "ubx")
         return {
-            k: np.asarray(v).squeeze() if k != "a" and k != "h" else np.asarray(v)
-            for k, v in zip(QP_KEYS, out, strict=True)
+            k: np.asarray(v) if k in ("h", "a") else np.asarray(v).ravel()
+            for k, v in zip(keys, out, strict=True)
         }
 
     def step(self, inp: ServoInput) -> ServoOutput:
         t0 = time.perf_counter()
         args = self._qp_args(inp)
-        try:
-            h, g, a, lba, uba, lbx, ubx = self._qp_fn(*args)
-            sol = self._solver(
-                h=h,
-                g=g,
-                a=a,
-                lba=lba,
-                uba=uba,
-                lbx=lbx,
-                ubx=ubx,
-                x0=self._warm,
-                lam_x0=self._lam_x,
-                lam_a0=self._lam_a,
-            )
-            ok = bool(self._solver.stats()["success"])
-            u = np.asarray(sol["x"]).ravel()
-        except RuntimeError:
-            ok, u = False, np.full(self.nv, np.nan)
+        qp = self.condensed.build(args)
+        # Rows the bounds on U already imply (no U in lbx..ubx can violate them: far from a
+        # limit, an actuator cannot reach it within the horizon) are left out: the feasible
+        # set, hence the solution, is the same, and DAQP's setup (~2 us a row) is shorter.
+        # Simple bounds first: DAQP takes the leading entries of the bounds as bounds on U.
+        reach = np.abs(qp.a) @ qp.ubx  # the largest |a U| in the box (lbx = -ubx)
+        keep = (qp.lba > -reach) | (qp.uba < reach)
+        u, _, exitflag, _ = daqp.solve(
+            qp.h,
+            qp.g,
+            qp.a[keep],
+            np.concatenate([qp.ubx, qp.uba[keep]]),
+            np.concatenate([qp.lbx, qp.lba[keep]]),
+        )
+        ok = exitflag == DAQP_OPTIMAL
         elapsed = time.perf_counter() - t0
         if not ok or not np.all(np.isfinite(u)):
-            self._warm[:] = 0.0
             return ServoOutput(np.zeros(8), "failed", elapsed)
         if self.budget.late(elapsed):
             return ServoOutput(np.zeros(8), "late", elapsed)
-        self._lam_x = np.asarray(sol["lam_x"]).ravel()
-        self._lam_a = np.asarray(sol["lam_a"]).ravel()
-        self._warm = np.concatenate([u[self.nu :], u[-self.nu :]])  # shifted warm start
         dq = u[: self.nu] / MM_PER_M
         # predictions and active constraints from the cumulative inputs (cheap in numpy)
         cum = np.cumsum(u.reshape(self.s.horizon, self.nu), axis=0)  # [mm]
-        b_mm = args[0]
         e = inp.features - self.model
-        predicted = self.model + cum @ b_mm.T + e
-        rows = [cum.ravel(), (cum @ b_mm.T).ravel()]
-        jp_mm, wall_n = args[self._qp_fn.index_in("Jp")], args[self._qp_fn.index_in("wall_n")]
+        predicted = self.model + cum @ args.b.T + e
+        rows = [cum.ravel(), (cum @ args.b.T).ravel()]
         if self.camera_box:
-            rows.append((cum @ jp_mm.T).ravel())
-        rows.append(cum @ jp_mm.T @ wall_n)  # the wall rows
+            rows.append((cum @ args.jp.T).ravel())
+        rows.append(cum @ args.jp.T @ args.wall_n)  # the wall rows
         act = np.concatenate(rows)
-        lo, hi = np.asarray(lba).ravel(), np.asarray(uba).ravel()
+        lo, hi = qp.lba, qp.uba
         tol = 1e-6
         active = []
         groups = (
@@ -312,7 +220,7 @@ class VisualMPC:
                 (act[a0:a1] <= lo[a0:a1] + tol) | (act[a0:a1] >= hi[a0:a1] - tol)
             ):
                 active.append(name)
-        if np.any(np.abs(u) >= np.asarray(ubx).ravel() - tol):
+        if np.any(np.abs(u) >= qp.ubx - tol):
             active.append("rate")
         self.model = self.model + inp.jacobian @ dq  # the internal model advances
         self._u_prev = dq

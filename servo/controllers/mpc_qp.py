@@ -1,0 +1,191 @@
+"""The visual MPC's condensed QP (servo/controllers/mpc.py has the equations), built from one
+step's numbers in numpy by its structure, and the CasADi function it replaced as the reference.
+
+Variables U = u(0..Np-1) [mm], stacked. With T the (Np, Np) lower-triangular ones (the
+cumulative sum), the predicted features are y = x0 + Gamma U with Gamma = T (x) B, and
+
+    H = 2 [ (T^T T) (x) (B^T Q B) + I (x) R + S D^T D ]          (D: u(i) - u(i-1))
+    g = 2 vec(B^T Q V T) - 2 S D^T u0                               (V: deviations, (nf, Np))
+
+so each step forms one (nu, nu) product and one Kronecker product instead of an (80, 80)
+matrix product; every other block is constant and built once. The rows: the cumulative
+actuator box (T (x) I), the outputs (T (x) B), the camera box (T (x) J_p) and the wall
+(T (x) n^T J_p). Built this way in numpy the QP is the CasADi function's to 1e-12
+(``tests/test_servo.py``), at a fraction of its cost (``microneuro perf``).
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+OPEN = 1e9  # a bound that cannot bind (the wall's upper side, a box without limits)
+
+
+@dataclass(frozen=True)
+class QPArgs:
+    """One step's numbers, in the QP's units (mm for actuators, px for features, m for the
+    camera's position)."""
+
+    b: np.ndarray  # (nf, nu) the image Jacobian [px / mm]
+    model: np.ndarray  # (nf,) s_L, the internal model's feature
+    feat: np.ndarray  # (nf,) s, the measured feature
+    goal: np.ndarray  # (nf,) s_G
+    goals: np.ndarray  # (Np nf,) s_G(k+1..k+Np), stacked
+    q: np.ndarray  # (nu,)
+    q_lo: np.ndarray
+    q_hi: np.ndarray
+    rate: np.ndarray  # (nu,) the largest step of each actuator
+    y_lo: np.ndarray  # (nf,) the output box
+    y_hi: np.ndarray
+    u_prev: np.ndarray  # (nu,) the step taken last
+    p: np.ndarray  # (3,) the camera's position
+    jp: np.ndarray  # (3, nu) its Jacobian [m / mm]
+    p_lo: np.ndarray
+    p_hi: np.ndarray
+    wall_n: np.ndarray  # (3,) the wall's normal, out of the tissue
+    wall_lo: float  # keep - clearance [m]: n^T J_p sum u >= wall_lo
+
+    def as_list(self) -> list:
+        return [getattr(self, k) for k in self.__dataclass_fields__]
+
+
+@dataclass(frozen=True)
+class QP:
+    """min 0.5 U^T h U + g^T U  s.t.  lba <= a U <= uba,  lbx <= U <= ubx."""
+
+    h: np.ndarray
+    g: np.ndarray
+    a: np.ndarray
+    lba: np.ndarray
+    uba: np.ndarray
+    lbx: np.ndarray
+    ubx: np.ndarray
+
+
+@dataclass(frozen=True)
+class Weights:
+    horizon: int
+    n_features: int
+    q_weight: np.ndarray  # (nf,) Q's diagonal
+    r_weight: np.ndarray  # (nu,) R's diagonal
+    rate_weight: float  # S
+    decay: np.ndarray  # (Np,) a^i of the reference trajectory
+    camera_box: bool
+
+
+class CondensedQP:
+    """The QP's constant blocks, built once; ``build`` writes one step's numbers into them.
+
+    The Kronecker products T (x) M are written in place through 4-D views of the matrices
+    (rows (stage, row of M), columns (stage, column of M)): one broadcast multiply each,
+    no temporary. ``build`` returns views of these buffers: valid until the next call."""
+
+    def __init__(self, w: Weights, nu: int = 8) -> None:
+        n, nf = w.horizon, w.n_features
+        self.w, self.nu, self.nf = w, nu, nf
+        self.tril = np.tril(np.ones((n, n)))
+        self._tril4 = self.tril[:, None, :, None]  # (n, 1, n, 1): T's entries by stage
+        self._ttt4 = (self.tril.T @ self.tril)[:, None, :, None]
+        self.q_blk = np.diag(w.q_weight)
+        rate_d = np.eye(n * nu) - np.eye(n * nu, k=-nu)  # u(i) - u(i-1)
+        self.h_const = 2 * (np.diag(np.tile(w.r_weight, n)) + w.rate_weight * rate_d.T @ rate_d)
+        self.rate_u0 = 2 * w.rate_weight * rate_d.T[:, :nu]  # times u_prev: the D^T u0 term
+        self.rows = [nu * n, nf * n, 3 * n if w.camera_box else 0, n]  # actuators .. wall
+        self._h = np.empty((n * nu, n * nu))
+        self._a = np.zeros((sum(self.rows), n * nu))
+        self._a[: nu * n] = np.kron(self.tril, np.eye(nu))  # the cumulative sum: constant
+        edges = np.cumsum([0, *self.rows])
+        self._blocks = [
+            self._a[a:b].reshape(n, -1, n, nu) for a, b in itertools.pairwise(edges[1:])
+        ]
+
+    def build(self, x: QPArgs) -> QP:
+        n, nf, w = self.w.horizon, self.nf, self.w
+        bq = x.b.T @ self.q_blk  # (nu, nf)
+        np.multiply(
+            self._ttt4,
+            2 * (bq @ x.b)[None, :, None, :],
+            out=self._h.reshape(n, self.nu, n, self.nu),
+        )
+        self._h += self.h_const
+        # x0 - y_ref(i) = s - s_G(k+i) + (1 - a^i)(s_G - s): eq. (referenceimage) shifted
+        dev = x.feat - x.goals.reshape(n, nf) + w.decay[:, None] * (x.goal - x.feat)  # (n, nf)
+        g = 2 * (bq @ dev.T @ self.tril).T.ravel() - self.rate_u0 @ x.u_prev
+        out_y, *rest = self._blocks
+        np.multiply(self._tril4, x.b[None, :, None, :], out=out_y)
+        lo = [np.tile(x.q_lo - x.q, n), np.tile(np.fmin(x.y_lo, x.feat) - x.feat, n)]
+        hi = [np.tile(x.q_hi - x.q, n), np.tile(np.fmax(x.y_hi, x.feat) - x.feat, n)]
+        if w.camera_box:
+            np.multiply(self._tril4, x.jp[None, :, None, :], out=rest[0])
+            lo.append(np.tile(np.fmin(x.p_lo, x.p) - x.p, n))
+            hi.append(np.tile(np.fmax(x.p_hi, x.p) - x.p, n))
+        np.multiply(self._tril4, (x.wall_n @ x.jp)[None, None, None, :], out=rest[-1])
+        lo.append(np.full(n, x.wall_lo))
+        hi.append(np.full(n, OPEN))
+        return QP(
+            self._h,
+            g,
+            self._a,
+            np.fmin(np.concatenate(lo), 0.0),  # u = 0 is feasible
+            np.fmax(np.concatenate(hi), 0.0),
+            -np.tile(x.rate, n),
+            np.tile(x.rate, n),
+        )
+
+
+def casadi_qp_function(w: Weights, nu: int = 8) -> ca.Function:
+    """The same QP as one CasADi function of the step's numbers (``QPArgs.as_list`` order):
+    what the MPC built its QP with before ``CondensedQP``, kept as the reference."""
+    n, nf = w.horizon, w.n_features
+    sym = ca.MX.sym
+    names = list(QPArgs.__dataclass_fields__)
+    shapes = {"b": (nf, nu), "jp": (3, nu), "goals": (nf * n, 1), "wall_lo": (1, 1)}
+    sizes = {"model": nf, "feat": nf, "goal": nf, "y_lo": nf, "y_hi": nf, "p": 3, "p_lo": 3}
+    sizes |= {"p_hi": 3, "wall_n": 3}
+    ins = {k: sym(k, *shapes.get(k, (sizes.get(k, nu), 1))) for k in names}
+    x = ins
+    tril, ones = ca.DM(np.tril(np.ones((n, n)))), ca.DM.ones(n, 1)
+    q_blk = ca.diag(w.q_weight)
+    d = np.eye(n * nu) - np.eye(n * nu, k=-nu)
+    h = 2 * (
+        ca.kron(tril.T @ tril, ca.mtimes([x["b"].T, q_blk, x["b"]]))
+        + ca.diag(np.tile(w.r_weight, n))
+        + w.rate_weight * ca.DM(d.T @ d)
+    )
+    dev = ca.kron(ones, x["feat"]) - x["goals"] + ca.kron(ca.DM(w.decay), x["goal"] - x["feat"])
+    g = 2 * ca.vec(ca.mtimes([x["b"].T, q_blk, ca.reshape(dev, nf, n), tril]))
+    u0 = ca.vertcat(x["u_prev"], ca.DM.zeros(n * nu - nu))
+    g = g - 2 * w.rate_weight * ca.mtimes(ca.DM(d.T), u0)
+    e = x["feat"] - x["model"]
+    rows = [ca.DM(np.kron(np.tril(np.ones((n, n))), np.eye(nu))), ca.kron(tril, x["b"])]
+    lba = [
+        ca.kron(ones, x["q_lo"] - x["q"]),
+        ca.kron(ones, ca.fmin(x["y_lo"], x["feat"]) - e - x["model"]),
+    ]
+    uba = [
+        ca.kron(ones, x["q_hi"] - x["q"]),
+        ca.kron(ones, ca.fmax(x["y_hi"], x["feat"]) - e - x["model"]),
+    ]
+    if w.camera_box:
+        rows.append(ca.kron(tril, x["jp"]))
+        lba.append(ca.kron(ones, ca.fmin(x["p_lo"], x["p"]) - x["p"]))
+        uba.append(ca.kron(ones, ca.fmax(x["p_hi"], x["p"]) - x["p"]))
+    rows.append(ca.kron(tril, x["wall_n"].T @ x["jp"]))
+    lba.append(ca.kron(ones, x["wall_lo"]))
+    uba.append(ca.DM.ones(n, 1) * OPEN)
+    outs = [
+        h,
+        g,
+        ca.vertcat(*rows),
+        ca.fmin(ca.vertcat(*lba), 0),
+        ca.fmax(ca.vertcat(*uba), 0),
+        -ca.kron(ones, x["rate"]),
+        ca.kron(ones, x["rate"]),
+    ]
+    return ca.Function(
+        "visual_mpc_qp", [ins[k] for k in names], outs, names, list(QP.__dataclass_fields__)
+    )
