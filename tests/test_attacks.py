@@ -23,11 +23,17 @@ from app.console.harness import api_url, serve_process, wait_for
 
 
 @pytest.fixture(scope="module")
-def served(tmp_path_factory) -> Iterator[tuple[str, Path, int]]:
-    """(the page's URL with the token, the sessions directory, serve's pid)."""
+def serving(tmp_path_factory) -> Iterator[tuple[str, Path, object]]:
     sessions = tmp_path_factory.mktemp("sessions")
     with serve_process("--scenario", "static", "--sessions-dir", str(sessions)) as (proc, url):
-        yield url, sessions, proc.pid
+        yield url, sessions, proc
+
+
+@pytest.fixture
+def served(serving) -> tuple[str, Path, int]:
+    """(the page's URL with the token, the sessions directory, serve's pid)."""
+    url, sessions, proc = serving
+    return url, sessions, proc.pid
 
 
 def ws_url(url: str) -> str:
@@ -272,6 +278,15 @@ def test_symlinks_and_control_characters_in_session_names_are_refused(served) ->
         assert msg["type"] == "error" and "not a session file name" in msg["error"]
     listed = get(api_url(url, "sessions"))["sessions"]
     assert any("symbolic link" in (row.get("error") or "") for row in listed)
+
+
+# all of the above ------------------------------------------------------------------------------
+def test_no_attack_on_the_shared_server_printed_a_traceback(serving) -> None:
+    """After the attacks above (binary frames, invalid UTF-8, duplicate keys, a foreign
+    Host, ...): serve's whole output holds no Python traceback."""
+    _, _, proc = serving
+    printed = "".join(proc.output)
+    assert "Traceback" not in printed, printed[-3000:]
 
 
 # 10. the robot bridge -------------------------------------------------------------------------

@@ -51,10 +51,24 @@ class RepeatSummary(logging.Filter):
         return True
 
 
+# what a client sent wrong, which uvicorn logs with the exception's traceback although the
+# line says it all (the connection is closed 1007 either way): the line stays, the trace goes
+CLIENT_FAULTS = frozenset({"Invalid UTF-8 sequence received from client."})
+
+
+class ClientFaultWithoutTraceback(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        if str(record.msg) in CLIENT_FAULTS:
+            record.exc_info, record.exc_text = None, None
+        return True
+
+
 def summarise_repeats(window_s: float = 10.0) -> RepeatSummary:
     """Install one ``RepeatSummary`` on the loggers floods reach (after uvicorn configured
-    its logging: filters on a logger see the records logged to it)."""
+    its logging: filters on a logger see the records logged to it), after the filter that
+    keeps a client's fault to its one line."""
     summary = RepeatSummary(window_s)
     for name in FLOODED_LOGGERS:
+        logging.getLogger(name).addFilter(ClientFaultWithoutTraceback())
         logging.getLogger(name).addFilter(summary)
     return summary
