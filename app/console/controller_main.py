@@ -16,7 +16,7 @@ from app.console.gate import CommandGate
 from app.console.ipc import Endpoints
 from app.console.ipc_server import ControllerServer
 from app.console.link import controller_info
-from app.console.realtime import report_if_stopping_takes
+from app.console.realtime import freeze_startup_heap, report_if_stopping_takes
 from app.console.sessions_api import Recording
 from app.console.supervisor import READY
 from robot.params import load
@@ -61,6 +61,7 @@ def run_controller(args: argparse.Namespace) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
+    freeze_startup_heap()  # before the loop's first tick
     loop.start()
     server.start()
     if args.record:

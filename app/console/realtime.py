@@ -11,6 +11,7 @@ sleep after an overrun keep a runaway loop from starving the machine.
 from __future__ import annotations
 
 import faulthandler
+import gc
 import os
 import sys
 
@@ -39,6 +40,16 @@ GIL_SWITCH_S = 0.0005
 
 def shorten_gil_switch() -> None:
     sys.setswitchinterval(min(sys.getswitchinterval(), GIL_SWITCH_S))
+
+
+def freeze_startup_heap() -> None:
+    """Move everything built at start-up (the libraries, meshes, solvers: ~80,000 objects in
+    the controller) out of the garbage collector's reach, once, before the loop runs. A full
+    collection walked all of them while holding the GIL: 25 ms in the controller on an idle
+    machine, most of a 33 ms period; after the freeze the same collection takes 0.1 ms.
+    Objects made later are collected as ever."""
+    gc.collect()
+    gc.freeze()
 
 
 def prioritise_this_thread(fifo_priority: int, nice: int) -> str:

@@ -15,6 +15,7 @@ from app.console.ipc import Endpoints
 from app.console.ipc_client import ControllerUnavailable, RemoteLink
 from app.console.log_summary import summarise_repeats
 from app.console.realtime import (
+    freeze_startup_heap,
     prioritise_this_process,
     report_if_stopping_takes,
     shorten_gil_switch,
@@ -86,6 +87,7 @@ def run_web(args: argparse.Namespace) -> int:
             uvicorn.Config(app, host=args.host, port=args.port, **uvicorn_options(config))
         )
         summarise_repeats()  # after uvicorn's Config has set its loggers up
+        freeze_startup_heap()  # the flood's garbage is collected without walking the libraries
         try:
             server.run()
         except KeyboardInterrupt:  # SIGINT/SIGTERM: uvicorn re-raises it after shutting down
