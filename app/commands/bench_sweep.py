@@ -1,11 +1,12 @@
-"""``microneuro bench --sweep FILE [--ray auto|ADDRESS] [--out DIR]``: a sweep's runs on the
+"""``microneuro bench --sweep FILE [--ray auto|local|ADDRESS] [--out DIR]``: a sweep's runs on the
 local process pool or on a Ray cluster, one result file per run (``DIR/runs/<run id>.json``,
 written as each run ends: an interrupted sweep resumes where it stopped), then a summary table
 (median and worst seed per scenario, point and controller), ``DIR/runs.csv`` (a row per run)
 and ``DIR/plots`` (each scenario's headline figure against the first swept key).
 
 Ray is an optional extra (``pip install -e .[cluster]``): ``--ray auto`` joins the cluster this
-machine belongs to (or starts a local one), ``--ray ray://HOST:PORT`` a remote one. Every run
+machine belongs to (an error if there is none), ``--ray local`` starts one here for the sweep,
+``--ray ray://HOST:PORT`` joins a remote one. Every run
 is deterministic per seed (simulated compute time), so the pool and Ray give the same numbers.
 """
 
