@@ -92,7 +92,8 @@ def test_ten_thousand_random_messages_with_the_loop_at_rate() -> None:
         audit = _json(api_url(url, "audit") + "&n=2000")
     ticks, missed = health["ticks"] - health0["ticks"], health["missed"] - health0["missed"]
     assert replies == 10_000  # every message answered
-    assert missed <= 0.005 * ticks, f"{missed} deadlines missed in {ticks} ticks"
+    late = f"the latest {health['late_max_ms']:.0f} ms, tick p99 {health['tick_p99_ms']:.1f} ms"
+    assert missed <= 0.005 * ticks, f"{missed} deadlines missed in {ticks} ticks ({late})"
     assert health["internal_errors"] == 0
     assert not [e for e in audit if "internal error" in e["text"]]
 

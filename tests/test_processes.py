@@ -118,6 +118,24 @@ def _cycles_to_hold(rig: dict, sig: signal.Signals) -> tuple[int, dict]:
     return ticks_at_hold - ticks_at_fault, entry
 
 
+def test_every_controller_thread_is_real_time_and_none_above_the_loop(rig) -> None:
+    """Under the GIL a normal-priority thread that an ordinary process preempts while it holds
+    the GIL stalls the loop (realtime.py): every thread of the controller, ZMQ's and the
+    native libraries' included, runs SCHED_FIFO, and the loop's is the highest."""
+    assert wait_for(lambda: "scheduling" in rig["observer"].health(), 5)
+    health = rig["observer"].health()
+    if not health["scheduling"].startswith("SCHED_FIFO"):
+        pytest.skip(f"real-time scheduling is not allowed here: {health['scheduling']}")
+    pid = rig["controller"].pid
+    policies = {}
+    for tid in map(int, os.listdir(f"/proc/{pid}/task")):
+        policies[tid] = (os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority)
+    assert {policy for policy, _ in policies.values()} == {os.SCHED_FIFO}, policies
+    loop_priority = int(health["scheduling"].split(",")[0].split()[-1])
+    assert max(priority for _, priority in policies.values()) == loop_priority
+    assert sum(priority == loop_priority for _, priority in policies.values()) == 1
+
+
 @pytest.mark.parametrize("mode", ["TELEOP", "SERVO"])
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGSTOP], ids=["kill-9", "SIGSTOP"])
 def test_a_dead_or_frozen_web_process_holds_the_robot_within_3_cycles(rig, mode, sig) -> None:

@@ -26,6 +26,7 @@ class LoopConfig(_C):
     realtime_priority: Annotated[int, Field(ge=0, le=99)]
     fallback_nice: Annotated[int, Field(ge=-20, le=19)]
     process_nice: Annotated[int, Field(ge=-20, le=19)]
+    background_priority: Annotated[int, Field(ge=0, le=99)]
     overrun_sleep_s: Annotated[float, Field(ge=0, le=0.1)]
 
 

@@ -16,7 +16,12 @@ from app.console.gate import CommandGate
 from app.console.ipc import Endpoints
 from app.console.ipc_server import ControllerServer
 from app.console.link import controller_info
-from app.console.realtime import freeze_startup_heap, report_if_stopping_takes
+from app.console.realtime import (
+    freeze_startup_heap,
+    prioritise_every_thread,
+    report_if_stopping_takes,
+    single_threaded_native_libraries,
+)
 from app.console.sessions_api import Recording
 from app.console.supervisor import READY
 from robot.params import load
@@ -37,6 +42,7 @@ def run_controller(args: argparse.Namespace) -> int:
     params = load(args.params)
     scenario = load_scenario(args.scenario)
     config = load_console_config(args.console_config)
+    single_threaded_native_libraries()
     specs = cameras(args.camera)
     console = build_console(params, scenario, specs, args.seed, args.robot, config)
     loop = console.loop
@@ -62,11 +68,14 @@ def run_controller(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     freeze_startup_heap()  # before the loop's first tick
+    # after the build (its seconds of start-up work stay at normal priority), before the
+    # loop's and the link's threads, which inherit it and raise their own
+    background = prioritise_every_thread(config.loop.background_priority)
     loop.start()
     server.start()
     if args.record:
         print(f"recording to {recording.start()}", flush=True)
-    print(f"{READY} ({args.ipc}; {loop.scheduling})", flush=True)
+    print(f"{READY} ({args.ipc}; {loop.scheduling}; {background})", flush=True)
     try:
         while not stop.wait(0.5):
             pass

@@ -84,6 +84,7 @@ def health_of(loop: ControlLoop) -> dict:
         "controller_pid": os.getpid(),
         "ticks": loop.ticks,
         "missed": loop.missed,
+        "late_max_ms": loop.late_max_s * 1e3,  # the worst miss: one long stall or many small
         "loop_hz": loop.rate_hz,
         "scheduling": loop.scheduling,
         "internal_errors": loop.internal_errors,

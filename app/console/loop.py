@@ -111,6 +111,7 @@ class ControlLoop:
         self._thread: threading.Thread | None = None
         self._t0 = clock()
         self._ticks = self._missed = 0
+        self.late_max_s = 0.0  # the latest any tick ended past its deadline (0: none was)
         self._errors: list[float] = []
         self._rate = 0.0
         self._tick_s = np.zeros(TICK_WINDOW)  # the last ticks' compute times (a ring)
@@ -208,6 +209,7 @@ class ControlLoop:
             delay = next_t - time.monotonic()
             if delay < 0:  # late by -delay: every period it overran is a missed deadline
                 self._missed += int(-delay // self.dt) + 1
+                self.late_max_s = max(self.late_max_s, -delay)
                 next_t = time.monotonic() + cfg.overrun_sleep_s
                 time.sleep(cfg.overrun_sleep_s)  # never a busy loop at real-time priority
             else:

@@ -15,6 +15,9 @@ import gc
 import os
 import sys
 
+import cv2
+from threadpoolctl import threadpool_limits
+
 
 def prioritise_this_process(nice: int) -> str:
     """Give this process's session (its autogroup) ``nice`` against the other sessions on
@@ -65,6 +68,38 @@ def prioritise_this_thread(fifo_priority: int, nice: int) -> str:
         return f"nice {nice} (no real-time scheduling allowed)"
     except (OSError, AttributeError):
         return "normal priority (neither real-time scheduling nor a raised nice value allowed)"
+
+
+def prioritise_every_thread(fifo_priority: int) -> str:
+    """Put every thread of this process still at the normal policy at ``fifo_priority``;
+    threads started later inherit their creator's policy (glibc's default), so those the
+    main thread starts get it too. Why: under the GIL a thread that holds it is on the loop's
+    critical path. A normal-priority thread (the link's request reader, the tag overlay, the
+    recorder, ZMQ's I/O thread) preempted by an ordinary process while it holds the GIL, or
+    a lock the loop takes, stalls the real-time loop until the scheduler runs it again:
+    priority inversion. Real-time below the loop, such a thread is never preempted by
+    anything but the controller's own higher threads. Best effort, like the loop's."""
+    if fifo_priority <= 0 or not hasattr(os, "sched_setscheduler"):
+        return "other threads at normal priority"
+    raised = 0
+    for tid in map(int, os.listdir("/proc/self/task")):
+        try:
+            if os.sched_getscheduler(tid) == os.SCHED_OTHER:
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(fifo_priority))
+                raised += 1
+        except OSError:  # gone meanwhile, or real-time not allowed
+            return "other threads at normal priority (no real-time scheduling allowed)"
+    return f"other threads SCHED_FIFO priority {fifo_priority} ({raised} at start)"
+
+
+def single_threaded_native_libraries() -> None:
+    """OpenBLAS (numpy) and OpenCV compute on the calling thread only. Their worker pools
+    would be threads outside the priority scheme above (a real-time thread then waits on a
+    worker an ordinary process preempted), and both pools spin while they wait for work,
+    which at a real-time priority takes a core from everything else. On two cores shared
+    with the loop a second worker buys nothing anyway."""
+    cv2.setNumThreads(0)  # 0: OpenCV's functions run sequentially, no pool
+    threadpool_limits(1)
 
 
 def report_if_stopping_takes(seconds: float) -> None:
