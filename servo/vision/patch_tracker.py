@@ -1,10 +1,16 @@
 """Markerless tracking of a clicked point: pyramidal Lucas-Kanade on the patch around it.
 
-``start(image, point)`` picks good features in a disc around the point; every ``update``
-tracks them forward and backward (features whose round trip misses by more than
-``max_fb_error_px`` are dropped), fits a similarity transform with RANSAC, and moves the point
-with it. Too few surviving features, or the point leaving the circular field, is an explicit
-"lost" that stays until the next ``start``.
+``start(image, point)`` picks good features in a disc around the point, in a key frame; every
+``update`` tracks them from the key frame (not from the previous frame) to the new one, the
+last positions as the initial guess, forward and backward (features whose round trip misses
+by more than ``max_fb_error_px`` are dropped), fits a similarity transform key frame -> now
+with RANSAC, and moves the clicked point with it. Tracking from the key frame keeps the
+errors of successive frames from adding up: chained frame to frame, a patch servoed 110 px
+across a wall seen at a grazing angle ended 18 px from the true point. When too few features
+survive the key frame's appearance (the view has changed too much), the survivors are
+tracked from the previous frame instead and the new frame becomes the key frame. Too few
+features either way, or the point leaving the circular field, is an explicit "lost" that
+stays until the next ``start``.
 """
 
 from __future__ import annotations
@@ -86,39 +92,63 @@ class PatchTracker:
         if len(pts) < self.min_features:
             self._state = "lost"
             return TrackResult("lost", None, 0.0, len(pts))
-        self._prev, self._pts, self._point, self._n0 = grey, pts, point, len(pts)
+        self._key(grey, pts, point)
         self._state = "tracking"
         return TrackResult("tracking", point.copy(), 1.0, len(pts))
+
+    def _key(self, grey: np.ndarray, pts: np.ndarray, point: np.ndarray) -> None:
+        """``grey`` becomes the key frame, with its features and the point in it."""
+        self._key_grey, self._key_pts, self._key_point = grey, pts.astype(np.float32), point
+        self._prev, self._pts, self._point, self._n0 = grey, self._key_pts.copy(), point, len(pts)
+
+    def _track(
+        self, src_grey: np.ndarray, grey: np.ndarray, src: np.ndarray, guess: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """src's features in ``grey`` (from ``guess``), and which survived the round trip."""
+        p0 = src.reshape(-1, 1, 2).astype(np.float32)
+        g = guess.reshape(-1, 1, 2).astype(np.float32).copy()
+        flags = cv2.OPTFLOW_USE_INITIAL_FLOW
+        p1, st1, _ = cv2.calcOpticalFlowPyrLK(src_grey, grey, p0, g, flags=flags, **_LK)
+        back, st2, _ = cv2.calcOpticalFlowPyrLK(grey, src_grey, p1, p0.copy(), flags=flags, **_LK)
+        fb = np.linalg.norm((back - p0).reshape(-1, 2), axis=1)
+        good = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < self.max_fb)
+        return p1.reshape(-1, 2), good
 
     def update(self, image: np.ndarray) -> TrackResult:
         if self._state != "tracking":
             return TrackResult(self._state, None, 0.0, 0)
         grey = _grey(image)
-        p0 = self._pts.reshape(-1, 1, 2).astype(np.float32)
-        p1, st1, _ = cv2.calcOpticalFlowPyrLK(self._prev, grey, p0, None, **_LK)
-        back, st2, _ = cv2.calcOpticalFlowPyrLK(grey, self._prev, p1, None, **_LK)
-        fb = np.linalg.norm((back - p0).reshape(-1, 2), axis=1)
-        good = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < self.max_fb)
+        now, good = self._track(self._key_grey, grey, self._key_pts, self._pts)
+        src, origin = self._key_pts, self._key_point
+        if good.sum() < max(self.min_features, self._n0 // 2):
+            # the key frame no longer looks like the view: from the previous frame, re-key
+            now, good = self._track(self._prev, grey, self._pts, self._pts)
+            src, origin = self._pts, self._point
+            rekey = True
+        else:
+            rekey = False
         if good.sum() < self.min_features:
             return self._lose(good.sum())
-        src, dst = p0.reshape(-1, 2)[good], p1.reshape(-1, 2)[good]
         m, inliers = cv2.estimateAffinePartial2D(
-            src, dst, method=cv2.RANSAC, ransacReprojThreshold=1.5
+            src[good], now[good], method=cv2.RANSAC, ransacReprojThreshold=1.5
         )
         if m is None:
             return self._lose(good.sum())
-        point = m[:, :2] @ self._point + m[:, 2]
+        point = m[:, :2] @ origin + m[:, 2]
         if not self.camera.in_field(point[None], self.margin)[0]:
             return self._lose(good.sum())
         inl = inliers.ravel().astype(bool)
         confidence = float(inl.mean() * min(1.0, inl.sum() / self._n0))
-        pts = dst[inl]
-        if len(pts) < max(self.min_features, self._n0 // 2):  # replenish around the point
+        if rekey:  # the inliers, replenished around the point, in the new key frame
+            pts = now[good][inl]
             fresh = self._features(grey, point)
-            pts = np.concatenate([pts, fresh]) if len(fresh) else pts
-            self._n0 = max(len(pts), 1)
-        self._prev, self._pts, self._point = grey, pts, point
-        return TrackResult("tracking", point.copy(), confidence, len(pts))
+            self._key(grey, np.concatenate([pts, fresh]) if len(fresh) else pts, point)
+            return TrackResult("tracking", point.copy(), confidence, len(self._key_pts))
+        # the key frame's features where the fit puts the lost ones: the next initial guess
+        predicted = src @ m[:, :2].T + m[:, 2]
+        self._pts = np.where(good[:, None], now, predicted).astype(np.float32)
+        self._prev, self._point = grey, point
+        return TrackResult("tracking", point.copy(), confidence, int(good.sum()))
 
     def _lose(self, n: int) -> TrackResult:
         self._state = "lost"
