@@ -33,17 +33,17 @@ class ServoWatchdogConfig(_C):
 
 
 class AnatomyConfig(_C):
+    wall_slow_mm: Pos
     wall_margin_mm: Pos
-    wall_stop_mm: Pos
     retract_clear_mm: Pos
     retract_speed: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)]
     trail_spacing_mm: Pos
     trail_points: Annotated[int, Field(ge=2, le=1_000_000)]
 
     @model_validator(mode="after")
-    def _stop_inside_margin(self) -> AnatomyConfig:
-        if self.wall_stop_mm >= self.wall_margin_mm:
-            raise ValueError("wall_stop_mm must be below wall_margin_mm")
+    def _margin_inside_slowing(self) -> AnatomyConfig:
+        if self.wall_margin_mm >= self.wall_slow_mm:
+            raise ValueError("wall_margin_mm must be below wall_slow_mm")
         if self.retract_clear_mm <= self.wall_margin_mm:
             raise ValueError("retract_clear_mm must be above wall_margin_mm")
         return self

@@ -35,16 +35,17 @@ class SafeCommand:
 @dataclass(frozen=True)
 class WallFixture:
     """A virtual fixture at the ventricle walls for the inner endoscope's tip: a step that
-    brings the tip closer than ``margin_m`` is scaled down in proportion to what is left
-    above ``stop_m``, and one that would cross ``stop_m`` is cut where it meets it. Steps
+    brings the tip closer than ``slow_m`` is scaled down in proportion to what is left
+    above ``keep_m`` (the margin), and one that would cross ``keep_m`` is cut where it meets
+    it, so the tip stops the margin short of the wall. Steps
     away from the wall are free, and so is a pure withdrawal (insertion and extension only
     decreasing, no cable moving): the tip then retreats along the track the body came in by,
     which may be narrower than the margin (the foramen of Monro leaves the endoscope ~1.4 mm),
     so the operator can always back out."""
 
     clearance: RobotClearance
-    margin_m: float
-    stop_m: float
+    slow_m: float  # slowing starts here ...
+    keep_m: float  # ... and no step toward the wall ends closer than this (the margin)
 
     def scale(self, q_now: np.ndarray, q_next: np.ndarray) -> tuple[float, str | None]:
         """(the fraction of the step to take, the reason when it is less than all). A step
@@ -55,13 +56,13 @@ class WallFixture:
         if axial.max() <= 0.0 and axial.min() < 0.0 and np.abs(cables).max() <= 1e-12:
             return 1.0, None  # withdrawing along the track
         now, nxt = self.clearance.at(q_now).tip_m, self.clearance.at(q_next).tip_m
-        if nxt >= now or nxt >= self.margin_m:
+        if nxt >= now or nxt >= self.slow_m:
             return 1.0, None
-        slow = float(np.clip((now - self.stop_m) / (self.margin_m - self.stop_m), 0.0, 1.0))
-        if nxt >= self.stop_m:
+        slow = float(np.clip((now - self.keep_m) / (self.slow_m - self.keep_m), 0.0, 1.0))
+        if nxt >= self.keep_m:
             return slow, WALL_SLOW
-        fraction = min(slow, max(0.0, (now - self.stop_m) / (now - nxt)))
-        if fraction > 0 and self.clearance.at(q_now + fraction * step).tip_m < self.stop_m:
+        fraction = min(slow, max(0.0, (now - self.keep_m) / (now - nxt)))
+        if fraction > 0 and self.clearance.at(q_now + fraction * step).tip_m < self.keep_m:
             fraction = 0.0
         return fraction, WALL_STOP
 

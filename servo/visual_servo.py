@@ -258,7 +258,7 @@ class VisualServo:
 
     def _wall_at(self, q: np.ndarray) -> dict[str, Any]:
         """The nearest wall for the controller's constraint (ServoInput's wall fields): the
-        tip's clearance and the wall's normal there, and the fixture's stop distance to keep."""
+        tip's clearance and the wall's normal there, and the margin the fixture keeps."""
         fixture = self.safety.wall
         if fixture is None:
             return {}
@@ -267,7 +267,7 @@ class VisualServo:
         return {
             "wall_clearance_m": reading.tip_m,
             "wall_normal": normal,
-            "wall_keep_m": fixture.stop_m,
+            "wall_keep_m": fixture.keep_m,
         }
 
     def in_output_box(self, image_points: np.ndarray) -> bool:

@@ -53,11 +53,11 @@ def _tip_in_cavities(loop) -> float:
 def test_holding_insertion_stops_the_tip_before_the_wall_and_backing_out_is_free(
     params: RobotParams,
 ) -> None:
-    """Ten seconds of full-speed insertion in TELEOP: the tip slows inside the margin and stops
-    before the wall, the page is told why, the inner image never goes dark; withdrawing to
-    where it started is free and gives the clearance back."""
+    """Ten seconds of full-speed insertion in TELEOP: the tip slows near the wall and stops
+    the margin (2 mm) short of it, the page is told why, the inner image never goes dark;
+    withdrawing to where it started is free and gives the clearance back."""
     loop = build_console(params, load_scenario("biopsy"), clock=SimClock()).loop
-    stop_m = loop.config.servo.anatomy.wall_stop_mm * MM
+    margin_m = loop.config.servo.anatomy.wall_margin_mm * MM
 
     def tick(**move: float) -> dict:
         loop.submit(parse_command({"type": "teleop", "deadman": True, "speed": 1.0, **move}))
@@ -75,7 +75,7 @@ def test_holding_insertion_stops_the_tip_before_the_wall_and_backing_out_is_free
         image = cv2.imdecode(np.frombuffer(loop.snapshot().jpeg["inner"], np.uint8), 0)
         brightness.append(float(image.mean()))
     assert loop.mode == "TELEOP" and stopped
-    assert min(lows) >= stop_m - 0.05 * MM, (start, min(lows))  # the model's tip
+    assert min(lows) >= margin_m - 0.05 * MM, (start, min(lows))  # the model's tip
     assert _tip_in_cavities(loop) > 0  # the true tip too: still in the fluid
     assert min(brightness) > 0.5 * brightness[0], (brightness[0], min(brightness))
     assert loop.driver.read_state().q[0] > q0[0] + 1 * MM  # it did go in before it stopped
@@ -90,13 +90,13 @@ def test_holding_insertion_stops_the_tip_before_the_wall_and_backing_out_is_free
 
 
 def test_servoing_to_a_patch_behind_the_wall_stops_the_tip_and_pauses(params: RobotParams) -> None:
-    """A tissue patch to the right can only be centred by swinging the tip into the third
-    ventricle's wall: the MPC's own wall constraint holds its plan at the stop distance (the
-    fixture behind it), it slides along the wall as far as it can, and held there short of the
+    """A tissue patch to the left can only be centred by swinging the tip into the third
+    ventricle's wall: the MPC's own wall constraint holds its plan at the margin (the fixture
+    behind it), it slides along the wall as far as it can, and held there short of the
     target for limit_hold_s, SERVO pauses with an alarm that says why (the wall, or the bend
     limit the slide ends at)."""
     loop = build_console(params, load_scenario("biopsy"), clock=SimClock()).loop
-    stop_m = loop.config.servo.anatomy.wall_stop_mm * MM
+    margin_m = loop.config.servo.anatomy.wall_margin_mm * MM
 
     planned_at_the_wall = False
 
@@ -112,9 +112,9 @@ def test_servoing_to_a_patch_behind_the_wall_stops_the_tip_and_pauses(params: Ro
         return tips
 
     ticks(3)
-    loop.submit(parse_command({"type": "click", "x": 540.0, "y": 330.0}))
+    loop.submit(parse_command({"type": "click", "x": 140.0, "y": 420.0}))
     tips = ticks(round(3.0 / loop.dt))
-    assert min(tips) >= stop_m - 0.05 * MM and _tip_in_cavities(loop) > 0
+    assert min(tips) >= margin_m - 0.05 * MM and _tip_in_cavities(loop) > 0
     assert loop.mode == "HOLD" and planned_at_the_wall
     alarms = [e.text for e in loop.audit.entries() if e.kind == "alarm"]
     assert alarms and ("ventricle wall" in alarms[-1] or "against its limit" in alarms[-1])
@@ -126,11 +126,11 @@ def test_no_anatomy_no_fixture(params: RobotParams) -> None:
     assert loop.safety.wall is None
 
 
-def test_the_tip_turns_amber_inside_the_margin_and_red_at_the_stop() -> None:
+def test_the_tip_turns_amber_where_it_is_slowed_and_red_at_the_margin() -> None:
     from app.console.scene3d import AT_WALL, CLEAR, NEAR_WALL, proximity_colour
 
-    shown = [proximity_colour(d, 0.5, 2.0) for d in (3.0, 2.0, 1.0, 0.5, -1.0)]
-    assert shown == [CLEAR, CLEAR, NEAR_WALL, AT_WALL, AT_WALL]
+    shown = [proximity_colour(d, 2.0, 3.0) for d in (4.0, 3.0, 2.5, 2.04, 2.0, -1.0)]
+    assert shown == [CLEAR, CLEAR, NEAR_WALL, AT_WALL, AT_WALL, AT_WALL]
 
 
 def _biopsy_loop(params: RobotParams, overrides: str | None = None, tmp_path=None):
@@ -171,14 +171,8 @@ def _retract(loop, bound_ticks: int = 600) -> tuple[dict, list[float]]:
 def test_retract_to_safe_retraces_the_way_in_until_the_tip_is_clear(params, tmp_path) -> None:
     """The view swung toward one wall, then insertion held into another: "retract to safe"
     backs out along the robot's own trail until the tip is retract_clear_mm from the walls
-    (above the margin), staying in the fluid, and holds. The biopsy's third ventricle leaves
-    the tip at most ~1.6 mm, so this test narrows the margins to what that anatomy allows
-    (with the default 2 mm margin nothing there is "clear": the next test)."""
-    loop = _biopsy_loop(
-        params,
-        "[servo.anatomy]\nwall_margin_mm = 1.0\nwall_stop_mm = 0.4\nretract_clear_mm = 1.3\n",
-        tmp_path,
-    )
+    (above the margin), staying in the fluid, and holds. The shipped margins."""
+    loop = _biopsy_loop(params)
     anatomy = loop.config.servo.anatomy
     _run(loop, 90, y=1.0)
     tel = _run(loop, 150, insertion=1.0)
@@ -194,10 +188,11 @@ def test_retract_to_safe_retraces_the_way_in_until_the_tip_is_clear(params, tmp_
     assert not any("could not clear" in t for t in texts)
 
 
-def test_retract_that_cannot_clear_the_margin_ends_where_the_trail_began(params) -> None:
-    """Default margins: nowhere on the way in was the tip 2.5 mm clear, so the retraction
-    retraces the whole trail to the start pose and raises an alarm that says so."""
-    loop = _biopsy_loop(params)
+def test_retract_that_cannot_clear_the_margin_ends_where_the_trail_began(params, tmp_path) -> None:
+    """A clearance asked for that nowhere on the way in had (4.5 mm; the start has 3.6): the
+    retraction retraces the whole trail to the start pose and raises an alarm that says so."""
+    overrides = "[servo.anatomy]\nwall_slow_mm = 5.0\nretract_clear_mm = 4.5\n"
+    loop = _biopsy_loop(params, overrides, tmp_path)
     q_start = loop.driver.read_state().setpoint.copy()
     _run(loop, 150, insertion=1.0)
     _, true_tip = _retract(loop)

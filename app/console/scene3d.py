@@ -57,10 +57,11 @@ ROBOT_COLOURS = {
 CLEAR, NEAR_WALL, AT_WALL = ROBOT_COLOURS["tip_housing"], (255, 190, 0), (255, 40, 40)
 
 
-def proximity_colour(tip_mm: float, stop_mm: float, margin_mm: float) -> tuple[int, int, int]:
+def proximity_colour(tip_mm: float, margin_mm: float, slow_mm: float) -> tuple[int, int, int]:
     """The tip housing's colour by its clearance to the ventricle wall: white when clear,
-    amber inside the fixture's margin (motion toward the wall slowed), red at the stop."""
-    return CLEAR if tip_mm >= margin_mm else NEAR_WALL if tip_mm > stop_mm else AT_WALL
+    amber where the fixture slows motion toward the wall, red at the margin, where it stops
+    (within 0.05 mm of it: a step is cut where it meets the margin, from just above)."""
+    return CLEAR if tip_mm >= slow_mm else NEAR_WALL if tip_mm > margin_mm + 0.05 else AT_WALL
 
 
 def _wxyz(rot: np.ndarray) -> np.ndarray:
@@ -95,7 +96,7 @@ class Scene3D:
         self.replay_source: Callable[[], Replay | None] = lambda: None
         self.shown_q: np.ndarray | None = None  # the actuators the robot mesh shows
         self.images_on: Callable[[], bool] = lambda: True  # camera images on the frustums
-        # (stop, margin) [mm] of the wall fixture: the tip's proximity colour (None: none)
+        # (margin, slowing) [mm] of the wall fixture: the tip's proximity colour (None: none)
         self.wall_bounds_mm: tuple[float, float] | None = None
         self._tip_colour = CLEAR
         self._stop = threading.Event()

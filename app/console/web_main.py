@@ -55,7 +55,7 @@ def run_web(args: argparse.Namespace) -> int:
     )
     scene.replay_source = replays.active_replay
     anatomy = config.servo.anatomy
-    scene.wall_bounds_mm = (anatomy.wall_stop_mm, anatomy.wall_margin_mm)
+    scene.wall_bounds_mm = (anatomy.wall_margin_mm, anatomy.wall_slow_mm)
     token = args.token or os.environ.get(TOKEN_ENV) or make_token(config.access.token_bytes)
     origins = default_origins(args.host, args.port) | set(args.allow_origin)
     app = create_app(

@@ -14,6 +14,14 @@ neck around that line 8 mm below the foramen, so no pose of the 5.2 mm sheath be
 pineal region kept its body out of the tissue (the biopsy start had it 2.9 mm in;
 docs/console.md, "Anatomy").
 
+The ventricles are a hydrocephalic patient's: a pineal-region tumour blocks the aqueduct,
+and the third ventricle dilates. That is who this operation is for (an endoscopic biopsy of
+the pineal region, usually with a third ventriculostomy through the same burr hole), and a
+third ventricle of normal width (3-7 mm in adults) would not admit the 2.8 mm endoscope
+with a 2 mm margin to each wall at all. The third ventricle here is 12 mm wide, within the
+10-15 mm widths measured in obstructive hydrocephalus; the foramen of Monro keeps the
+paper's 5.7 mm (its design constraint).
+
 The burr hole lies where the straight line from the floor of the third ventricle through the
 foramen of Monro leaves the brain (a frontal, Kocher-like entry). The robot's base frame has
 its origin at the burr hole and z along that line into the brain, with y chosen so that the
@@ -152,7 +160,8 @@ def default_phantom() -> Phantom:
     brain = Ellipsoid(np.zeros(3), np.array([70.0, 85.0, 60.0]) * MM)
     lv_r = Ellipsoid(np.array([10.0, 2.0, 16.0]) * MM, np.array([7.0, 26.0, 9.0]) * MM)
     lv_l = Ellipsoid(np.array([-10.0, 2.0, 16.0]) * MM, np.array([7.0, 26.0, 9.0]) * MM)
-    third = Ellipsoid(np.array([0.0, -4.0, -2.0]) * MM, np.array([3.5, 18.0, 11.0]) * MM)
+    # 12 mm wide: dilated by the obstructive hydrocephalus a pineal tumour causes (above)
+    third = Ellipsoid(np.array([0.0, -4.0, -2.0]) * MM, np.array([6.0, 18.0, 11.0]) * MM)
     fm = np.array([4.0, 9.0, 8.0]) * MM  # between the right lateral and the third ventricle
     floor = np.array([0.0, 6.0, -10.0]) * MM  # floor of the third ventricle
     pineal = np.array([0.0, -19.0, -4.0]) * MM
@@ -166,7 +175,7 @@ def default_phantom() -> Phantom:
     world_from_base[:3, 3] = burr
     fm_half = 1.5 * MM * into
     # the anterior third ventricle: along the trajectory from the foramen to the floor, as wide
-    # as the ventricle's body (7 mm) across it, 18 mm from front to back with its centre 3 mm
+    # as the ventricle's body (12 mm) across it, 18 mm from front to back with its centre 3 mm
     # behind the trajectory (toward the pineal region, where the ventricle's body lies)
     anterior = Ellipsoid(
         0.5 * (fm + floor) + 3.0 * MM * y,

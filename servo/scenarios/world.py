@@ -117,7 +117,7 @@ def wall_fixture(clearance: RobotClearance | None, anatomy: AnatomyConfig) -> Wa
     """The tip's virtual fixture at the walls ``clearance`` measures (None: no anatomy)."""
     if clearance is None:
         return None
-    return WallFixture(clearance, anatomy.wall_margin_mm * MM, anatomy.wall_stop_mm * MM)
+    return WallFixture(clearance, anatomy.wall_slow_mm * MM, anatomy.wall_margin_mm * MM)
 
 
 @dataclass
