@@ -331,8 +331,7 @@ def test_the_console_fits_one_screen(console_url, page, size) -> None:
 def test_insertion_into_the_wall_is_stopped_and_the_page_says_so(page) -> None:
     """Holding Shift+W (insertion) in the biopsy phantom: the status table's distance to the
     wall turns red with the fixture's reason, and the robot stays out of the tissue; the
-    header's "Retract to safe" backs it out to where it started (the default margin cannot
-    be cleared in this ventricle: the event list says so)."""
+    header's "Retract to safe" backs it out until the tip is clear of the margin again."""
     console = build_console(load(), load_scenario("biopsy"))
     with serving(console.loop) as url:
         page.goto(url)
@@ -357,5 +356,7 @@ def test_insertion_into_the_wall_is_stopped_and_the_page_says_so(page) -> None:
             "document.getElementById('events').textContent.includes('retract to safe done')"
         )
         assert console.loop.mode == "HOLD"
-        assert "could not clear the wall" in page.inner_text("#events")
-        assert _telemetry(console.loop)["wall_mm"][0] > 0.4
+        assert "could not clear the wall" not in page.inner_text("#events")
+        anatomy = console.loop.config.servo.anatomy
+        setpoint = console.loop.driver.read_state().setpoint
+        assert console.loop.clearance.at(setpoint).tip_m * 1e3 >= anatomy.wall_margin_mm
