@@ -22,7 +22,6 @@ class _C(BaseModel):
 
 class TickConfig(_C):
     rate_hz: Annotated[float, Field(gt=0, le=1000, allow_inf_nan=False)]
-    backlash_compensation_mm: Annotated[float, Field(ge=0, le=5, allow_inf_nan=False)]
 
 
 class ServoWatchdogConfig(_C):

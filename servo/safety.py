@@ -163,7 +163,7 @@ class CommandRecord:
 
     source: str  # "servo" or "teleop"
     requested: np.ndarray | None  # (8,) what the controller or the operator asked for [m]
-    commanded: np.ndarray  # (8,) what the safety layer let through [m], as sent to the drives
+    commanded: np.ndarray  # (8,) what the safety layer let through [m]
     reasons: tuple[str, ...] = ()  # what the safety layer changed
 
     def message(self) -> dict[str, object]:

@@ -1,8 +1,7 @@
 """The one SERVO tick: what the console's control loop and the bench's trials both run.
 
-    camera watchdog (the frame's age) -> the cables from the drives (the play's inverse)
-    -> VisualServo.step (detect, estimate, control, safety) -> target-lost, solver and limit
-    watchdogs -> what to do -> the drives' command (leading the cables by half the play)
+    camera watchdog (the frame's age) -> VisualServo.step (detect, estimate, control, safety)
+    -> target-lost, solver and limit watchdogs -> what to do
 
 ``ServoTick.run`` decides and the caller acts, on its driver (the console) or its simulated
 robot (the bench): ``send`` a setpoint, or ``stop`` (hold where it is), and ``pause`` (leave
@@ -16,10 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from robot.backlash import BacklashInverse
 from robot.driver import RobotState
 from robot.meshes.clearance import RobotClearance
-from robot.params import MM
 from servo.camera.sources import Frame
 from servo.config import ServoConfig
 from servo.safety import WALL_STOP, CommandRecord
@@ -49,25 +46,10 @@ class ServoTick:
             clearance = robot_clearance(servo.scenario, servo.params)
         servo.safety.wall = wall_fixture(clearance, config.anatomy)
         self.watchdogs = ServoWatchdogs.from_config(config.watchdogs, self.period_s)
-        self.backlash = BacklashInverse(config.tick.backlash_compensation_mm * MM)
 
     def start(self) -> None:
-        """A new SERVO run (the target is chosen on ``servo``): clean watchdog counters, and
-        the drives taken where they are (no direction of the play known)."""
+        """A new SERVO run (the target is chosen on ``servo``): clean watchdog counters."""
         self.watchdogs.reset()
-        self.backlash.reset()
-
-    def _drives(self, state: RobotState, setpoint: np.ndarray, step: ServoStep) -> np.ndarray:
-        """The drives' command for the step: the cables' command plus the play's lead, within
-        the device's box and the safety layer's rate bound from the drives' last setpoint (a
-        lead added on top of a full-speed step would move the drives faster than allowed, and
-        blurred the camera's image enough to lose the tag on the next frame)."""
-        safety = self.servo.safety
-        p = safety.params
-        bound = p.qdot_max * safety.rate_scale * self.period_s
-        drives = self.backlash.drives(setpoint, step.command)
-        drives = np.clip(drives, state.setpoint - bound, state.setpoint + bound)
-        return np.clip(drives, p.q_min, p.q_max)
 
     def run(
         self,
@@ -82,15 +64,8 @@ class ServoTick:
         problem = wd.camera.update(frame_age_s)
         if problem is not None or frame is None:
             return ServoOutcome(None, pause=problem or "no camera frame")
-        # the servo works in cable positions: the drives lead them by half the play
-        setpoint = self.backlash.cables(state.setpoint)
         step = self.servo.step(
-            frame.image,
-            self.backlash.cables(state.q),
-            setpoint,
-            goal_px,
-            self.period_s,
-            goal_ahead_px,
+            frame.image, state.q, state.setpoint, goal_px, self.period_s, goal_ahead_px
         )
         if step.centre_px is None:  # hold while the target is out of sight
             return ServoOutcome(step, stop=True, pause=wd.target_lost.update(False))
@@ -99,9 +74,7 @@ class ServoTick:
         problem = wd.solver.update(str(step.status), asked)
         if wd.solver.bad(str(step.status), asked):
             return ServoOutcome(step, pause=problem)  # nothing is sent
-        send = CommandRecord(
-            "servo", step.requested, self._drives(state, setpoint, step), step.reasons
-        )
+        send = CommandRecord("servo", step.requested, step.command, step.reasons)
         short = not step.error_px < self.servo.scenario.capture_px  # "done" tolerance
         # held at the wall: by the fixture's cut, or by the controller's own wall constraint
         held = WALL_STOP in step.reasons or "wall" in step.active
