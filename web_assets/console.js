@@ -118,8 +118,13 @@ function setIfChanged(el, prop, value) {
 // the inner endoscope tip's clearance to the ventricle walls (scenarios with the phantom)
 function wallText(wall) {
   if (!wall) return "- (no anatomy)";
-  const tip = wall[0];
-  return tip < 0 ? `IN TISSUE (${(-tip).toFixed(1)} mm)` : `${tip.toFixed(1)} mm (tip)`;
+  const [tip, body] = wall;
+  // the body's clearance is shown, not enforced: the sheath passes the foramen of Monro and
+  // lies on its access tract with tenths of a millimetre to spare by design (docs/console.md)
+  const bodyText =
+    body < -0.05 ? `body ${body.toFixed(1)} mm (in tissue)` : `body ${Math.max(body, 0).toFixed(1)} mm`;
+  const tipText = tip < 0 ? `IN TISSUE (${(-tip).toFixed(1)} mm)` : `${tip.toFixed(1)} mm (tip)`;
+  return `${tipText}, ${bodyText}`;
 }
 
 // red at the wall (the fixture stops motion toward it), amber while it slows it
