@@ -14,8 +14,9 @@ from app.console.messages import parse_command
 from robot.params import load
 from servo.scenarios.schema import load_scenario
 
-# a wait for what the page makes happen (its input reaching the loop, its drawing): bounded
-# like any Playwright action (PAGE_TIMEOUT_MS), since a starved page is slow, not wrong
+# a wait for what the page makes happen (its input reaching the loop, its drawing), or for
+# the console to be ready (its tag overlay's first search): bounded like any Playwright
+# action (PAGE_TIMEOUT_MS), since a starved machine is slow, not wrong
 PAGE_WAIT_S = PAGE_TIMEOUT_MS / 1000
 
 
@@ -84,7 +85,7 @@ def test_click_on_a_tag_servos_it_then_estop_latches(console_url, page) -> None:
     url, loop = console_url
     page.goto(url)
     _has_control(page)
-    assert wait_for(lambda: len(_telemetry(loop).get("detections", [])) == 6, 10)
+    assert wait_for(lambda: len(_telemetry(loop).get("detections", [])) == 6, PAGE_WAIT_S)
     tag = _telemetry(loop)["detections"][0]
     box = page.locator("#cam-inner").bounding_box()
     scale = box["width"] / 710
@@ -172,7 +173,7 @@ def test_replay_seek_changes_the_image_and_the_3d_pose(page, tmp_path) -> None:
     scene.replay_source = replays.active_replay
     try:
         with serving(loop, recording=recording, replays=replays) as url:
-            assert wait_for(lambda: len(_telemetry(loop).get("detections", [])) == 6, 10)
+            assert wait_for(lambda: len(_telemetry(loop).get("detections", [])) == 6, PAGE_WAIT_S)
             recording.start("replay test")
             tag = _telemetry(loop)["detections"][0]
             loop.submit(

@@ -20,7 +20,6 @@ from app.console.realtime import (
     freeze_startup_heap,
     prioritise_every_thread,
     report_if_stopping_takes,
-    single_threaded_native_libraries,
 )
 from app.console.sessions_api import Recording
 from app.console.supervisor import READY
@@ -42,7 +41,6 @@ def run_controller(args: argparse.Namespace) -> int:
     params = load(args.params)
     scenario = load_scenario(args.scenario)
     config = load_console_config(args.console_config)
-    single_threaded_native_libraries()
     specs = cameras(args.camera)
     console = build_console(params, scenario, specs, args.seed, args.robot, config)
     loop = console.loop

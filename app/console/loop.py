@@ -32,6 +32,7 @@ from app.console.realtime import (
     prioritise_this_process,
     prioritise_this_thread,
     shorten_gil_switch,
+    single_threaded_native_libraries,
 )
 from app.console.snapshot import BodyFrames, Recorder, Snapshot
 from app.console.state import LoopState
@@ -170,6 +171,7 @@ class ControlLoop:
         # the loop shares the interpreter with other threads (the link, the recorder): a
         # shorter GIL switch interval lets it take the GIL back within a fraction of its period
         shorten_gil_switch()
+        single_threaded_native_libraries()  # no normal-priority pool a loop thread waits on
         self.overlay.start()
         self.exposure.start(self.config.loop.realtime_priority, self.config.loop.fallback_nice)
         self._thread = threading.Thread(target=self._run, name="control-loop", daemon=True)
