@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import numpy as np
 import pytest
@@ -20,10 +22,24 @@ from servo.scenarios.schema import load_scenario
 PAGE_WAIT_S = PAGE_TIMEOUT_MS / 1000
 
 
+@contextmanager
+def _serving(loop, **options) -> Iterator[str]:
+    """``serving``, and on the way out the pages' connects and WebSocket closes (with their
+    codes) from the audit trail: pytest shows them when a test fails, so a page that lost
+    its lease says how its connection ended."""
+    try:
+        with serving(loop, **options) as url:
+            yield url
+    finally:
+        for e in loop.audit.entries():
+            if "connected" in e.text or "WebSocket closed" in e.text:
+                print(f"audit {e.t:.1f} s {e.client}: {e.text}")
+
+
 @pytest.fixture()
 def console_url():
     console = build_console(load(), load_scenario("static"))
-    with serving(console.loop) as url:
+    with _serving(console.loop) as url:
         yield url, console.loop
 
 
@@ -172,7 +188,7 @@ def test_replay_seek_changes_the_image_and_the_3d_pose(page, tmp_path) -> None:
     scene = Scene3D(LocalLink(loop), params, console.world, loop.config.scene, port=free_port())
     scene.replay_source = replays.active_replay
     try:
-        with serving(loop, recording=recording, replays=replays) as url:
+        with _serving(loop, recording=recording, replays=replays) as url:
             assert wait_for(lambda: len(_telemetry(loop).get("detections", [])) == 6, PAGE_WAIT_S)
             recording.start("replay test")
             tag = _telemetry(loop)["detections"][0]
@@ -236,7 +252,7 @@ def test_the_scene_is_embedded_under_the_other_loopback_name(page) -> None:
 
     console = build_console(load(), load_scenario("static"))
     port = 9  # nothing listens there: only the iframe's address is checked
-    with serving(console.loop, scene=SceneUpstream(port, "key")) as url:
+    with _serving(console.loop, scene=SceneUpstream(port, "key")) as url:
         page.goto(url)
         page.wait_for_function("document.getElementById('scene').src !== ''")
         token, backend = url.split("token=")[1], url.split("/?")[0]
@@ -334,7 +350,7 @@ def test_insertion_into_the_wall_is_stopped_and_the_page_says_so(page) -> None:
     wall turns red with the fixture's reason, and the robot stays out of the tissue; the
     header's "Retract to safe" backs it out until the tip is clear of the margin again."""
     console = build_console(load(), load_scenario("biopsy"))
-    with serving(console.loop) as url:
+    with _serving(console.loop) as url:
         page.goto(url)
         _has_control(page)
         page.keyboard.down("Shift")

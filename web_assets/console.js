@@ -27,7 +27,11 @@ function connect() {
     state.received = 0;
     send({ type: "frames_ack", received: 0 });  // flow control: a few frames in flight, no queue
   };
-  ws.onclose = () => { $("conn").textContent = "disconnected: retrying"; setTimeout(connect, 1000); };
+  ws.onclose = (ev) => {  // the close code says who ended it (1006: the link dropped)
+    $("conn").textContent = `disconnected (code ${ev.code}${ev.reason ? `: ${ev.reason}` : ""}): retrying`;
+    console.warn(`console WebSocket closed: code ${ev.code} ${ev.reason}`);
+    setTimeout(connect, 1000);
+  };
   ws.onmessage = async (ev) => {
     if (typeof ev.data === "string") {
       const msg = JSON.parse(ev.data);

@@ -266,10 +266,12 @@ def create_app(
         client = dispatcher.connect()
         wake = wakeups.add()
         sender = asyncio.create_task(send_stream(socket, link, dispatcher, client, wake))
+        closed = "the connection dropped"
         try:
             while True:
                 message = await socket.receive()
                 if message["type"] == "websocket.disconnect":
+                    closed = close_words(message.get("code"), message.get("reason"))
                     break
                 text = message.get("text")
                 if text is None:  # a binary frame: this API speaks JSON text only
@@ -284,11 +286,21 @@ def create_app(
                     wake.set()
                 else:
                     await socket.send_text(json.dumps(finite(reply)))
-        except (WebSocketDisconnect, RuntimeError):
+        except WebSocketDisconnect as err:
+            closed = close_words(err.code, err.reason)
+        except RuntimeError:
             pass
         finally:
             sender.cancel()
             wakeups.remove(wake)
+            # who went away and how (1000/1001: the page closed; 1006: no close frame; 1011:
+            # the keepalive ping went unanswered): why a page lost its lease, in the trail
+            link.audit("info", f"{client.id}: WebSocket closed, {closed}", client.id)
             dispatcher.disconnect(client)
 
     return app
+
+
+def close_words(code: int | None, reason: str | None) -> str:
+    """A WebSocket's close code and reason in one line of the audit trail."""
+    return f"code {code}" + (f" ({reason})" if reason else "")
