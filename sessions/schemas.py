@@ -202,8 +202,9 @@ class TelemetryMsg(_Model):
     image_age_ms: float | None  # the inner frame's age when the tick used it
     detections: list[Detection]  # tags in the inner image (the servo's, or the overlay's)
     aux: AuxMsg
-    # clearance to the ventricle walls, [tip, whole body] [mm] (None: no anatomy, or a
-    # session recorded before it was measured)
+    # clearance to the ventricle walls, [tip, whole body, the endoscope's exposed segment,
+    # the sheath] [mm] (None: no anatomy, or a session recorded before it was measured;
+    # sessions recorded before the segments were measured have [tip, whole body])
     wall_mm: Vec | None = None
 
 

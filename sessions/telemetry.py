@@ -15,6 +15,13 @@ from servo.visual_servo import ServoStep
 from sessions.schemas import TelemetryMsg
 
 
+def wall_mm(clearance: ClearanceReading) -> list[float]:
+    """The telemetry's clearances [mm]: [tip, whole body, the endoscope's exposed segment,
+    the sheath] (the first two in this order since sessions were first recorded)."""
+    c = clearance
+    return [c.tip_m / MM, c.body_m / MM, c.segment_m / MM, c.sheath_m / MM]
+
+
 def tick_telemetry(
     *,
     t: float,
@@ -57,7 +64,7 @@ def tick_telemetry(
         loop_hz=loop_hz,
         missed=missed,
         image_age_ms=image_age_ms,
-        wall_mm=None if clearance is None else [clearance.tip_m / MM, clearance.body_m / MM],
+        wall_mm=None if clearance is None else wall_mm(clearance),
         detections=dets if dets is not None else detection_dicts(detections),  # type: ignore[arg-type]
         aux={
             "illumination": aux.illumination,

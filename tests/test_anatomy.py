@@ -126,11 +126,54 @@ def test_no_anatomy_no_fixture(params: RobotParams) -> None:
     assert loop.safety.wall is None
 
 
-def test_the_tip_turns_amber_where_it_is_slowed_and_red_at_the_margin() -> None:
-    from app.console.scene3d import AT_WALL, CLEAR, NEAR_WALL, proximity_colour
+def test_each_part_turns_yellow_where_it_is_slowed_and_red_at_the_margin() -> None:
+    """The scene's proximity colours: the tip housing and the endoscope's exposed segment by
+    their own clearances (yellow inside the slowing band, red within 0.05 mm of the margin),
+    the sheath red only in tissue (it lies on its tract by design); a session recorded
+    before the segments were measured ([tip, body]) colours the tip alone."""
+    from app.console.proximity import AT_WALL, NEAR_WALL, ROBOT_COLOURS, robot_colours
 
-    shown = [proximity_colour(d, 2.0, 3.0) for d in (4.0, 3.0, 2.5, 2.04, 2.0, -1.0)]
-    assert shown == [CLEAR, CLEAR, NEAR_WALL, AT_WALL, AT_WALL, AT_WALL]
+    white, orange, blue = (ROBOT_COLOURS[b] for b in ("tip_housing", "endoscope", "sheath"))
+    tips = [
+        robot_colours([d, 0.0, 9.0, 0.0], 2.0, 3.0)["tip_housing"] for d in (4, 3, 2.5, 2.04, 2, -1)
+    ]
+    assert tips == [white, white, NEAR_WALL, AT_WALL, AT_WALL, AT_WALL]
+    shown = robot_colours([4.0, -0.3, 2.5, -0.3], 2.0, 3.0)
+    assert shown == {"tip_housing": white, "endoscope": NEAR_WALL, "sheath": AT_WALL}
+    shown = robot_colours([4.0, 0.0, 1.0, -0.04], 2.0, 3.0)
+    assert shown == {"tip_housing": white, "endoscope": AT_WALL, "sheath": blue}
+    old = robot_colours([2.5, -3.0], 2.0, 3.0)
+    assert old == {"tip_housing": NEAR_WALL, "endoscope": orange, "sheath": blue}
+    assert robot_colours(None, 2.0, 3.0) == {
+        "tip_housing": white,
+        "endoscope": orange,
+        "sheath": blue,
+    }
+
+
+def test_the_segment_reading_follows_the_endoscope_and_the_sheath_its_tract(
+    params: RobotParams,
+) -> None:
+    """At the biopsy start the endoscope's exposed segment is as clear as the tip and the
+    sheath on its tract's wall; bending the endoscope toward a wall brings the segment's
+    reading down with the tip's, never above it (the tip housing is part of the segment),
+    and the telemetry carries [tip, body, segment, sheath]."""
+    from servo.scenarios.runner import start_q
+    from servo.scenarios.world import robot_clearance
+    from sessions.telemetry import wall_mm
+
+    scenario = load_scenario("biopsy")
+    clearance = robot_clearance(scenario, params)
+    q0 = start_q(scenario, params)
+    start = clearance.at(q0)
+    assert start.segment_m > 3.0 * MM and abs(start.sheath_m) < 0.5 * MM
+    assert start.body_m == min(start.segment_m, start.sheath_m)
+    assert wall_mm(start) == [
+        r / MM for r in (start.tip_m, start.body_m, start.segment_m, start.sheath_m)
+    ]
+    bent = clearance.at(q0 + np.r_[np.zeros(6), 2.0e-3, 0.0])  # an inner cable pulled 2 mm
+    assert bent.segment_m < start.segment_m - 0.2 * MM and bent.segment_m <= bent.tip_m
+    assert abs(bent.sheath_m - start.sheath_m) < 1e-9  # the sheath did not move
 
 
 def _biopsy_loop(params: RobotParams, overrides: str | None = None, tmp_path=None):

@@ -238,6 +238,43 @@ def test_a_page_that_acks_frames_has_at_most_the_window_in_flight(console) -> No
     assert not any("frames_ack" in k for k in kinds)  # not a command: not in the audit trail
 
 
+def test_a_page_that_acks_telemetry_skips_to_the_newest(console) -> None:
+    """A page that acks telemetry (a starved browser reading slowly) has at most the window
+    of it in flight: eight ticks it has not acked give it two messages, not eight queued
+    ones, and its ack brings the newest tick's, not the next of the skipped ones."""
+    from app.console.dispatch import TELEMETRY_WINDOW
+
+    client = TestClient(local_app(console.loop, "secret"))
+    with client.websocket_connect("/ws?token=secret") as ws:
+
+        def telemetry_until_reply() -> list[float]:
+            """The times of the telemetry received until a marker's reply."""
+            ws.send_text('{"type": "no such message"}')  # answered with an error: a marker
+            got = []
+            while True:
+                msg = ws.receive()
+                if msg.get("text"):
+                    body = json.loads(msg["text"])
+                    if body.get("type") == "error":
+                        return got
+                    if body.get("type") == "telemetry":
+                        got.append(body.get("t"))  # none before the first tick
+
+        ws.send_text('{"type": "frames_ack", "received": 0, "telemetry": 0}')
+        telemetry_until_reply()
+        _tick(console.loop, 8)
+        time.sleep(0.3)  # a sender that broke the window would have sent more by now
+        first = telemetry_until_reply()
+        assert len(first) <= TELEMETRY_WINDOW, first
+        _tick(console.loop, 8)
+        time.sleep(0.3)
+        assert telemetry_until_reply() == []  # nothing acked: nothing more sent
+        ws.send_text(json.dumps({"type": "frames_ack", "received": 0, "telemetry": len(first)}))
+        time.sleep(0.3)
+        second = telemetry_until_reply()
+        assert second and second[0] == pytest.approx(console.loop.snapshot().telemetry["t"])
+
+
 def test_the_loop_thread_asks_for_real_time_scheduling(params: RobotParams) -> None:
     console = build_console(params, load_scenario("static"))  # its thread: the real clock
     console.loop.start()

@@ -4,7 +4,7 @@
 
 // fresh: decoded frames not yet shown; overlayDirty: the inner overlay needs redrawing
 const state = { tel: null, fresh: {}, cfg: null, ws: null, deadmanButton: false, keys: new Set(),
-                drawing: null, overlayDirty: false, statusDrawn: 0, received: 0 };
+                drawing: null, overlayDirty: false, statusDrawn: 0, received: 0, telemetryHandled: 0 };
 const STATUS_PERIOD_MS = 100;  // the status table and plot: 10 Hz is as fast as anyone reads
 const $ = (id) => document.getElementById(id);
 // text from the server (event texts quote what clients sent) is never markup
@@ -24,8 +24,9 @@ function connect() {
   ws.binaryType = "arraybuffer";
   ws.onopen = () => {
     $("conn").textContent = "connected";
-    state.received = 0;
-    send({ type: "frames_ack", received: 0 });  // flow control: a few frames in flight, no queue
+    state.received = 0; state.telemetryHandled = 0;
+    // flow control: a few frames and telemetry messages in flight, no queue behind them
+    send({ type: "frames_ack", received: 0, telemetry: 0 });
   };
   ws.onclose = (ev) => {  // the close code says who ended it (1006: the link dropped)
     $("conn").textContent = `disconnected (code ${ev.code}${ev.reason ? `: ${ev.reason}` : ""}): retrying`;
@@ -36,7 +37,8 @@ function connect() {
     if (typeof ev.data === "string") {
       const msg = JSON.parse(ev.data);
       if (msg.type === "telemetry") {
-        state.tel = msg; state.overlayDirty = true; onTelemetry(msg); renderLease(msg.lease);
+        try { state.tel = msg; state.overlayDirty = true; onTelemetry(msg); renderLease(msg.lease); }
+        finally { send({ type: "frames_ack", received: state.received, telemetry: ++state.telemetryHandled }); }
       }
       else if (msg.type === "error") {
         addEvent(`error: ${msg.error}`);
@@ -63,7 +65,7 @@ function connect() {
     try {
       bitmap = await createImageBitmap(new Blob([bytes.subarray(9)], { type: "image/jpeg" }));
     } finally {  // decoded (or not decodable): the server may send the next one
-      send({ type: "frames_ack", received: ++state.received });
+      send({ type: "frames_ack", received: ++state.received, telemetry: state.telemetryHandled });
     }
     if (state.fresh[cam]) state.fresh[cam].close();  // decoded but never shown: superseded
     state.fresh[cam] = bitmap;
@@ -119,22 +121,29 @@ function setIfChanged(el, prop, value) {
   el[prop] = value;
 }
 
-// the inner endoscope tip's clearance to the ventricle walls (scenarios with the phantom)
+// clearances to the ventricle walls [mm]: [tip, whole body, the endoscope's exposed segment,
+// the sheath] (a session recorded before the segments were measured: [tip, body])
+const IN_TISSUE_MM = 0.05;  // as the scene's (app/console/proximity.py)
 function wallText(wall) {
   if (!wall) return "- (no anatomy)";
-  const [tip, body] = wall;
-  // the body's clearance is shown, not enforced: the sheath passes the foramen of Monro and
-  // lies on its access tract with tenths of a millimetre to spare by design (docs/console.md)
-  const bodyText =
-    body < -0.05 ? `body ${body.toFixed(1)} mm (in tissue)` : `body ${Math.max(body, 0).toFixed(1)} mm`;
+  const [tip, body, segment, sheath] = wall;
   const tipText = tip < 0 ? `IN TISSUE (${(-tip).toFixed(1)} mm)` : `${tip.toFixed(1)} mm (tip)`;
-  return `${tipText}, ${bodyText}`;
+  const depth = (v) => `${(-v).toFixed(1)} mm IN TISSUE`;
+  if (sheath === undefined) return `${tipText}, body ${body < -IN_TISSUE_MM ? depth(body) : `${Math.max(body, 0).toFixed(1)} mm`}`;
+  // the sheath's clearance is not a distance to watch: it lies on its access tract and passes
+  // the foramen's rim with tenths of a millimetre to spare by design (docs/console.md)
+  const segmentText = segment < 0 ? `segment ${depth(segment)}` : `segment ${segment.toFixed(1)} mm`;
+  const sheathText = sheath < -IN_TISSUE_MM ? `sheath ${depth(sheath)}` : "sheath in the fluid";
+  return `${tipText}, ${segmentText}, ${sheathText}`;
 }
 
-// red at the wall (the fixture stops motion toward it), amber while it slows it
+// red at the wall (the fixture stops motion toward it) or any part in tissue, amber while
+// the fixture slows motion toward it
 function wallClass(t) {
   const active = t.active || [];
-  if ((t.wall_mm && t.wall_mm[0] < 0) || active.includes("tip at the ventricle wall")) return "alarm";
+  const wall = t.wall_mm || [];
+  const inTissue = wall[0] < 0 || wall[2] < 0 || wall[3] < -IN_TISSUE_MM;
+  if (inTissue || active.includes("tip at the ventricle wall")) return "alarm";
   return active.includes("slowed near the ventricle wall") ? "warn" : "";
 }
 

@@ -37,6 +37,7 @@ from sessions.replay import Replay
 
 OUTBOX_MAX = 32
 FRAME_WINDOW = 2  # camera frames in flight to a page that acks them
+TELEMETRY_WINDOW = 2  # telemetry messages in flight to a page that acks them
 REST_CLIENTS_MAX = 16  # REST caller ids kept (each is a lease identity)
 
 
@@ -51,6 +52,8 @@ class Client:
     frames_sent: int = 0
     frames_acked: int | None = None  # None: the client does no flow control
     last_frame_t: dict[str, float] = field(default_factory=dict)  # camera -> monotonic [s]
+    telemetry_sent: int = 0
+    telemetry_acked: int | None = None  # None: the client does no flow control of it
 
     @property
     def rate_key(self) -> str:
@@ -59,6 +62,14 @@ class Client:
 
     def may_send_frame(self) -> bool:
         return self.frames_acked is None or self.frames_sent - self.frames_acked < FRAME_WINDOW
+
+    def may_send_telemetry(self) -> bool:
+        """A page that acks telemetry gets the newest once it has handled all but a few: one
+        that falls behind (a starved browser) skips to the present instead of reading
+        seconds-old telemetry, and its WebSocket's keepalive pings are not queued behind
+        it (a ping unanswered for 20 s closes the page's connection)."""
+        acked = self.telemetry_acked
+        return acked is None or self.telemetry_sent - acked < TELEMETRY_WINDOW
 
     def frame_due(self, camera: str, now: float, min_period_s: float) -> bool:
         """At most one frame of ``camera`` per ``min_period_s`` (0: every frame)."""
@@ -135,6 +146,8 @@ class Dispatcher:
             return error_reply("invalid", None, str(err))
         if isinstance(msg, FramesAck):  # flow control, not a command: no audit, no reply
             client.frames_acked = min(int(msg.received), client.frames_sent)
+            if msg.telemetry is not None:
+                client.telemetry_acked = min(int(msg.telemetry), client.telemetry_sent)
             return None
         if not isinstance(msg, EStop) and not self.limiter.allow(client.rate_key):
             self.refusals.audit(self.link.audit, client.id, "rate", f"{msg.type}: rate limit")

@@ -46,6 +46,11 @@ CHROMIUM_ARGS = [
 # two CPU-bound processes needs (one click measured 30+ s there, a scene frame a minute)
 PAGE_TIMEOUT_MS = 180_000
 
+# how long a console process may take to come up before it counts as failed to start: a
+# readiness bound, not a timing check (serve imports, builds the scenario and starts two
+# processes: seconds idle, over a minute measured on a machine with four busy processes)
+STARTUP_TIMEOUT_S = 180.0
+
 
 def chromium_path() -> str:
     return shutil.which("chromium") or "/usr/bin/chromium"
@@ -98,7 +103,7 @@ def serve_process(*extra: str) -> Iterator[tuple[subprocess.Popen, str]]:
     # all of serve's output, read as it comes (a pipe nobody reads fills and blocks serve):
     # ``proc.printed`` is the text up to its URL line, ``proc.output`` the list of every line
     output: list[str] = []
-    url_printed = threading.Event()
+    url_printed = threading.Event()  # also set when serve's output ends: it exited
 
     def read_everything() -> None:
         assert proc.stdout is not None
@@ -106,11 +111,12 @@ def serve_process(*extra: str) -> Iterator[tuple[subprocess.Popen, str]]:
             output.append(line)
             if url in line:
                 url_printed.set()
+        url_printed.set()
 
     threading.Thread(target=read_everything, daemon=True).start()
     try:
-        url_printed.wait(60)  # serve prints its URL once the web process answers
-        up = url_printed.is_set() and _answers(api_url(url, "config"))
+        url_printed.wait(STARTUP_TIMEOUT_S)  # serve prints its URL once the web process answers
+        up = any(url in line for line in output) and _answers(api_url(url, "config"))
         if not up or proc.poll() is not None:
             raise RuntimeError(f"the console did not come up: {''.join(output)}")
         proc.printed = "".join(output)  # type: ignore[attr-defined]
@@ -161,7 +167,8 @@ def start_web_process(ipc_dir: Path, port: int, token: str, *extra: str) -> subp
         *extra,
     )
     url = f"http://127.0.0.1:{port}/?token={token}"
-    if not wait_for(lambda: _answers(api_url(url, "config")) or proc.poll() is not None, 60, 0.1):
+    answers = lambda: _answers(api_url(url, "config")) or proc.poll() is not None  # noqa: E731
+    if not wait_for(answers, STARTUP_TIMEOUT_S, 0.1) or proc.poll() is not None:
         stop_process(proc)
         raise RuntimeError("the web process did not come up")
     return proc

@@ -208,14 +208,20 @@ class SceneImages(_Msg):
     on: bool
 
 
+Count = Annotated[float, Field(ge=0, le=2**53, allow_inf_nan=False)]
+
+
 class FramesAck(_Msg):
-    """Flow control of the camera stream: how many binary frames this page has decoded so far.
-    A page that acks gets at most a few frames in flight (a slow page skips frames instead of
-    queueing them); one that never acks gets every frame. Not a command: not audited."""
+    """Flow control of the streams: how many binary frames this page has decoded so far, and
+    (optional) how many telemetry messages it has handled. A page that acks gets at most a
+    few of each in flight (a slow page skips to the newest instead of queueing them behind
+    the ones it has not read); one that never acks gets every one. Not a command: not
+    audited."""
 
     type: Literal["frames_ack"]
-    # a count, as a JSON number (JSON Schema's integers include 3.0; it is truncated)
-    received: Annotated[float, Field(ge=0, le=2**53, allow_inf_nan=False)]
+    # counts, as JSON numbers (JSON Schema's integers include 3.0; they are truncated)
+    received: Count
+    telemetry: Count | None = None
 
 
 SessionMessage = RecordStart | RecordStop | RecordNote | ReplayOpen | ReplayControl | ReplayClose

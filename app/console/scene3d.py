@@ -21,6 +21,7 @@ import viser.transforms as vtf
 from app.console.access import check_port_free
 from app.console.config import SceneConfig
 from app.console.link import ControllerLink
+from app.console.proximity import ROBOT_COLOURS, robot_colours
 from app.console.scene_views import FRUSTUM_SCALE_M, OVERVIEW, ViewPresets
 from app.console.viser_proxy import admit_only_the_proxy, make_scene_key
 from robot import kinematics as K
@@ -41,27 +42,6 @@ PHANTOM_COLOURS = {
     "pineal_region": ((200, 90, 230), 0.45),  # the biopsy target: violet, unlike the robot
     "burr_hole": ((200, 200, 200), 0.5),
 }
-
-
-# opaque and saturated, one colour per segment, none like the phantom's or the background
-ROBOT_COLOURS = {
-    "rigid_tube": (200, 205, 215),
-    "sheath": (0, 170, 255),  # the outer, proximal bending segment
-    "endoscope": (255, 170, 0),  # the inner, distal segment
-    "tip_housing": (245, 245, 245),  # its proximity colour when near a wall: below
-    "inner_camera": (30, 30, 30),
-    "sheath_camera": (30, 30, 30),
-}
-
-
-CLEAR, NEAR_WALL, AT_WALL = ROBOT_COLOURS["tip_housing"], (255, 190, 0), (255, 40, 40)
-
-
-def proximity_colour(tip_mm: float, margin_mm: float, slow_mm: float) -> tuple[int, int, int]:
-    """The tip housing's colour by its clearance to the ventricle wall: white when clear,
-    amber where the fixture slows motion toward the wall, red at the margin, where it stops
-    (within 0.05 mm of it: a step is cut where it meets the margin, from just above)."""
-    return CLEAR if tip_mm >= slow_mm else NEAR_WALL if tip_mm > margin_mm + 0.05 else AT_WALL
 
 
 def _wxyz(rot: np.ndarray) -> np.ndarray:
@@ -96,9 +76,9 @@ class Scene3D:
         self.replay_source: Callable[[], Replay | None] = lambda: None
         self.shown_q: np.ndarray | None = None  # the actuators the robot mesh shows
         self.images_on: Callable[[], bool] = lambda: True  # camera images on the frustums
-        # (margin, slowing) [mm] of the wall fixture: the tip's proximity colour (None: none)
+        # (margin, slowing) [mm] of the wall fixture: the proximity colours (None: none)
         self.wall_bounds_mm: tuple[float, float] | None = None
-        self._tip_colour = CLEAR
+        self._shown_colours = robot_colours(None, 0.0, 0.0)
         self._stop = threading.Event()
         self._sent: dict[str, np.ndarray] = {}  # per body: the bone poses last sent
         self._build()
@@ -246,12 +226,12 @@ class Scene3D:
                     fr.image = img[..., ::-1]
 
     def _show_proximity(self, wall_mm: list[float] | None) -> None:
-        colour = CLEAR
-        if wall_mm is not None and self.wall_bounds_mm is not None:
-            colour = proximity_colour(wall_mm[0], *self.wall_bounds_mm)
-        if colour != self._tip_colour:  # sent only on a change
-            self.bones["tip_housing"][0].color = colour
-            self._tip_colour = colour
+        bounds = self.wall_bounds_mm
+        colours = robot_colours(None if bounds is None else wall_mm, *(bounds or (0.0, 0.0)))
+        for body, colour in colours.items():
+            if colour != self._shown_colours[body]:  # sent only on a change
+                self.bones[body][0].color = colour
+                self._shown_colours[body] = colour
 
     def _moved(self, body: str, quats: np.ndarray, positions: np.ndarray) -> np.ndarray:
         """Indices of the bones of ``body`` that moved since they were last sent (all bones

@@ -4,7 +4,8 @@ Each page's sender sleeps until something is new: the loop published a snapshot 
 calls ``Wakeups.from_loop_thread``, which only schedules a wake-up on the event loop and never
 waits), the page acked a frame, or a replay's clock moved (polled). A page that acks frames
 (``frames_ack``) has at most ``FRAME_WINDOW`` of them in flight and skips to the newest when it
-is slow; a slow page never slows the loop.
+is slow, and likewise ``TELEMETRY_WINDOW`` telemetry messages when it acks those too; a slow
+page never slows the loop.
 
 Binary frame: one byte for the camera (0 inner, 1 sheath), the capture time (float64,
 little-endian, Unix seconds), the JPEG.
@@ -87,8 +88,9 @@ async def send_stream(
                     client.frames_sent += 1
                     client.last_frame_t[name] = now
                     await socket.send_bytes(snap.frame_message(name))
-            if snap.seq != seq:
+            if snap.seq != seq and client.may_send_telemetry():  # the newest, when due
                 seq = snap.seq
+                client.telemetry_sent += 1
                 lease = json.dumps(dispatcher.lease_status(client))
                 await socket.send_text(f'{snap.telemetry_json()[:-1]}, "lease": {lease}}}')
             wake.clear()

@@ -27,8 +27,9 @@ async def _page_like(
         async with websockets.connect(ws_url, origin=origin, max_size=2**22) as ws:
             if latency is not None:
                 await ws.send(json.dumps({"type": "lease_claim"}))
-            await ws.send(json.dumps({"type": "frames_ack", "received": 0}))
-            frames = 0
+            # flow control as the page does it: frames and telemetry acked as they are handled
+            await ws.send(json.dumps({"type": "frames_ack", "received": 0, "telemetry": 0}))
+            frames = telemetry = 0
             while (left := until - time.monotonic()) > 0:
                 try:
                     msg = await asyncio.wait_for(ws.recv(), min(left, 5.0))
@@ -38,9 +39,11 @@ async def _page_like(
                     if latency is not None:  # byte 0: the camera; 1-8: the capture time
                         latency.append(time.time() - struct.unpack("<d", msg[1:9])[0])
                     frames += 1
-                    await ws.send(json.dumps({"type": "frames_ack", "received": frames}))
                 else:
                     counts[1] += 1
+                    telemetry += '"type": "telemetry"' in msg[:40]
+                acked = {"type": "frames_ack", "received": frames, "telemetry": telemetry}
+                await ws.send(json.dumps(acked))
             counts[0] += frames
     except (OSError, websockets.WebSocketException):
         counts[2] += 1

@@ -17,7 +17,7 @@ side. A point outside all of them is in tissue, at minus its distance to the nea
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -115,8 +115,17 @@ class ClearanceReading:
     """Clearances [m] from the robot's surface to the nearest wall (negative: in tissue)."""
 
     tip_m: float  # the inner endoscope's tip (the camera end)
-    body_m: float  # every ring of the bending segments and the tip, the smallest
-    tip_point: np.ndarray = field(default_factory=lambda: np.zeros(3))  # the tip, base [m]
+    tip_point: np.ndarray  # the tip, base frame [m]
+    # the inner endoscope's exposed segment (from the sheath's tip) and its tip housing, the
+    # smallest: the part that moves freely in the fluid
+    segment_m: float
+    # the sheath's bending section, the smallest: near zero by design, as it lies on its
+    # access tract and passes the foramen's rim with tenths of a millimetre to spare
+    sheath_m: float
+
+    @property
+    def body_m(self) -> float:  # every ring of the bending segments and the tip
+        return min(self.segment_m, self.sheath_m)
 
     @property
     def smallest_m(self) -> float:
@@ -153,4 +162,10 @@ class RobotClearance:
         points = np.vstack([frames[b][:, :3, 3] for b, _ in self._bodies])
         radii = np.concatenate([np.full(len(frames[b]), r) for b, r in self._bodies])
         d = self.walls.distance(points) - radii
-        return ClearanceReading(float(d[-1]), float(d.min()), points[-1].copy())
+        n_sheath = len(frames["sheath"])  # then the endoscope's rings and the tip housing's
+        return ClearanceReading(
+            tip_m=float(d[-1]),
+            tip_point=points[-1].copy(),
+            segment_m=float(d[n_sheath:].min()),
+            sheath_m=float(d[:n_sheath].min()),
+        )
