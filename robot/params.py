@@ -62,6 +62,7 @@ class _SegmentFile(_Section):
     notch_units: Annotated[int, Field(ge=2, le=64, strict=True)]
     cable_stroke_mm: _num(0.01, 50)
     cable_speed_mm_s: _num(0.01, 100)
+    play_compensation_mm: _num(0, 5)
 
     @model_validator(mode="after")
     def _cables_inside(self) -> _SegmentFile:
@@ -123,6 +124,7 @@ class SegmentParams:
     notch_units: int
     cable_stroke: float  # |l| limit [m]
     cable_speed: float  # [m/s]
+    play_compensation: float  # the cables' play the drives invert (robot/transmission.py) [m]
 
 
 @dataclass(frozen=True)
@@ -203,6 +205,7 @@ def from_dict(data: dict[str, Any], source: str = "<dict>") -> RobotParams:
             notch_units=s.notch_units,
             cable_stroke=s.cable_stroke_mm * MM,
             cable_speed=s.cable_speed_mm_s * MM,
+            play_compensation=s.play_compensation_mm * MM,
         ),
         sheath_length=s.bending_length_mm * MM,
         sheath_max_bend=s.max_bend_deg * DEG,
@@ -213,6 +216,7 @@ def from_dict(data: dict[str, Any], source: str = "<dict>") -> RobotParams:
             notch_units=e.notch_units,
             cable_stroke=e.cable_stroke_mm * MM,
             cable_speed=e.cable_speed_mm_s * MM,
+            play_compensation=e.play_compensation_mm * MM,
         ),
         extension_range=(e.extension_min_mm * MM, e.extension_max_mm * MM),
         extension_speed=e.extension_speed_mm_s * MM,

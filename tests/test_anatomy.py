@@ -46,7 +46,7 @@ def test_the_union_is_never_farther_than_the_truth() -> None:
 
 def _tip_in_cavities(loop) -> float:
     """The plant's true tip (not the model's) against the walls [m] (negative: in tissue)."""
-    tip = loop.driver.plant.state.frames["inner_tip"][:3, 3]
+    tip = loop.simulator.plant.state.frames["inner_tip"][:3, 3]
     return float(loop.clearance.walls.distance(tip[None])[0])
 
 
@@ -289,11 +289,11 @@ def test_without_the_fixture_the_plant_keeps_the_tip_out_and_the_drives_stall(pa
     stalled drive's tracking error is what stops the robot (E-STOP, the dVRK's check)."""
     loop = _biopsy_loop(params)
     loop.safety.wall = None
-    limit = loop.driver.plant.config.contact.max_indentation_mm * MM
+    limit = loop.simulator.plant.config.contact.max_indentation_mm * MM
     deepest, brightness = 0.0, []
     for _ in range(round(10.0 / loop.dt)):
         _run(loop, 1, insertion=1.0)
-        deepest = max(deepest, loop.driver.plant.state.indentation_m)
+        deepest = max(deepest, loop.simulator.plant.state.indentation_m)
         image = cv2.imdecode(np.frombuffer(loop.snapshot().jpeg["inner"], np.uint8), 0)
         brightness.append(float(image.mean()))
     assert 0 < deepest <= limit + 1e-9

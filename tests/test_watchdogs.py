@@ -69,10 +69,19 @@ def within(bound_s: float, dt: float) -> int:
 
 
 def servo_a_tag(loop) -> None:
+    """SERVO on the first tag, converged: a fault injected next meets a robot that moves
+    slowly and sees its tag in every frame (at full speed, right after the click, a frame
+    blurred by the motion may lose it, which would change what the next tick does)."""
     paced(loop, 3)
     tag = loop.snapshot().telemetry["detections"][0]
     loop.submit(parse_command({"type": "click", "x": tag["centre"][0], "y": tag["centre"][1]}))
-    paced(loop, 3)
+    capture_px = loop.servo.scenario.capture_px
+
+    def converged() -> bool:
+        tel = loop.snapshot().telemetry
+        return tel["error_px"] is not None and tel["error_px"] < capture_px
+
+    assert ticks_until(loop, converged, round(3.0 / loop.dt)) <= round(3.0 / loop.dt)
     assert loop.mode == "SERVO"
 
 

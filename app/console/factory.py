@@ -15,6 +15,7 @@ from robot.bridge import TcpRobotDriver
 from robot.driver import RobotDriver
 from robot.params import RobotParams
 from robot.simulated_driver import SimulatedRobot
+from robot.transmission import compensated
 from servo.camera.model import default_camera
 from servo.camera.sources import OpenCVCamera, parse_source
 from servo.scenarios.runner import simulated_camera, simulated_robot
@@ -56,6 +57,8 @@ def build_console(
         driver = TcpRobotDriver(host, int(port), state_timeout_s=config.watchdogs.bridge_silence_s)
     else:
         raise ValueError(f"--robot {robot_url!r}: expected sim or tcp://HOST:PORT")
+    # the loop works in cable positions: the drives lead them by half the identified play
+    driver = compensated(driver, params, config.servo.period_s)
     world = World.build(scenario, params)
     model = default_camera()
     sources = {}
@@ -85,5 +88,6 @@ def build_console(
         on_tick=world.update,  # moving targets follow the loop's clock
         config=config,
         clock=clock,
+        simulator=robot,
     )
     return Console(loop, world, robot)

@@ -68,13 +68,19 @@ class ControlLoop:
         on_tick: Callable[[float], None] | None = None,
         config: ConsoleConfig | None = None,
         clock: Clock = time.monotonic,
+        simulator: SimulatedRobot | None = None,
     ) -> None:
         """``clock``: the loop's time (clock.py); the thread paces itself on the real clock,
-        so a ``SimClock`` goes with ticking by hand (``tick``), never with ``start``."""
+        so a ``SimClock`` goes with ticking by hand (``tick``), never with ``start``.
+        ``simulator``: the simulated robot behind ``driver`` (advanced one period a tick;
+        None: ``driver`` itself if it is one, or a real robot, whose time passes by itself)."""
         self.config = config or load_console_config()
         self.clock = clock
         self.params = params
         self.driver = driver
+        if simulator is None and isinstance(driver, SimulatedRobot):
+            simulator = driver
+        self.simulator = simulator
         self.cameras = cameras
         self.model = camera_model or default_camera()
         self.dt = self.config.servo.period_s
@@ -239,8 +245,8 @@ class ControlLoop:
         self._publish(t, state, frames, step)
         self.command_log = self.operator_log = None
         self._ticks += 1
-        if isinstance(self.driver, SimulatedRobot):  # its time passes while the loop sleeps
-            self.driver.advance(self.dt)
+        if self.simulator is not None:  # its time passes while the loop sleeps
+            self.simulator.advance(self.dt)
         at = now + self.dt if self._next_tick_at is None else self._next_tick_at
         self.exposure.schedule(at - self._t0, at, self._ticks, self.state.aux.illumination)
 

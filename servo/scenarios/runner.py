@@ -21,6 +21,7 @@ from robot import kinematics as K
 from robot.params import MM, RobotParams
 from robot.plant import EMTracker, ForcepsDisturbance, load_plant_config
 from robot.simulated_driver import SimulatedRobot
+from robot.transmission import compensated
 from servo.camera.model import CameraModel, default_camera
 from servo.camera.sources import Frame, SimulatedCamera
 from servo.config import ServoConfig, default_servo_config
@@ -114,7 +115,8 @@ def tracker_jacobian(
         return tracker.read(jc.tracker_samples)
 
     steps = np.asarray(jc.tracker_steps_mm) * MM
-    return initialise_jacobian(robot, read, wait, steps, jc.tracker_settle_s)
+    driver = compensated(robot, params, FRAME_S)  # in cable positions, as the trial's
+    return initialise_jacobian(driver, read, wait, steps, jc.tracker_settle_s)
 
 
 def simulated_camera(
@@ -183,6 +185,8 @@ class Trial:
     def run(self, duration_s: float | None = None) -> Trace:
         sc, p, dt = self.scenario, self.params, self.config.period_s
         robot = simulated_robot(sc, p, self.seed, self.q0)
+        # the servo works in cable positions, as the console's loop (app/console/factory.py)
+        driver = compensated(robot, p, dt)
         world = World.build(sc, p, self.letter)
         cam_key = f"{sc.camera}_camera"
         # headless, the bench renders grey (what the detector reads); the console renders
@@ -224,7 +228,7 @@ class Trial:
             tf = time.perf_counter()
             t = k * dt
             world.update(t + self.t_offset_s)
-            state = robot.read_state()
+            state = driver.read_state()
             frame = camera.grab(at=t)  # the newest frame that has arrived, stamped when shot
             if k < n_hold:  # before the click: the robot holds, the world goes on
                 robot.advance(dt)
@@ -244,12 +248,12 @@ class Trial:
                 self.observer(t, state, frame.image, out, goal, self.target)
             if out is not None:
                 if out.stop:
-                    robot.stop()
+                    driver.stop()
                 if out.send is not None:
-                    robot.command(out.send.commanded)
+                    driver.command(out.send.commanded)
                 if out.pause is not None:
                     trace.alarms.append((t, out.pause))
-                    robot.stop()
+                    driver.stop()
                     servoing = False
             if step is not None and step.centre_px is not None:
                 if not servo.in_output_box(step.features_px):

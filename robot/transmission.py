@@ -1,0 +1,133 @@
+"""The cables' play inverted at the driver boundary: a ``RobotDriver`` in cable positions over
+a driver in drive positions.
+
+A tendon transmission has play: on a reversal the drive moves by the play's width before the
+cable follows. The plant models it as a dead band (robot/plant/simulator.py
+``_advance_actuators``): the cable's effective position stays within half the play of its
+drive and moves only when the drive pushes it. The classic inverse leads the drive by half
+the play in the direction the cable last moved, ``drive = cable + d * play / 2`` (``d`` =
++-1), so that once the play is taken up the cable sits at its setpoint; and since the encoder
+reads the drive, the cable's position is estimated as ``measured - d * play / 2``.
+
+Everything above the driver (teleoperation, the servo, the wall fixture, the telemetry, the
+retract trail, the recorder) works in cable positions through this one wrapper, so no two
+readers disagree about where the robot is; only the drives' commands carry the lead. The
+insertion stages (actuators 0 and 4) have no cable and no play. The play compensated is the
+one identified on the device (``play_compensation_mm`` per segment, robot/params.toml), not the
+plant's true one, which the bench varies.
+
+Off as shipped (0 mm). Measured with 0.1 mm, the plant's own play (``bench --seeds 5``, MPC,
+worst seed; off -> on): CAIR's worst letter RMSE 2.53 -> 0.80 px, dynamic SD after capture
+1.56 -> 1.13 px; but the biopsy's peak under the forceps 33.1 -> 36.9 px (the floor is 35)
+and its RMS 18.2 -> 20.6 px, the markerless patch's terminal error 6.9 -> 8.9 px, and a servo
+sliding along the ventricle wall stops pausing there: it creeps on toward the target with
+its error hovering about the capture tolerance. Until the disturbance response is
+understood, the inverse is there to be switched on (``--params``), not on by default.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import replace
+
+import numpy as np
+
+from robot.driver import ActuatorLimits, AuxState, DriverHealth, RobotDriver, RobotState
+from robot.params import RobotParams
+
+SHEATH_CABLES, INNER_CABLES = [1, 2, 3], [5, 6, 7]
+# a reversal flips the lead by the whole play: the cable reverses only once its setpoint has
+# come back this share of the play from its furthest point in the current direction. Small
+# corrections of either sign (a servo converged, or sliding along a wall) then leave the
+# lead alone; flipping it on every micrometre's reversal made the drives chatter by the play
+REVERSAL_SHARE = 0.25
+
+
+class PlayCompensatedDriver:
+    """``inner`` seen in cable positions; ``period_s``: the loop's period, which bounds how
+    far the lead may move the drives in one command (their speed limits)."""
+
+    def __init__(self, inner: RobotDriver, params: RobotParams, period_s: float) -> None:
+        self.inner = inner
+        self.half_play_m = np.zeros(8)
+        self.half_play_m[SHEATH_CABLES] = 0.5 * params.sheath.play_compensation
+        self.half_play_m[INNER_CABLES] = 0.5 * params.endoscope.play_compensation
+        self.period_s = period_s
+        self._direction = np.zeros(8)  # -1, 0 (not moved since the start) or +1 per actuator
+        self._extreme: np.ndarray | None = None  # the furthest cable setpoint in _direction
+        self._cable_setpoint: np.ndarray | None = None  # None: the drives' own, less the lead
+        self._drive_setpoint: np.ndarray | None = None
+        self._lock = threading.Lock()
+
+    @property
+    def limits(self) -> ActuatorLimits:
+        return self.inner.limits
+
+    def lead_m(self) -> np.ndarray:
+        """The drives' lead over the cables [m] (8,)."""
+        return self._direction * self.half_play_m
+
+    def read_state(self) -> RobotState:
+        state = self.inner.read_state()
+        with self._lock:
+            lead = self.lead_m()
+            cables = self._cable_setpoint
+            setpoint = state.setpoint - lead if cables is None else cables.copy()
+            return replace(state, q=state.q - lead, setpoint=setpoint)
+
+    def command(self, q: np.ndarray) -> None:
+        """A cable setpoint (8,) [m]: the drives get it plus the lead, the lead's change
+        within what the drives may move in one period beyond the step itself."""
+        q = np.asarray(q, float)
+        if q.shape != (8,) or not np.all(np.isfinite(q)):
+            raise ValueError(f"setpoint must be 8 finite numbers, got {q!r}")
+        with self._lock:
+            last = self._cable_setpoint
+            if last is None:
+                last = self.inner.read_state().setpoint - self.lead_m()
+            self._reverse(last, q)
+            drives = q + self.lead_m()
+            if self._drive_setpoint is not None:  # a reversal's lead: at the drives' speed
+                bound = self.limits.qdot_max * self.period_s
+                drives = np.clip(drives, self._drive_setpoint - bound, self._drive_setpoint + bound)
+            drives = np.clip(drives, self.limits.q_min, self.limits.q_max)
+            self._cable_setpoint, self._drive_setpoint = q.copy(), drives
+        self.inner.command(drives)
+
+    def _reverse(self, last: np.ndarray, q: np.ndarray) -> None:
+        """The cables' directions after the setpoint moved from ``last`` to ``q``."""
+        if self._extreme is None:
+            self._extreme = last.copy()
+        d, ext = self._direction, self._extreme
+        beyond = (q - ext) * d > 0  # further in the current direction: a new extreme
+        ext[beyond] = q[beyond]
+        threshold = 2.0 * REVERSAL_SHARE * self.half_play_m
+        back = np.abs(q - ext) > threshold  # far enough back from the extreme (or unmoved)
+        start = d == 0  # not moved yet: any step past the threshold sets the direction
+        flip = back & (self.half_play_m > 0) & (((q - ext) * d < 0) | start)
+        self._direction = np.where(flip, np.sign(q - ext), d)
+        ext[flip] = q[flip]
+
+    def stop(self) -> None:
+        """Hold: the drives where they are, the cables where the lead puts them."""
+        with self._lock:
+            self._cable_setpoint = self._drive_setpoint = None
+        self.inner.stop()
+
+    def health(self) -> DriverHealth:
+        return self.inner.health()
+
+    def set_aux(self, aux: AuxState) -> None:
+        self.inner.set_aux(aux)
+
+    def close(self) -> None:
+        """Close the driver behind it where it holds a connection (the bridge's)."""
+        close = getattr(self.inner, "close", None)
+        if close is not None:
+            close()
+
+
+def compensated(driver: RobotDriver, params: RobotParams, period_s: float) -> RobotDriver:
+    """``driver`` seen in cable positions, or itself where no play is identified."""
+    plays = (params.sheath.play_compensation, params.endoscope.play_compensation)
+    return driver if max(plays) == 0 else PlayCompensatedDriver(driver, params, period_s)

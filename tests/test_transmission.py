@@ -1,0 +1,115 @@
+"""The cables' play inverted at the driver boundary (robot/transmission.py), against the
+plant's own dead band."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from robot.params import MM, RobotParams
+from robot.plant import load_plant_config
+from robot.simulated_driver import SimulatedRobot
+from robot.transmission import PlayCompensatedDriver, compensated
+
+PERIOD_S = 1 / 30
+CABLE = 2  # a sheath cable
+
+
+def _with_play(params: RobotParams, play_mm: float) -> RobotParams:
+    return dataclasses.replace(
+        params,
+        sheath=dataclasses.replace(params.sheath, play_compensation=play_mm * MM),
+        endoscope=dataclasses.replace(params.endoscope, play_compensation=play_mm * MM),
+    )
+
+
+def _robot(params: RobotParams, true_play_mm: float) -> SimulatedRobot:
+    cfg = load_plant_config().with_overrides({"backlash": {"play_mm": true_play_mm}})
+    return SimulatedRobot(params, cfg, np.zeros(8))
+
+
+def _cable_after(driver, robot: SimulatedRobot, strokes_mm: list[float]) -> float:
+    """Drive the cable through ``strokes_mm`` (each reached and settled) [mm]: where the
+    plant's cable (after its dead band) ends, less the last setpoint."""
+    for target in strokes_mm:
+        q = np.zeros(8)
+        q[CABLE] = target * MM
+        for _ in range(60):  # 2 s: the motor reaches the setpoint at its speed limit
+            driver.command(q)
+            robot.advance(PERIOD_S)
+    return (robot.plant._eff[CABLE] - strokes_mm[-1] * MM) / MM
+
+
+@pytest.mark.parametrize("strokes_mm", [[1.0, 0.5], [1.0, 0.5, 0.8], [-0.7, 0.2, -0.3]])
+def test_the_cable_lands_on_its_setpoint_after_reversals(
+    params: RobotParams, strokes_mm: list[float]
+) -> None:
+    """With the plant's true play identified (0.3 mm), the cable ends where it was sent after
+    any reversals; uncompensated it ends half the play short, on the side it came from."""
+    p = _with_play(params, 0.3)
+    robot = _robot(p, 0.3)
+    assert abs(_cable_after(PlayCompensatedDriver(robot, p, PERIOD_S), robot, strokes_mm)) < 1e-3
+    bare = _robot(p, 0.3)
+    lag = _cable_after(bare, bare, strokes_mm)
+    came_from = np.sign(strokes_mm[-2] - strokes_mm[-1])
+    assert lag == pytest.approx(came_from * 0.15, abs=2e-3)
+
+
+def test_the_loop_reads_cables_and_the_drives_carry_the_lead(params: RobotParams) -> None:
+    """read_state gives the cable estimate (the encoder less the lead) and the cable setpoint,
+    as commanded; the drives' setpoint carries the lead; a small correction back keeps it,
+    a reversal flips it, no faster than the drives' speed limit; stop holds the drives and
+    keeps the estimate."""
+    p = _with_play(params, 0.3)
+    robot = _robot(p, 0.3)
+    driver = PlayCompensatedDriver(robot, p, PERIOD_S)
+    q = np.zeros(8)
+    q[CABLE] = 0.1 * MM
+    driver.command(q)
+    assert driver.read_state().setpoint[CABLE] == pytest.approx(0.1 * MM)
+    assert robot.read_state().setpoint[CABLE] == pytest.approx(0.25 * MM)  # + 0.15 mm lead
+    for _ in range(30):
+        robot.advance(PERIOD_S)
+    state = driver.read_state()
+    assert state.q[CABLE] == pytest.approx(0.1 * MM, abs=0.01 * MM)  # encoder 0.25 mm, less lead
+    q[CABLE] = 0.09 * MM  # 0.01 mm back: a correction, not a reversal (the lead stays)
+    driver.command(q)
+    assert robot.read_state().setpoint[CABLE] == pytest.approx(0.24 * MM)
+    q[CABLE] = 0.0  # 0.1 mm back, over a quarter of the play: the lead flips by 0.3 mm
+    driver.command(q)
+    bound = p.qdot_max[CABLE] * PERIOD_S
+    assert robot.read_state().setpoint[CABLE] == pytest.approx(0.24 * MM - bound)
+    driver.stop()
+    robot.advance(PERIOD_S)
+    held = driver.read_state()
+    assert held.setpoint[CABLE] == pytest.approx(robot.read_state().setpoint[CABLE] + 0.15 * MM)
+
+
+def test_no_identified_play_no_wrapper(params: RobotParams) -> None:
+    p = _with_play(params, 0.0)
+    robot = _robot(p, 0.1)
+    assert compensated(robot, p, PERIOD_S) is robot
+    with pytest.raises(ValueError, match="8 finite"):
+        PlayCompensatedDriver(robot, params, PERIOD_S).command(np.full(8, np.nan))
+
+
+def test_the_console_drives_through_it_when_a_play_is_set(params: RobotParams) -> None:
+    """With a play to invert, the console's loop reads and commands through the inverse and
+    still advances the simulated robot behind it: teleoperation moves the plant."""
+    from app.console.clock import SimClock
+    from app.console.factory import build_console
+    from app.console.messages import parse_command
+    from servo.scenarios.schema import load_scenario
+
+    console = build_console(_with_play(params, 0.1), load_scenario("static"), clock=SimClock())
+    loop = console.loop
+    assert isinstance(loop.driver, PlayCompensatedDriver) and loop.simulator is console.robot
+    before = console.robot.plant.state.motor_q.copy()
+    for _ in range(10):
+        loop.submit(parse_command({"type": "teleop", "deadman": True, "speed": 1.0, "x": 1.0}))
+        loop.clock.advance(loop.dt)
+        loop.tick()
+    assert loop.mode == "TELEOP"
+    assert np.abs(console.robot.plant.state.motor_q - before).max() > 0.1 * MM
