@@ -36,11 +36,12 @@ from robot.driver import ActuatorLimits, AuxState, DriverHealth, RobotDriver, Ro
 from robot.params import RobotParams
 
 SHEATH_CABLES, INNER_CABLES = [1, 2, 3], [5, 6, 7]
-# a reversal flips the lead by the whole play: the cable reverses only once its setpoint has
-# come back this share of the play from its furthest point in the current direction. Small
-# corrections of either sign (a servo converged, or sliding along a wall) then leave the
-# lead alone; flipping it on every micrometre's reversal made the drives chatter by the play
-REVERSAL_SHARE = 0.25
+# a setpoint step smaller than this does not reverse a cable. The inverse is exact: a cable
+# sent back by a micrometre flips its lead by the whole play. A hysteresis of a quarter of the
+# play instead (a cable reversing only once its setpoint came that far back) left the cables
+# that far off their setpoints: the static terminal error went 0.21 -> 2.48 px, and the
+# biopsy lost its marker under the forceps (bench --seeds 5)
+REVERSAL_M = 1e-6
 
 
 class PlayCompensatedDriver:
@@ -54,7 +55,6 @@ class PlayCompensatedDriver:
         self.half_play_m[INNER_CABLES] = 0.5 * params.endoscope.play_compensation
         self.period_s = period_s
         self._direction = np.zeros(8)  # -1, 0 (not moved since the start) or +1 per actuator
-        self._extreme: np.ndarray | None = None  # the furthest cable setpoint in _direction
         self._cable_setpoint: np.ndarray | None = None  # None: the drives' own, less the lead
         self._drive_setpoint: np.ndarray | None = None
         self._lock = threading.Lock()
@@ -85,7 +85,9 @@ class PlayCompensatedDriver:
             last = self._cable_setpoint
             if last is None:
                 last = self.inner.read_state().setpoint - self.lead_m()
-            self._reverse(last, q)
+            step = q - last
+            moved = (np.abs(step) > REVERSAL_M) & (self.half_play_m > 0)
+            self._direction = np.where(moved, np.sign(step), self._direction)
             drives = q + self.lead_m()
             if self._drive_setpoint is not None:  # a reversal's lead: at the drives' speed
                 bound = self.limits.qdot_max * self.period_s
@@ -93,20 +95,6 @@ class PlayCompensatedDriver:
             drives = np.clip(drives, self.limits.q_min, self.limits.q_max)
             self._cable_setpoint, self._drive_setpoint = q.copy(), drives
         self.inner.command(drives)
-
-    def _reverse(self, last: np.ndarray, q: np.ndarray) -> None:
-        """The cables' directions after the setpoint moved from ``last`` to ``q``."""
-        if self._extreme is None:
-            self._extreme = last.copy()
-        d, ext = self._direction, self._extreme
-        beyond = (q - ext) * d > 0  # further in the current direction: a new extreme
-        ext[beyond] = q[beyond]
-        threshold = 2.0 * REVERSAL_SHARE * self.half_play_m
-        back = np.abs(q - ext) > threshold  # far enough back from the extreme (or unmoved)
-        start = d == 0  # not moved yet: any step past the threshold sets the direction
-        flip = back & (self.half_play_m > 0) & (((q - ext) * d < 0) | start)
-        self._direction = np.where(flip, np.sign(q - ext), d)
-        ext[flip] = q[flip]
 
     def stop(self) -> None:
         """Hold: the drives where they are, the cables where the lead puts them."""

@@ -59,9 +59,8 @@ def test_the_cable_lands_on_its_setpoint_after_reversals(
 
 def test_the_loop_reads_cables_and_the_drives_carry_the_lead(params: RobotParams) -> None:
     """read_state gives the cable estimate (the encoder less the lead) and the cable setpoint,
-    as commanded; the drives' setpoint carries the lead; a small correction back keeps it,
-    a reversal flips it, no faster than the drives' speed limit; stop holds the drives and
-    keeps the estimate."""
+    as commanded; the drives' setpoint carries the lead; a reversal flips it, no faster than
+    the drives' speed limit; stop holds the drives and keeps the estimate."""
     p = _with_play(params, 0.3)
     robot = _robot(p, 0.3)
     driver = PlayCompensatedDriver(robot, p, PERIOD_S)
@@ -74,13 +73,10 @@ def test_the_loop_reads_cables_and_the_drives_carry_the_lead(params: RobotParams
         robot.advance(PERIOD_S)
     state = driver.read_state()
     assert state.q[CABLE] == pytest.approx(0.1 * MM, abs=0.01 * MM)  # encoder 0.25 mm, less lead
-    q[CABLE] = 0.09 * MM  # 0.01 mm back: a correction, not a reversal (the lead stays)
-    driver.command(q)
-    assert robot.read_state().setpoint[CABLE] == pytest.approx(0.24 * MM)
-    q[CABLE] = 0.0  # 0.1 mm back, over a quarter of the play: the lead flips by 0.3 mm
+    q[CABLE] = 0.09 * MM  # a reversal: the lead flips by the whole play (0.3 mm)
     driver.command(q)
     bound = p.qdot_max[CABLE] * PERIOD_S
-    assert robot.read_state().setpoint[CABLE] == pytest.approx(0.24 * MM - bound)
+    assert robot.read_state().setpoint[CABLE] == pytest.approx(0.25 * MM - bound)
     driver.stop()
     robot.advance(PERIOD_S)
     held = driver.read_state()
