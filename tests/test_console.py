@@ -197,6 +197,17 @@ def test_aux_commands_reach_the_driver_and_the_image(console) -> None:
     assert loop.snapshot().telemetry["aux"]["suction"] is True
 
 
+def _until_marker(ws) -> list[dict]:
+    """The messages received until the reply to a marker (messages are handled in order)."""
+    ws.send_text('{"type": "no such message"}')  # answered with an error: a marker
+    got = []
+    while True:
+        msg = ws.receive()
+        if msg.get("text") and json.loads(msg["text"]).get("type") == "error":
+            return got
+        got.append(msg)
+
+
 def test_a_page_that_acks_frames_has_at_most_the_window_in_flight(console) -> None:
     from app.console.dispatch import FRAME_WINDOW
 
@@ -204,15 +215,7 @@ def test_a_page_that_acks_frames_has_at_most_the_window_in_flight(console) -> No
     with client.websocket_connect("/ws?token=secret") as ws:
 
         def frames_until_reply() -> list[bytes]:
-            """Frames received until the reply to a marker (messages are handled in order)."""
-            ws.send_text('{"type": "no such message"}')  # answered with an error: a marker
-            got = []
-            while True:
-                msg = ws.receive()
-                if msg.get("bytes"):
-                    got.append(msg["bytes"])
-                elif json.loads(msg["text"]).get("type") == "error":
-                    return got
+            return [m["bytes"] for m in _until_marker(ws) if m.get("bytes")]
 
         def frames(n: int) -> list[bytes]:
             """Wait for ``n`` frames, then for whatever else comes before a marker's reply."""
@@ -249,16 +252,9 @@ def test_a_page_that_acks_telemetry_skips_to_the_newest(console) -> None:
 
         def telemetry_until_reply() -> list[float]:
             """The times of the telemetry received until a marker's reply."""
-            ws.send_text('{"type": "no such message"}')  # answered with an error: a marker
-            got = []
-            while True:
-                msg = ws.receive()
-                if msg.get("text"):
-                    body = json.loads(msg["text"])
-                    if body.get("type") == "error":
-                        return got
-                    if body.get("type") == "telemetry":
-                        got.append(body.get("t"))  # none before the first tick
+            texts = [json.loads(m["text"]) for m in _until_marker(ws) if m.get("text")]
+            # no time before the first tick
+            return [body.get("t") for body in texts if body.get("type") == "telemetry"]
 
         ws.send_text('{"type": "frames_ack", "received": 0, "telemetry": 0}')
         telemetry_until_reply()
