@@ -42,6 +42,12 @@ SHEATH_CABLES, INNER_CABLES = [1, 2, 3], [5, 6, 7]
 # that far off their setpoints: the static terminal error went 0.21 -> 2.48 px, and the
 # biopsy lost its marker under the forceps (bench --seeds 5)
 REVERSAL_M = 1e-6
+# The estimate flips with the lead at once, though on a reversal the cable stays while the
+# drive crosses the play. The dead band itself run on the encoder (the play operator, the
+# plant's model) was tried as the estimate, with the drive sent to the side the gap between
+# setpoint and estimate asks for: worse (bench --seeds 5, MPC, worst seed: static 0.32 ->
+# 0.60 px, the biopsy's peak 36.9 -> 40.6 px; CAIR 0.80 -> 0.78 px, dynamic 1.13 -> 1.28 px),
+# and worse again with a 5 um gap ignored (static 1.13 px)
 
 
 class PlayCompensatedDriver:
