@@ -19,14 +19,18 @@ function send(msg) {
   if (state.ws && state.ws.readyState === WebSocket.OPEN) state.ws.send(JSON.stringify(msg));
 }
 
+// flow control: how many frames and telemetry messages this page has handled (streams.py)
+function ackStreams() {
+  send({ type: "frames_ack", received: state.received, telemetry: state.telemetryHandled });
+}
+
 function connect() {
   const ws = new WebSocket(withToken(`${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/ws`));
   ws.binaryType = "arraybuffer";
   ws.onopen = () => {
     $("conn").textContent = "connected";
     state.received = 0; state.telemetryHandled = 0;
-    // flow control: a few frames and telemetry messages in flight, no queue behind them
-    send({ type: "frames_ack", received: 0, telemetry: 0 });
+    ackStreams();  // a few frames and telemetry messages in flight, no queue behind them
   };
   ws.onclose = (ev) => {  // the close code says who ended it (1006: the link dropped)
     $("conn").textContent = `disconnected (code ${ev.code}${ev.reason ? `: ${ev.reason}` : ""}): retrying`;
@@ -38,7 +42,7 @@ function connect() {
       const msg = JSON.parse(ev.data);
       if (msg.type === "telemetry") {
         try { state.tel = msg; state.overlayDirty = true; onTelemetry(msg); renderLease(msg.lease); }
-        finally { send({ type: "frames_ack", received: state.received, telemetry: ++state.telemetryHandled }); }
+        finally { state.telemetryHandled++; ackStreams(); }
       }
       else if (msg.type === "error") {
         addEvent(`error: ${msg.error}`);
@@ -65,7 +69,7 @@ function connect() {
     try {
       bitmap = await createImageBitmap(new Blob([bytes.subarray(9)], { type: "image/jpeg" }));
     } finally {  // decoded (or not decodable): the server may send the next one
-      send({ type: "frames_ack", received: ++state.received, telemetry: state.telemetryHandled });
+      state.received++; ackStreams();
     }
     if (state.fresh[cam]) state.fresh[cam].close();  // decoded but never shown: superseded
     state.fresh[cam] = bitmap;
