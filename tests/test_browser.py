@@ -195,7 +195,11 @@ def test_replay_seek_changes_the_image_and_the_3d_pose(page, tmp_path) -> None:
             loop.submit(
                 parse_command({"type": "click", "x": tag["centre"][0], "y": tag["centre"][1]})
             )
-            time.sleep(2.5)  # the robot servos: the image and the pose change
+            # the robot servos until the tag is centred: the image and the pose change (a
+            # wait for that, not a sleep: a first solve in a fresh process takes seconds)
+            capture_px = loop.servo.scenario.capture_px
+            err = lambda: _telemetry(loop).get("error_px")  # noqa: E731
+            assert wait_for(lambda: (e := err()) is not None and e < capture_px, PAGE_WAIT_S)
             recording.stop()
             loop.submit(parse_command({"type": "hold"}))
             assert wait_for(lambda: loop.mode == "HOLD", PAGE_WAIT_S)
