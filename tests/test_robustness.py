@@ -89,14 +89,23 @@ def test_the_command_runs_both_ends_then_the_worst(tmp_path: Path, capsys) -> No
     ranges.write_text(ONE_EFFECT)
     argv = ["bench", "dynamic", "--robustness", "--ranges", str(ranges), "--seeds", "1"]
     argv += ["--short", "1", "--controller", "mpc", "--jobs", "1", "--json"]
+    argv += ["--out", str(tmp_path / "out")]
     assert main(argv) == 0
     out = json.loads(capsys.readouterr().out)
     cases = [c["case"] for c in out["cases"]]
     assert cases == [DEFAULT, "backlash 0.1", "backlash 0.3", ALL_WORST]
-    assert out["runs"] == 4
+    # with one effect, all at their worst is one of its ends: that run is not run twice
+    assert out["runs"] == 4 and out["ran"] == 3
     worst = next(c for c in out["cases"] if c["case"] == ALL_WORST)
     assert worst["plant"]["backlash"]["play_mm"] in (0.1, 0.3)
     assert all(math.isfinite(c["worst_seed"]["mpc"]["sd_after_capture_px"]) for c in out["cases"])
+    # a sweep: a result file per run, the CSV, a plot; run again, it reads them all
+    assert len(list((tmp_path / "out" / "runs").glob("*.json"))) == 3
+    assert (tmp_path / "out" / "runs.csv").read_text().count("\n") == 5
+    assert (tmp_path / "out" / "plots" / "dynamic.png").stat().st_size > 1000
+    assert main(argv) == 0
+    again = json.loads(capsys.readouterr().out)
+    assert again["ran"] == 0 and again["cases"] == out["cases"]
 
 
 @pytest.mark.parametrize(
@@ -104,6 +113,8 @@ def test_the_command_runs_both_ends_then_the_worst(tmp_path: Path, capsys) -> No
     [
         (["--robustness", "--jacobian", "blend"], "drop --jacobian"),
         (["--ranges", "r.toml"], "--ranges goes with --robustness"),
+        (["--out", "x"], "--out go with --sweep or --robustness"),
+        (["--robustness", "--sweep", "s.toml"], "one or the other"),
     ],
 )
 def test_options_that_do_not_go_together_are_refused(argv: list[str], said: str, capsys) -> None:

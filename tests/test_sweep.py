@@ -10,7 +10,7 @@ import pytest
 
 from app.commands.bench_sweep import run_sweep
 from servo.scenarios.schema import ScenarioError
-from servo.scenarios.sweep import expand, load_sweep
+from servo.scenarios.sweep import expand, load_sweep, with_params
 
 SWEEP = """
 name = "t"
@@ -48,6 +48,24 @@ def test_a_grid_and_a_random_sample_expand_to_their_runs(tmp_path) -> None:
     assert [r.run_id for r in expand(sample)] == [r.run_id for r in runs]  # drawn, not random
 
 
+def test_listed_points_expand_to_their_runs_and_a_params_file_changes_the_ids(tmp_path) -> None:
+    text = (
+        'name = "p"\nscenarios = ["static"]\nseeds = [0]\n'
+        '[[points]]\n"plant.backlash.play_mm" = 0.3\n'
+        '[[points]]\n"plant.backlash.play_mm" = 0.1\ncapture_px = 5.0\n'
+    )
+    runs = expand(load_sweep(_write(tmp_path, text)))
+    assert [r.point for r in runs] == [
+        {"plant.backlash.play_mm": 0.3},
+        {"plant.backlash.play_mm": 0.1, "capture_px": 5.0},
+    ]
+    params = tmp_path / "params.toml"
+    params.write_text((Path(__file__).parents[1] / "robot" / "params.toml").read_text())
+    other = with_params(runs, params)
+    assert {r.run_id for r in other}.isdisjoint(r.run_id for r in runs)
+    assert [r.run_id for r in with_params(runs, params)] == [r.run_id for r in other]
+
+
 @pytest.mark.parametrize(
     ("text", "named"),
     [
@@ -58,6 +76,12 @@ def test_a_grid_and_a_random_sample_expand_to_their_runs(tmp_path) -> None:
         ('name = "b"\nscenarios = ["static"]\n[grid]\ncapture_px = [-1.0]\n', "capture_px"),
         ('name = "b"\nscenarios = ["nowhere"]\n', "nowhere"),
         ('name = "b"\nscenarios = ["static"]\ncontrollers = ["pid"]\n', "pid"),
+        (
+            'name = "b"\nscenarios = ["static"]\n[grid]\ncapture_px = [5.0]\n'
+            "[[points]]\ncapture_px = 5.0\n",
+            "one of a",
+        ),
+        ('name = "b"\nscenarios = ["static"]\n[[points]]\ncapture_pxx = 5.0\n', "capture_pxx"),
         (
             'name = "b"\nscenarios = ["static"]\n[random]\nn = 2\n"capture_px" = [30.0, 10.0]\n',
             "capture_px",

@@ -45,7 +45,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--robustness",
         action="store_true",
         help="each plant effect at both ends of its range (servo/scenarios/robustness.toml), "
-        "then all at their worst, against the MPC's floors (default: the paper's four)",
+        "then all at their worst, against the MPC's floors (default: the paper's four); a "
+        "sweep: --ray and --out apply, an interrupted run resumes",
     )
     p.add_argument(
         "--ranges", type=Path, help="with --robustness: the effects' ranges (TOML, as shipped)"
@@ -60,10 +61,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--ray",
         metavar="auto|local|ADDRESS",
-        help="with --sweep: run on Ray (auto: the running cluster; local: start one here; "
-        "ray://HOST:PORT) instead of the local process pool (pip install -e '.[cluster]')",
+        help="with --sweep or --robustness: run on Ray (auto: the running cluster; local: "
+        "start one here; ray://HOST:PORT) instead of the local process pool "
+        "(pip install -e '.[cluster]')",
     )
-    p.add_argument("--out", type=Path, help="with --sweep: its results (default sweep-NAME)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        help="with --sweep or --robustness: a result file per run, the CSV and the plots "
+        "(default sweep-NAME, sweep-robustness); runs already there are not run again",
+    )
     p.add_argument("--json", action="store_true", help="machine-readable output")
     p.add_argument("--plots", type=Path, help="write PNG figures here")
     p.add_argument("--short", type=float, help="cut every trial to this many seconds")
@@ -187,11 +194,13 @@ def print_table(report: list[dict]) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if (args.ray or args.out) and not args.sweep:
-        raise ValueError("--ray and --out go with --sweep")
+    if (args.ray or args.out) and not (args.sweep or args.robustness):
+        raise ValueError("--ray and --out go with --sweep or --robustness")
+    if args.jobs < 1:
+        raise ValueError("--jobs must be at least 1")
+    if args.sweep and args.robustness:
+        raise ValueError("--sweep and --robustness: one or the other (--robustness is a sweep)")
     if args.sweep:
-        if args.jobs < 1:
-            raise ValueError("--jobs must be at least 1")
         from app.commands.bench_sweep import run_from_args
 
         return run_from_args(args)

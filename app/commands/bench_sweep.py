@@ -13,6 +13,7 @@ is deterministic per seed (simulated compute time), so the pool and Ray give the
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import json
 import sys
@@ -24,7 +25,7 @@ from tqdm import tqdm
 
 from servo.scenarios.bench import ScenarioResult, over_seeds
 from servo.scenarios.robustness import HEADLINE
-from servo.scenarios.sweep import Run, expand, load_sweep, run_one
+from servo.scenarios.sweep import Run, expand, load_sweep, run_one, with_params
 
 
 def _run(task: tuple[Run, str | None]) -> tuple[Run, dict[str, float]]:
@@ -41,46 +42,62 @@ def _on_pool(tasks: list[tuple[Run, str | None]], jobs: int) -> Iterator[tuple[R
             yield done.result()
 
 
-def _on_ray(tasks: list[tuple[Run, str | None]], address: str) -> Iterator[tuple[Run, dict]]:
+@contextlib.contextmanager
+def ray_connected(address: str | None) -> Iterator[None]:
+    """Connected to Ray at ``address`` (local: a cluster started here) for the block, unless
+    already connected, or ``address`` is None (the process pool)."""
+    if address is None:
+        yield
+        return
     try:
         import ray
     except ImportError:
         raise ValueError("--ray needs Ray: pip install -e '.[cluster]'") from None
-    started = not ray.is_initialized()
-    if started:
-        try:
-            ray.init(
-                address=None if address == "local" else address,
-                include_dashboard=False,
-                log_to_driver=False,
-            )
-        except (ConnectionError, RuntimeError, ValueError) as err:  # no cluster there
-            raise ValueError(f"--ray {address}: {str(err).splitlines()[0]}") from None
-    remote = ray.remote(_run)
-    pending = [remote.remote(t) for t in tasks]
+    if ray.is_initialized():
+        yield
+        return
     try:
+        ray.init(
+            address=None if address == "local" else address,
+            include_dashboard=False,
+            log_to_driver=False,
+        )
+    except (ConnectionError, RuntimeError, ValueError) as err:  # no cluster there
+        raise ValueError(f"--ray {address}: {str(err).splitlines()[0]}") from None
+    try:
+        yield
+    finally:
+        ray.shutdown()
+
+
+def _on_ray(tasks: list[tuple[Run, str | None]], address: str) -> Iterator[tuple[Run, dict]]:
+    import ray
+
+    with ray_connected(address):
+        remote = ray.remote(_run)
+        pending = [remote.remote(t) for t in tasks]
         while pending:
             ready, pending = ray.wait(pending, num_returns=1)
             yield ray.get(ready[0])
-    finally:
-        if started:
-            ray.shutdown()
 
 
-def run_sweep(
-    path: Path, out: Path | None, jobs: int, ray_address: str | None, params_path: str | None
-) -> dict:
-    """Run what is not yet in ``out``; the summary of all of the sweep's runs."""
-    sweep = load_sweep(path)
-    out = out or Path(f"sweep-{sweep.name}")
+def execute(
+    runs: list[Run],
+    out: Path,
+    jobs: int,
+    ray_address: str | None,
+    params_path: str | None,
+    desc: str,
+) -> tuple[int, dict[str, dict[str, float]]]:
+    """Run those of ``runs`` whose result is not yet in ``out/runs``, writing each one's as it
+    ends; (how many ran now, run id -> metrics of every one of ``runs``)."""
     (out / "runs").mkdir(parents=True, exist_ok=True)
-    runs = expand(sweep)
     todo = [(r, params_path) for r in runs if not (out / "runs" / f"{r.run_id}.json").exists()]
     results = _on_ray(todo, ray_address) if ray_address else _on_pool(todo, jobs)
     progress = tqdm(
         total=len(runs),
         initial=len(runs) - len(todo),
-        desc=f"sweep {sweep.name}",
+        desc=desc,
         unit="run",
         file=sys.stderr,
         leave=False,
@@ -91,15 +108,25 @@ def run_sweep(
             record = {"run": run.__dict__, "metrics": metrics}
             (out / "runs" / f"{run.run_id}.json").write_text(json.dumps(record, indent=1))
             progress.update()
-    metrics_of = {r.run_id: _read(out / "runs" / f"{r.run_id}.json") for r in runs}
-    _write_csv(out / "runs.csv", runs, metrics_of)
+    return len(todo), {r.run_id: _read(out / "runs" / f"{r.run_id}.json") for r in runs}
+
+
+def run_sweep(
+    path: Path, out: Path | None, jobs: int, ray_address: str | None, params_path: str | None
+) -> dict:
+    """Run what is not yet in ``out``; the summary of all of the sweep's runs."""
+    sweep = load_sweep(path)
+    out = out or Path(f"sweep-{sweep.name}")
+    runs = with_params(expand(sweep), params_path)
+    ran, metrics_of = execute(runs, out, jobs, ray_address, params_path, f"sweep {sweep.name}")
+    write_csv(out / "runs.csv", runs, metrics_of)
     summary = _summary(runs, metrics_of)
     _plots(out / "plots", sweep.name, summary)
     return {
         "sweep": sweep.name,
         "out": str(out),
         "runs": len(runs),
-        "ran": len(todo),
+        "ran": ran,
         "summary": summary,
     }
 
@@ -111,7 +138,7 @@ def _read(path: Path) -> dict[str, float]:
         raise ValueError(f"{path}: not a sweep result ({err}); delete it to run it again") from None
 
 
-def _write_csv(path: Path, runs: list[Run], metrics_of: dict[str, dict]) -> None:
+def write_csv(path: Path, runs: list[Run], metrics_of: dict[str, dict]) -> None:
     keys = sorted({k for r in runs for k in r.point})
     names = sorted({k for m in metrics_of.values() for k in m})
     with path.open("w", newline="") as f:

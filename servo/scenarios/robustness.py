@@ -66,6 +66,15 @@ class Case:
     label: str
     plant: dict[str, Any]  # overrides of robot/plant.toml
 
+    @property
+    def point(self) -> dict[str, float]:
+        """The case as a sweep point: ``{"plant.backlash.play_mm": 0.3, ...}``."""
+        return {
+            f"plant.{table}.{key}": value
+            for table, values in self.plant.items()
+            for key, value in values.items()
+        }
+
 
 def single_cases(effects: tuple[Effect, ...]) -> list[Case]:
     """The default plant, then each effect at its low and high end alone."""

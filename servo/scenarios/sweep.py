@@ -1,10 +1,12 @@
 """``bench --sweep FILE``: many bench runs over scenario keys, controllers and seeds.
 
-A sweep file (TOML) names the scenarios, controllers and seeds, and either a ``[grid]`` (every
-combination of the listed values) or a ``[random]`` sample (``n`` points, each key uniform in
-its ``[low, high]``, drawn from the sample's own ``seed``). A key is a dotted path into the
-scenario's own keys (``plant.actuators.lag_time_constant_ms``, ``capture_px``, ...); each run's
-scenario is validated like a scenario file, so a bad key or value is an error that names it.
+A sweep file (TOML) names the scenarios, controllers and seeds, and one design: a ``[grid]``
+(every combination of the listed values), a ``[random]`` sample (``n`` points, each key uniform
+in its ``[low, high]``, drawn from the sample's own ``seed``) or ``[[points]]``, each point's
+values listed (``bench --robustness`` is such a sweep, built in code). A key is a dotted path
+into the scenario's own keys (``plant.actuators.lag_time_constant_ms``, ``capture_px``, ...);
+each run's scenario is validated like a scenario file, so a bad key or value is an error that
+names it.
 
 A run is one scenario, one point, one controller and one seed: its ``run_id`` is a digest of
 exactly that (and the trial length), so a result file per run makes a sweep resumable and a
@@ -16,7 +18,7 @@ from __future__ import annotations
 import hashlib
 import itertools
 import json
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -56,18 +58,23 @@ class Sweep(BaseModel):
     short_s: Annotated[float, Field(gt=0)] | None = None  # every trial cut to this long
     grid: dict[str, Annotated[list[Value], Field(min_length=1)]] = {}
     random: RandomSample | None = None
+    points_listed: Annotated[
+        list[dict[str, Value]], Field(alias="points", max_length=RUNS_MAX)
+    ] = []
 
     @model_validator(mode="after")
     def _one_design(self) -> Sweep:
-        if self.grid and self.random is not None:
-            raise ValueError("a sweep has a [grid] or a [random] sample, not both")
+        if sum(map(bool, (self.grid, self.random is not None, self.points_listed))) > 1:
+            raise ValueError("a sweep has one of a [grid], a [random] sample or [[points]]")
         bad = sorted(set(self.controllers) - {"mpc", "ibvs"})
         if bad:
             raise ValueError(f"controllers: {bad} (mpc, ibvs)")
         return self
 
     def points(self) -> list[dict[str, Value]]:
-        """The swept values of each point (one empty point: no grid, no sample)."""
+        """The swept values of each point (one empty point: no design)."""
+        if self.points_listed:
+            return list(self.points_listed)
         if self.random is not None:
             rng = np.random.default_rng(self.random.seed)
             keys = sorted(self.random.ranges)
@@ -87,6 +94,7 @@ class Run:
     controller: str
     seed: int
     short_s: float | None
+    params_sha: str = ""  # the device parameter file's digest ("": robot/params.toml)
 
     @property
     def run_id(self) -> str:
@@ -95,6 +103,18 @@ class Run:
             f"{self.scenario}-{self.controller}-s{self.seed}-"
             + hashlib.sha1(text.encode()).hexdigest()[:10]
         )
+
+
+def with_params(runs: list[Run], params_path: str | Path | None) -> list[Run]:
+    """``runs`` with another device parameter file than the shipped one: their ids change,
+    so that results made with one file are never taken for another's."""
+    if params_path is None:
+        return runs
+    try:
+        sha = hashlib.sha1(Path(params_path).read_bytes()).hexdigest()[:10]
+    except OSError as err:
+        raise ScenarioError(f"--params {params_path}: {err.strerror}") from None
+    return [replace(r, params_sha=sha) for r in runs]
 
 
 def nested(point: dict[str, Value]) -> dict[str, Any]:
@@ -125,20 +145,23 @@ def load_sweep(path: str | Path) -> Sweep:
     except (ValidationError, ValueError, OSError) as err:
         text = format_validation_error(err) if isinstance(err, ValidationError) else str(err)
         raise ScenarioError(f"{path.name}: {text}") from None
-    runs = expand(sweep)
+    check_runs(expand(sweep), path.name)
+    return sweep
+
+
+def check_runs(runs: list[Run], source: str) -> None:
+    """Every distinct (scenario, point) of ``runs`` validated, before any of them runs: a bad
+    key or value is one error that names ``source``, the point and the key."""
     if len(runs) > RUNS_MAX:
-        raise ScenarioError(f"{path.name}: {len(runs)} runs, over {RUNS_MAX}")
+        raise ScenarioError(f"{source}: {len(runs)} runs, over {RUNS_MAX}")
     for run in {(r.scenario, json.dumps(r.point, sort_keys=True)): r for r in runs}.values():
-        where = f"{path.name}: {run.scenario} at {run.point}"
+        where = f"{source}: {run.scenario} at {run.point}"
         try:
             scenario = scenario_of(run, where)  # names a bad key or value ...
             load_plant_config().with_overrides(scenario.plant, where)  # ... the plant's too
         except ValueError as err:  # ParamsError, and the plant's own
             text = str(err)
-            raise ScenarioError(
-                text if text.startswith(path.name) else f"{where}: {text}"
-            ) from None
-    return sweep
+            raise ScenarioError(text if text.startswith(source) else f"{where}: {text}") from None
 
 
 def expand(sweep: Sweep) -> list[Run]:
