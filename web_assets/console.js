@@ -1,10 +1,11 @@
 // MicroNeuro Console page: camera views with overlays, click to servo, teleoperation.
-// Plain JS, no build step. Talks to the backend over one WebSocket (/ws).
+// Plain JS, no build step. Talks to the backend over one WebSocket (/ws), in a worker.
 "use strict";
 
-// fresh: decoded frames not yet shown; overlayDirty: the inner overlay needs redrawing
-const state = { tel: null, fresh: {}, cfg: null, ws: null, deadmanButton: false, keys: new Set(),
-                drawing: null, overlayDirty: false, statusDrawn: 0, received: 0, telemetryHandled: 0 };
+// worker: the WebSocket's and the images' (stream_worker.js); overlayDirty: the inner
+// overlay needs redrawing
+const state = { tel: null, cfg: null, worker: null, deadmanButton: false, keys: new Set(),
+                drawing: null, overlayDirty: false, statusDrawn: 0 };
 const STATUS_PERIOD_MS = 100;  // the status table and plot: 10 Hz is as fast as anyone reads
 const $ = (id) => document.getElementById(id);
 // text from the server (event texts quote what clients sent) is never markup
@@ -15,76 +16,54 @@ const CAMS = ["inner", "sheath"];
 const TOKEN = new URLSearchParams(location.search).get("token") || "";
 function withToken(url) { return TOKEN ? `${url}${url.includes("?") ? "&" : "?"}token=${encodeURIComponent(TOKEN)}` : url; }
 
+// the WebSocket and the camera images are a worker's (stream_worker.js): an image is read,
+// decoded and drawn there, so the 3-D scene's rendering on this thread never delays it
 function send(msg) {
-  if (state.ws && state.ws.readyState === WebSocket.OPEN) state.ws.send(JSON.stringify(msg));
-}
-
-// flow control: how many frames and telemetry messages this page has handled (streams.py)
-function ackStreams() {
-  send({ type: "frames_ack", received: state.received, telemetry: state.telemetryHandled });
+  if (state.worker) state.worker.postMessage({ kind: "send", text: JSON.stringify(msg) });
 }
 
 function connect() {
-  const ws = new WebSocket(withToken(`${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/ws`));
-  ws.binaryType = "arraybuffer";
-  ws.onopen = () => {
-    $("conn").textContent = "connected";
-    state.received = 0; state.telemetryHandled = 0;
-    ackStreams();  // a few frames and telemetry messages in flight, no queue behind them
-  };
-  ws.onclose = (ev) => {  // the close code says who ended it (1006: the link dropped)
-    $("conn").textContent = `disconnected (code ${ev.code}${ev.reason ? `: ${ev.reason}` : ""}): retrying`;
-    console.warn(`console WebSocket closed: code ${ev.code} ${ev.reason}`);
-    setTimeout(connect, 1000);
-  };
-  ws.onmessage = async (ev) => {
-    if (typeof ev.data === "string") {
-      const msg = JSON.parse(ev.data);
-      if (msg.type === "telemetry") {
-        try { state.tel = msg; state.overlayDirty = true; onTelemetry(msg); renderLease(msg.lease); }
-        finally { state.telemetryHandled++; ackStreams(); }
+  const url = withToken(`${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/ws`);
+  const canvases = Object.fromEntries(CAMS.map((cam) => [cam, $(`cam-${cam}`).transferControlToOffscreen()]));
+  const worker = new Worker("/static/stream_worker.js");
+  worker.onmessage = (ev) => {
+    const m = ev.data;
+    if (m.kind === "text") onText(m.data);
+    else if (m.kind === "frame") {
+      if (!replaying()) {  // image-to-browser latency (capture to drawn), live only
+        (state.latency = state.latency || []).push(m.latency_s);
+        if (state.latency.length > 300) state.latency.shift();
       }
-      else if (msg.type === "error") {
-        addEvent(`error: ${msg.error}`);
-        if (msg.command === "lease_claim") state.autoClaimed = false;  // retried while free
-      }
-      else if (msg.type === "lease_lost") { addEvent(`${msg.by} took over control of the robot`); }
-      else if (msg.type === "controller") {  // the controller process went down or came back
-        state.controllerDown = !msg.up;
-        document.body.classList.toggle("controller-down", !msg.up);  // the images are stale
-        addEvent(msg.up ? "controller up" : "CONTROLLER DOWN: nothing can be commanded");
-        if (state.tel) renderStatus();
-      }
-      else onReply(msg);
-      return;
+      state.frames = (state.frames || 0) + 1;
+    } else if (m.kind === "open") {
+      $("conn").textContent = "connected";
+    } else if (m.kind === "close") {  // the close code says who ended it (1006: the link dropped)
+      $("conn").textContent = `disconnected (code ${m.code}${m.reason ? `: ${m.reason}` : ""}): retrying`;
+      console.warn(`console WebSocket closed: code ${m.code} ${m.reason}`);
     }
-    const bytes = new Uint8Array(ev.data);
-    const cam = CAMS[bytes[0]];
-    const captured = new DataView(ev.data, 1, 8).getFloat64(0, true);
-    if (!replaying()) {  // image-to-browser latency, live only
-      (state.latency = state.latency || []).push(Date.now() / 1000 - captured);
-      if (state.latency.length > 300) state.latency.shift();
-    }
-    let bitmap = null;
-    try {
-      bitmap = await createImageBitmap(new Blob([bytes.subarray(9)], { type: "image/jpeg" }));
-    } finally {  // decoded (or not decodable): the server may send the next one
-      state.received++; ackStreams();
-    }
-    if (state.fresh[cam]) state.fresh[cam].close();  // decoded but never shown: superseded
-    state.fresh[cam] = bitmap;
-    state.frames = (state.frames || 0) + 1;
   };
-  state.ws = ws;
+  worker.postMessage({ kind: "start", url, canvases }, Object.values(canvases));
+  state.worker = worker;
 }
 
-// the image goes to its canvas without a copy (bitmaprenderer); the overlay is its own
-// transparent canvas on top, redrawn only when the telemetry or the drawn path changes
-function showImage(cam) {
-  const img = state.fresh[cam];
-  if (!img) return;
-  $(`cam-${cam}`).getContext("bitmaprenderer").transferFromImageBitmap(img);
-  state.fresh[cam] = null;
+function onText(data) {
+  const msg = JSON.parse(data);
+  if (msg.type === "telemetry") {
+    try { state.tel = msg; state.overlayDirty = true; onTelemetry(msg); renderLease(msg.lease); }
+    finally { state.worker.postMessage({ kind: "handled" }); }  // flow control (streams.py)
+  }
+  else if (msg.type === "error") {
+    addEvent(`error: ${msg.error}`);
+    if (msg.command === "lease_claim") state.autoClaimed = false;  // retried while free
+  }
+  else if (msg.type === "lease_lost") { addEvent(`${msg.by} took over control of the robot`); }
+  else if (msg.type === "controller") {  // the controller process went down or came back
+    state.controllerDown = !msg.up;
+    document.body.classList.toggle("controller-down", !msg.up);  // the images are stale
+    addEvent(msg.up ? "controller up" : "CONTROLLER DOWN: nothing can be commanded");
+    if (state.tel) renderStatus();
+  }
+  else onReply(msg);
 }
 
 function drawOverlay() {
@@ -312,7 +291,6 @@ function teleopInput() {
 }
 
 function frame(now) {
-  CAMS.forEach(showImage);  // only what changed since the last frame
   if (state.overlayDirty) { drawOverlay(); state.overlayDirty = false; }
   if (state.tel && state.tel !== state.statusOf && now - state.statusDrawn >= STATUS_PERIOD_MS) {
     renderStatus(); state.statusOf = state.tel; state.statusDrawn = now;
