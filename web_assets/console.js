@@ -2,9 +2,9 @@
 // Plain JS, no build step. Talks to the backend over one WebSocket (/ws), in a worker.
 "use strict";
 
-// worker: the WebSocket's and the images' (stream_worker.js); overlayDirty: the inner
-// overlay needs redrawing
-const state = { tel: null, cfg: null, worker: null, deadmanButton: false, keys: new Set(),
+// worker: the WebSocket's (stream_worker.js); fresh: decoded frames not yet shown;
+// overlayDirty: the inner overlay needs redrawing
+const state = { tel: null, fresh: {}, cfg: null, worker: null, deadmanButton: false, keys: new Set(),
                 drawing: null, overlayDirty: false, statusDrawn: 0 };
 const STATUS_PERIOD_MS = 100;  // the status table and plot: 10 Hz is as fast as anyone reads
 const $ = (id) => document.getElementById(id);
@@ -16,41 +16,62 @@ const CAMS = ["inner", "sheath"];
 const TOKEN = new URLSearchParams(location.search).get("token") || "";
 function withToken(url) { return TOKEN ? `${url}${url.includes("?") ? "&" : "?"}token=${encodeURIComponent(TOKEN)}` : url; }
 
-// the WebSocket and the camera images are a worker's (stream_worker.js): an image is read,
-// decoded and drawn there, so the 3-D scene's rendering on this thread never delays it
+// the WebSocket is a worker's (stream_worker.js): read there, it keeps up with the server
+// however long this thread is kept busy (the 3-D scene's rendering on a busy machine)
 function send(msg) {
   if (state.worker) state.worker.postMessage({ kind: "send", text: JSON.stringify(msg) });
 }
 
 function connect() {
   const url = withToken(`${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/ws`);
-  const canvases = Object.fromEntries(CAMS.map((cam) => [cam, $(`cam-${cam}`).transferControlToOffscreen()]));
   const worker = new Worker("/static/stream_worker.js");
   worker.onmessage = (ev) => {
     const m = ev.data;
-    if (m.kind === "text") onText(m.data);
-    else if (m.kind === "frame") {
-      if (!replaying()) {  // image-to-browser latency (capture to drawn), live only
-        (state.latency = state.latency || []).push(m.latency_s);
-        if (state.latency.length > 300) state.latency.shift();
-      }
-      state.frames = (state.frames || 0) + 1;
-    } else if (m.kind === "open") {
-      $("conn").textContent = "connected";
-    } else if (m.kind === "close") {  // the close code says who ended it (1006: the link dropped)
+    if (m.kind === "text") onText(m.data, m.gen);
+    else if (m.kind === "frame") onFrame(m.data, m.gen);
+    else if (m.kind === "open") $("conn").textContent = "connected";
+    else if (m.kind === "close") {  // the close code says who ended it (1006: the link dropped)
       $("conn").textContent = `disconnected (code ${m.code}${m.reason ? `: ${m.reason}` : ""}): retrying`;
       console.warn(`console WebSocket closed: code ${m.code} ${m.reason}`);
     }
   };
-  worker.postMessage({ kind: "start", url, canvases }, Object.values(canvases));
+  worker.postMessage({ kind: "start", url });
   state.worker = worker;
 }
 
-function onText(data) {
+async function onFrame(data, gen) {
+  const bytes = new Uint8Array(data);
+  const cam = CAMS[bytes[0]];
+  const captured = new DataView(data, 1, 8).getFloat64(0, true);
+  if (!replaying()) {  // image-to-browser latency, live only
+    (state.latency = state.latency || []).push(Date.now() / 1000 - captured);
+    if (state.latency.length > 300) state.latency.shift();
+  }
+  let bitmap = null;
+  try {
+    bitmap = await createImageBitmap(new Blob([bytes.subarray(9)], { type: "image/jpeg" }));
+  } finally {  // decoded (or not decodable): the server may send the next one
+    state.worker.postMessage({ kind: "decoded", gen });
+  }
+  if (state.fresh[cam]) state.fresh[cam].close();  // decoded but never shown: superseded
+  state.fresh[cam] = bitmap;
+  state.frames = (state.frames || 0) + 1;
+}
+
+// the image goes to its canvas without a copy (bitmaprenderer); the overlay is its own
+// transparent canvas on top, redrawn only when the telemetry or the drawn path changes
+function showImage(cam) {
+  const img = state.fresh[cam];
+  if (!img) return;
+  $(`cam-${cam}`).getContext("bitmaprenderer").transferFromImageBitmap(img);
+  state.fresh[cam] = null;
+}
+
+function onText(data, gen) {
   const msg = JSON.parse(data);
   if (msg.type === "telemetry") {
     try { state.tel = msg; state.overlayDirty = true; onTelemetry(msg); renderLease(msg.lease); }
-    finally { state.worker.postMessage({ kind: "handled" }); }  // flow control (streams.py)
+    finally { state.worker.postMessage({ kind: "handled", gen }); }  // flow control (streams.py)
   }
   else if (msg.type === "error") {
     addEvent(`error: ${msg.error}`);
@@ -291,6 +312,7 @@ function teleopInput() {
 }
 
 function frame(now) {
+  CAMS.forEach(showImage);  // only what changed since the last frame
   if (state.overlayDirty) { drawOverlay(); state.overlayDirty = false; }
   if (state.tel && state.tel !== state.statusOf && now - state.statusDrawn >= STATUS_PERIOD_MS) {
     renderStatus(); state.statusOf = state.tel; state.statusDrawn = now;

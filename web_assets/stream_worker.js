@@ -1,22 +1,29 @@
-// The page's WebSocket and its camera images, off the page's main thread.
+// The page's WebSocket, read off the page's main thread.
 //
 // The main thread also runs the 3-D scene (viser's iframe is same-origin, so the same thread),
-// the status table, the plot and the input. On a machine without a GPU the scene's software
-// rendering keeps that thread busy for most of every frame, and an image that arrived waited
-// behind it. Here the socket is read, each JPEG decoded and drawn onto its camera's canvas
-// (an OffscreenCanvas the page handed over) without the main thread: the image reaches the
-// screen however busy the page is. Text messages (telemetry, replies) go on to the page.
+// the status table, the plot and the input. On a machine without a GPU, beside CPU-bound
+// processes, it was starved for tens of seconds; the socket, read there, went unread, the
+// server's keepalive ping (uvicorn: every 20 s, 20 s to answer) waited behind the unread
+// messages and the server closed the connection (code 1005; the page came back as a new client
+// whose lease was stale). Read here, the socket keeps up; flow control (streams.py) still
+// bounds what waits for the main thread: a frame counts as received once the page has decoded
+// it, a telemetry message once the page has handled it.
 //
-// Messages from the page: {kind: "start", url, canvases: {cam: OffscreenCanvas}},
-// {kind: "send", text} (a command), {kind: "handled"} (a telemetry message was handled).
-// To the page: {kind: "open"}, {kind: "close", code, reason}, {kind: "text", data},
-// {kind: "frame", cam, latency_s} (drawn; latency from capture to drawn, same clock).
+// Decoding stays on the main thread: decoded here (createImageBitmap in the worker, drawn onto
+// an OffscreenCanvas) the operator's image took 134 ms median from capture to drawn against
+// 52 ms to its receipt (perf --serve, three Chromium pages), so that was not kept.
+//
+// Messages from the page: {kind: "start", url}, {kind: "send", text} (a command),
+// {kind: "decoded", gen} (a frame), {kind: "handled", gen} (a telemetry message).
+// To the page: {kind: "open"}, {kind: "close", code, reason}, {kind: "text", data, gen},
+// {kind: "frame", data, gen} (data: the frame message as the server sent it, transferred;
+// gen: the connection's number, which the page's acks name).
 "use strict";
 
-const CAMS = ["inner", "sheath"];  // the first byte of a frame message (streams.py)
 const RECONNECT_MS = 1000;
-let ws = null, url = "", contexts = {};
+let ws = null, url = "";
 let received = 0, telemetryHandled = 0;  // flow control: what this page handled (streams.py)
+let generation = 0;  // the connection's: an ack for a message of an earlier one is dropped
 
 function send(text) {
   if (ws && ws.readyState === WebSocket.OPEN) ws.send(text);
@@ -26,23 +33,8 @@ function ack() {
   send(JSON.stringify({ type: "frames_ack", received, telemetry: telemetryHandled }));
 }
 
-async function onFrame(data) {
-  const cam = CAMS[new Uint8Array(data, 0, 1)[0]];
-  const captured = new DataView(data, 1, 8).getFloat64(0, true);
-  let bitmap = null;
-  try {
-    bitmap = await createImageBitmap(new Blob([new Uint8Array(data, 9)], { type: "image/jpeg" }));
-  } catch (err) {  // not decodable: nothing to draw, the next one may be
-    bitmap = null;
-  } finally {  // decoded (or not decodable): the server may send the next one
-    received++; ack();
-  }
-  if (!bitmap || !contexts[cam]) return;
-  contexts[cam].transferFromImageBitmap(bitmap);  // shown at the next compositor frame
-  postMessage({ kind: "frame", cam, latency_s: Date.now() / 1000 - captured });
-}
-
 function connect() {
+  const gen = ++generation;
   ws = new WebSocket(url);
   ws.binaryType = "arraybuffer";
   ws.onopen = () => {
@@ -55,8 +47,8 @@ function connect() {
     setTimeout(connect, RECONNECT_MS);
   };
   ws.onmessage = (ev) => {
-    if (typeof ev.data === "string") postMessage({ kind: "text", data: ev.data });
-    else onFrame(ev.data);
+    if (typeof ev.data === "string") postMessage({ kind: "text", data: ev.data, gen });
+    else postMessage({ kind: "frame", data: ev.data, gen }, [ev.data]);
   };
 }
 
@@ -64,13 +56,12 @@ onmessage = (ev) => {
   const msg = ev.data;
   if (msg.kind === "start") {
     url = msg.url;
-    for (const [cam, canvas] of Object.entries(msg.canvases)) {
-      contexts[cam] = canvas.getContext("bitmaprenderer");
-    }
     connect();
   } else if (msg.kind === "send") {
     send(msg.text);
-  } else if (msg.kind === "handled") {
+  } else if (msg.kind === "decoded" && msg.gen === generation) {
+    received++; ack();
+  } else if (msg.kind === "handled" && msg.gen === generation) {
     telemetryHandled++; ack();
   }
 };
