@@ -112,9 +112,8 @@ def _task(args: tuple) -> ScenarioResult:
 
 def run_tasks(fn: Callable[[tuple], ScenarioResult], tasks: list, jobs: int) -> list:
     """``fn`` over ``tasks`` on ``jobs`` worker processes, in order, with a progress bar on
-    stderr (the table or the JSON stay alone on stdout; off when piped)."""
-    if jobs < 1:
-        raise ValueError("--jobs must be at least 1")
+    stderr (the table or the JSON stay alone on stdout; off when piped); ``run`` has checked
+    that ``jobs`` is at least 1."""
     progress = tqdm(
         total=len(tasks), desc="bench", unit="run", file=sys.stderr, leave=False, disable=None
     )

@@ -71,9 +71,9 @@ def ray_connected(address: str | None) -> Iterator[None]:
 
 
 def _on_ray(tasks: list[tuple[Run, str | None]], address: str) -> Iterator[tuple[Run, dict]]:
-    import ray
+    with ray_connected(address):  # first: without Ray installed, it says how to install it
+        import ray
 
-    with ray_connected(address):
         remote = ray.remote(_run)
         pending = [remote.remote(t) for t in tasks]
         while pending:
