@@ -1,4 +1,4 @@
-"""Fuzzing the REST API from its OpenAPI schema (schemathesis), and 10,000 random messages
+"""Fuzzing the REST API from its OpenAPI schema (schemathesis), and 20,000 random messages
 over the WebSocket with the loop running at rate."""
 
 from __future__ import annotations
@@ -65,9 +65,14 @@ def _random_message(rng: random.Random) -> str:
     return raw.decode("latin-1")
 
 
-def test_ten_thousand_random_messages_with_the_loop_at_rate() -> None:
+MESSAGES = 20_000  # 1,000 a second (33 per loop tick) for 20 s: 600 ticks
+
+
+def test_twenty_thousand_random_messages_with_the_loop_at_rate() -> None:
     """Against ``microneuro serve`` as deployed: the controller in its own process misses
-    nothing while the web process validates 1,000 random messages a second."""
+    nothing while the web process validates 1,000 random messages a second. The floor is a
+    rate (0.5 % of deadlines), so it is taken over 600 ticks: over 300, a single stall of two
+    periods, whatever caused it, already broke it. A miss is named with its parts."""
     from websockets.sync.client import connect
 
     from app.console.harness import api_url, serve_process
@@ -80,20 +85,20 @@ def test_ten_thousand_random_messages_with_the_loop_at_rate() -> None:
         replies = 0
         with connect(ws_url, origin=base.rstrip("/"), max_size=2**22) as ws:
             t0 = time.monotonic()
-            for k in range(10_000):  # 1,000 a second: 33 per loop tick
+            for k in range(MESSAGES):
                 ws.send(_random_message(rng))
                 time.sleep(max(0.0, t0 + k * 1e-3 - time.monotonic()))
             deadline = time.monotonic() + 60
-            while replies < 10_000 and time.monotonic() < deadline:
+            while replies < MESSAGES and time.monotonic() < deadline:
                 msg = ws.recv(timeout=10)
                 if isinstance(msg, str) and json.loads(msg)["type"] in ("ack", "error"):
                     replies += 1
         health = _json(api_url(url, "health"))
         audit = _json(api_url(url, "audit") + "&n=2000")
     ticks, missed = health["ticks"] - health0["ticks"], health["missed"] - health0["missed"]
-    assert replies == 10_000  # every message answered
-    late = f"the latest {health['late_max_ms']:.0f} ms, tick p99 {health['tick_p99_ms']:.1f} ms"
-    assert missed <= 0.005 * ticks, f"{missed} deadlines missed in {ticks} ticks ({late})"
+    assert replies == MESSAGES  # every message answered
+    late = [t for t in health["late_recent"] if t["tick"] > health0["ticks"]]
+    assert missed <= 0.005 * ticks, f"{missed} deadlines missed in {ticks} ticks: {late}"
     assert health["internal_errors"] == 0
     assert not [e for e in audit if "internal error" in e["text"]]
 

@@ -367,3 +367,15 @@ def _until_reply(ws) -> int:
             inner += msg["bytes"][0] == 0
         elif json.loads(msg["text"]).get("type") == "error":
             return inner
+
+
+def test_a_late_tick_misses_one_deadline_per_period_and_is_named_with_its_parts() -> None:
+    from app.console.deadlines import Deadlines
+
+    d = Deadlines(period_s=0.1, keep=2)
+    d.late(5, 0.05, woke_s=0.04, ran_s=0.02)  # within one period late: one deadline
+    d.late(9, 0.25, woke_s=0.0, ran_s=0.3)  # two and a half periods: three
+    d.late(12, 0.01, woke_s=0.0, ran_s=0.11)
+    assert d.missed == 5 and d.late_max_s == 0.25
+    assert [t["tick"] for t in d.recent()] == [9, 12]  # the newest two kept
+    assert d.recent()[0] == {"tick": 9, "late_ms": 250.0, "woke_ms": 0.0, "ran_ms": 300.0}

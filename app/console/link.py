@@ -84,7 +84,8 @@ def health_of(loop: ControlLoop) -> dict:
         "controller_pid": os.getpid(),
         "ticks": loop.ticks,
         "missed": loop.missed,
-        "late_max_ms": loop.late_max_s * 1e3,  # the worst miss: one long stall or many small
+        "late_max_ms": loop.deadlines.late_max_s * 1e3,  # the worst miss: one stall or many
+        "late_recent": loop.deadlines.recent(),  # the newest late ticks, each split in two
         "loop_hz": loop.rate_hz,
         "scheduling": loop.scheduling,
         "internal_errors": loop.internal_errors,

@@ -23,6 +23,7 @@ import numpy as np
 from app.console.access import AuditLog
 from app.console.clock import Clock, SimClock
 from app.console.config import ConsoleConfig, load_console_config
+from app.console.deadlines import Deadlines
 from app.console.exposure import Exposure
 from app.console.messages import Command, EStop
 from app.console.modes import Actor, Mode, transition
@@ -117,8 +118,8 @@ class ControlLoop:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._t0 = clock()
-        self._ticks = self._missed = 0
-        self.late_max_s = 0.0  # the latest any tick ended past its deadline (0: none was)
+        self._ticks = 0
+        self.deadlines = Deadlines(self.dt)
         self._errors: list[float] = []
         self._rate = 0.0
         self._tick_s = np.zeros(TICK_WINDOW)  # the last ticks' compute times (a ring)
@@ -157,8 +158,8 @@ class ControlLoop:
 
     @property
     def missed(self) -> int:
-        """Deadlines missed: a tick that starts k periods late misses k of them."""
-        return self._missed
+        """Deadlines missed: a tick that ends k periods late misses k of them."""
+        return self.deadlines.missed
 
     def tick_ms(self) -> tuple[float, float]:
         """Median and p99 of the last ticks' compute times [ms] (read, update, write,
@@ -203,6 +204,7 @@ class ControlLoop:
         next_t = last = time.monotonic()
         while not self._stop.is_set():
             now = time.monotonic()
+            woke_late = max(0.0, now - next_t)
             self._rate = 0.9 * self._rate + 0.1 / max(now - last, 1e-6)
             last = now
             self._next_tick_at = next_t + self.dt
@@ -215,9 +217,8 @@ class ControlLoop:
                 self.driver.stop()
             next_t += self.dt
             delay = next_t - time.monotonic()
-            if delay < 0:  # late by -delay: every period it overran is a missed deadline
-                self._missed += int(-delay // self.dt) + 1
-                self.late_max_s = max(self.late_max_s, -delay)
+            if delay < 0:
+                self.deadlines.late(self._ticks, -delay, woke_late, time.monotonic() - now)
                 next_t = time.monotonic() + cfg.overrun_sleep_s
                 time.sleep(cfg.overrun_sleep_s)  # never a busy loop at real-time priority
             else:
