@@ -373,9 +373,23 @@ def test_a_late_tick_misses_one_deadline_per_period_and_is_named_with_its_parts(
     from app.console.deadlines import Deadlines
 
     d = Deadlines(period_s=0.1, keep=2)
-    d.late(5, 0.05, woke_s=0.04, ran_s=0.02)  # within one period late: one deadline
-    d.late(9, 0.25, woke_s=0.0, ran_s=0.3)  # two and a half periods: three
-    d.late(12, 0.01, woke_s=0.0, ran_s=0.11)
+    d.ended(4, -0.02, woke_s=0.0, ran_s=0.01)  # in time: nothing missed
+    d.ended(5, 0.05, woke_s=0.04, ran_s=0.02)  # within one period late: one deadline
+    d.ended(9, 0.25, woke_s=0.0, ran_s=0.3)  # two and a half periods: three
+    d.ended(12, 0.01, woke_s=0.0, ran_s=0.11)
     assert d.missed == 5 and d.late_max_s == 0.25
     assert [t["tick"] for t in d.recent()] == [9, 12]  # the newest two kept
-    assert d.recent()[0] == {"tick": 9, "late_ms": 250.0, "woke_ms": 0.0, "ran_ms": 300.0}
+    late = d.recent()[0]
+    assert (late["late_ms"], late["woke_ms"], late["ran_ms"]) == (250.0, 0.0, 300.0)
+    assert late["stolen_ms"] >= 0.0
+
+
+def test_the_hosts_steal_is_read_from_proc_stat(tmp_path) -> None:
+    from app.console.deadlines import host_cpu
+
+    stat = tmp_path / "stat"
+    stat.write_text("cpu  100 0 50 800 10 0 5 35 0 0\ncpu0 50 0 25 400 5 0 2 18 0 0\n")
+    cpu = host_cpu(str(stat))
+    assert cpu is not None and cpu.total_s == 10.0 and cpu.steal_s == 0.35
+    stat.write_text("cpu  100 0 50\n")  # too few fields: unknown, not a wrong figure
+    assert host_cpu(str(stat)) is None and host_cpu(str(tmp_path / "none")) is None

@@ -3,7 +3,8 @@
 A tick that ends k periods past its deadline misses k of them (a late tick counts once however
 late it is would hide a long stall). Each late tick is also kept, split into how late the loop
 thread woke (the scheduler, the host or another thread holding the GIL kept it from running)
-and how long its own work ran, so that a miss says where it came from.
+and how long its own work ran, and with what the host (a virtual machine's hypervisor) took
+from the machine meanwhile, so that a miss says where it came from.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ class LateTick:
     late_ms: float  # past its deadline
     woke_ms: float  # how late the thread woke for it
     ran_ms: float  # how long the tick's own work ran
+    stolen_ms: float  # the machine's CPU time its host took since the tick before, all cores
 
 
 @dataclass
@@ -29,17 +31,53 @@ class Deadlines:
     late_max_s: float = 0.0  # the latest any tick ended past its deadline (0: none was)
     _recent: collections.deque = field(init=False)
     _lock: threading.Lock = field(default_factory=threading.Lock)
+    _steal_s: float = field(init=False)  # the host's steal when the last tick ended
 
     def __post_init__(self) -> None:
         self._recent = collections.deque(maxlen=self.keep)
+        cpu = host_cpu()
+        self._steal_s = 0.0 if cpu is None else cpu.steal_s
 
-    def late(self, tick: int, late_s: float, woke_s: float, ran_s: float) -> None:
-        """A tick ended ``late_s`` > 0 past its deadline."""
+    def ended(self, tick: int, late_s: float, woke_s: float, ran_s: float) -> None:
+        """A tick ended, ``late_s`` past its deadline (<= 0: in time). Reads /proc/stat (a
+        few microseconds, no disk): a late tick says what the host took meanwhile."""
+        cpu = host_cpu()
+        steal_s = self._steal_s if cpu is None else cpu.steal_s
+        stolen_s, self._steal_s = steal_s - self._steal_s, steal_s
+        if late_s <= 0:
+            return
         with self._lock:
             self.missed += int(late_s // self.period_s) + 1
             self.late_max_s = max(self.late_max_s, late_s)
-            self._recent.append(LateTick(tick, late_s * 1e3, woke_s * 1e3, ran_s * 1e3))
+            ms = [v * 1e3 for v in (late_s, woke_s, ran_s, stolen_s)]
+            self._recent.append(LateTick(tick, *ms))
 
     def recent(self) -> list[dict]:
         with self._lock:
             return [asdict(t) for t in self._recent]
+
+
+USER_HZ = 100  # /proc/stat's unit: 1/100 s on every Linux architecture the console runs on
+
+
+@dataclass(frozen=True)
+class HostCpu:
+    """The machine's CPU time so far, all cores, from /proc/stat: ``steal_s`` is what a
+    hypervisor ran elsewhere while this machine's cores had work (a virtual machine's
+    lost time: no priority inside the machine wins it back)."""
+
+    total_s: float
+    steal_s: float
+
+
+def host_cpu(stat: str = "/proc/stat") -> HostCpu | None:
+    """None where there is no /proc/stat (not Linux)."""
+    try:
+        with open(stat, "rb") as f:
+            fields = f.readline().split()[1:]  # the first line: "cpu", then the sums
+    except OSError:
+        return None
+    ticks = [int(v) for v in fields[:8]]  # user nice system idle iowait irq softirq steal
+    if len(ticks) < 8:
+        return None
+    return HostCpu(sum(ticks) / USER_HZ, ticks[7] / USER_HZ)

@@ -16,6 +16,7 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Protocol
 
+from app.console.deadlines import host_cpu
 from app.console.gate import CommandGate, Reply
 from app.console.loop import ControlLoop
 from app.console.sessions_api import Recording
@@ -86,6 +87,7 @@ def health_of(loop: ControlLoop) -> dict:
         "missed": loop.missed,
         "late_max_ms": loop.deadlines.late_max_s * 1e3,  # the worst miss: one stall or many
         "late_recent": loop.deadlines.recent(),  # the newest late ticks, each split in two
+        "host_cpu": None if (cpu := host_cpu()) is None else asdict(cpu),  # steal included
         "loop_hz": loop.rate_hz,
         "scheduling": loop.scheduling,
         "internal_errors": loop.internal_errors,

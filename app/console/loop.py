@@ -217,8 +217,8 @@ class ControlLoop:
                 self.driver.stop()
             next_t += self.dt
             delay = next_t - time.monotonic()
+            self.deadlines.ended(self._ticks, -delay, woke_late, time.monotonic() - now)
             if delay < 0:
-                self.deadlines.late(self._ticks, -delay, woke_late, time.monotonic() - now)
                 next_t = time.monotonic() + cfg.overrun_sleep_s
                 time.sleep(cfg.overrun_sleep_s)  # never a busy loop at real-time priority
             else:

@@ -27,8 +27,15 @@ def _get(page_url: str, route: str) -> dict:
 def loop_figures(h0: dict, h1: dict, elapsed: float) -> dict:
     """The controller's figures between two ``/api/health`` readings ``elapsed`` [s] apart."""
     ticks, missed = h1["ticks"] - h0["ticks"], h1["missed"] - h0["missed"]
+    cpu0, cpu1 = h0.get("host_cpu"), h1.get("host_cpu")
+    steal = float("nan")  # not known off Linux
+    if cpu0 and cpu1 and cpu1["total_s"] > cpu0["total_s"]:
+        steal = (cpu1["steal_s"] - cpu0["steal_s"]) / (cpu1["total_s"] - cpu0["total_s"])
     return {
         "seconds": elapsed,
+        # the machine's CPU time its hypervisor took meanwhile (a VM's; 0 on bare metal): the
+        # figures below were made on what was left
+        "host_steal_pct": 100.0 * steal,
         "loop_hz": ticks / elapsed,
         "missed_pct": 100.0 * missed / max(ticks, 1),
         "tick_median_ms": h1["tick_median_ms"],
