@@ -53,6 +53,7 @@ def _mpc(scenario: Scenario, period_s: float) -> ServoController:
         reference_time_s=c.reference_time_s,
         frame_s=period_s,
         preview=c.preview,
+        lag_time_constant_s=c.lag_time_constant_s,
     )
     return VisualMPC(2 if scenario.features == "centre" else 8, settings, camera_box=c.camera_box)
 

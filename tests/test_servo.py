@@ -14,7 +14,7 @@ from robot import kinematics as K
 from robot.params import RobotParams
 from servo.controllers.base import ComputeBudget, ServoInput
 from servo.controllers.ibvs import AdaptiveGain, IBVSController
-from servo.controllers.mpc import VisualMPC
+from servo.controllers.mpc import MPCSettings, VisualMPC
 from servo.safety import SafetyLayer
 from servo.scenarios.bench import run_scenario
 from servo.scenarios.schema import ScenarioError, load_scenario, shipped
@@ -57,7 +57,10 @@ def test_qp_solution_matches_an_independent_solver(params: RobotParams) -> None:
     assert np.all(np.abs(ref) <= qp["ubx"] + 1e-9)
 
 
-@pytest.mark.parametrize("case", ["as perf", "no camera box", "a wall and a path ahead"])
+CASES = ["as perf", "no camera box", "a wall and a path ahead", "the lag and motion pending"]
+
+
+@pytest.mark.parametrize("case", CASES)
 def test_the_numpy_qp_is_the_casadi_one_and_its_solution_the_conic_one(params, case) -> None:
     """The MPC's QP built in numpy by its structure equals the CasADi function it replaced
     (to 1e-12), and DAQP called directly solves it as DAQP through casadi.conic did (1e-9)."""
@@ -68,9 +71,14 @@ def test_the_numpy_qp_is_the_casadi_one_and_its_solution_the_conic_one(params, c
         ahead = inp.goal + np.outer(np.arange(1, 11), [3.0, -2.0])
         wall = {"wall_normal": np.array([0.0, 0.6, 0.8]), "wall_clearance_m": 0.8e-3}
         inp = ServoInput(**{**inp.__dict__, **wall, "wall_keep_m": 0.5e-3, "goal_ahead": ahead})
-    mpc = VisualMPC(2, camera_box=case != "no camera box")
+    settings = None
+    if case == "the lag and motion pending":
+        settings = MPCSettings(lag_time_constant_s=0.03)
+    mpc = VisualMPC(2, settings, camera_box=case != "no camera box")
     mpc.budget = mpc.budget.simulated()
     mpc.reset(inp.features - np.array([4.0, -3.0]))  # a model-plant offset: e != 0
+    if settings is not None:  # motion the model's lag still owes
+        mpc._gap = np.array([0.0, 2e-5, -1e-5, 0.0, 1e-4, 3e-5, 0.0, -2e-5])
     mpc._u_prev = np.full(8, 1e-5)  # and a previous step: the rate term's D^T u0
     new, ref = mpc.qp(inp), mpc.reference_qp(inp)
     for k in new:
@@ -110,6 +118,63 @@ def _offset_loop(controller, params: RobotParams, steps: int = 150) -> float:
         q = q + out.dq
         plant = plant + b_true @ out.dq
     return float(np.linalg.norm(plant + offset - inp0.goal))
+
+
+def _ramp_loop(mpc: VisualMPC, params: RobotParams, tau_s: float, steps: int = 120) -> float:
+    """A linear plant whose actuators follow their setpoints with a first-order lag of
+    ``tau_s``, tracking a goal that goes back and forth at 60 px/s (it turns every 0.5 s, as
+    a letter's strokes do) with its path ahead known: the RMS tracking error [px] after the
+    first half second."""
+    inp0 = _example_input(params)
+    b = inp0.jacobian
+    dt, a = inp0.dt, np.exp(-inp0.dt / tau_s)
+    velocity = np.array([60.0, -30.0])  # px/s
+
+    def path(t: np.ndarray) -> np.ndarray:  # a triangle wave: out 0.5 s, back 0.5 s
+        phase = np.abs((np.asarray(t) % 1.0) - 0.5)
+        return inp0.goal + np.outer(0.5 - phase, velocity)
+
+    mpc.reset(inp0.features)
+    mpc.budget = mpc.budget.simulated()
+    setpoint, actual, errors = inp0.q.copy(), inp0.q.copy(), []
+    feat0 = inp0.features.copy()
+    for k in range(steps):
+        s = feat0 + b @ (actual - inp0.q)
+        goal = path(np.array([k * dt]))[0]
+        ahead = path((k + np.arange(1, mpc.s.horizon + 1)) * dt)
+        inp = ServoInput(
+            q=setpoint,
+            features=s,
+            goal=goal,
+            goal_ahead=ahead,
+            jacobian=b,
+            dt=dt,
+            q_lo=params.q_min,
+            q_hi=params.q_max,
+            qdot_max=params.qdot_max,
+        )
+        out = mpc.step(inp)
+        assert out.status == "ok"
+        setpoint = setpoint + out.dq
+        actual = setpoint + a * (actual - setpoint)  # the position loops' lag over a period
+        if k * dt >= 0.5:
+            errors.append(np.linalg.norm(feat0 + b @ (actual - inp0.q) - ahead[0]))
+    return float(np.sqrt(np.mean(np.square(errors))))
+
+
+def test_the_mpc_that_models_the_actuators_lag_tracks_a_moving_goal_closer(params) -> None:
+    """The plant's 30 ms position loops (robot/plant.toml): modelled, the MPC sends each step
+    early by what the lag will hold back; unmodelled, it learns the lag only as an error."""
+    unmodelled = _ramp_loop(VisualMPC(2, camera_box=False), params, tau_s=0.03)
+    modelled = _ramp_loop(
+        VisualMPC(2, MPCSettings(lag_time_constant_s=0.03), camera_box=False), params, 0.03
+    )
+    assert modelled < 0.7 * unmodelled, (modelled, unmodelled)
+    # and a lag the model gets wrong (50 ms against 30) still tracks no worse than none
+    wrong = _ramp_loop(
+        VisualMPC(2, MPCSettings(lag_time_constant_s=0.03), camera_box=False), params, 0.05
+    )
+    assert wrong < _ramp_loop(VisualMPC(2, camera_box=False), params, tau_s=0.05)
 
 
 def test_imc_rejects_a_constant_offset(params: RobotParams) -> None:

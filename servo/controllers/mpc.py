@@ -1,7 +1,15 @@
 """The visual MPC with the internal-model-control scheme, paper Section IV.
 
 Internal model, eq. (statespace): x(k+1) = x(k) + B(k) u(k), y = x, with x = s_L the model's
-feature, u = dq and B = L_m_hat J_hat (here the estimated image Jacobian). The predictive error
+feature, u = dq and B = L_m_hat J_hat (here the estimated image Jacobian). Beyond the paper,
+which takes a setpoint step as arriving within its period: the actuators' position loops lag
+their setpoints (first order, ``lag_time_constant_s``, a = exp(-T / tau) per period), so the
+model also keeps g, what its setpoints are still owed, and x(k+1) = x(k) + (1 - a) B (g + u),
+g(k+1) = a (g + u). Over the horizon the response to each step is L (x) B, L_ij = 1 - a^(i-j+1),
+plus the owed motion's (1 - a^(i+1)) B g (mpc_qp.py); a = 0 is the paper's model. Measured
+(bench --seeds 5, MPC, median (worst seed), the paper's model -> the lag's): the biopsy's peak
+under the forceps 26.7 (33.1) -> 24.2 (27.7) px, CAIR's worst letter 2.53 -> 2.25 px; static
+0.17 (0.29) -> 0.18 (0.19) px, dynamic SD 1.48 (1.56) -> 1.46 (1.59) px. The predictive error
 e(k) = s(k) - s_L(k) shifts the reference, eq. (referenceimage): s_R = s_G - e, so a constant
 model-plant offset is rejected (the IMC property, tested).
 
@@ -67,6 +75,9 @@ class MPCSettings:
     # the control period the reference trajectory assumes: the servo tick's (servo.toml)
     frame_s: float = field(default_factory=lambda: default_servo_config().period_s)
     preview: bool = True  # follow the goal's path ahead over the horizon, when it is known
+    # the actuators' position loops' time constant the internal model assumes (0: the paper's
+    # model, a setpoint step arrives within the period it is sent)
+    lag_time_constant_s: float = 0.0
 
 
 class VisualMPC:
@@ -99,15 +110,28 @@ class VisualMPC:
             rate_weight=float(self.s.rate_weight),
             decay=1.0 - self._ref_shape(),  # a^i
             camera_box=camera_box,
+            lag=self._lag(),
         )
         self.condensed = CondensedQP(self.weights, nu)
         self._reference: ca.Function | None = None  # built when first asked for
         self.reset(np.zeros(n_features))
 
     def reset(self, features: np.ndarray) -> None:
-        """Start the internal model at the measured features."""
+        """Start the internal model at the measured features, its actuators at rest."""
         self.model = np.asarray(features, float).copy()  # s_L
         self._u_prev = np.zeros(self.nu)
+        # the model's setpoint - its actuators' position [m]: the motion its lag still owes.
+        # The model's own, not the encoders': an internal model runs beside the plant, and the
+        # encoders' gap is not the cables' (on a reversal the drives cross the cables' play,
+        # which moves no cable: taken from the encoders under the play's inverse, that gap
+        # made the letters' RMSE 2.1 -> 8.0 px and the biopsy lose its marker; bench --seeds 5)
+        self._gap = np.zeros(self.nu)
+        self._at_step = (self.model, self._gap)  # the model before the last step
+
+    def _lag(self) -> float:
+        """exp(-T / tau): the share of a setpoint step still to arrive one period later."""
+        tau = self.s.lag_time_constant_s
+        return float(np.exp(-self.s.frame_s / tau)) if tau > 0 else 0.0
 
     def _ref_shape(self) -> np.ndarray:
         i = np.arange(1, self.s.horizon + 1)
@@ -138,6 +162,7 @@ class VisualMPC:
             p_hi=big if inp.camera_hi is None else inp.camera_hi,
             wall_n=wall_n,
             wall_lo=wall_lo,
+            pending=self._gap * MM_PER_M,
         )
 
     def _goals_ahead(self, inp: ServoInput) -> np.ndarray:
@@ -173,6 +198,7 @@ class VisualMPC:
 
     def step(self, inp: ServoInput) -> ServoOutput:
         t0 = time.perf_counter()
+        self._at_step = (self.model, self._gap)  # ``applied`` advances from here
         args = self._qp_args(inp)
         qp = self.condensed.build(args)
         # Rows the bounds on U already imply (no U in lbx..ubx can violate them: far from a
@@ -195,14 +221,17 @@ class VisualMPC:
         if self.budget.late(elapsed):
             return ServoOutput(np.zeros(8), "late", elapsed)
         dq = u[: self.nu] / MM_PER_M
-        # predictions and active constraints from the cumulative inputs (cheap in numpy)
-        cum = np.cumsum(u.reshape(self.s.horizon, self.nu), axis=0)  # [mm]
-        e = inp.features - self.model
-        predicted = self.model + cum @ args.b.T + e
-        rows = [cum.ravel(), (cum @ args.b.T).ravel()]
+        # predictions and active constraints from the inputs (cheap in numpy): the setpoints'
+        # cumulative sum, and the actuators' own motion through the lag's response L
+        steps = u.reshape(self.s.horizon, self.nu)
+        cum = np.cumsum(steps, axis=0)  # [mm]
+        moved = self.condensed.resp @ steps  # [mm], the pending motion's part apart
+        arrived = moved + self.condensed.pend_resp[:, None] * args.pending[None, :]
+        predicted = inp.features + arrived @ args.b.T  # s_L + model motion + e
+        rows = [cum.ravel(), (moved @ args.b.T).ravel()]
         if self.camera_box:
-            rows.append((cum @ args.jp.T).ravel())
-        rows.append(cum @ args.jp.T @ args.wall_n)  # the wall rows
+            rows.append((moved @ args.jp.T).ravel())
+        rows.append(moved @ args.jp.T @ args.wall_n)  # the wall rows
         act = np.concatenate(rows)
         lo, hi = qp.lba, qp.uba
         tol = 1e-6
@@ -222,8 +251,7 @@ class VisualMPC:
                 active.append(name)
         if np.any(np.abs(u) >= qp.ubx - tol):
             active.append("rate")
-        self.model = self.model + inp.jacobian @ dq  # the internal model advances
-        self._u_prev = dq
+        self._advance(dq, inp.jacobian)
         return ServoOutput(
             dq, "ok", elapsed, predicted, predicted_dq=cum / MM_PER_M, active=tuple(active)
         )
@@ -231,5 +259,14 @@ class VisualMPC:
     def applied(self, dq: np.ndarray, jacobian: np.ndarray) -> None:
         """Tell the internal model what was actually applied when the safety layer changed
         the step (so s_L follows the command the plant received)."""
-        self.model = self.model - jacobian @ self._u_prev + jacobian @ dq
-        self._u_prev = np.asarray(dq, float)
+        self._advance(np.asarray(dq, float), jacobian)
+
+    def _advance(self, dq: np.ndarray, jacobian: np.ndarray) -> None:
+        """The internal model over one period from where it was before the last step,
+        eq. (statespace) with the lag: of the owed motion and the new step, (1 - a) arrives
+        and a is still owed (a = 0: the paper's s_L + B u(0))."""
+        model, gap = self._at_step
+        owed = gap + dq
+        self.model = model + jacobian @ ((1.0 - self.weights.lag) * owed)
+        self._gap = self.weights.lag * owed
+        self._u_prev = dq

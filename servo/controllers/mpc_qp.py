@@ -1,16 +1,22 @@
 """The visual MPC's condensed QP (servo/controllers/mpc.py has the equations), built from one
 step's numbers in numpy by its structure, and the CasADi function it replaced as the reference.
 
-Variables U = u(0..Np-1) [mm], stacked. With T the (Np, Np) lower-triangular ones (the
-cumulative sum), the predicted features are y = x0 + Gamma U with Gamma = T (x) B, and
+Variables U = u(0..Np-1) [mm], stacked: steps of the actuators' setpoints. The actuators
+follow their setpoints with a first-order lag (their position loops), a = exp(-T / tau) per
+period: of a setpoint step taken at stage j, 1 - a^(i-j+1) has arrived by the end of stage i,
+and of the motion still pending now (setpoint - measured, g0) 1 - a^(i+1). So with L the
+(Np, Np) lower-triangular response (L_ij = 1 - a^(i-j+1); a = 0, no lag: the cumulative sum
+T of the paper's model), the predicted features are y = x0 + f + Gamma U with
+Gamma = L (x) B and f(i) = (1 - a^(i+1)) B g0, and
 
-    H = 2 [ (T^T T) (x) (B^T Q B) + I (x) R + S D^T D ]          (D: u(i) - u(i-1))
-    g = 2 vec(B^T Q V T) - 2 S D^T u0                               (V: deviations, (nf, Np))
+    H = 2 [ (L^T L) (x) (B^T Q B) + I (x) R + S D^T D ]          (D: u(i) - u(i-1))
+    g = 2 vec(B^T Q V L) - 2 S D^T u0                               (V: deviations, (nf, Np))
 
 so each step forms one (nu, nu) product and one Kronecker product instead of an (80, 80)
 matrix product; every other block is constant and built once. The rows: the cumulative
-actuator box (T (x) I), the outputs (T (x) B), the camera box (T (x) J_p) and the wall
-(T (x) n^T J_p). Built this way in numpy the QP is the CasADi function's to 1e-12
+setpoint box (T (x) I: the setpoints are what is limited), the outputs (L (x) B), the camera
+box (L (x) J_p) and the wall (L (x) n^T J_p), the last three shifted by their part of the
+pending motion. Built this way in numpy the QP is the CasADi function's to 1e-12
 (``tests/test_servo.py``), at a fraction of its cost (``microneuro perf``).
 """
 
@@ -48,6 +54,7 @@ class QPArgs:
     p_hi: np.ndarray
     wall_n: np.ndarray  # (3,) the wall's normal, out of the tissue
     wall_lo: float  # keep - clearance [m]: n^T J_p sum u >= wall_lo
+    pending: np.ndarray  # (nu,) setpoint - measured: the motion the lag still owes [mm]
 
     def as_list(self) -> list:
         return [getattr(self, k) for k in self.__dataclass_fields__]
@@ -75,6 +82,14 @@ class Weights:
     rate_weight: float  # S
     decay: np.ndarray  # (Np,) a^i of the reference trajectory
     camera_box: bool
+    lag: float = 0.0  # exp(-T / tau) of the actuators' position loops (0: no lag)
+
+    def response(self) -> tuple[np.ndarray, np.ndarray]:
+        """(L, r): L_ij = 1 - lag^(i-j+1) below the diagonal, r_i = 1 - lag^(i+1)."""
+        i = np.arange(self.horizon)
+        k = i[:, None] - i[None, :] + 1
+        resp = np.where(k > 0, 1.0 - self.lag ** np.maximum(k, 1), 0.0)
+        return resp, 1.0 - self.lag ** (i + 1)
 
 
 class CondensedQP:
@@ -88,8 +103,9 @@ class CondensedQP:
         n, nf = w.horizon, w.n_features
         self.w, self.nu, self.nf = w, nu, nf
         self.tril = np.tril(np.ones((n, n)))
-        self._tril4 = self.tril[:, None, :, None]  # (n, 1, n, 1): T's entries by stage
-        self._ttt4 = (self.tril.T @ self.tril)[:, None, :, None]
+        self.resp, self.pend_resp = w.response()
+        self._resp4 = self.resp[:, None, :, None]  # (n, 1, n, 1): L's entries by stage
+        self._ltl4 = (self.resp.T @ self.resp)[:, None, :, None]
         self.q_blk = np.diag(w.q_weight)
         rate_d = np.eye(n * nu) - np.eye(n * nu, k=-nu)  # u(i) - u(i-1)
         self.h_const = 2 * (np.diag(np.tile(w.r_weight, n)) + w.rate_weight * rate_d.T @ rate_d)
@@ -107,24 +123,29 @@ class CondensedQP:
         n, nf, w = self.w.horizon, self.nf, self.w
         bq = x.b.T @ self.q_blk  # (nu, nf)
         np.multiply(
-            self._ttt4,
+            self._ltl4,
             2 * (bq @ x.b)[None, :, None, :],
             out=self._h.reshape(n, self.nu, n, self.nu),
         )
         self._h += self.h_const
         # x0 - y_ref(i) = s - s_G(k+i) + (1 - a^i)(s_G - s): eq. (referenceimage) shifted
-        dev = x.feat - x.goals.reshape(n, nf) + w.decay[:, None] * (x.goal - x.feat)  # (n, nf)
-        g = 2 * (bq @ dev.T @ self.tril).T.ravel() - self.rate_u0 @ x.u_prev
+        # ... plus the pending motion's part, f(i) = (1 - a^(i+1)) B g0
+        pend = self.pend_resp[:, None] * x.pending[None, :]  # (n, nu) still to arrive [mm]
+        free_y = pend @ x.b.T  # (n, nf)
+        dev = x.feat - x.goals.reshape(n, nf) + w.decay[:, None] * (x.goal - x.feat) + free_y
+        g = 2 * (bq @ dev.T @ self.resp).T.ravel() - self.rate_u0 @ x.u_prev
         out_y, *rest = self._blocks
-        np.multiply(self._tril4, x.b[None, :, None, :], out=out_y)
-        lo = [np.tile(x.q_lo - x.q, n), np.tile(np.fmin(x.y_lo, x.feat) - x.feat, n)]
-        hi = [np.tile(x.q_hi - x.q, n), np.tile(np.fmax(x.y_hi, x.feat) - x.feat, n)]
+        np.multiply(self._resp4, x.b[None, :, None, :], out=out_y)
+        y_lo, y_hi = np.fmin(x.y_lo, x.feat) - x.feat, np.fmax(x.y_hi, x.feat) - x.feat
+        lo = [np.tile(x.q_lo - x.q, n), (y_lo - free_y).ravel()]
+        hi = [np.tile(x.q_hi - x.q, n), (y_hi - free_y).ravel()]
+        free_p = pend @ x.jp.T  # (n, 3)
         if w.camera_box:
-            np.multiply(self._tril4, x.jp[None, :, None, :], out=rest[0])
-            lo.append(np.tile(np.fmin(x.p_lo, x.p) - x.p, n))
-            hi.append(np.tile(np.fmax(x.p_hi, x.p) - x.p, n))
-        np.multiply(self._tril4, (x.wall_n @ x.jp)[None, None, None, :], out=rest[-1])
-        lo.append(np.full(n, x.wall_lo))
+            np.multiply(self._resp4, x.jp[None, :, None, :], out=rest[0])
+            lo.append((np.fmin(x.p_lo, x.p) - x.p - free_p).ravel())
+            hi.append((np.fmax(x.p_hi, x.p) - x.p - free_p).ravel())
+        np.multiply(self._resp4, (x.wall_n @ x.jp)[None, None, None, :], out=rest[-1])
+        lo.append(x.wall_lo - free_p @ x.wall_n)
         hi.append(np.full(n, OPEN))
         return QP(
             self._h,
@@ -148,34 +169,39 @@ def casadi_qp_function(w: Weights, nu: int = 8) -> ca.Function:
     sizes |= {"p_hi": 3, "wall_n": 3}
     ins = {k: sym(k, *shapes.get(k, (sizes.get(k, nu), 1))) for k in names}
     x = ins
-    tril, ones = ca.DM(np.tril(np.ones((n, n)))), ca.DM.ones(n, 1)
+    resp_np, pend_np = w.response()
+    resp, ones, pend_r = ca.DM(resp_np), ca.DM.ones(n, 1), ca.DM(pend_np)
     q_blk = ca.diag(w.q_weight)
     d = np.eye(n * nu) - np.eye(n * nu, k=-nu)
     h = 2 * (
-        ca.kron(tril.T @ tril, ca.mtimes([x["b"].T, q_blk, x["b"]]))
+        ca.kron(resp.T @ resp, ca.mtimes([x["b"].T, q_blk, x["b"]]))
         + ca.diag(np.tile(w.r_weight, n))
         + w.rate_weight * ca.DM(d.T @ d)
     )
+    free_y = ca.kron(pend_r, x["b"] @ x["pending"])  # the pending motion's part, stacked
+    free_p = ca.kron(pend_r, x["jp"] @ x["pending"])
     dev = ca.kron(ones, x["feat"]) - x["goals"] + ca.kron(ca.DM(w.decay), x["goal"] - x["feat"])
-    g = 2 * ca.vec(ca.mtimes([x["b"].T, q_blk, ca.reshape(dev, nf, n), tril]))
+    dev = dev + free_y
+    g = 2 * ca.vec(ca.mtimes([x["b"].T, q_blk, ca.reshape(dev, nf, n), resp]))
     u0 = ca.vertcat(x["u_prev"], ca.DM.zeros(n * nu - nu))
     g = g - 2 * w.rate_weight * ca.mtimes(ca.DM(d.T), u0)
     e = x["feat"] - x["model"]
-    rows = [ca.DM(np.kron(np.tril(np.ones((n, n))), np.eye(nu))), ca.kron(tril, x["b"])]
+    rows = [ca.DM(np.kron(np.tril(np.ones((n, n))), np.eye(nu))), ca.kron(resp, x["b"])]
     lba = [
         ca.kron(ones, x["q_lo"] - x["q"]),
-        ca.kron(ones, ca.fmin(x["y_lo"], x["feat"]) - e - x["model"]),
+        ca.kron(ones, ca.fmin(x["y_lo"], x["feat"]) - e - x["model"]) - free_y,
     ]
     uba = [
         ca.kron(ones, x["q_hi"] - x["q"]),
-        ca.kron(ones, ca.fmax(x["y_hi"], x["feat"]) - e - x["model"]),
+        ca.kron(ones, ca.fmax(x["y_hi"], x["feat"]) - e - x["model"]) - free_y,
     ]
     if w.camera_box:
-        rows.append(ca.kron(tril, x["jp"]))
-        lba.append(ca.kron(ones, ca.fmin(x["p_lo"], x["p"]) - x["p"]))
-        uba.append(ca.kron(ones, ca.fmax(x["p_hi"], x["p"]) - x["p"]))
-    rows.append(ca.kron(tril, x["wall_n"].T @ x["jp"]))
-    lba.append(ca.kron(ones, x["wall_lo"]))
+        rows.append(ca.kron(resp, x["jp"]))
+        lba.append(ca.kron(ones, ca.fmin(x["p_lo"], x["p"]) - x["p"]) - free_p)
+        uba.append(ca.kron(ones, ca.fmax(x["p_hi"], x["p"]) - x["p"]) - free_p)
+    rows.append(ca.kron(resp, x["wall_n"].T @ x["jp"]))
+    free_w = ca.kron(pend_r, x["wall_n"].T @ x["jp"] @ x["pending"])
+    lba.append(ca.kron(ones, x["wall_lo"]) - free_w)
     uba.append(ca.DM.ones(n, 1) * OPEN)
     outs = [
         h,

@@ -165,6 +165,9 @@ class Controller(_S):
     insertion_weight: NonNeg = 50.0
     reference_time_s: NonNeg = 0.07  # MPC reference trajectory (0: the paper's step)
     preview: bool = True  # MPC: plan along the goal's path ahead when known (false: the paper)
+    # MPC: the actuators' position-loop time constant its internal model assumes [s] (0: the
+    # paper's model, no lag); the device's identified value, not the simulated plant's truth
+    lag_time_constant_s: NonNeg = 0.03
     gain_per_s: Positive = 2.0  # IBVS constant gain, or lambda(inf) when adaptive
     adaptive_gain: bool = True  # IBVS: ViSP's vpAdaptiveGain
     gain_at_zero_per_s: Positive = 4.0
