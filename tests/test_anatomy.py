@@ -90,11 +90,13 @@ def test_holding_insertion_stops_the_tip_before_the_wall_and_backing_out_is_free
 
 
 def test_servoing_to_a_patch_behind_the_wall_stops_the_tip_and_pauses(params: RobotParams) -> None:
-    """A tissue patch to the left can only be centred by swinging the tip into the third
+    """A tissue patch far to the left can only be centred by swinging the tip into the third
     ventricle's wall: the MPC's own wall constraint holds its plan at the margin (the fixture
     behind it), it slides along the wall as far as it can, and held there short of the
     target for limit_hold_s, SERVO pauses with an alarm that says why (the wall, or the bend
-    limit the slide ends at)."""
+    limit the slide ends at). (A patch at (140, 420) px was this test's until the MPC modelled
+    the actuators' lag: it now reaches that one, sliding along the wall and drawing the
+    endoscope back, with the tip outside the margin throughout.)"""
     loop = build_console(params, load_scenario("biopsy"), clock=SimClock()).loop
     margin_m = loop.config.servo.anatomy.wall_margin_mm * MM
 
@@ -112,7 +114,7 @@ def test_servoing_to_a_patch_behind_the_wall_stops_the_tip_and_pauses(params: Ro
         return tips
 
     ticks(3)
-    loop.submit(parse_command({"type": "click", "x": 140.0, "y": 420.0}))
+    loop.submit(parse_command({"type": "click", "x": 80.0, "y": 420.0}))
     tips = ticks(round(3.0 / loop.dt))
     assert min(tips) >= margin_m - 0.05 * MM and _tip_in_cavities(loop) > 0
     assert loop.mode == "HOLD" and planned_at_the_wall
