@@ -90,6 +90,21 @@ def test_the_numpy_qp_is_the_casadi_one_and_its_solution_the_conic_one(params, c
     np.testing.assert_allclose(planned, before, atol=1e-9 * max(1.0, np.abs(before).max()))
 
 
+def _free_input(params, inp0, q, s, goal, jacobian, **extra) -> ServoInput:
+    """One step of a linear test plant: the actuator box and rates, no image or camera box."""
+    return ServoInput(
+        q=q,
+        features=s,
+        goal=goal,
+        jacobian=jacobian,
+        dt=inp0.dt,
+        q_lo=params.q_min,
+        q_hi=params.q_max,
+        qdot_max=params.qdot_max,
+        **extra,
+    )
+
+
 def _offset_loop(controller, params: RobotParams, steps: int = 150) -> float:
     """A linear plant with a 30 % wrong model (B_true = 0.7 B_model) whose measured feature
     carries a constant offset from the model's from the start (a plant-model offset)."""
@@ -102,18 +117,7 @@ def _offset_loop(controller, params: RobotParams, steps: int = 150) -> float:
     controller.reset(plant)  # the model starts where the plant is, then meets the offset
     controller.budget = controller.budget.simulated()  # a busy machine changes nothing
     for _ in range(steps):
-        s = plant + offset
-        inp = ServoInput(
-            q=q,
-            features=s,
-            goal=inp0.goal,
-            jacobian=b_model,
-            dt=inp0.dt,
-            q_lo=params.q_min,
-            q_hi=params.q_max,
-            qdot_max=params.qdot_max,
-        )
-        out = controller.step(inp)
+        out = controller.step(_free_input(params, inp0, q, plant + offset, inp0.goal, b_model))
         assert out.status == "ok"
         q = q + out.dq
         plant = plant + b_true @ out.dq
@@ -142,18 +146,7 @@ def _ramp_loop(mpc: VisualMPC, params: RobotParams, tau_s: float, steps: int = 1
         s = feat0 + b @ (actual - inp0.q)
         goal = path(np.array([k * dt]))[0]
         ahead = path((k + np.arange(1, mpc.s.horizon + 1)) * dt)
-        inp = ServoInput(
-            q=setpoint,
-            features=s,
-            goal=goal,
-            goal_ahead=ahead,
-            jacobian=b,
-            dt=dt,
-            q_lo=params.q_min,
-            q_hi=params.q_max,
-            qdot_max=params.qdot_max,
-        )
-        out = mpc.step(inp)
+        out = mpc.step(_free_input(params, inp0, setpoint, s, goal, b, goal_ahead=ahead))
         assert out.status == "ok"
         setpoint = setpoint + out.dq
         actual = setpoint + a * (actual - setpoint)  # the position loops' lag over a period
