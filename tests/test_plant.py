@@ -188,3 +188,47 @@ def test_the_tip_stalls_at_a_wall_and_feels_its_force(params: RobotParams, plant
     free_tip = through.state.frames["inner_tip"][:3, 3]
     assert walls.distance(free_tip[None])[0] < -0.005  # no walls: 5 mm and more into tissue
     assert through.state.indentation_m == 0.0 and not through.state.stalled
+
+
+def test_friction_turns_over_the_cable_s_reversal_length() -> None:
+    """Dahl's law over x_c = 2 mu alpha T / k_c (robot/plant/mechanics.py): a reversal of a
+    tenth of it turns the friction by about a fifth of its swing, five x_c turn it all; a
+    rigid or a slack cable turns at once; a cable at rest keeps it."""
+    from robot.plant.mechanics import friction_direction
+
+    mu, alpha, compliance = 0.12, 1.0, np.full(3, 0.2e-3)  # 0.2 mm/N
+    tension = np.array([2.0, 2.0, 0.0])
+    x_c = 2 * mu * alpha * 2.0 * 0.2e-3  # 96 um
+    sigma = np.ones(3)
+    small = friction_direction(sigma, np.full(3, -0.1 * x_c), tension, alpha, mu, compliance)
+    assert small[0] == pytest.approx(1 - 2 * (1 - np.exp(-0.1)))  # 0.81
+    assert small[2] == -1.0  # slack: nothing to turn over
+    full = friction_direction(sigma, np.full(3, -5 * x_c), tension, alpha, mu, compliance)
+    assert full[0] == pytest.approx(-1.0, abs=0.015)
+    rigid = friction_direction(sigma, np.full(3, -1e-9), tension, alpha, mu, np.zeros(3))
+    np.testing.assert_array_equal(rigid, -np.ones(3))
+    rest = friction_direction(small, np.zeros(3), tension, alpha, mu, compliance)
+    np.testing.assert_array_equal(rest, small)
+
+
+def test_a_micrometre_reversal_does_not_flip_the_whole_friction(
+    params: RobotParams, plant_config: PlantConfig
+) -> None:
+    """A taut, bent sheath: its cables sent back by 1 um (with no play or lag in the way)
+    move the tip by about what 1 um of cable does, not by the whole friction hysteresis
+    that a full reversal (0.2 mm) shows."""
+    cfg = plant_config.with_overrides(
+        {"backlash": {"enabled": False}, "actuators": {"lag_enabled": False}}
+    )
+    q = K.actuators(np.array([0.0, 0.8, np.pi / 2, 0.0, 0.0, 0.0]), params)
+    direction = q / np.linalg.norm(q[1:4])  # along the bend's cable motion
+
+    def tip_moved_back_by(back_m: float) -> float:
+        plant = Plant(params, cfg)
+        settle(plant, q, 1.0)
+        before = plant.state.frames["sheath_tip"][:3, 3].copy()
+        settle(plant, q - direction * back_m, 1.0)
+        return float(np.linalg.norm(plant.state.frames["sheath_tip"][:3, 3] - before))
+
+    per_um_full = tip_moved_back_by(200e-6) / 200
+    assert tip_moved_back_by(1e-6) < 3 * per_um_full

@@ -4,8 +4,9 @@ This is the plant's model family, deliberately not the controller's single PCC a
 unit j (length l_j, compliance c_j = l_j / EI_j) bends by a 2-vector b_j = (u_j, v_j) under the
 moments of its cables and of external loads. Cable m (offset rho_m, bearing e_m) pulled by p_m
 carries tension T_m >= 0 at the motor side; capstan friction attenuates it along the wrap angle
-alpha_j as f_mj = exp(-mu sigma_m alpha_j), with sigma_m the sign of the cable's last motion
+alpha_j as f_mj = exp(-mu sigma_m alpha_j), with sigma_m the direction of the cable's friction
 (pulling: +1, so distal units see less tension; releasing: -1): this is the hysteresis.
+sigma_m turns over as the cable moves back, not at once (``friction_direction``).
 
     b_j   = c_j sum_m T_m f_mj rho_m e_m + b_ext_j                     unit equilibrium
     s_m   = rho_m e_m . sum_j b_j + sum_n T_n fbar_n / k_ax              path shortening
@@ -54,6 +55,8 @@ class SegmentSolution:
     tensions: np.ndarray  # (3,) motor-side cable tensions [N]
     compression: float  # axial shortening [m]
     slack: np.ndarray  # (3,) bool
+    # (3,) each cable's pull per unit of its own tension, M_mm [m/N] (0: rigid cables)
+    pull_per_tension: np.ndarray
 
 
 def _solve_lcp(m: np.ndarray, q: np.ndarray) -> np.ndarray:
@@ -70,6 +73,43 @@ def _solve_lcp(m: np.ndarray, q: np.ndarray) -> np.ndarray:
     violation = np.maximum(-t, 0).sum(-1) * scale + np.maximum(-w, 0).sum(-1)
     best = int(np.argmin(violation))
     return np.maximum(t[best], 0.0)
+
+
+def wrap_angles(previous_bends: np.ndarray, wrap_offset: float) -> np.ndarray:
+    """The cables' wrap angle at each unit's middle (n,) [rad]: what the segments proximal
+    to it bent them by (``wrap_offset``) plus this segment's bends up to there."""
+    mag = np.linalg.norm(previous_bends, axis=-1)
+    return wrap_offset + np.cumsum(mag) - 0.5 * mag
+
+
+def friction_direction(
+    sigma: np.ndarray,
+    dpull: np.ndarray,
+    tension: np.ndarray,
+    mean_wrap: float,
+    friction: float,
+    pull_per_tension: np.ndarray,
+) -> np.ndarray:
+    """sigma (3,) in [-1, 1] after the cables moved by ``dpull`` (3,) [m].
+
+    A cable's friction does not turn the moment its motor reverses. A tendon's output is
+    continuous in its input: on a reversal the bend stays while the motor crosses the
+    hysteresis loop's width (the tendon-sheath's friction dead zone), which is the pull that
+    swings the motor-side tension by the friction's 2 mu alpha T (forward the tension falls
+    as e^(-mu alpha) along the wrap, backward it rises as e^(+mu alpha)) at the cable's own
+    compliance in the structure, M_mm = d pull_m / d T_m (solve_segment's LCP matrix:
+    bending, axial, stretch). sigma follows Dahl's first-order law over that length x_c,
+    integrated exactly over the step: sigma <- s - (s - sigma) exp(-|dpull| / x_c),
+    s = sign(dpull). A slack cable, or a rigid one (no M), turns at once.
+
+    (sigma used to turn at once on any motion: a bend jumped by the loop's whole height for
+    a nanometre reversal, which no tendon does, and the play's inverse, which passes the
+    servo's micrometre reversals through to the cables, set the image jumping by ~14 px
+    each time: a limit cycle.)"""
+    x_c = 2.0 * friction * mean_wrap * np.maximum(tension, 0.0) * pull_per_tension
+    s = np.sign(dpull)
+    decay = np.exp(-np.abs(dpull) / np.maximum(x_c, 1e-12))
+    return np.where(dpull != 0.0, s - (s - sigma) * decay, sigma)
 
 
 def solve_segment(
@@ -96,8 +136,7 @@ def solve_segment(
     cj = seg.unit_weight * lj / seg.bending_stiffness
     e = seg.directions
     if friction > 0.0:
-        mag = np.linalg.norm(previous_bends, axis=-1)
-        alpha = wrap_offset + np.cumsum(mag) - 0.5 * mag  # wrap angle at each unit's middle
+        alpha = wrap_angles(previous_bends, wrap_offset)
         f = np.exp(-friction * direction[:, None] * alpha[None, :])  # (3, n)
     else:
         f = np.ones((3, n))
@@ -113,7 +152,7 @@ def solve_segment(
             1
         )
         tensions = np.maximum(np.linalg.lstsq(moment_dirs.T, total, rcond=None)[0], 0.0)
-        return SegmentSolution(bends, tensions, comp, tensions <= 0.0)
+        return SegmentSolution(bends, tensions, comp, tensions <= 0.0, np.zeros(3))
     # per-unit bend per unit tension of cable n: (n_units, 3, 2)
     unit_gain = cj[:, None, None] * (f.T * seg.rho[None, :])[:, :, None] * e[None, :, :]
     total_gain = unit_gain.sum(axis=0)  # (3 cables n, 2)
@@ -125,7 +164,7 @@ def solve_segment(
     bends = np.einsum("jn,jnk->jk", np.broadcast_to(t, (n, 3)), unit_gain) + external_bends
     comp = float(axial_compliance * (t * fbar).sum())
     w = m @ t + q
-    return SegmentSolution(bends, t, comp, w > 1e-12)
+    return SegmentSolution(bends, t, comp, w > 1e-12, np.diag(m).copy())
 
 
 def hard_stop(bends: np.ndarray, unit_length: float, max_curvature: float) -> np.ndarray:

@@ -21,7 +21,13 @@ from robot.kinematics.arc import arc_transform
 from robot.params import MM, RobotParams
 from robot.plant.config import PlantConfig
 from robot.plant.disturbance import TipDisturbance
-from robot.plant.mechanics import SegmentModel, hard_stop, solve_segment
+from robot.plant.mechanics import (
+    SegmentModel,
+    friction_direction,
+    hard_stop,
+    solve_segment,
+    wrap_angles,
+)
 from robot.plant.truth import PlantTruth, draw_truth
 
 if TYPE_CHECKING:  # robot.meshes draws the plant's state: a type only, no import cycle
@@ -75,6 +81,7 @@ class _Saved:
     direction: np.ndarray
     bends: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]  # sheath, endo, their loads
     state: PlantState
+    pull_per_tension: np.ndarray
 
 
 class Plant:
@@ -99,7 +106,10 @@ class Plant:
         self._motor = np.clip(q0, params.q_min, params.q_max)
         self._eff = self._motor.copy()  # after backlash
         self._pull_prev = np.zeros(6)
-        self._direction = np.ones(6)
+        self._direction = np.ones(6)  # each cable's friction direction (mechanics.py sigma)
+        # the last solve's tensions and pull per tension, for the friction's reversal length
+        self._tensions = np.zeros(6)
+        self._pull_per_tension = np.zeros(6)
         self._bends_s = np.zeros((params.sheath.notch_units, 2))
         self._bends_e = np.zeros((params.endoscope.notch_units, 2))
         self._ext_s = np.zeros_like(self._bends_s)
@@ -153,6 +163,7 @@ class Plant:
             self._direction.copy(),
             tuple(b.copy() for b in bends),  # type: ignore[arg-type]
             self._state,
+            self._pull_per_tension,
         )
 
     def _restore(self, s: _Saved) -> None:
@@ -160,6 +171,7 @@ class Plant:
         self._pull_prev, self._direction = s.pull_prev.copy(), s.direction.copy()
         self._bends_s, self._bends_e, self._ext_s, self._ext_e = (b.copy() for b in s.bends)
         self._state = s.state
+        self._tensions, self._pull_per_tension = s.state.tensions, s.pull_per_tension
 
     def _stall_at_the_wall(self, before: _Saved) -> None:
         """A step that pressed the tip deeper than the limit is cut where it reaches it (the
@@ -218,14 +230,22 @@ class Plant:
         self, seg: SegmentModel, pull: np.ndarray, length: float, idx: slice, prev, ext, wrap
     ):
         cab, mech = self.config.cables, self.config.mechanics
-        delta = pull - self._pull_prev[idx]
-        # friction follows the cable's motion; a resting cable keeps its last direction
-        self._direction[idx] = np.where(np.abs(delta) > 1e-9, np.sign(delta), self._dir_prev[idx])
+        # friction turns with the cable's motion over its reversal length (from the last
+        # solve's tensions and compliances); a resting cable keeps its direction
+        self._direction[idx] = friction_direction(
+            self._dir_prev[idx],
+            pull - self._pull_prev[idx],
+            self._tensions[idx],
+            float(wrap_angles(prev, wrap).mean()),
+            cab.friction_coefficient,
+            self._pull_per_tension[idx],
+        )
+        compliance = 1.0 / (cab.stiffness_N_per_mm * 1e3) if cab.stretch_enabled else None
         sol = solve_segment(
             seg,
             pull,
             length,
-            cable_compliance=1.0 / (cab.stiffness_N_per_mm * 1e3) if cab.stretch_enabled else None,
+            cable_compliance=compliance,
             axial_compliance=1.0 / (mech.axial_stiffness_N_per_mm * 1e3),
             friction=cab.friction_coefficient if cab.friction_enabled else 0.0,
             direction=self._direction[idx],
@@ -286,13 +306,15 @@ class Plant:
             "sheath_camera": sheath[-1] @ cam_s,
         }
         indentation, contact_force = self._contact(inner[-1, :3, 3])
+        self._tensions = np.concatenate([sol_s.tensions, sol_e.tensions])
+        self._pull_per_tension = np.concatenate([sol_s.pull_per_tension, sol_e.pull_per_tension])
         self._state = PlantState(
             t=self._t,
             motor_q=self._motor.copy(),
             measured_q=self.measured_q(),
             sheath_frames=sheath,
             inner_frames=inner,
-            tensions=np.concatenate([sol_s.tensions, sol_e.tensions]),
+            tensions=self._tensions,
             slack=np.concatenate([sol_s.slack, sol_e.slack]),
             frames=frames,
             indentation_m=indentation,
