@@ -61,8 +61,8 @@ class PlayCompensatedDriver:
         self.half_play_m[INNER_CABLES] = 0.5 * params.endoscope.play_compensation
         self.period_s = period_s
         self._direction = np.zeros(8)  # -1, 0 (not moved since the start) or +1 per actuator
+        self._lead = np.zeros(8)  # the lead the drives carry now (on its way to the direction's)
         self._cable_setpoint: np.ndarray | None = None  # None: the drives' own, less the lead
-        self._drive_setpoint: np.ndarray | None = None
         self._lock = threading.Lock()
 
     @property
@@ -71,41 +71,44 @@ class PlayCompensatedDriver:
 
     def lead_m(self) -> np.ndarray:
         """The drives' lead over the cables [m] (8,)."""
-        return self._direction * self.half_play_m
+        with self._lock:
+            return self._lead.copy()
 
     def read_state(self) -> RobotState:
         state = self.inner.read_state()
         with self._lock:
-            lead = self.lead_m()
+            lead = self._lead
             cables = self._cable_setpoint
             setpoint = state.setpoint - lead if cables is None else cables.copy()
             return replace(state, q=state.q - lead, setpoint=setpoint)
 
     def command(self, q: np.ndarray) -> None:
-        """A cable setpoint (8,) [m]: the drives get it plus the lead, the lead's change
-        within what the drives may move in one period beyond the step itself."""
+        """A cable setpoint (8,) [m]: the drives get it plus the lead. A reversal moves the
+        lead toward its other side by at most what a drive may move in one period, on top
+        of the step itself, which passes whole: a setpoint commanded once (the tracker's
+        Jacobian steps) is reached, not cut at one period's travel (it was: the insertion
+        stage's 1 mm step measured half the insertion's column)."""
         q = np.asarray(q, float)
         if q.shape != (8,) or not np.all(np.isfinite(q)):
             raise ValueError(f"setpoint must be 8 finite numbers, got {q!r}")
         with self._lock:
             last = self._cable_setpoint
             if last is None:
-                last = self.inner.read_state().setpoint - self.lead_m()
+                last = self.inner.read_state().setpoint - self._lead
             step = q - last
             moved = (np.abs(step) > REVERSAL_M) & (self.half_play_m > 0)
             self._direction = np.where(moved, np.sign(step), self._direction)
-            drives = q + self.lead_m()
-            if self._drive_setpoint is not None:  # a reversal's lead: at the drives' speed
-                bound = self.limits.qdot_max * self.period_s
-                drives = np.clip(drives, self._drive_setpoint - bound, self._drive_setpoint + bound)
-            drives = np.clip(drives, self.limits.q_min, self.limits.q_max)
-            self._cable_setpoint, self._drive_setpoint = q.copy(), drives
+            bound = self.limits.qdot_max * self.period_s
+            wanted = self._direction * self.half_play_m
+            self._lead = self._lead + np.clip(wanted - self._lead, -bound, bound)
+            drives = np.clip(q + self._lead, self.limits.q_min, self.limits.q_max)
+            self._cable_setpoint = q.copy()
         self.inner.command(drives)
 
     def stop(self) -> None:
         """Hold: the drives where they are, the cables where the lead puts them."""
         with self._lock:
-            self._cable_setpoint = self._drive_setpoint = None
+            self._cable_setpoint = None
         self.inner.stop()
 
     def health(self) -> DriverHealth:

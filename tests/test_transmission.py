@@ -67,20 +67,41 @@ def test_the_loop_reads_cables_and_the_drives_carry_the_lead(params: RobotParams
     q = np.zeros(8)
     q[CABLE] = 0.1 * MM
     driver.command(q)
+    driver.command(q)  # the lead taken up at the drives' speed: 0.15 mm in two periods
     assert driver.read_state().setpoint[CABLE] == pytest.approx(0.1 * MM)
     assert robot.read_state().setpoint[CABLE] == pytest.approx(0.25 * MM)  # + 0.15 mm lead
     for _ in range(30):
         robot.advance(PERIOD_S)
     state = driver.read_state()
     assert state.q[CABLE] == pytest.approx(0.1 * MM, abs=0.01 * MM)  # encoder 0.25 mm, less lead
-    q[CABLE] = 0.09 * MM  # a reversal: the lead flips by the whole play (0.3 mm)
+    q[CABLE] = 0.09 * MM  # a reversal: the lead flips by the whole play (0.3 mm) ...
     driver.command(q)
-    bound = p.qdot_max[CABLE] * PERIOD_S
-    assert robot.read_state().setpoint[CABLE] == pytest.approx(0.25 * MM - bound)
+    bound = p.qdot_max[CABLE] * PERIOD_S  # ... by at most this a period, the step passing whole
+    assert driver.lead_m()[CABLE] == pytest.approx(0.15 * MM - bound)
+    assert robot.read_state().setpoint[CABLE] == pytest.approx(0.09 * MM + 0.15 * MM - bound)
+    driver.command(q)
+    driver.command(q)
+    assert driver.lead_m()[CABLE] == pytest.approx(-0.15 * MM)  # flipped in three periods
     driver.stop()
     robot.advance(PERIOD_S)
     held = driver.read_state()
     assert held.setpoint[CABLE] == pytest.approx(robot.read_state().setpoint[CABLE] + 0.15 * MM)
+
+
+def test_a_setpoint_commanded_once_is_reached(params: RobotParams) -> None:
+    """A step larger than one period's travel, commanded once and waited for (the tracker's
+    Jacobian steps do that): the drives get all of it, the cable lands on it."""
+    p = _with_play(params, 0.1)
+    robot = _robot(p, 0.1)
+    driver = PlayCompensatedDriver(robot, p, PERIOD_S)
+    q = np.zeros(8)
+    q[0], q[CABLE] = 2.0 * MM, 1.0 * MM  # insertion 4x, the cable 7.5x one period's travel
+    driver.command(q)
+    for _ in range(60):
+        robot.advance(PERIOD_S)
+    assert robot.plant._eff[0] == pytest.approx(2.0 * MM, abs=1e-6)
+    assert robot.plant._eff[CABLE] == pytest.approx(1.0 * MM, abs=2e-6)
+    assert driver.read_state().q[CABLE] == pytest.approx(1.0 * MM, abs=2e-6)
 
 
 def test_no_identified_play_no_wrapper(params: RobotParams) -> None:
