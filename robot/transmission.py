@@ -16,13 +16,14 @@ insertion stages (actuators 0 and 4) have no cable and no play. The play compens
 one identified on the device (``play_compensation_mm`` per segment, robot/params.toml), not the
 plant's true one, which the bench varies.
 
-Off as shipped (0 mm). Measured with 0.1 mm, the plant's own play (``bench --seeds 5``, MPC,
-worst seed; off -> on): CAIR's worst letter RMSE 2.53 -> 0.80 px, dynamic SD after capture
-1.56 -> 1.13 px; but the biopsy's peak under the forceps 33.1 -> 36.9 px (the floor is 35)
-and its RMS 18.2 -> 20.6 px, the markerless patch's terminal error 6.9 -> 8.9 px, and a servo
-sliding along the ventricle wall stops pausing there: it creeps on toward the target with
-its error hovering about the capture tolerance. Until the disturbance response is
-understood, the inverse is there to be switched on (``--params``), not on by default.
+On as shipped (0.1 mm, the plant's default play). Measured (``bench --seeds 5``, MPC, median
+(worst seed), off -> on, 2026-12-20): CAIR's worst letter RMSE 2.09 (2.26) -> 0.54 (0.78) px,
+dynamic SD after capture 1.46 (1.60) -> 1.08 (1.32) px, static 0.12 (0.16) -> 0.09 (0.11) px,
+the biopsy's peak under the forceps 23.0 (28.6) -> 20.3 (29.5) px with no step over 30 px,
+its RMS 10.7 (14.8) -> 11.7 (16.9) px. It shipped off until the plant's friction was found to
+flip at once on any reversal (robot/plant/mechanics.py ``friction_direction``): the inverse
+passes the servo's micrometre reversals through to the cables, and each flipped the whole
+friction, so the markerless servo limit-cycled (2 <-> 17 px for 4 s).
 """
 
 from __future__ import annotations
