@@ -4,10 +4,11 @@ step's numbers in numpy by its structure, and the CasADi function it replaced as
 Variables U = u(0..Np-1) [mm], stacked: steps of the actuators' setpoints. The actuators
 follow their setpoints with a first-order lag (their position loops), a = exp(-T / tau) per
 period: of a setpoint step taken at stage j, 1 - a^(i-j+1) has arrived by the end of stage i,
-and of the motion still pending now (setpoint - measured, g0) 1 - a^(i+1). So with L the
-(Np, Np) lower-triangular response (L_ij = 1 - a^(i-j+1); a = 0, no lag: the cumulative sum
-T of the paper's model), the predicted features are y = x0 + f + Gamma U with
-Gamma = L (x) B and f(i) = (1 - a^(i+1)) B g0, and
+and of the motion still pending now (g0: the internal model's setpoints less its actuators,
+not the encoders', mpc.py) 1 - a^(i+1). So with L the (Np, Np) lower-triangular response
+(L_ij = 1 - a^(i-j+1); a = 0, no lag: the cumulative sum T of the paper's model), the
+predicted features are y = x0 + f + Gamma U with Gamma = L (x) B and f(i) = (1 - a^(i+1)) B g0,
+and
 
     H = 2 [ (L^T L) (x) (B^T Q B) + I (x) R + S D^T D ]          (D: u(i) - u(i-1))
     g = 2 vec(B^T Q V L) - 2 S D^T u0                               (V: deviations, (nf, Np))
@@ -54,7 +55,7 @@ class QPArgs:
     p_hi: np.ndarray
     wall_n: np.ndarray  # (3,) the wall's normal, out of the tissue
     wall_lo: float  # keep - clearance [m]: n^T J_p sum u >= wall_lo
-    pending: np.ndarray  # (nu,) setpoint - measured: the motion the lag still owes [mm]
+    pending: np.ndarray  # (nu,) the motion the lag still owes, the internal model's [mm]
 
     def as_list(self) -> list:
         return [getattr(self, k) for k in self.__dataclass_fields__]
