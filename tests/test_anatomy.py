@@ -96,7 +96,10 @@ def test_servoing_to_a_patch_behind_the_wall_stops_the_tip_and_pauses(params: Ro
     target for limit_hold_s, SERVO pauses with an alarm that says why (the wall, or the bend
     limit the slide ends at). (A patch at (140, 420) px was this test's until the MPC modelled
     the actuators' lag: it now reaches that one, sliding along the wall and drawing the
-    endoscope back, with the tip outside the margin throughout.)"""
+    endoscope back, with the tip outside the margin throughout. The patch at (80, 420) px
+    followed it until the renderer drew the wall's tissue where the geometry puts it: that
+    patch is nearly blank, and the tracker, which had held it at 2-10 % confidence, lost it
+    in the second frame of the fastest swing. (70, 420) px holds.)"""
     loop = build_console(params, load_scenario("biopsy"), clock=SimClock()).loop
     margin_m = loop.config.servo.anatomy.wall_margin_mm * MM
 
@@ -114,7 +117,7 @@ def test_servoing_to_a_patch_behind_the_wall_stops_the_tip_and_pauses(params: Ro
         return tips
 
     ticks(3)
-    loop.submit(parse_command({"type": "click", "x": 80.0, "y": 420.0}))
+    loop.submit(parse_command({"type": "click", "x": 70.0, "y": 420.0}))
     tips = ticks(round(3.0 / loop.dt))
     assert min(tips) >= margin_m - 0.05 * MM and _tip_in_cavities(loop) > 0
     assert loop.mode == "HOLD" and planned_at_the_wall

@@ -130,3 +130,46 @@ def test_motion_blur_softens_edges(params: RobotParams) -> None:
     sharp = r.render(pose, scene).astype(float)
     blurred = r.render(pose, scene, motion_px=np.array([30.0, 0.0])).astype(float)
     assert np.abs(np.diff(blurred, axis=1)).mean() < 0.8 * np.abs(np.diff(sharp, axis=1)).mean()
+
+
+def test_wall_tissue_is_drawn_where_the_geometry_puts_it(params: RobotParams) -> None:
+    """The walls' texture coordinates are cast on a coarse grid and upsampled: at each pixel
+    they must match the ray through that pixel's centre, or the bench judges a tracker
+    against a point the renderer did not draw there. With the grid spaced corner to corner
+    the tissue was drawn a median 2.6 px (90th percentile 5.3 px) from its place."""
+    from servo.render.renderer import COARSE, wall_texture
+    from servo.scenarios.runner import simulated_robot
+    from servo.scenarios.schema import load_scenario
+    from servo.scenarios.world import World
+
+    sc = load_scenario("markerless")  # in the ventricle: tissue fills the view
+    pose = simulated_robot(sc, params, 0).plant.state.frames[f"{sc.camera}_camera"]
+    cavities = World.build(sc, params, None).scene.cavities
+    renderer = EndoscopeRenderer(default_camera(), RenderSettings(grey=True))
+    rot, origin = pose[:3, :3], pose[:3, 3]
+
+    def unit(d: np.ndarray) -> np.ndarray:
+        return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+    coarse = unit(renderer._coarse_rays.reshape(-1, 3) @ rot.T)
+    assert coarse.shape == (COARSE * COARSE, 3)
+    drawn = renderer._half_res_maps(wall_texture(cavities, origin, coarse)[0])
+    s = renderer.sensor
+    h, w = drawn.shape[:2]
+    gx, gy = np.meshgrid(np.arange(w) * 2 + 0.5, np.arange(h) * 2 + 0.5)  # half-res centres
+    xy = s.normalise(np.stack([gx, gy], -1).reshape(-1, 2))
+    rays = unit(np.column_stack([xy, np.ones(len(xy))]) @ rot.T)
+    exact, _, hit = wall_texture(cavities, origin, rays)
+    exact = exact.reshape(h, w, 2)
+    # texture px per output px, from the exact map's neighbours (a half-res pixel is two
+    # sensor pixels; the output is the sensor resized to 710 px)
+    out_px_per_cell = 2 * default_camera().width / s.width
+    per_px = np.linalg.norm(np.diff(exact, axis=1), axis=-1)[:-1] / out_px_per_cell
+    err_tex = np.linalg.norm(drawn - exact, axis=-1)[:-1, :-1]
+    inside = (np.hypot(gx - s.cx, gy - s.cy) < 0.9 * s.field_radius_px)[:-1, :-1]
+    inside &= (hit.reshape(h, w) >= 0)[:-1, :-1] & (per_px < 3 * np.median(per_px))  # no seam
+    err_px = err_tex[inside] / per_px[inside]
+    assert np.median(err_px) < 1.0 and np.percentile(err_px, 90) < 1.5, (
+        np.median(err_px),
+        np.percentile(err_px, 90),
+    )

@@ -81,6 +81,28 @@ def wall_hits(
     return t_now, hit_e
 
 
+TISSUE_PX_PER_M = 20e3  # the wall texture's scale: 20 px per mm of wall
+
+
+def wall_texture(
+    cavities: list[Ellipsoid], origin: np.ndarray, d: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where rays ``d`` (N, 3) from ``origin`` meet the walls, as texture coordinates (N, 2)
+    [texture px]: longitude and latitude on the cavity hit, in metres of arc (one texture
+    per cavity, offset by its index); with ``wall_hits``' distances and cavity indices."""
+    t_now, hit_e = wall_hits(cavities, origin, d)
+    cen = np.stack([e.centre for e in cavities])
+    rot = np.stack([e.rotation for e in cavities])
+    axes = np.stack([e.semi_axes for e in cavities])
+    hit = origin + d * t_now[:, None]
+    k = np.maximum(hit_e, 0)
+    p = ((hit - cen[k])[:, None, :] @ rot[k])[:, 0, :] / axes[k]
+    scale = axes[k].mean(-1)
+    u = np.arctan2(p[:, 1], p[:, 0]) * scale + 0.05 * k
+    v = np.arcsin(np.clip(p[:, 2], -1, 1)) * scale
+    return np.column_stack([u, v]) * TISSUE_PX_PER_M, t_now, hit_e
+
+
 def surface_point(scene: Scene, cam_pose: np.ndarray, ray_cam: np.ndarray) -> np.ndarray | None:
     """The point of the scene seen along one ray (camera frame) [m, base frame], as the
     renderer draws it: a print in front of the camera (prints cover the walls), else the wall
@@ -107,8 +129,14 @@ def surface_point(scene: Scene, cam_pose: np.ndarray, ray_cam: np.ndarray) -> np
 
 
 def _coarse_grid(model: CameraModel) -> tuple[np.ndarray, np.ndarray]:
-    """Coarse pixel grid (COARSE, COARSE, 2) spanning the sensor, and its undistorted rays."""
-    lin = np.linspace(0, model.width - 1, COARSE)
+    """Coarse pixel grid (COARSE, COARSE, 2) spanning the sensor, and its undistorted rays.
+
+    Sample i sits where ``cv2.resize`` puts it when it upsamples a COARSE grid to the sensor:
+    at the centre of the i-th of COARSE equal cells, (i + 0.5) W / COARSE - 0.5. (Spaced
+    corner to corner, 0 .. W - 1, the upsampled texture coordinates were stretched 3 % about
+    the centre: the wall's tissue drawn up to 9 px, median 2.6 px, from where the geometry
+    puts it, and the markerless bench's truth off by as much.)"""
+    lin = (np.arange(COARSE) + 0.5) * model.width / COARSE - 0.5
     gx, gy = np.meshgrid(lin, lin)
     px = np.stack([gx, gy], -1).reshape(-1, 2)
     xy = model.normalise(px)
@@ -217,6 +245,13 @@ class EndoscopeRenderer:
             self._bg_key = bgr
         return self._bg_img
 
+    def _half_res_maps(self, uv_coarse: np.ndarray) -> np.ndarray:
+        """The coarse grid's texture coordinates (COARSE^2, 2) at every pixel of the half
+        resolution sensor (tissue is soft: it is sampled there)."""
+        s = self.sensor
+        maps = uv_coarse.reshape(COARSE, COARSE, 2).astype(np.float32)
+        return cv2.resize(maps, (s.width // 2, s.height // 2), interpolation=cv2.INTER_LINEAR)
+
     def _walls(self, cam: np.ndarray, scene: Scene, img: np.ndarray) -> np.ndarray:
         """Tissue on the cavity walls into ``img``; returns coarse distances (COARSE^2,)."""
         rot, origin = cam[:3, :3], cam[:3, 3]
@@ -226,23 +261,10 @@ class EndoscopeRenderer:
         if not scene.cavities:
             np.copyto(img, self._background(scene.background_bgr))
             return dist
-        t_now, hit_e = wall_hits(scene.cavities, origin, d)
-        cen = np.stack([e.centre for e in scene.cavities])
-        rot = np.stack([e.rotation for e in scene.cavities])
-        axes = np.stack([e.semi_axes for e in scene.cavities])
+        uv, t_now, hit_e = wall_texture(scene.cavities, origin, d)
         dist = np.where(hit_e >= 0, t_now, scene.background_distance)
-        # texture coordinates: longitude / latitude on the wall hit, in metres of arc
-        hit = origin + d * t_now[:, None]
-        k = np.maximum(hit_e, 0)
-        p = ((hit - cen[k])[:, None, :] @ rot[k])[:, 0, :] / axes[k]
-        scale = axes[k].mean(-1)
-        u = np.arctan2(p[:, 1], p[:, 0]) * scale + 0.05 * k
-        v = np.arcsin(np.clip(p[:, 2], -1, 1)) * scale
-        tex_per_m = 20e3  # 20 px per mm of wall
+        maps = self._half_res_maps(uv)
         s = self.sensor
-        half = (s.width // 2, s.height // 2)  # tissue is soft: sample it at half resolution
-        maps = np.stack([u * tex_per_m, v * tex_per_m], -1).reshape(COARSE, COARSE, 2)
-        maps = cv2.resize(maps.astype(np.float32), half, interpolation=cv2.INTER_LINEAR)
         small = cv2.remap(self._tissue, maps, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
         cv2.resize(small, (s.width, s.height), dst=img, interpolation=cv2.INTER_LINEAR)
         no_wall = (hit_e < 0).reshape(COARSE, COARSE).astype(np.uint8)
@@ -273,7 +295,7 @@ class EndoscopeRenderer:
         dist[on] = np.minimum(dist[on], (depth * np.linalg.norm(ray, axis=1))[on])
         # fine pass, only over the print's bounding box (one coarse cell of margin)
         s = self.sensor
-        step = (s.width - 1) / (COARSE - 1)
+        step = s.width / COARSE
         pts = self._coarse_px.reshape(-1, 2)[on]  # (col, row) of coarse rays on the print
         # a small print can fall between coarse rays: add where its corners project
         corners = np.array([[0, 0, 1], [tw, 0, 1], [tw, th, 1], [0, th, 1]], float)
