@@ -1,4 +1,5 @@
-"""Perf sections for the cameras: rendering a 710 x 710 frame and detecting tags in it."""
+"""Perf sections for the cameras: rendering a 710 x 710 frame, detecting tags in it, and
+tracking a clicked tissue patch (the markerless servo's Lucas-Kanade) from frame to frame."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ from servo.camera.model import default_camera
 from servo.render.renderer import EndoscopeRenderer, Scene
 from servo.render.textures import board_texture
 from servo.vision.apriltag import TagDetector
+from servo.vision.patch_tracker import PatchTracker
 
 
 def _pineal_view(phantom) -> np.ndarray:
@@ -25,6 +27,28 @@ def _pineal_view(phantom) -> np.ndarray:
     pose[:3, :3] = np.column_stack([x, np.cross(z, x), z])
     pose[:3, 3] = pin - 0.015 * z
     return pose
+
+
+def _patch_tracking(renderer: EndoscopeRenderer, brain: Scene, view: np.ndarray):
+    """A call that tracks a tissue patch through the next of 60 frames of a camera sliding
+    0.05 mm a frame across the ventricle wall beside the pineal marker (restarted at the end)."""
+    frames = []
+    for k in range(60):
+        pose = view.copy()
+        pose[:3, 3] += pose[:3, 0] * 0.05e-3 * k
+        frames.append(renderer.render(pose, brain))
+    tracker = PatchTracker(renderer.output)
+    at = {"k": 0}
+    click = np.array([200.0, 355.0])  # tissue left of the marker
+
+    def track() -> None:
+        k = at["k"] % len(frames)
+        if k == 0 and tracker.start(frames[0], click).state != "tracking":
+            raise RuntimeError(f"nothing to track at {click} px in the perf scene")
+        tracker.update(frames[k + 1 if k + 1 < len(frames) else 0])
+        at["k"] = (k + 1) % (len(frames) - 1)
+
+    return track
 
 
 def vision_sections(params: RobotParams, n: int) -> list[Timing]:
@@ -51,5 +75,10 @@ def vision_sections(params: RobotParams, n: int) -> list[Timing]:
         time_call("render: 710x710 phantom frame", lambda: renderer.render(view, brain), n),
         time_call(
             "detect: AprilTags in a 710x710 frame", lambda: detector.detect(frame), max(50, n // 4)
+        ),
+        time_call(
+            "track: a tissue patch, frame to frame",
+            _patch_tracking(renderer, brain, view),
+            max(50, n // 4),
         ),
     ]

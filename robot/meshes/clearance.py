@@ -38,12 +38,13 @@ def _signed(p: np.ndarray, a: np.ndarray) -> np.ndarray:
     p = np.where(np.abs(p) < _DEGENERATE_M, _DEGENERATE_M, p)
     inside = ((p / a) ** 2).sum(-1) <= 1.0
     a2 = a**2
+    ap2 = (a * p) ** 2  # F(t) + 1 = sum_i ap2_i / (a_i^2 + t)^2: the numerators once
     lo = np.where(inside, -a2.min(-1) * (1 - 1e-12), 0.0)
     hi = np.where(inside, 0.0, a.max(-1) * np.linalg.norm(p, axis=-1))
     for _ in range(BISECTIONS):
         t = 0.5 * (lo + hi)
-        f = ((a * p / (a2 + t[..., None])) ** 2).sum(-1) - 1.0
-        lo, hi = np.where(f > 0, t, lo), np.where(f > 0, hi, t)
+        above = (ap2 / (a2 + t[..., None]) ** 2).sum(-1) > 1.0  # F(t) > 0: the root is above t
+        lo, hi = np.where(above, t, lo), np.where(above, hi, t)
     x = a2 * p / (a2 + 0.5 * (lo + hi)[..., None])
     d = np.linalg.norm(x - p, axis=-1)
     return np.where(inside, d, -d)

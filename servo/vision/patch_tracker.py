@@ -26,12 +26,50 @@ from servo.camera.model import CameraModel
 TrackState = Literal["tracking", "lost", "idle"]
 
 # a 4-level pyramid and a 31 px window follow a servoed patch through ~100 px of motion in a
-# frame, with motion blur (a 3-level, 21 px tracker lost it in the console)
-_LK = dict(
-    winSize=(31, 31),
-    maxLevel=4,
-    criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01),
-)
+# frame, with motion blur (a 3-level, 21 px tracker lost it in the console). Its upper levels
+# run on the frame at half resolution (the same reach: 3 levels and a 15 px window there),
+# forward and back; only the last level runs at full resolution, from the half-resolution
+# answer, to where the full-resolution tracker ends (0.2 px median on the markerless bench's
+# frames). A third of the time: 14 -> 4.8 ms a frame on those frames, 7.6 -> 2.6-3.3 ms in
+# `microneuro perf`'s track section.
+_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
+_COARSE_LK = dict(winSize=(15, 15), maxLevel=3, criteria=_CRITERIA)  # on the half frame
+_FINE_LK = dict(winSize=(31, 31), maxLevel=0, criteria=_CRITERIA)  # on the full frame
+_FLAGS = cv2.OPTFLOW_USE_INITIAL_FLOW
+
+
+@dataclass(frozen=True)
+class _Frame:
+    """A grey frame and its half-resolution copy (pixel (i, j) of which covers full-resolution
+    pixels 2i..2i+1, 2j..2j+1: a full-resolution point p is at (p - 0.5) / 2 there)."""
+
+    full: np.ndarray
+    half: np.ndarray
+
+    @staticmethod
+    def of(image: np.ndarray) -> _Frame:
+        grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        h, w = grey.shape
+        return _Frame(grey, cv2.resize(grey, (w // 2, h // 2), interpolation=cv2.INTER_AREA))
+
+
+def _to_half(p: np.ndarray) -> np.ndarray:
+    return ((p - 0.5) / 2).astype(np.float32)
+
+
+def _lk(
+    src: np.ndarray, dst: np.ndarray, p0: np.ndarray, guess: np.ndarray, params: dict
+) -> tuple[np.ndarray, np.ndarray]:
+    """Points p0 (N, 2) of ``src`` in ``dst``, from ``guess``: (N, 2) and found (N,)."""
+    p1, status, _ = cv2.calcOpticalFlowPyrLK(
+        src,
+        dst,
+        p0.reshape(-1, 1, 2).astype(np.float32),
+        guess.reshape(-1, 1, 2).astype(np.float32).copy(),
+        flags=_FLAGS,
+        **params,
+    )
+    return p1.reshape(-1, 2), status.ravel() == 1
 
 
 @dataclass(frozen=True)
@@ -40,10 +78,6 @@ class TrackResult:
     point_px: np.ndarray | None
     confidence: float  # 0..1: surviving feature fraction times RANSAC inlier fraction
     n_features: int
-
-
-def _grey(image: np.ndarray) -> np.ndarray:
-    return image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
 
 
 class PatchTracker:
@@ -63,7 +97,7 @@ class PatchTracker:
         self.margin = field_margin_px
         self.min_contrast = min_contrast
         self._state: TrackState = "idle"
-        self._prev: np.ndarray | None = None
+        self._prev: _Frame | None = None
         self._pts: np.ndarray | None = None
         self._point: np.ndarray | None = None
         self._n0 = 0
@@ -79,7 +113,8 @@ class PatchTracker:
         return np.empty((0, 2), np.float32) if pts is None else pts.reshape(-1, 2)
 
     def start(self, image: np.ndarray, point_px: np.ndarray) -> TrackResult:
-        grey = _grey(image)
+        frame = _Frame.of(image)
+        grey = frame.full
         point = np.asarray(point_px, float).reshape(2)
         r = round(self.radius)
         x, y = round(point[0]), round(point[1])
@@ -92,37 +127,40 @@ class PatchTracker:
         if len(pts) < self.min_features:
             self._state = "lost"
             return TrackResult("lost", None, 0.0, len(pts))
-        self._key(grey, pts, point)
+        self._key(frame, pts, point)
         self._state = "tracking"
         return TrackResult("tracking", point.copy(), 1.0, len(pts))
 
-    def _key(self, grey: np.ndarray, pts: np.ndarray, point: np.ndarray) -> None:
-        """``grey`` becomes the key frame, with its features and the point in it."""
-        self._key_grey, self._key_pts, self._key_point = grey, pts.astype(np.float32), point
-        self._prev, self._pts, self._point, self._n0 = grey, self._key_pts.copy(), point, len(pts)
+    def _key(self, frame: _Frame, pts: np.ndarray, point: np.ndarray) -> None:
+        """``frame`` becomes the key frame, with its features and the point in it."""
+        self._key_frame, self._key_pts, self._key_point = frame, pts.astype(np.float32), point
+        self._prev, self._pts, self._point, self._n0 = frame, self._key_pts.copy(), point, len(pts)
 
     def _track(
-        self, src_grey: np.ndarray, grey: np.ndarray, src: np.ndarray, guess: np.ndarray
+        self, src_frame: _Frame, frame: _Frame, src: np.ndarray, guess: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
-        """src's features in ``grey`` (from ``guess``), and which survived the round trip."""
-        p0 = src.reshape(-1, 1, 2).astype(np.float32)
-        g = guess.reshape(-1, 1, 2).astype(np.float32).copy()
-        flags = cv2.OPTFLOW_USE_INITIAL_FLOW
-        p1, st1, _ = cv2.calcOpticalFlowPyrLK(src_grey, grey, p0, g, flags=flags, **_LK)
-        back, st2, _ = cv2.calcOpticalFlowPyrLK(grey, src_grey, p1, p0.copy(), flags=flags, **_LK)
-        fb = np.linalg.norm((back - p0).reshape(-1, 2), axis=1)
-        good = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < self.max_fb)
-        return p1.reshape(-1, 2), good
+        """src's features in ``frame`` (from ``guess``), and which survived: the round trip
+        at half resolution within ``max_fb_error_px``, and the full-resolution refinement
+        within as much of the half-resolution answer."""
+        src_h = _to_half(src)
+        now_h, fwd = _lk(src_frame.half, frame.half, src_h, _to_half(guess), _COARSE_LK)
+        back_h, bwd = _lk(frame.half, src_frame.half, now_h, src_h, _COARSE_LK)
+        coarse = 2 * now_h + 0.5
+        now, fine = _lk(src_frame.full, frame.full, src, coarse, _FINE_LK)
+        fb = 2 * np.linalg.norm(back_h - src_h, axis=1)
+        moved = np.linalg.norm(now - coarse, axis=1)
+        good = fwd & bwd & fine & (fb < self.max_fb) & (moved < self.max_fb)
+        return now, good
 
     def update(self, image: np.ndarray) -> TrackResult:
         if self._state != "tracking":
             return TrackResult(self._state, None, 0.0, 0)
-        grey = _grey(image)
-        now, good = self._track(self._key_grey, grey, self._key_pts, self._pts)
+        frame = _Frame.of(image)
+        now, good = self._track(self._key_frame, frame, self._key_pts, self._pts)
         src, origin = self._key_pts, self._key_point
         if good.sum() < max(self.min_features, self._n0 // 2):
             # the key frame no longer looks like the view: from the previous frame, re-key
-            now, good = self._track(self._prev, grey, self._pts, self._pts)
+            now, good = self._track(self._prev, frame, self._pts, self._pts)
             src, origin = self._pts, self._point
             rekey = True
         else:
@@ -141,13 +179,13 @@ class PatchTracker:
         confidence = float(inl.mean() * min(1.0, inl.sum() / self._n0))
         if rekey:  # the inliers, replenished around the point, in the new key frame
             pts = now[good][inl]
-            fresh = self._features(grey, point)
-            self._key(grey, np.concatenate([pts, fresh]) if len(fresh) else pts, point)
+            fresh = self._features(frame.full, point)
+            self._key(frame, np.concatenate([pts, fresh]) if len(fresh) else pts, point)
             return TrackResult("tracking", point.copy(), confidence, len(self._key_pts))
         # the key frame's features where the fit puts the lost ones: the next initial guess
         predicted = src @ m[:, :2].T + m[:, 2]
         self._pts = np.where(good[:, None], now, predicted).astype(np.float32)
-        self._prev, self._point = grey, point
+        self._prev, self._point = frame, point
         return TrackResult("tracking", point.copy(), confidence, int(good.sum()))
 
     def _lose(self, n: int) -> TrackResult:
