@@ -51,11 +51,11 @@ class Scene:
     background_distance: float = 0.08
 
 
-def wall_hits(
+def _exits(
     cavities: list[Ellipsoid], origin: np.ndarray, d: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Where unit rays ``d`` (N, 3) from ``origin`` leave the fluid (the union of the
-    cavities): the distance along each [m] and the cavity whose wall it is (-1: none)."""
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``wall_hits``, and where each ray leaves in its cavity's unit-sphere coordinates
+    (N, 3): the cavities' frames once for both."""
     # all cavities at once: rays in each ellipsoid's unit-sphere coordinates (E, N, 3)
     cen = np.stack([e.centre for e in cavities])
     rot = np.stack([e.rotation for e in cavities])
@@ -69,15 +69,29 @@ def wall_hits(
     sq = np.sqrt(np.maximum(disc, 0.0))
     t0 = np.where(disc > 0, (-b - sq) / (2 * a), np.inf)
     t1 = np.where(disc > 0, (-b + sq) / (2 * a), -np.inf)
+    rays = np.arange(len(d))
     t_now = np.zeros(len(d))
     hit_e = np.full(len(d), -1)
     for _ in range(len(cavities)):  # walk on through overlapping cavities
         inside = (t0 <= t_now + 1e-9) & (t1 > t_now)  # (E, N)
         exit_t = np.where(inside, t1, -np.inf)
         best = exit_t.argmax(0)
-        further = exit_t[best, np.arange(len(d))] > t_now
-        t_now = np.where(further, exit_t[best, np.arange(len(d))], t_now)
+        best_t = exit_t[best, rays]
+        further = best_t > t_now
+        if not further.any():  # every ray is out of the fluid
+            break
+        t_now = np.where(further, best_t, t_now)
         hit_e = np.where(further, best, hit_e)
+    k = np.maximum(hit_e, 0)
+    return t_now, hit_e, o[k] + t_now[:, None] * dl[k, rays]
+
+
+def wall_hits(
+    cavities: list[Ellipsoid], origin: np.ndarray, d: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Where unit rays ``d`` (N, 3) from ``origin`` leave the fluid (the union of the
+    cavities): the distance along each [m] and the cavity whose wall it is (-1: none)."""
+    t_now, hit_e, _ = _exits(cavities, origin, d)
     return t_now, hit_e
 
 
@@ -90,13 +104,9 @@ def wall_texture(
     """Where rays ``d`` (N, 3) from ``origin`` meet the walls, as texture coordinates (N, 2)
     [texture px]: longitude and latitude on the cavity hit, in metres of arc (one texture
     per cavity, offset by its index); with ``wall_hits``' distances and cavity indices."""
-    t_now, hit_e = wall_hits(cavities, origin, d)
-    cen = np.stack([e.centre for e in cavities])
-    rot = np.stack([e.rotation for e in cavities])
+    t_now, hit_e, p = _exits(cavities, origin, d)  # p: the hit, unit-sphere coordinates
     axes = np.stack([e.semi_axes for e in cavities])
-    hit = origin + d * t_now[:, None]
     k = np.maximum(hit_e, 0)
-    p = ((hit - cen[k])[:, None, :] @ rot[k])[:, 0, :] / axes[k]
     scale = axes[k].mean(-1)
     u = np.arctan2(p[:, 1], p[:, 0]) * scale + 0.05 * k
     v = np.arcsin(np.clip(p[:, 2], -1, 1)) * scale
@@ -162,11 +172,24 @@ def _sensor_rays_cached(key: tuple) -> np.ndarray:
 
 @functools.lru_cache(maxsize=4)
 def _tissue(size: int, seed: int, grey: bool = False) -> np.ndarray:
+    """The tileable tissue texture (size x size), one texel of its own wrap added on the
+    right and at the bottom: a sample between its last and first texel needs no border
+    mode (``cv2.remap``'s BORDER_WRAP took 0.6 ms a frame; wrapped maps and this 0.2 ms)."""
     tex = tissue_texture(size, seed)
     if grey:
         tex = cv2.cvtColor(tex, cv2.COLOR_BGR2GRAY)
+    tex = np.pad(tex, ((0, 1), (0, 1)) + ((0, 0),) * (tex.ndim - 2), mode="wrap")
     tex.flags.writeable = False
     return tex
+
+
+def _wrapped(maps: np.ndarray, period: float) -> np.ndarray:
+    """``maps`` modulo ``period``, into [0, period) (np.mod is 15 times slower here)."""
+    w = maps * np.float32(1.0 / period)
+    np.floor(w, out=w)
+    w *= np.float32(-period)
+    w += maps
+    return w
 
 
 def _line_kernel(streak: np.ndarray) -> np.ndarray:
@@ -265,7 +288,14 @@ class EndoscopeRenderer:
         dist = np.where(hit_e >= 0, t_now, scene.background_distance)
         maps = self._half_res_maps(uv)
         s = self.sensor
-        small = cv2.remap(self._tissue, maps, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+        period = self._tissue.shape[0] - 1  # the texture's size without its wrapped texel
+        small = cv2.remap(
+            self._tissue,
+            _wrapped(maps, period),
+            None,
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_REPLICATE,
+        )
         cv2.resize(small, (s.width, s.height), dst=img, interpolation=cv2.INTER_LINEAR)
         no_wall = (hit_e < 0).reshape(COARSE, COARSE).astype(np.uint8)
         if no_wall.any():
