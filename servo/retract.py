@@ -78,7 +78,7 @@ class Retract:
         polyline, its length measured in ticks (each segment's largest actuator change over
         that actuator's allowed step ``step_max`` (8,) [m]), cut at one tick."""
         q = np.asarray(setpoint, float)
-        tip_m = self.clearance.at(q).tip_m
+        tip_m = self.clearance.tip(q).tip_m
         if tip_m >= self.clear_m:
             return RetractStep(None, f"tip {tip_m * 1e3:.1f} mm from the wall", True, tip_m)
         path = np.vstack([q, self.trail.newest(LOOKAHEAD_POINTS)])

@@ -55,14 +55,14 @@ class WallFixture:
         axial, cables = step[[0, 4]], step[[1, 2, 3, 5, 6, 7]]
         if axial.max() <= 0.0 and axial.min() < 0.0 and np.abs(cables).max() <= 1e-12:
             return 1.0, None  # withdrawing along the track
-        now, nxt = self.clearance.at(q_now).tip_m, self.clearance.at(q_next).tip_m
+        now, nxt = self.clearance.tip(q_now).tip_m, self.clearance.tip(q_next).tip_m
         if nxt >= now or nxt >= self.slow_m:
             return 1.0, None
         slow = float(np.clip((now - self.keep_m) / (self.slow_m - self.keep_m), 0.0, 1.0))
         if nxt >= self.keep_m:
             return slow, WALL_SLOW
         fraction = min(slow, max(0.0, (now - self.keep_m) / (now - nxt)))
-        if fraction > 0 and self.clearance.at(q_now + fraction * step).tip_m < self.keep_m:
+        if fraction > 0 and self.clearance.tip(q_now + fraction * step).tip_m < self.keep_m:
             fraction = 0.0
         return fraction, WALL_STOP
 

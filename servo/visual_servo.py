@@ -263,7 +263,7 @@ class VisualServo:
         fixture = self.safety.wall
         if fixture is None:
             return {}
-        reading = fixture.clearance.at(q)
+        reading = fixture.clearance.tip(q)
         normal = fixture.clearance.walls.normal(reading.tip_point)
         return {
             "wall_clearance_m": reading.tip_m,

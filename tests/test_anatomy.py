@@ -181,6 +181,24 @@ def test_the_segment_reading_follows_the_endoscope_and_the_sheath_its_tract(
     assert abs(bent.sheath_m - start.sheath_m) < 1e-9  # the sheath did not move
 
 
+def test_the_tip_alone_reads_what_the_whole_body_reading_says(params: RobotParams) -> None:
+    """``RobotClearance.tip`` (the fixture's, the wall constraint's and the retraction's
+    question, the tip's point alone) is ``at``'s tip reading, to a picometre, at configurations
+    it has not seen (the body's reading is not measured for them)."""
+    from servo.scenarios.runner import start_q
+    from servo.scenarios.world import robot_clearance
+
+    scenario = load_scenario("biopsy")
+    q0 = start_q(scenario, params)
+    rng = np.random.default_rng(3)
+    for _ in range(12):
+        q = q0 + rng.uniform(-1.5e-3, 1.5e-3, 8)
+        tip = robot_clearance(scenario, params).tip(q)
+        full = robot_clearance(scenario, params).at(q)
+        assert abs(tip.tip_m - full.tip_m) < 1e-12
+        np.testing.assert_allclose(tip.tip_point, full.tip_point, rtol=0, atol=1e-12)
+
+
 def _biopsy_loop(params: RobotParams, overrides: str | None = None, tmp_path=None):
     from app.console.config import load_console_config
 

@@ -133,6 +133,14 @@ class ClearanceReading:
         return min(self.tip_m, self.body_m)
 
 
+@dataclass(frozen=True)
+class TipClearance:
+    """The inner tip's clearance alone [m] (negative: in tissue) and where the tip is."""
+
+    tip_m: float
+    tip_point: np.ndarray  # base frame [m]
+
+
 class RobotClearance:
     """The robot's clearance from the walls at a configuration q (8,): the ring centres of
     the bending segments and the tip housing, less their outer radii, against the cavities
@@ -143,6 +151,7 @@ class RobotClearance:
             raise ValueError("RobotClearance needs at least one cavity")
         self.params, self.walls = params, walls
         self._recent: dict[bytes, ClearanceReading] = {}
+        self._recent_tips: dict[bytes, TipClearance] = {}
         self.mesh = RobotMesh(params, subdivisions=1)
         r_s, r_e = params.sheath.outer_radius, params.endoscope.outer_radius
         self._bodies = (("sheath", r_s), ("endoscope", r_e), ("tip_housing", r_e))
@@ -157,6 +166,24 @@ class RobotClearance:
                 self._recent.pop(next(iter(self._recent)))  # the oldest
             self._recent[key] = self._measure(q)
         return self._recent[key]
+
+    def tip(self, q: np.ndarray) -> TipClearance:
+        """The tip's clearance at q, all the fixture, the controller's wall constraint and the
+        retraction ask: the inner tip's point from the chain's frames, not every ring of
+        the body (``at(q).tip_m`` to a picometre, tested; remembered as ``at`` is)."""
+        q = np.asarray(q, float)
+        key = q.tobytes()
+        if key in self._recent:
+            full = self._recent[key]
+            return TipClearance(full.tip_m, full.tip_point)
+        if key not in self._recent_tips:
+            if len(self._recent_tips) >= RECENT_READINGS:
+                self._recent_tips.pop(next(iter(self._recent_tips)))
+            phi = K.configuration(q, self.params)
+            point = K.tip_pose(phi, self.params)[:3, 3]  # the tip housing's last ring
+            d = self.walls.distance(point[None])[0] - self.params.endoscope.outer_radius
+            self._recent_tips[key] = TipClearance(float(d), point.copy())
+        return self._recent_tips[key]
 
     def _measure(self, q: np.ndarray) -> ClearanceReading:
         frames = self.mesh.ring_frames_phi(K.configuration(np.asarray(q, float), self.params))
