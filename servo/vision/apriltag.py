@@ -63,10 +63,17 @@ def _shared_detector(quad_decimate: float, threads: int) -> pupil_apriltags.Dete
     )
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b for 3-vectors (np.cross's generality costs 30 us a call here)."""
+    return np.array(
+        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    )
+
+
 def _diagonal_centre(c: np.ndarray) -> np.ndarray:
     """Intersection of the quad's diagonals (c0-c2, c1-c3) in homogeneous coordinates."""
     h = np.column_stack([c, np.ones(4)])
-    p = np.cross(np.cross(h[0], h[2]), np.cross(h[1], h[3]))
+    p = _cross(_cross(h[0], h[2]), _cross(h[1], h[3]))
     return p[:2] / p[2]
 
 
