@@ -8,6 +8,7 @@ from __future__ import annotations
 import tempfile
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -16,6 +17,11 @@ from robot.params import RobotParams
 from servo.scenarios.schema import load_scenario
 from sessions.library import session_metadata
 from sessions.writer import SessionWriter
+
+if TYPE_CHECKING:
+    from app.console.loop import ControlLoop
+    from servo.camera.model import CameraModel
+    from servo.scenarios.schema import Scenario
 
 # ticks per block; blocks alternate recorder on / off. Prime, so that the blocks do not lock
 # onto the loop's own schedules (the sheath camera every 3rd tick, tags every 6th)
@@ -46,6 +52,29 @@ def session_section(params: RobotParams, cycles: int) -> tuple[list[Timing], dic
             handover.append(time.perf_counter() - t0)
 
     loop._record = timed_record
+    # as the running console has them (ControlLoop.start): the simulated cameras exposed on
+    # their worker while the loop sleeps, the overlay's tag search on its thread (inline, in
+    # a loop ticked by hand, they put a render and a 10 ms search into the tick's own time)
+    loop.overlay.start()
+    loop.exposure.start(loop.config.loop.realtime_priority, loop.config.loop.fallback_nice)
+    try:
+        return _timed_ticks(loop, params, scenario, cams, n, on, off, handover)
+    finally:
+        loop.exposure.stop()
+        loop.overlay.stop()
+
+
+def _timed_ticks(
+    loop: ControlLoop,
+    params: RobotParams,
+    scenario: Scenario,
+    cams: dict[str, CameraModel],
+    n: int,
+    on: list[float],
+    off: list[float],
+    handover: list[float],
+) -> tuple[list[Timing], dict[str, float]]:
+    """2 n ticks at the loop's pace, blocks of BLOCK alternately recorded, each timed."""
     with tempfile.TemporaryDirectory() as tmp:
         meta = session_metadata(params, scenario, cams, "perf")
         writer = SessionWriter(Path(tmp) / "perf.mcap", params, meta)
