@@ -283,6 +283,26 @@ def test_the_loop_thread_asks_for_real_time_scheduling(params: RobotParams) -> N
     assert f"control loop scheduling: {console.loop.scheduling}" in texts
 
 
+def test_the_tick_s_simulator_part_is_told_apart(params: RobotParams) -> None:
+    """With a simulated robot and camera, each tick's time holds the plant's step and the wait
+    for the rendered frame: the controller's own compute (``controller_tick_ms``, and its
+    pair in /api/health) is the tick's less those, never more."""
+    from app.console.link import health_of
+
+    console = build_console(params, load_scenario("static"))  # its thread: the real clock
+    loop = console.loop
+    loop.start()
+    try:
+        assert wait_for(lambda: loop.ticks >= 30, timeout=60.0)
+    finally:
+        loop.stop()
+    total, own = loop.tick_ms(), loop.controller_tick_ms()
+    assert np.all(np.isfinite(total + own))
+    assert 0.0 < own[0] < total[0]  # the plant's step alone is a millisecond
+    health = health_of(loop)
+    assert (health["controller_tick_median_ms"], health["tick_median_ms"]) == (own[0], total[0])
+
+
 def test_the_scene_yields_when_pages_fall_behind_the_camera_stream(console) -> None:
     """StreamMonitor: the slowest page that acks frames must get 90 % of the new ones."""
     from app.console.streams import StreamMonitor

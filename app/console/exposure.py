@@ -35,6 +35,8 @@ class Exposure:
         self._pending: Future[dict[str, Frame]] | dict[str, Frame] | None = None
         self._worker: ThreadPoolExecutor | None = None
         self.jpegs: dict[str, tuple[int, LazyJpeg]] = {}  # camera -> (frame seq, its JPEG)
+        # any camera rendered on demand: waiting for its frame is the simulator's time
+        self.simulated = any(hasattr(cam, "grab") for cam in cameras.values())
 
     def start(self, priority: int, nice: int) -> None:
         """Expose on a worker thread from now on (below the loop's priority and the link

@@ -81,6 +81,7 @@ class ControllerLink(Protocol):
 
 def health_of(loop: ControlLoop) -> dict:
     tick_median_ms, tick_p99_ms = loop.tick_ms()  # one pass over the window
+    own_median_ms, own_p99_ms = loop.controller_tick_ms()
     return {
         "controller_pid": os.getpid(),
         "ticks": loop.ticks,
@@ -94,6 +95,9 @@ def health_of(loop: ControlLoop) -> dict:
         "web_link": loop.link_state,
         "tick_median_ms": tick_median_ms,
         "tick_p99_ms": tick_p99_ms,
+        # the same less the simulator's part (its plant's step, the wait for its frames)
+        "controller_tick_median_ms": own_median_ms,
+        "controller_tick_p99_ms": own_p99_ms,
     }
 
 

@@ -123,6 +123,10 @@ class ControlLoop:
         self._errors: list[float] = []
         self._rate = 0.0
         self._tick_s = np.zeros(TICK_WINDOW)  # the last ticks' compute times (a ring)
+        # of which the simulator's: the plant's step and the wait for simulated frames (what
+        # a real robot and camera do on their own hardware)
+        self._simulator_s = np.zeros(TICK_WINDOW)
+        self._tick_simulator_s = 0.0  # this tick's, so far
         self._jpegs: dict[str, LazyJpeg] = {}  # each camera's newest frame
         self.internal_errors = 0  # exceptions the loop caught (each one ESTOPs)
         self.scheduling = "not started"  # the loop thread's priority, in words
@@ -164,10 +168,13 @@ class ControlLoop:
     def tick_ms(self) -> tuple[float, float]:
         """Median and p99 of the last ticks' compute times [ms] (read, update, write,
         publish; the sleep excluded)."""
-        recent = self._tick_s[: min(self._ticks, TICK_WINDOW)]
-        if not len(recent):
-            return float("nan"), float("nan")
-        return float(np.median(recent)) * 1e3, float(np.percentile(recent, 99)) * 1e3
+        return _median_p99_ms(self._tick_s[: min(self._ticks, TICK_WINDOW)])
+
+    def controller_tick_ms(self) -> tuple[float, float]:
+        """``tick_ms`` less the simulator's part of each tick (the simulated plant's step,
+        the wait for simulated camera frames): the controller's own compute."""
+        n = min(self._ticks, TICK_WINDOW)
+        return _median_p99_ms(self._tick_s[:n] - self._simulator_s[:n])
 
     def snapshot(self) -> Snapshot:
         with self._lock:
@@ -211,6 +218,7 @@ class ControlLoop:
             try:
                 self.tick()
                 self._tick_s[self._ticks % TICK_WINDOW] = time.monotonic() - now
+                self._simulator_s[self._ticks % TICK_WINDOW] = self._tick_simulator_s
             except Exception as err:  # the loop must survive to hold the robot
                 self.internal_errors += 1
                 self.enter(Mode.ESTOP, f"internal error in the control loop: {err!r}", Actor.FAULT)
@@ -231,7 +239,9 @@ class ControlLoop:
         self._handle_commands(t)
         state = self._check_robot(t)
         self._check_web_link()
+        waited = time.monotonic()
         frames = self.exposure.frames(t, now, self._ticks, self.state.aux.illumination)
+        self._tick_simulator_s = time.monotonic() - waited if self.exposure.simulated else 0.0
         inner = frames.get("inner")
         step = None
         if self.mode == "SERVO":
@@ -247,7 +257,9 @@ class ControlLoop:
         self.command_log = self.operator_log = None
         self._ticks += 1
         if self.simulator is not None:  # its time passes while the loop sleeps
+            stepped = time.monotonic()
             self.simulator.advance(self.dt)
+            self._tick_simulator_s += time.monotonic() - stepped
         at = now + self.dt if self._next_tick_at is None else self._next_tick_at
         self.exposure.schedule(at - self._t0, at, self._ticks, self.state.aux.illumination)
 
@@ -401,3 +413,9 @@ class ControlLoop:
                 jacobian_weight=None if step is None else step.jacobian_weight,
             )
         )
+
+
+def _median_p99_ms(seconds: np.ndarray) -> tuple[float, float]:
+    if not len(seconds):
+        return float("nan"), float("nan")
+    return float(np.median(seconds)) * 1e3, float(np.percentile(seconds, 99)) * 1e3

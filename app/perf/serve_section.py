@@ -40,6 +40,8 @@ def loop_figures(h0: dict, h1: dict, elapsed: float) -> dict:
         "missed_pct": 100.0 * missed / max(ticks, 1),
         "tick_median_ms": h1["tick_median_ms"],
         "tick_p99_ms": h1["tick_p99_ms"],
+        "controller_tick_median_ms": h1["controller_tick_median_ms"],
+        "controller_tick_p99_ms": h1["controller_tick_p99_ms"],
         "internal_errors": h1["internal_errors"],
     }
 
