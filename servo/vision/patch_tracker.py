@@ -26,9 +26,10 @@ from servo.camera.model import CameraModel
 TrackState = Literal["tracking", "lost", "idle"]
 
 # a 4-level pyramid and a 31 px window follow a servoed patch through ~100 px of motion in a
-# frame, with motion blur (a 3-level, 21 px tracker lost it in the console). Its upper levels
-# run on the frame at half resolution (the same reach: 3 levels and a 15 px window there),
-# forward and back; only the last level runs at full resolution, from the half-resolution
+# frame, with motion blur (a 3-level, 21 px tracker lost it in the console). Its four upper
+# levels run on the frame at half resolution (the same reach: the half frame and three levels
+# above it, a 15 px window), forward and back; only the full-resolution level runs on the
+# full frame (a 31 px window), from the half-resolution
 # answer, to where the full-resolution tracker ends (0.2 px median on the markerless bench's
 # frames). A third of the time: 14 -> 4.8 ms a frame on those frames, 7.6 -> 2.6-3.3 ms in
 # `microneuro perf`'s track section.
