@@ -3,6 +3,8 @@ tracking a clicked tissue patch (the markerless servo's Lucas-Kanade) from frame
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 
 from app.perf.timing import Timing, time_call
@@ -38,15 +40,14 @@ def _patch_tracking(renderer: EndoscopeRenderer, brain: Scene, view: np.ndarray)
         pose[:3, 3] += pose[:3, 0] * 0.05e-3 * k
         frames.append(renderer.render(pose, brain))
     tracker = PatchTracker(renderer.output)
-    at = {"k": 0}
+    steps = itertools.cycle(range(len(frames) - 1))  # frame k -> k + 1
     click = np.array([200.0, 355.0])  # tissue left of the marker
 
     def track() -> None:
-        k = at["k"] % len(frames)
+        k = next(steps)
         if k == 0 and tracker.start(frames[0], click).state != "tracking":
             raise RuntimeError(f"nothing to track at {click} px in the perf scene")
-        tracker.update(frames[k + 1 if k + 1 < len(frames) else 0])
-        at["k"] = (k + 1) % (len(frames) - 1)
+        tracker.update(frames[k + 1])
 
     return track
 
