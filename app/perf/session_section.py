@@ -8,7 +8,6 @@ from __future__ import annotations
 import tempfile
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -17,11 +16,6 @@ from robot.params import RobotParams
 from servo.scenarios.schema import load_scenario
 from sessions.library import session_metadata
 from sessions.writer import SessionWriter
-
-if TYPE_CHECKING:
-    from app.console.loop import ControlLoop
-    from servo.camera.model import CameraModel
-    from servo.scenarios.schema import Scenario
 
 # ticks per block; blocks alternate recorder on / off. Prime, so that the blocks do not lock
 # onto the loop's own schedules (the sheath camera every 3rd tick, tags every 6th)
@@ -58,40 +52,26 @@ def session_section(params: RobotParams, cycles: int) -> tuple[list[Timing], dic
     loop.overlay.start()
     loop.exposure.start(loop.config.loop.realtime_priority, loop.config.loop.fallback_nice)
     try:
-        return _timed_ticks(loop, params, scenario, cams, n, on, off, handover)
+        with tempfile.TemporaryDirectory() as tmp:
+            meta = session_metadata(params, scenario, cams, "perf")
+            writer = SessionWriter(Path(tmp) / "perf.mcap", params, meta)
+            for _ in range(10):
+                loop.tick()  # warm-up
+            next_t = time.monotonic()
+            for k in range(2 * n):
+                recording = (k // BLOCK) % 2 == 0
+                loop.recorder = writer if recording else None
+                t0 = time.perf_counter()
+                loop.tick()
+                (on if recording else off).append(time.perf_counter() - t0)
+                next_t += loop.dt
+                time.sleep(max(0.0, next_t - time.monotonic()))
+            loop.recorder = None
+            writer.close()
+            size = (Path(tmp) / "perf.mcap").stat().st_size
     finally:
         loop.exposure.stop()
         loop.overlay.stop()
-
-
-def _timed_ticks(
-    loop: ControlLoop,
-    params: RobotParams,
-    scenario: Scenario,
-    cams: dict[str, CameraModel],
-    n: int,
-    on: list[float],
-    off: list[float],
-    handover: list[float],
-) -> tuple[list[Timing], dict[str, float]]:
-    """2 n ticks at the loop's pace, blocks of BLOCK alternately recorded, each timed."""
-    with tempfile.TemporaryDirectory() as tmp:
-        meta = session_metadata(params, scenario, cams, "perf")
-        writer = SessionWriter(Path(tmp) / "perf.mcap", params, meta)
-        for _ in range(10):
-            loop.tick()  # warm-up
-        next_t = time.monotonic()
-        for k in range(2 * n):
-            recording = (k // BLOCK) % 2 == 0
-            loop.recorder = writer if recording else None
-            t0 = time.perf_counter()
-            loop.tick()
-            (on if recording else off).append(time.perf_counter() - t0)
-            next_t += loop.dt
-            time.sleep(max(0.0, next_t - time.monotonic()))
-        loop.recorder = None
-        writer.close()
-        size = (Path(tmp) / "perf.mcap").stat().st_size
     t_on = _summary("loop tick, recording", on)
     t_off = _summary("loop tick, not recording", off)
     extra = {
