@@ -16,8 +16,9 @@ side. A point outside all of them is in tissue, at minus its distance to the nea
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import TypeVar
 
 import numpy as np
 
@@ -86,6 +87,7 @@ def union_distance(
     return d
 
 
+R = TypeVar("R")
 RECENT_READINGS = 4  # configurations whose clearance RobotClearance remembers
 NORMAL_STEP_M = 1e-5  # the finite-difference step of the wall normal (10 um)
 
@@ -160,12 +162,7 @@ class RobotClearance:
         """The clearance at q; the last few configurations are remembered (a tick asks at the
         same setpoint for the fixture and for the controller's wall constraint)."""
         q = np.asarray(q, float)
-        key = q.tobytes()
-        if key not in self._recent:
-            if len(self._recent) >= RECENT_READINGS:
-                self._recent.pop(next(iter(self._recent)))  # the oldest
-            self._recent[key] = self._measure(q)
-        return self._recent[key]
+        return _remembered(self._recent, q.tobytes(), lambda: self._measure(q))
 
     def tip(self, q: np.ndarray) -> TipClearance:
         """The tip's clearance at q, all the fixture, the controller's wall constraint and the
@@ -176,14 +173,12 @@ class RobotClearance:
         if key in self._recent:
             full = self._recent[key]
             return TipClearance(full.tip_m, full.tip_point)
-        if key not in self._recent_tips:
-            if len(self._recent_tips) >= RECENT_READINGS:
-                self._recent_tips.pop(next(iter(self._recent_tips)))
-            phi = K.configuration(q, self.params)
-            point = K.tip_pose(phi, self.params)[:3, 3]  # the tip housing's last ring
-            d = self.walls.distance(point[None])[0] - self.params.endoscope.outer_radius
-            self._recent_tips[key] = TipClearance(float(d), point.copy())
-        return self._recent_tips[key]
+        return _remembered(self._recent_tips, key, lambda: self._measure_tip(q))
+
+    def _measure_tip(self, q: np.ndarray) -> TipClearance:
+        point = K.tip_pose(K.configuration(q, self.params), self.params)[:3, 3]  # its last ring
+        d = self.walls.distance(point[None])[0] - self.params.endoscope.outer_radius
+        return TipClearance(float(d), point.copy())
 
     def _measure(self, q: np.ndarray) -> ClearanceReading:
         frames = self.mesh.ring_frames_phi(K.configuration(np.asarray(q, float), self.params))
@@ -197,3 +192,12 @@ class RobotClearance:
             segment_m=float(d[n_sheath:].min()),
             sheath_m=float(d[:n_sheath].min()),
         )
+
+
+def _remembered(recent: dict[bytes, R], key: bytes, measure: Callable[[], R]) -> R:
+    """``recent[key]``, measured if it is not there; the oldest of RECENT_READINGS goes."""
+    if key not in recent:
+        if len(recent) >= RECENT_READINGS:
+            recent.pop(next(iter(recent)))  # the oldest
+        recent[key] = measure()
+    return recent[key]
