@@ -115,8 +115,7 @@ def tracker_jacobian(
         return tracker.read(jc.tracker_samples)
 
     steps = np.asarray(jc.tracker_steps_mm) * MM
-    # in cable positions, as the trial's
-    driver = compensated(robot, params, FRAME_S, scenario.controller.lag_time_constant_s)
+    driver = compensated(robot, params, FRAME_S)  # in cable positions, as the trial's
     return initialise_jacobian(driver, read, wait, steps, jc.tracker_settle_s)
 
 
@@ -187,7 +186,7 @@ class Trial:
         sc, p, dt = self.scenario, self.params, self.config.period_s
         robot = simulated_robot(sc, p, self.seed, self.q0)
         # the servo works in cable positions, as the console's loop (app/console/factory.py)
-        driver = compensated(robot, p, dt, sc.controller.lag_time_constant_s)
+        driver = compensated(robot, p, dt)
         world = World.build(sc, p, self.letter)
         cam_key = f"{sc.camera}_camera"
         # headless, the bench renders grey (what the detector reads); the console renders
