@@ -186,17 +186,25 @@ class ControlLoop:
         # shorter GIL switch interval lets it take the GIL back within a fraction of its period
         shorten_gil_switch()
         single_threaded_native_libraries()  # no normal-priority pool a loop thread waits on
-        self.overlay.start()
-        self.exposure.start(self.config.loop.realtime_priority, self.config.loop.fallback_nice)
+        self.start_workers()
         self._thread = threading.Thread(target=self._run, name="control-loop", daemon=True)
         self._thread.start()
+
+    def start_workers(self) -> None:
+        """The overlay's tag search and the cameras' exposure, each on its thread (also for
+        a loop ticked by hand that should tick as the console's does: ``microneuro perf``)."""
+        self.overlay.start()
+        self.exposure.start(self.config.loop.realtime_priority, self.config.loop.fallback_nice)
+
+    def stop_workers(self) -> None:
+        self.exposure.stop()
+        self.overlay.stop()
 
     def stop(self) -> None:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
-        self.exposure.stop()
-        self.overlay.stop()
+        self.stop_workers()
         self.driver.stop()
 
     def _run(self) -> None:

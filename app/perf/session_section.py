@@ -46,11 +46,10 @@ def session_section(params: RobotParams, cycles: int) -> tuple[list[Timing], dic
             handover.append(time.perf_counter() - t0)
 
     loop._record = timed_record
-    # as the running console has them (ControlLoop.start): the simulated cameras exposed on
+    # as the running console has them (ControlLoop.start_workers): the simulated cameras exposed on
     # their worker while the loop sleeps, the overlay's tag search on its thread (inline, in
     # a loop ticked by hand, they put a render and a 10 ms search into the tick's own time)
-    loop.overlay.start()
-    loop.exposure.start(loop.config.loop.realtime_priority, loop.config.loop.fallback_nice)
+    loop.start_workers()
     try:
         with tempfile.TemporaryDirectory() as tmp:
             meta = session_metadata(params, scenario, cams, "perf")
@@ -70,8 +69,7 @@ def session_section(params: RobotParams, cycles: int) -> tuple[list[Timing], dic
             writer.close()
             size = (Path(tmp) / "perf.mcap").stat().st_size
     finally:
-        loop.exposure.stop()
-        loop.overlay.stop()
+        loop.stop_workers()
     t_on = _summary("loop tick, recording", on)
     t_off = _summary("loop tick, not recording", off)
     extra = {
