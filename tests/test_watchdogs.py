@@ -257,7 +257,18 @@ def test_silent_bridge_estops_within_100_ms(params: RobotParams, plant_config: P
         assert loop.mode == "HOLD"
         vr.silent.set()
         bound = loop.config.watchdogs.bridge_silence_s
-        k = ticks_until(loop, lambda: loop.mode == "ESTOP", 10)
+        # Silence is counted from the last state the console received, not from set(): on a
+        # busy machine the robot's thread may send one more state after the flag is raised,
+        # or the console's reader may take a state off the socket tens of ms late. A state
+        # seen before a tick arrived before it, so that tick is the first after the arrival.
+        last_t, k = loop.driver.read_state().t, 0
+        for _ in range(20):
+            t = loop.driver.read_state().t
+            last_t, k = t, (1 if t != last_t else k + 1)
+            paced(loop, 1)
+            if loop.mode == "ESTOP":
+                break
+        assert loop.mode == "ESTOP"
         assert k <= within(bound, loop.dt)
         assert "bridge silent" in alarms(loop)[-1]
     finally:
