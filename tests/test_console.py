@@ -285,7 +285,7 @@ def test_the_loop_thread_asks_for_real_time_scheduling(params: RobotParams) -> N
 
 def test_the_tick_s_simulator_part_is_told_apart(params: RobotParams) -> None:
     """With a simulated robot and camera, each tick's time holds the plant's step and the wait
-    for the rendered frame: the controller's own compute (``controller_tick_ms``, and its
+    for the rendered frame: the controller's own compute (``TickTimes.controller_tick_ms``, and its
     pair in /api/health) is the tick's less those, never more."""
     from app.console.link import health_of
 
@@ -296,7 +296,7 @@ def test_the_tick_s_simulator_part_is_told_apart(params: RobotParams) -> None:
         assert wait_for(lambda: loop.ticks >= 30, timeout=60.0)
     finally:
         loop.stop()
-    total, own = loop.tick_ms(), loop.controller_tick_ms()
+    total, own = loop.tick_times.tick_ms(), loop.tick_times.controller_tick_ms()
     assert np.all(np.isfinite(total + own))
     assert 0.0 < own[0] < total[0]  # the plant's step alone is a millisecond
     health = health_of(loop)

@@ -13,6 +13,10 @@ import collections
 import threading
 from dataclasses import asdict, dataclass, field
 
+import numpy as np
+
+TICK_WINDOW = 900  # ticks over which the tick time is summarised (30 s at 30 Hz)
+
 
 @dataclass(frozen=True)
 class LateTick:
@@ -55,6 +59,40 @@ class Deadlines:
     def recent(self) -> list[dict]:
         with self._lock:
             return [asdict(t) for t in self._recent]
+
+
+class TickTimes:
+    """The last ticks' compute times (a ring of ``TICK_WINDOW``; the sleep excluded), and of
+    each the simulator's part: the plant's step and the wait for simulated frames, what a
+    real robot and camera do on their own hardware."""
+
+    def __init__(self, window: int = TICK_WINDOW) -> None:
+        self._compute_s = np.zeros(window)
+        self._simulator_s = np.zeros(window)
+        self._n = 0
+
+    def add(self, compute_s: float, simulator_s: float) -> None:
+        k = self._n % len(self._compute_s)
+        self._compute_s[k], self._simulator_s[k] = compute_s, simulator_s
+        self._n += 1
+
+    def tick_ms(self) -> tuple[float, float]:
+        """Median and p99 of the ticks' compute times [ms] (read, update, write, publish)."""
+        return _median_p99_ms(self._compute_s[: self._filled()])
+
+    def controller_tick_ms(self) -> tuple[float, float]:
+        """``tick_ms`` less the simulator's part of each tick: the controller's own compute."""
+        n = self._filled()
+        return _median_p99_ms(self._compute_s[:n] - self._simulator_s[:n])
+
+    def _filled(self) -> int:
+        return min(self._n, len(self._compute_s))
+
+
+def _median_p99_ms(seconds: np.ndarray) -> tuple[float, float]:
+    if not len(seconds):
+        return float("nan"), float("nan")
+    return float(np.median(seconds)) * 1e3, float(np.percentile(seconds, 99)) * 1e3
 
 
 USER_HZ = 100  # /proc/stat's unit: 1/100 s on every Linux architecture the console runs on

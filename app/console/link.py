@@ -80,8 +80,8 @@ class ControllerLink(Protocol):
 
 
 def health_of(loop: ControlLoop) -> dict:
-    tick_median_ms, tick_p99_ms = loop.tick_ms()  # one pass over the window
-    own_median_ms, own_p99_ms = loop.controller_tick_ms()
+    tick_median_ms, tick_p99_ms = loop.tick_times.tick_ms()  # one pass over the window
+    own_median_ms, own_p99_ms = loop.tick_times.controller_tick_ms()
     return {
         "controller_pid": os.getpid(),
         "ticks": loop.ticks,

@@ -23,7 +23,7 @@ import numpy as np
 from app.console.access import AuditLog
 from app.console.clock import Clock, SimClock
 from app.console.config import ConsoleConfig, load_console_config
-from app.console.deadlines import Deadlines
+from app.console.deadlines import Deadlines, TickTimes
 from app.console.exposure import Exposure
 from app.console.messages import Command, EStop
 from app.console.modes import Actor, Mode, transition
@@ -37,7 +37,7 @@ from app.console.realtime import (
 )
 from app.console.snapshot import BodyFrames, Recorder, Snapshot
 from app.console.state import LoopState
-from app.console.telemetry import build_telemetry, new_frames
+from app.console.telemetry import build_telemetry, new_frames, tick_record
 from app.console.watchdogs import Watchdogs
 from robot.driver import RobotDriver
 from robot.params import MM, RobotParams
@@ -51,10 +51,9 @@ from servo.scenarios.schema import Scenario
 from servo.scenarios.world import robot_clearance, sample_path, wall_fixture
 from servo.tick import ServoTick
 from servo.visual_servo import ServoStep, VisualServo
-from sessions.tap import AuditEntry, TickRecord
+from sessions.tap import AuditEntry
 
 Requester = tuple[str, int | None]  # who sent a command: client id, lease id
-TICK_WINDOW = 900  # ticks over which the tick time is summarised (30 s at 30 Hz)
 
 
 class ControlLoop:
@@ -122,11 +121,8 @@ class ControlLoop:
         self.deadlines = Deadlines(self.dt)
         self._errors: list[float] = []
         self._rate = 0.0
-        self._tick_s = np.zeros(TICK_WINDOW)  # the last ticks' compute times (a ring)
-        # of which the simulator's: the plant's step and the wait for simulated frames (what
-        # a real robot and camera do on their own hardware)
-        self._simulator_s = np.zeros(TICK_WINDOW)
-        self._tick_simulator_s = 0.0  # this tick's, so far
+        self.tick_times = TickTimes()
+        self._tick_simulator_s = 0.0  # this tick's simulator part, so far
         self._jpegs: dict[str, LazyJpeg] = {}  # each camera's newest frame
         self.internal_errors = 0  # exceptions the loop caught (each one ESTOPs)
         self.scheduling = "not started"  # the loop thread's priority, in words
@@ -164,17 +160,6 @@ class ControlLoop:
     def missed(self) -> int:
         """Deadlines missed: a tick that ends k periods late misses k of them."""
         return self.deadlines.missed
-
-    def tick_ms(self) -> tuple[float, float]:
-        """Median and p99 of the last ticks' compute times [ms] (read, update, write,
-        publish; the sleep excluded)."""
-        return _median_p99_ms(self._tick_s[: min(self._ticks, TICK_WINDOW)])
-
-    def controller_tick_ms(self) -> tuple[float, float]:
-        """``tick_ms`` less the simulator's part of each tick (the simulated plant's step,
-        the wait for simulated camera frames): the controller's own compute."""
-        n = min(self._ticks, TICK_WINDOW)
-        return _median_p99_ms(self._tick_s[:n] - self._simulator_s[:n])
 
     def snapshot(self) -> Snapshot:
         with self._lock:
@@ -225,8 +210,7 @@ class ControlLoop:
             self._next_tick_at = next_t + self.dt
             try:
                 self.tick()
-                self._tick_s[self._ticks % TICK_WINDOW] = time.monotonic() - now
-                self._simulator_s[self._ticks % TICK_WINDOW] = self._tick_simulator_s
+                self.tick_times.add(time.monotonic() - now, self._tick_simulator_s)
             except Exception as err:  # the loop must survive to hold the robot
                 self.internal_errors += 1
                 self.enter(Mode.ESTOP, f"internal error in the control loop: {err!r}", Actor.FAULT)
@@ -401,29 +385,7 @@ class ControlLoop:
             notify()
 
     def _record(self, t: float, state, new: dict, step: ServoStep | None, telemetry: dict) -> None:
-        """Hand this tick to the session recorder, if one is attached (a non-blocking put)."""
-        recorder = self.recorder
-        if recorder is None:
-            return
-        truth = state.truth.frames if state.truth is not None else None
-        recorder.tap(
-            TickRecord(
-                wall_ns=time.time_ns(),
-                t=t,
-                q=state.q,
-                setpoint=state.setpoint,
-                telemetry=telemetry,
-                truth_frames=None if truth is None else dict(truth),
-                images={n: (int(tw * 1e9), data) for n, (_, data, tw) in new.items()},
-                command=None if self.command_log is None else self.command_log.message(),
-                operator=self.operator_log,
-                features_px=None if step is None else step.features_px,
-                jacobian_weight=None if step is None else step.jacobian_weight,
-            )
-        )
-
-
-def _median_p99_ms(seconds: np.ndarray) -> tuple[float, float]:
-    if not len(seconds):
-        return float("nan"), float("nan")
-    return float(np.median(seconds)) * 1e3, float(np.percentile(seconds, 99)) * 1e3
+        """Hand this tick to the session recorder, if one is attached (a non-blocking put;
+        perf's session section times this call)."""
+        if self.recorder is not None:
+            self.recorder.tap(tick_record(self, t, state, new, step, telemetry))

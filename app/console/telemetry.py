@@ -10,6 +10,7 @@ from robot.driver import RobotState
 from servo.camera.jpeg import LazyJpeg
 from servo.camera.sources import Frame
 from servo.vision.apriltag import Detection
+from sessions.tap import TickRecord
 from sessions.telemetry import tick_telemetry
 
 if TYPE_CHECKING:
@@ -64,4 +65,29 @@ def build_telemetry(
         image_age_ms=None if inner is None else (loop.clock() - inner.t_capture) * 1e3,
         clearance=None if loop.clearance is None else loop.clearance.at(state.q),
         limits=teleop.reasons if loop.mode == "TELEOP" and teleop is not None else (),
+    )
+
+
+def tick_record(
+    loop: ControlLoop,
+    t: float,
+    state: RobotState,
+    new: dict[str, tuple[int, LazyJpeg, float]],
+    step: ServoStep | None,
+    telemetry: dict,
+) -> TickRecord:
+    """What the session recorder gets of one tick (``new``: the frames ``new_frames`` gave)."""
+    truth = state.truth.frames if state.truth is not None else None
+    return TickRecord(
+        wall_ns=time.time_ns(),
+        t=t,
+        q=state.q,
+        setpoint=state.setpoint,
+        telemetry=telemetry,
+        truth_frames=None if truth is None else dict(truth),
+        images={n: (int(tw * 1e9), data) for n, (_, data, tw) in new.items()},
+        command=None if loop.command_log is None else loop.command_log.message(),
+        operator=loop.operator_log,
+        features_px=None if step is None else step.features_px,
+        jacobian_weight=None if step is None else step.jacobian_weight,
     )
