@@ -42,6 +42,9 @@ class RobotState:
     q: np.ndarray  # (8,) measured actuators [m]
     setpoint: np.ndarray  # (8,) last accepted setpoint [m]
     truth: PlantState | None = field(default=None, repr=False)  # only a simulator has it
+    # the drives' position-loop time constant [s] as their encoders tell it (robot/lag.py;
+    # None: this driver does not identify it)
+    drive_lag_s: float | None = None
 
 
 @runtime_checkable

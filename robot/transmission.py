@@ -34,10 +34,17 @@ from dataclasses import replace
 import numpy as np
 
 from robot.driver import ActuatorLimits, AuxState, DriverHealth, RobotDriver, RobotState
+from robot.lag import LagIdentifier, LagSettings
 from robot.params import RobotParams
 
 SHEATH_CABLES, INNER_CABLES = [1, 2, 3], [5, 6, 7]
-# a setpoint step smaller than this does not reverse a cable. The inverse is exact: a cable
+# a cable reverses once its setpoint has come back this far from the farthest point it was
+# sent to since it last turned (the encoders' resolution: the inverse is that exact). Judged
+# per step instead (a step back smaller than this did not reverse), a converged servo's
+# creep of half a micrometre a period moved the drive 15-20 um into the play over a second
+# with the lead never flipped, the cable stayed put while its estimate moved, and the next
+# reversal dragged the cable the play's width less that: an 81 um jump, the image 12 px in
+# one frame (static, 20 ms lag; tests/test_transmission.py). The inverse is exact: a cable
 # sent back by a micrometre flips its lead by the whole play. A hysteresis of a quarter of the
 # play instead (a cable reversing only once its setpoint came that far back) left the cables
 # that far off their setpoints: the static terminal error went 0.21 -> 2.48 px, and the
@@ -53,16 +60,22 @@ REVERSAL_M = 1e-6
 
 class PlayCompensatedDriver:
     """``inner`` seen in cable positions; ``period_s``: the loop's period, which bounds how
-    far the lead may move the drives in one command (their speed limits)."""
+    far the lead may move the drives in one command (their speed limits); ``lag_prior_s``:
+    the drives' lag assumed until their encoders have identified it (robot/lag.py)."""
 
-    def __init__(self, inner: RobotDriver, params: RobotParams, period_s: float) -> None:
+    def __init__(
+        self, inner: RobotDriver, params: RobotParams, period_s: float, lag_prior_s: float = 0.0
+    ) -> None:
         self.inner = inner
+        self.lag = LagIdentifier(LagSettings(period_s, lag_prior_s), inner.limits.qdot_max)
         self.half_play_m = np.zeros(8)
         self.half_play_m[SHEATH_CABLES] = 0.5 * params.sheath.play_compensation
         self.half_play_m[INNER_CABLES] = 0.5 * params.endoscope.play_compensation
         self.period_s = period_s
         self._direction = np.zeros(8)  # -1, 0 (not moved since the start) or +1 per actuator
         self._lead = np.zeros(8)  # the lead the drives carry now (on its way to the direction's)
+        self._farthest: np.ndarray | None = None  # each cable's setpoint farthest along since
+        # it last turned (None: not commanded yet)
         self._cable_setpoint: np.ndarray | None = None  # None: the drives' own, less the lead
         self._lock = threading.Lock()
 
@@ -78,10 +91,16 @@ class PlayCompensatedDriver:
     def read_state(self) -> RobotState:
         state = self.inner.read_state()
         with self._lock:
+            self.lag.observe(state.t, state.q, state.setpoint)
             lead = self._lead
             cables = self._cable_setpoint
             setpoint = state.setpoint - lead if cables is None else cables.copy()
-            return replace(state, q=state.q - lead, setpoint=setpoint)
+            return replace(
+                state,
+                q=state.q - lead,
+                setpoint=setpoint,
+                drive_lag_s=self.lag.time_constant_s,
+            )
 
     def command(self, q: np.ndarray) -> None:
         """A cable setpoint (8,) [m]: the drives get it plus the lead. A reversal moves the
@@ -93,18 +112,32 @@ class PlayCompensatedDriver:
         if q.shape != (8,) or not np.all(np.isfinite(q)):
             raise ValueError(f"setpoint must be 8 finite numbers, got {q!r}")
         with self._lock:
-            last = self._cable_setpoint
-            if last is None:
-                last = self.inner.read_state().setpoint - self._lead
-            step = q - last
-            moved = (np.abs(step) > REVERSAL_M) & (self.half_play_m > 0)
-            self._direction = np.where(moved, np.sign(step), self._direction)
+            if self._farthest is None:  # the first command: from where the drives are
+                self._farthest = self.inner.read_state().setpoint - self._lead
+            back = (self._farthest - q) * self._direction  # > 0: come back toward the play
+            turned = np.where(self._direction == 0, np.abs(q - self._farthest), back)
+            turned = (turned > REVERSAL_M) & (self.half_play_m > 0)
+            self._direction = np.where(turned, np.sign(q - self._farthest), self._direction)
+            self._farthest = np.where(turned | (back < 0), q, self._farthest)
             bound = self.limits.qdot_max * self.period_s
             wanted = self._direction * self.half_play_m
-            self._lead = self._lead + np.clip(wanted - self._lead, -bound, bound)
-            drives = np.clip(q + self._lead, self.limits.q_min, self.limits.q_max)
+            lead = self._lead + np.clip(wanted - self._lead, -bound, bound)
+            # the lead's change, sent ahead so that through the drives' lag it is there
+            # within this period (d(k+1) = c + a (d(k) - c), robot/lag.py): followed by the
+            # lag alone, the drive crossed the play over 3-5 periods with the cable standing
+            # still, and the servo pushed on into that dead time (the converged servo's
+            # limit cycle: the static error 0.11 -> 0.25 px, worst seed)
+            a = self._lag_factor()
+            boost = (lead - self._lead) * a / (1.0 - a)
+            self._lead = lead
+            drives = np.clip(q + lead + boost, self.limits.q_min, self.limits.q_max)
             self._cable_setpoint = q.copy()
         self.inner.command(drives)
+
+    def _lag_factor(self) -> float:
+        """a = exp(-T / tau) of the drives' lag, from the identified tau (0: no lag)."""
+        tau = self.lag.time_constant_s
+        return float(np.exp(-self.period_s / tau)) if tau > 0 else 0.0
 
     def stop(self) -> None:
         """Hold: the drives where they are, the cables where the lead puts them."""
@@ -125,7 +158,11 @@ class PlayCompensatedDriver:
             close()
 
 
-def compensated(driver: RobotDriver, params: RobotParams, period_s: float) -> RobotDriver:
+def compensated(
+    driver: RobotDriver, params: RobotParams, period_s: float, lag_prior_s: float = 0.0
+) -> RobotDriver:
     """``driver`` seen in cable positions, or itself where no play is identified."""
     plays = (params.sheath.play_compensation, params.endoscope.play_compensation)
-    return driver if max(plays) == 0 else PlayCompensatedDriver(driver, params, period_s)
+    if max(plays) == 0:
+        return driver
+    return PlayCompensatedDriver(driver, params, period_s, lag_prior_s)

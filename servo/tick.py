@@ -65,7 +65,13 @@ class ServoTick:
         if problem is not None or frame is None:
             return ServoOutcome(None, pause=problem or "no camera frame")
         step = self.servo.step(
-            frame.image, state.q, state.setpoint, goal_px, self.period_s, goal_ahead_px
+            frame.image,
+            state.q,
+            state.setpoint,
+            goal_px,
+            self.period_s,
+            goal_ahead_px,
+            state.drive_lag_s,
         )
         if step.centre_px is None:  # hold while the target is out of sight
             return ServoOutcome(step, stop=True, pause=wd.target_lost.update(False))

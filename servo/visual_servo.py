@@ -166,10 +166,14 @@ class VisualServo:
         goal_px: np.ndarray,
         dt: float,
         goal_ahead_px: np.ndarray | None = None,
+        drive_lag_s: float | None = None,
     ) -> ServoStep:
         """``goal_ahead_px`` (Np, 2): where the goal will be at each step of the horizon, when
-        its path is known (``ahead_times``); None: it holds."""
+        its path is known (``ahead_times``); None: it holds. ``drive_lag_s``: the drives' lag
+        as the driver identified it (``RobotState.drive_lag_s``), for the controller's model."""
         sc = self.scenario
+        if drive_lag_s is not None:
+            self.controller.drives_lag(drive_lag_s)
         hold = np.asarray(setpoint, float).copy()
         z_star = sc.desired_depth_m()
         if self.patch is not None:  # a markerless point clicked on the image

@@ -58,7 +58,9 @@ def build_console(
     else:
         raise ValueError(f"--robot {robot_url!r}: expected sim or tcp://HOST:PORT")
     # the loop works in cable positions: the drives lead them by half the identified play
-    driver = compensated(driver, params, config.servo.period_s)
+    driver = compensated(
+        driver, params, config.servo.period_s, scenario.controller.lag_time_constant_s
+    )
     world = World.build(scenario, params)
     model = default_camera()
     sources = {}

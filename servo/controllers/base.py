@@ -87,3 +87,7 @@ class ServoController(Protocol):
     def applied(self, dq: np.ndarray, jacobian: np.ndarray) -> None:
         """What the safety layer let through of the last step (an internal model follows
         the command the plant received)."""
+
+    def drives_lag(self, time_constant_s: float) -> None:
+        """The drives' position-loop lag [s] as their encoders tell it (an internal model
+        that models the lag takes it)."""

@@ -46,6 +46,9 @@ class IBVSController:
     def applied(self, dq: np.ndarray, jacobian: np.ndarray) -> None:  # no internal model
         return None
 
+    def drives_lag(self, time_constant_s: float) -> None:  # no model of the drives
+        return None
+
     def step(self, inp: ServoInput) -> ServoOutput:
         t0 = time.perf_counter()
         e = np.asarray(inp.features, float) - np.asarray(inp.goal, float)

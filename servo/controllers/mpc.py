@@ -46,7 +46,7 @@ returns no motion and says so.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import casadi as ca
 import daqp
@@ -132,6 +132,20 @@ class VisualMPC:
         """exp(-T / tau): the share of a setpoint step still to arrive one period later."""
         tau = self.s.lag_time_constant_s
         return float(np.exp(-self.s.frame_s / tau)) if tau > 0 else 0.0
+
+    def drives_lag(self, time_constant_s: float) -> None:
+        """The drives' lag as their encoders tell it (robot/lag.py): the internal model takes
+        it once it is 5 % off the model's (its QP's constant blocks are rebuilt, ~0.1 ms).
+        The paper's model (``lag_time_constant_s`` = 0) is left as it was chosen. With the
+        plant's lag at 50 ms against the 30 ms assumed: static worst seed 0.27 -> 0.10 px
+        (IBVS 0.20), the biopsy's worst peak 46 -> 31 px (bench --seeds 5)."""
+        tau = self.s.lag_time_constant_s
+        if tau <= 0 or not time_constant_s > 0 or abs(time_constant_s - tau) <= 0.05 * tau:
+            return
+        self.s = replace(self.s, lag_time_constant_s=float(time_constant_s))
+        self.weights = replace(self.weights, lag=self._lag())
+        self.condensed = CondensedQP(self.weights, self.nu)
+        self._reference = None
 
     def _ref_shape(self) -> np.ndarray:
         i = np.arange(1, self.s.horizon + 1)

@@ -115,7 +115,8 @@ def tracker_jacobian(
         return tracker.read(jc.tracker_samples)
 
     steps = np.asarray(jc.tracker_steps_mm) * MM
-    driver = compensated(robot, params, FRAME_S)  # in cable positions, as the trial's
+    # in cable positions, as the trial's
+    driver = compensated(robot, params, FRAME_S, scenario.controller.lag_time_constant_s)
     return initialise_jacobian(driver, read, wait, steps, jc.tracker_settle_s)
 
 
@@ -186,7 +187,7 @@ class Trial:
         sc, p, dt = self.scenario, self.params, self.config.period_s
         robot = simulated_robot(sc, p, self.seed, self.q0)
         # the servo works in cable positions, as the console's loop (app/console/factory.py)
-        driver = compensated(robot, p, dt)
+        driver = compensated(robot, p, dt, sc.controller.lag_time_constant_s)
         world = World.build(sc, p, self.letter)
         cam_key = f"{sc.camera}_camera"
         # headless, the bench renders grey (what the detector reads); the console renders
