@@ -137,6 +137,8 @@ class PlayCompensatedDriver:
     def _lag_factor(self) -> float:
         """a = exp(-T / tau) of the drives' lag, from the identified tau (0: no lag)."""
         tau = self.lag.time_constant_s
+        if not self.lag.identified:
+            return 0.0
         return float(np.exp(-self.period_s / tau)) if tau > 0 else 0.0
 
     def stop(self) -> None:
