@@ -135,16 +135,21 @@ class PlayCompensatedDriver:
         self.inner.command(drives)
 
     def _lag_factor(self) -> float:
-        """a = exp(-T / tau) of the drives' lag, from the identified tau (0: no lag)."""
+        """a = exp(-T / tau) of the drives' lag, from the identified tau; 0 with no lag, and 0 until
+        the encoders have told it (a prior too long would send the lead past the play)."""
         tau = self.lag.time_constant_s
         if not self.lag.identified:
             return 0.0
         return float(np.exp(-self.period_s / tau)) if tau > 0 else 0.0
 
     def stop(self) -> None:
-        """Hold: the drives where they are, the cables where the lead puts them."""
+        """Hold: the drives where they are, the cables where the lead puts them. The next
+        command's reversal is judged from there: from the setpoint before the hold, a drive
+        held short of it read as a turn (a frame lost mid-swing flipped the lead and the
+        swing's next step came back 100 um)."""
         with self._lock:
             self._cable_setpoint = None
+            self._farthest = None
         self.inner.stop()
 
     def health(self) -> DriverHealth:

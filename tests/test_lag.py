@@ -26,16 +26,35 @@ def _robot(params: RobotParams, lag_ms: float) -> SimulatedRobot:
     return SimulatedRobot(params, cfg, np.zeros(8))
 
 
-def _strokes(driver, robot: SimulatedRobot, n: int = 90) -> None:
+def _strokes(driver, robot: SimulatedRobot, n: int = 90) -> np.ndarray:
     """The sheath's cables stepped 60 um every 5 periods, back and forth (each step slower
-    than the drives' speed limit asks for, so that the loop, not the limit, sets the motion)."""
+    than the drives' speed limit asks for, so that the loop, not the limit, sets the motion).
+    Returns the last setpoint (reached moving forward, for n = 90)."""
     q = np.zeros(8)
     for k in range(n):
         if k % 5 == 0:
             q[1:4] += 0.06 * MM * (1 if (k // 30) % 2 == 0 else -1)
-        driver.read_state()
-        driver.command(q)
-        robot.advance(PERIOD_S)
+        _period(driver, robot, q)
+    return q
+
+
+def _period(driver, robot: SimulatedRobot, q: np.ndarray) -> None:
+    """One loop period as the console runs it: read, command, the plant advances."""
+    driver.read_state()
+    driver.command(q)
+    robot.advance(PERIOD_S)
+
+
+def _reversal(driver, robot: SimulatedRobot, q: np.ndarray) -> float:
+    """q held for two seconds, then cable CABLE sent back 20 um: how far the cable has
+    moved two periods after (m)."""
+    for _ in range(60):
+        _period(driver, robot, q)
+    q[CABLE] -= 0.02 * MM
+    eff0 = robot.plant._eff[CABLE]
+    _period(driver, robot, q)
+    _period(driver, robot, q)
+    return eff0 - robot.plant._eff[CABLE]
 
 
 @pytest.mark.parametrize("lag_ms", [20.0, 30.0, 50.0])
@@ -64,34 +83,42 @@ def test_no_motion_no_estimate_and_a_pause_is_not_a_sample(params: RobotParams) 
     assert lag.time_constant_s == 0.03
 
 
-def test_the_lead_crosses_the_play_within_a_period(params: RobotParams) -> None:
-    """A reversal: with the lag known, the drive is across the play one period after it was
-    sent back, so the cable follows the step at once (followed by the lag alone it stood
-    still for periods while the drive crept across)."""
+def _play_robot(params: RobotParams) -> tuple[SimulatedRobot, PlayCompensatedDriver]:
     p = dataclasses.replace(
         params,
         sheath=dataclasses.replace(params.sheath, play_compensation=0.1 * MM),
         endoscope=dataclasses.replace(params.endoscope, play_compensation=0.1 * MM),
     )
     robot = _robot(p, 50.0)
-    driver = PlayCompensatedDriver(robot, p, PERIOD_S, lag_prior_s=0.05)
+    return robot, PlayCompensatedDriver(robot, p, PERIOD_S, lag_prior_s=0.05)
+
+
+def test_the_lead_crosses_the_play_within_a_period(params: RobotParams) -> None:
+    """A reversal: with the lag identified, the drive is across the play one period after it
+    was sent back, so the cable follows the step at once (followed by the lag alone it stood
+    still for periods while the drive crept across)."""
+    robot, driver = _play_robot(params)
+    q = _strokes(driver, robot)
+    assert driver.lag.identified
+    assert _reversal(driver, robot, q) > 0.5 * 0.02 * MM  # most of the way in two periods
+    for _ in range(30):
+        _period(driver, robot, q)
+    assert robot.plant._eff[CABLE] == pytest.approx(q[CABLE], abs=1.5e-6)  # and no further
+
+
+def test_an_unidentified_lag_sends_no_lead_ahead(params: RobotParams) -> None:
+    """Before the encoders have told the lag, the prior is not trusted to send the lead ahead
+    (an overestimate would drag the cable past its setpoint): the drive crosses the play at
+    the lag's own pace, and the cable has barely moved two periods after the reversal."""
+    robot, driver = _play_robot(params)
     q = np.zeros(8)
     q[CABLE] = 0.3 * MM
-    for _ in range(60):
+    for _ in range(60):  # the approach unread: the encoders see the drives only at rest
         driver.command(q)
         robot.advance(PERIOD_S)
-    q[CABLE] -= 0.02 * MM  # back 20 um
-    eff0 = robot.plant._eff[CABLE]
-    driver.command(q)
-    robot.advance(PERIOD_S)
-    driver.command(q)
-    robot.advance(PERIOD_S)
-    moved = eff0 - robot.plant._eff[CABLE]
-    assert moved > 0.5 * 0.02 * MM  # after two periods the cable is most of the way
-    for _ in range(30):
-        driver.command(q)
-        robot.advance(PERIOD_S)
-    assert robot.plant._eff[CABLE] == pytest.approx(q[CABLE], abs=1.5e-6)  # and no further
+    assert not driver.lag.identified
+    assert _reversal(driver, robot, q) < 0.25 * 0.02 * MM
+    assert not driver.lag.identified
 
 
 def test_the_mpc_takes_the_identified_lag_unless_it_models_none() -> None:

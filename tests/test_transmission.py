@@ -155,3 +155,31 @@ def test_a_reversal_in_sub_micrometre_steps_still_flips_the_lead(params: RobotPa
         robot.advance(PERIOD_S)
     assert abs(robot.plant._eff[CABLE] - q[CABLE]) < 1.5e-6  # the cable followed it back
     assert abs(driver.read_state().q[CABLE] - q[CABLE]) < 1.5e-6  # and the estimate says so
+
+
+def test_a_hold_mid_swing_is_not_a_reversal(params: RobotParams) -> None:
+    """A frame lost mid-swing holds the drives where they are, short of the setpoint. The
+    swing's next step, beyond where they were held but short of the old setpoint, goes on the
+    same way: judged from the old setpoint it read as a turn, the lead flipped and the drive
+    came back (the dynamic scenario's MPC lost two frames that way)."""
+    p = _with_play(params, 0.1)
+    robot = _robot(p, 0.1)
+    driver = PlayCompensatedDriver(robot, p, PERIOD_S)
+    q = np.zeros(8)
+    for _ in range(30):  # a forward stroke: the lead is on the forward side
+        q[CABLE] += 0.01 * MM
+        driver.command(q)
+        robot.advance(PERIOD_S)
+    lead = driver.lead_m()[CABLE]
+    assert lead > 0
+    q[CABLE] += 0.1 * MM  # a long step, then a hold before the drive is there
+    driver.command(q)
+    robot.advance(PERIOD_S)
+    driver.stop()
+    held = driver.read_state().setpoint[CABLE]
+    assert held < q[CABLE] - 0.02 * MM
+    q[CABLE] = held + 0.01 * MM  # on from where it was held
+    driver.command(q)
+    robot.advance(PERIOD_S)
+    assert driver.lead_m()[CABLE] == pytest.approx(lead)
+    assert driver.read_state().setpoint[CABLE] == pytest.approx(q[CABLE])
