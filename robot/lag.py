@@ -33,7 +33,8 @@ class LagSettings:
     period_s: float  # the loop's, over which a sample is taken
     prior_s: float  # the lag assumed until the encoders have told
     min_gap_m: float = 10e-6  # a sample's gap at least this (the encoders count 1 um)
-    forgetting: float = 0.995  # per period: the estimate follows a lag that changes
+    forgetting: float = 0.995  # per period with a sample: it follows a lag that changes
+    # (forgotten at rest as well, a minute's pause lost the estimate and its sent-ahead lead)
     min_excitation_m: float = 0.2e-3  # root of the summed squared gaps before it is used
 
 
@@ -61,6 +62,8 @@ class LagIdentifier:
         c = np.asarray(setpoint, float)
         x, y = d0 - c, d - c
         use = (np.abs(x) >= self.s.min_gap_m) & (np.abs(d - d0) < self._fast)
+        if not use.any():
+            return  # nothing learnt, nothing forgotten: drives at rest keep what they told
         self._sxx = self.s.forgetting * self._sxx + float(x[use] @ x[use])
         self._sxy = self.s.forgetting * self._sxy + float(x[use] @ y[use])
         self.samples += int(use.sum())

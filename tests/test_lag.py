@@ -121,6 +121,19 @@ def test_an_unidentified_lag_sends_no_lead_ahead(params: RobotParams) -> None:
     assert not driver.lag.identified
 
 
+def test_the_estimate_outlasts_a_rest(params: RobotParams) -> None:
+    """Identified, then two minutes with the drives at rest: the estimate stands (forgetting
+    only what new samples replace; forgotten every period, it was lost within a minute)."""
+    robot = _robot(params, 50.0)
+    driver = PlayCompensatedDriver(robot, params, PERIOD_S, lag_prior_s=0.03)
+    q = _strokes(driver, robot)
+    tau = driver.read_state().drive_lag_s
+    for _ in range(round(120 / PERIOD_S)):
+        _period(driver, robot, q)
+    assert driver.lag.identified
+    assert driver.read_state().drive_lag_s == pytest.approx(tau)
+
+
 def test_the_mpc_takes_the_identified_lag_unless_it_models_none() -> None:
     """A lag 5 % or more off the model's is taken (the QP's response rebuilt from it); the
     paper's model (no lag) stays as chosen."""
