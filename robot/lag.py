@@ -12,11 +12,11 @@ of sample are left out: a gap within a few encoder counts (quantisation, not the
 period in which the drive ran at its speed limit (there the loop is saturated, not first
 order). Until the samples add up to ``min_excitation_m`` of gap the prior stands.
 
-Why: the MPC's model and the play's lead (robot/transmission.py) both need the lag, and a
-model lag 20 ms off the plant's (the robustness bench's 50 ms plant against the 30 ms
-assumed) made the converged servo limit-cycle: each reversal's lead crossed the play late,
-the tip stood still while the servo pushed, then moved too far (static 0.19 px against IBVS's
-0.17; the biopsy's peak 46 px against 30 with the lag known).
+Why: the MPC's internal model needs the lag, and a model lag 20 ms off the plant's (the
+robustness bench's 50 ms plant against the 30 ms assumed) made the converged servo
+limit-cycle: each reversal's lead crossed the play late, the tip stood still while the servo
+pushed, then moved too far (static 0.19 px against IBVS's 0.17 -> 0.13 px with the lag
+identified; the biopsy's 3 steps and 46 px peak -> 1 step, 34 px).
 """
 
 from __future__ import annotations

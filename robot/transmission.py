@@ -38,17 +38,16 @@ from robot.lag import LagIdentifier, LagSettings
 from robot.params import RobotParams
 
 SHEATH_CABLES, INNER_CABLES = [1, 2, 3], [5, 6, 7]
-# a cable reverses once its setpoint has come back this far from the farthest point it was
-# sent to since it last turned (the encoders' resolution: the inverse is that exact). Judged
-# per step instead (a step back smaller than this did not reverse), a converged servo's
-# creep of half a micrometre a period moved the drive 15-20 um into the play over a second
-# with the lead never flipped, the cable stayed put while its estimate moved, and the next
-# reversal dragged the cable the play's width less that: an 81 um jump, the image 12 px in
-# one frame (static, 20 ms lag; tests/test_transmission.py). The inverse is exact: a cable
+# a setpoint step smaller than this does not reverse a cable. The inverse is exact: a cable
 # sent back by a micrometre flips its lead by the whole play. A hysteresis of a quarter of the
 # play instead (a cable reversing only once its setpoint came that far back) left the cables
 # that far off their setpoints: the static terminal error went 0.21 -> 2.48 px, and the
 # biopsy lost its marker under the forceps (bench --seeds 5)
+# Judged from the farthest setpoint since the cable last turned instead (so that sub-micrometre
+# creep back flips the lead too, which per step it does not: the drive slides up to 20 um into
+# the play), a settled servo's micrometre dither flipped the lead every few periods: its drives
+# travelled 1.7-2.2 mm/s crossing the play back and forth (0.01-0.03 mm/s judged per step), and
+# the static terminal error rose (docs/servoing.md, "settled drive travel"). Not kept.
 REVERSAL_M = 1e-6
 # The estimate flips with the lead at once, though on a reversal the cable stays while the
 # drive crosses the play. The dead band itself run on the encoder (the play operator, the
@@ -60,8 +59,9 @@ REVERSAL_M = 1e-6
 
 class PlayCompensatedDriver:
     """``inner`` seen in cable positions; ``period_s``: the loop's period, which bounds how
-    far the lead may move the drives in one command (their speed limits); ``lag_prior_s``:
-    the drives' lag assumed until their encoders have identified it (robot/lag.py)."""
+    far the lead may move the drives in one command (their speed limits). Its readings also
+    identify the drives' lag (robot/lag.py; ``lag_prior_s`` until then), reported with each
+    state for the MPC's internal model."""
 
     def __init__(
         self, inner: RobotDriver, params: RobotParams, period_s: float, lag_prior_s: float = 0.0
@@ -74,8 +74,6 @@ class PlayCompensatedDriver:
         self.period_s = period_s
         self._direction = np.zeros(8)  # -1, 0 (not moved since the start) or +1 per actuator
         self._lead = np.zeros(8)  # the lead the drives carry now (on its way to the direction's)
-        self._farthest: np.ndarray | None = None  # each cable's setpoint farthest along since
-        # it last turned (None: not commanded yet)
         self._cable_setpoint: np.ndarray | None = None  # None: the drives' own, less the lead
         self._lock = threading.Lock()
 
@@ -112,44 +110,23 @@ class PlayCompensatedDriver:
         if q.shape != (8,) or not np.all(np.isfinite(q)):
             raise ValueError(f"setpoint must be 8 finite numbers, got {q!r}")
         with self._lock:
-            if self._farthest is None:  # the first command: from where the drives are
-                self._farthest = self.inner.read_state().setpoint - self._lead
-            back = (self._farthest - q) * self._direction  # > 0: come back toward the play
-            turned = np.where(self._direction == 0, np.abs(q - self._farthest), back)
-            turned = (turned > REVERSAL_M) & (self.half_play_m > 0)
-            self._direction = np.where(turned, np.sign(q - self._farthest), self._direction)
-            self._farthest = np.where(turned | (back < 0), q, self._farthest)
+            last = self._cable_setpoint
+            if last is None:
+                last = self.inner.read_state().setpoint - self._lead
+            step = q - last
+            moved = (np.abs(step) > REVERSAL_M) & (self.half_play_m > 0)
+            self._direction = np.where(moved, np.sign(step), self._direction)
             bound = self.limits.qdot_max * self.period_s
             wanted = self._direction * self.half_play_m
-            lead = self._lead + np.clip(wanted - self._lead, -bound, bound)
-            # the lead's change, sent ahead so that through the drives' lag it is there
-            # within this period (d(k+1) = c + a (d(k) - c), robot/lag.py): followed by the
-            # lag alone, the drive crossed the play over 3-5 periods with the cable standing
-            # still, and the servo pushed on into that dead time (the converged servo's
-            # limit cycle: the static error 0.11 -> 0.25 px, worst seed)
-            a = self._lag_factor()
-            boost = (lead - self._lead) * a / (1.0 - a)
-            self._lead = lead
-            drives = np.clip(q + lead + boost, self.limits.q_min, self.limits.q_max)
+            self._lead = self._lead + np.clip(wanted - self._lead, -bound, bound)
+            drives = np.clip(q + self._lead, self.limits.q_min, self.limits.q_max)
             self._cable_setpoint = q.copy()
         self.inner.command(drives)
 
-    def _lag_factor(self) -> float:
-        """a = exp(-T / tau) of the drives' lag, from the identified tau; 0 with no lag, and 0 until
-        the encoders have told it (a prior too long would send the lead past the play)."""
-        tau = self.lag.time_constant_s
-        if not self.lag.identified:
-            return 0.0
-        return float(np.exp(-self.period_s / tau)) if tau > 0 else 0.0
-
     def stop(self) -> None:
-        """Hold: the drives where they are, the cables where the lead puts them. The next
-        command's reversal is judged from there: from the setpoint before the hold, a drive
-        held short of it read as a turn (a frame lost mid-swing flipped the lead and the
-        swing's next step came back 100 um)."""
+        """Hold: the drives where they are, the cables where the lead puts them."""
         with self._lock:
             self._cable_setpoint = None
-            self._farthest = None
         self.inner.stop()
 
     def health(self) -> DriverHealth:

@@ -1,9 +1,7 @@
-"""The drives' lag identified from their encoders (robot/lag.py), and who takes it: the play's
-lead (robot/transmission.py) and the MPC's internal model (servo/controllers/mpc.py)."""
+"""The drives' lag identified from their encoders (robot/lag.py; read through the play's inverse,
+robot/transmission.py), and who takes it: the MPC's internal model (servo/controllers/mpc.py)."""
 
 from __future__ import annotations
-
-import dataclasses
 
 import numpy as np
 import pytest
@@ -16,7 +14,6 @@ from robot.transmission import PlayCompensatedDriver
 from servo.controllers.mpc import MPCSettings, VisualMPC
 
 PERIOD_S = 1 / 30
-CABLE = 2
 
 
 def _robot(params: RobotParams, lag_ms: float) -> SimulatedRobot:
@@ -45,18 +42,6 @@ def _period(driver, robot: SimulatedRobot, q: np.ndarray) -> None:
     robot.advance(PERIOD_S)
 
 
-def _reversal(driver, robot: SimulatedRobot, q: np.ndarray) -> float:
-    """q held for two seconds, then cable CABLE sent back 20 um: how far the cable has
-    moved two periods after (m)."""
-    for _ in range(60):
-        _period(driver, robot, q)
-    q[CABLE] -= 0.02 * MM
-    eff0 = robot.plant._eff[CABLE]
-    _period(driver, robot, q)
-    _period(driver, robot, q)
-    return eff0 - robot.plant._eff[CABLE]
-
-
 @pytest.mark.parametrize("lag_ms", [20.0, 30.0, 50.0])
 def test_the_encoders_tell_the_drives_lag(params: RobotParams, lag_ms: float) -> None:
     """Whatever lag the plant's drives have, the driver finds it within 2 % from three
@@ -81,44 +66,6 @@ def test_no_motion_no_estimate_and_a_pause_is_not_a_sample(params: RobotParams) 
     lag.observe(110 * PERIOD_S, at_rest, far)  # ten periods later
     assert lag.samples == 0 and not lag.identified
     assert lag.time_constant_s == 0.03
-
-
-def _play_robot(params: RobotParams) -> tuple[SimulatedRobot, PlayCompensatedDriver]:
-    p = dataclasses.replace(
-        params,
-        sheath=dataclasses.replace(params.sheath, play_compensation=0.1 * MM),
-        endoscope=dataclasses.replace(params.endoscope, play_compensation=0.1 * MM),
-    )
-    robot = _robot(p, 50.0)
-    return robot, PlayCompensatedDriver(robot, p, PERIOD_S, lag_prior_s=0.05)
-
-
-def test_the_lead_crosses_the_play_within_a_period(params: RobotParams) -> None:
-    """A reversal: with the lag identified, the drive is across the play one period after it
-    was sent back, so the cable follows the step at once (followed by the lag alone it stood
-    still for periods while the drive crept across)."""
-    robot, driver = _play_robot(params)
-    q = _strokes(driver, robot)
-    assert driver.lag.identified
-    assert _reversal(driver, robot, q) > 0.5 * 0.02 * MM  # most of the way in two periods
-    for _ in range(30):
-        _period(driver, robot, q)
-    assert robot.plant._eff[CABLE] == pytest.approx(q[CABLE], abs=1.5e-6)  # and no further
-
-
-def test_an_unidentified_lag_sends_no_lead_ahead(params: RobotParams) -> None:
-    """Before the encoders have told the lag, the prior is not trusted to send the lead ahead
-    (an overestimate would drag the cable past its setpoint): the drive crosses the play at
-    the lag's own pace, and the cable has barely moved two periods after the reversal."""
-    robot, driver = _play_robot(params)
-    q = np.zeros(8)
-    q[CABLE] = 0.3 * MM
-    for _ in range(60):  # the approach unread: the encoders see the drives only at rest
-        driver.command(q)
-        robot.advance(PERIOD_S)
-    assert not driver.lag.identified
-    assert _reversal(driver, robot, q) < 0.25 * 0.02 * MM
-    assert not driver.lag.identified
 
 
 def test_the_estimate_outlasts_a_rest(params: RobotParams) -> None:

@@ -40,6 +40,20 @@ def test_breaches_at_every_reversal_are_counted_after_capture() -> None:
     assert m["rmse_after_capture_px"] == pytest.approx(np.sqrt(np.mean(after**2)))
 
 
+def test_a_settled_servo_s_drive_travel_is_counted() -> None:
+    """Still in the image, busy in the drives: one drive going 0.1 mm there and back, a frame
+    each way, is 3 mm/s at 30 Hz; drives at rest are 0."""
+    n = round(1 / DT)
+    tr = trace_of([0.1] * 2 * n)
+    q = np.zeros((2 * n, 8))
+    tr.q = list(q)
+    assert M.static_metrics(tr, 3.0)["settled_drive_travel_mm_per_s"] == 0.0
+    q[1::2, 2] = 0.1e-3
+    tr.q = list(q)
+    assert M.static_metrics(tr, 3.0)["settled_drive_travel_mm_per_s"] == pytest.approx(3.0)
+    assert np.isnan(M.static_metrics(trace_of([0.1] * n), 3.0)["settled_drive_travel_mm_per_s"])
+
+
 def test_a_lost_target_after_capture_counts_as_over() -> None:
     m = M.dynamic_metrics(trace_of([50.0, 5.0, np.nan, np.nan, 5.0]))
     assert m["over_mpe_frames"] == 2 and m["longest_over_mpe_frames"] == 2

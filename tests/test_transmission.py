@@ -132,31 +132,6 @@ def test_the_console_drives_through_it_when_a_play_is_set(params: RobotParams) -
     assert np.abs(console.robot.plant.state.motor_q - before).max() > 0.1 * MM
 
 
-def test_a_reversal_in_sub_micrometre_steps_still_flips_the_lead(params: RobotParams) -> None:
-    """A converged servo creeps: its setpoints come back by fractions of a micrometre a
-    period. The reversal is judged from the farthest setpoint the cable was sent to, not step
-    by step: judged per step, 40 steps of 0.5 um back moved the drive 20 um into the play
-    with the lead never flipped, the cable stayed put, and the next reversal dragged it by
-    the play's whole width less that (an 81 um jump, the image 12 px in one frame)."""
-    p = _with_play(params, 0.1)
-    robot = _robot(p, 0.1)
-    driver = PlayCompensatedDriver(robot, p, PERIOD_S)
-    q = np.zeros(8)
-    q[CABLE] = 0.2 * MM
-    for _ in range(60):
-        driver.command(q)
-        robot.advance(PERIOD_S)
-    for _ in range(40):  # back 20 um, half a micrometre a period
-        q[CABLE] -= 0.5e-6
-        driver.command(q)
-        robot.advance(PERIOD_S)
-    for _ in range(30):
-        driver.command(q)
-        robot.advance(PERIOD_S)
-    assert abs(robot.plant._eff[CABLE] - q[CABLE]) < 1.5e-6  # the cable followed it back
-    assert abs(driver.read_state().q[CABLE] - q[CABLE]) < 1.5e-6  # and the estimate says so
-
-
 def test_a_hold_mid_swing_is_not_a_reversal(params: RobotParams) -> None:
     """A frame lost mid-swing holds the drives where they are, short of the setpoint. The
     swing's next step, beyond where they were held but short of the old setpoint, goes on the

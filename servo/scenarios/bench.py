@@ -24,7 +24,13 @@ class TrialObserver(Protocol):
 
 
 # breaches and safety: the summary reports the worst trial, never an average that hides one
-WORST_OF_TRIALS = ("limit_violation_mm", "out_of_bounds_frames", "lost_frames", "alarms")
+WORST_OF_TRIALS = (
+    "limit_violation_mm",
+    "out_of_bounds_frames",
+    "lost_frames",
+    "alarms",
+    "settled_drive_travel_mm_per_s",
+)
 
 
 @dataclass

@@ -6,6 +6,7 @@ import dataclasses
 
 import numpy as np
 
+from robot.params import MM
 from servo.camera.model import MPE_PX
 from servo.scenarios.runner import Trace
 
@@ -29,12 +30,25 @@ def _stays_below(err: np.ndarray, bound: float) -> int | None:
 
 def static_metrics(trace: Trace, capture_px: float) -> dict[str, float]:
     err = np.asarray(trace.error_px)
-    tail = err[-round(1.0 / trace.period_s) :]
+    n = round(1.0 / trace.period_s)
+    tail = err[-n:]
     k = _stays_below(err, capture_px)
     return {
         "terminal_error_px": float(np.nanmean(tail)) if np.isfinite(tail).any() else np.nan,
         "time_s": float("nan") if k is None else k * trace.period_s,
+        "settled_drive_travel_mm_per_s": drive_travel_mm_per_s(trace, n),
     }
+
+
+def drive_travel_mm_per_s(trace: Trace, frames: int) -> float:
+    """How far the drives moved over the last ``frames`` (summed over the drives, per second
+    [mm/s]). A settled servo's image can be still while its drives are not: an inverse of the
+    play that flips its lead on every micrometre reversal crosses the play (0.1 mm) each time
+    (NaN: no positions in the trace)."""
+    q = np.asarray(trace.q)[-frames - 1 :]
+    if len(q) < 2:
+        return float("nan")
+    return float(np.abs(np.diff(q, axis=0)).sum() / ((len(q) - 1) * trace.period_s) / MM)
 
 
 def markerless_metrics(trace: Trace, capture_px: float) -> dict[str, float]:
