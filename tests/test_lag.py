@@ -97,3 +97,32 @@ def test_the_mpc_takes_the_identified_lag_unless_it_models_none() -> None:
     paper = VisualMPC(2, MPCSettings(lag_time_constant_s=0.0))
     paper.drives_lag(0.05)
     assert paper.weights.lag == 0.0
+
+
+def test_the_console_s_mpc_models_the_plant_s_lag(params: RobotParams) -> None:
+    """End to end: in the console, servoing a tag on a plant whose drives lag 50 ms (the MPC
+    assumes 30), the MPC's model has the plant's lag within 5 % after three seconds."""
+    from app.console.clock import SimClock
+    from app.console.factory import build_console
+    from app.console.messages import parse_command
+    from servo.scenarios.sweep import Run, scenario_of
+
+    scenario = scenario_of(
+        Run("static", {"plant.actuators.lag_time_constant_ms": 50.0}, "mpc", 0, None)
+    )
+    loop = build_console(params, scenario, clock=SimClock()).loop
+    mpc = loop.servo.controller
+    assert mpc.weights.lag == pytest.approx(np.exp(-loop.dt / 0.03))
+
+    def ticks(n: int) -> None:
+        for _ in range(n):
+            loop.clock.advance(loop.dt)
+            loop.tick()
+
+    ticks(3)
+    tag = loop.snapshot().telemetry["detections"][0]
+    loop.submit(parse_command({"type": "click", "x": tag["centre"][0], "y": tag["centre"][1]}))
+    ticks(round(3.0 / loop.dt))
+    assert loop.mode == "SERVO"
+    tau = -loop.dt / np.log(mpc.weights.lag)
+    assert tau == pytest.approx(0.05, rel=0.05)

@@ -135,8 +135,9 @@ def test_the_console_drives_through_it_when_a_play_is_set(params: RobotParams) -
 def test_a_hold_mid_swing_is_not_a_reversal(params: RobotParams) -> None:
     """A frame lost mid-swing holds the drives where they are, short of the setpoint. The
     swing's next step, beyond where they were held but short of the old setpoint, goes on the
-    same way: judged from the old setpoint it read as a turn, the lead flipped and the drive
-    came back (the dynamic scenario's MPC lost two frames that way)."""
+    same way: the step is judged from where the hold left the drives. (A variant that judged
+    it from the setpoint before the hold read a turn there, flipped the lead and sent the
+    drive back 100 um; the dynamic scenario's MPC lost a second frame.)"""
     p = _with_play(params, 0.1)
     robot = _robot(p, 0.1)
     driver = PlayCompensatedDriver(robot, p, PERIOD_S)
