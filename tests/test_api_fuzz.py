@@ -96,9 +96,14 @@ def test_twenty_thousand_random_messages_with_the_loop_at_rate() -> None:
         health = _json(api_url(url, "health"))
         audit = _json(api_url(url, "audit") + "&n=2000")
     ticks, missed = health["ticks"] - health0["ticks"], health["missed"] - health0["missed"]
+    # a tick late while the hypervisor took the machine's CPU for longer than the lateness is
+    # the host's (a busy CI run: ticks of 30-60 ms with 30-80 ms stolen), not the web side's
+    host = health["missed_host"] - health0["missed_host"]
     assert replies == MESSAGES  # every message answered
     late = [t for t in health["late_recent"] if t["tick"] > health0["ticks"]]
-    assert missed <= 0.005 * ticks, f"{missed} deadlines missed in {ticks} ticks: {late}"
+    assert missed - host <= 0.005 * ticks, (
+        f"{missed} deadlines missed in {ticks} ticks ({host} while the host stole): {late}"
+    )
     assert health["internal_errors"] == 0
     assert not [e for e in audit if "internal error" in e["text"]]
 

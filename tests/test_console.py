@@ -404,6 +404,20 @@ def test_a_late_tick_misses_one_deadline_per_period_and_is_named_with_its_parts(
     assert late["stolen_ms"] >= 0.0
 
 
+def test_a_miss_the_host_s_steal_explains_is_told_apart(monkeypatch) -> None:
+    """A tick late by less than the CPU time the hypervisor took meanwhile is the host's
+    (``missed_host``); one late by more is counted as the loop's own."""
+    from app.console import deadlines
+
+    steal = iter([0.0, 0.03, 0.031, 0.231])  # read at start-up, then once a tick
+    monkeypatch.setattr(deadlines, "host_cpu", lambda: deadlines.HostCpu(0.0, next(steal)))
+    d = deadlines.Deadlines(period_s=0.1)
+    d.ended(1, 0.02, woke_s=0.0, ran_s=0.12)  # 20 ms late, 30 ms stolen: the host's
+    d.ended(2, 0.05, woke_s=0.0, ran_s=0.15)  # 50 ms late, 1 ms stolen: the loop's
+    d.ended(3, 0.15, woke_s=0.0, ran_s=0.25)  # two periods late, 200 ms stolen: the host's
+    assert d.missed == 4 and d.missed_host == 3
+
+
 def test_the_hosts_steal_is_read_from_proc_stat(tmp_path) -> None:
     from app.console.deadlines import host_cpu
 

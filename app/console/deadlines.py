@@ -32,6 +32,10 @@ class Deadlines:
     period_s: float
     keep: int = 8  # the newest late ticks kept
     missed: int = 0
+    # of those, the ones missed in a tick during which the host (a virtual machine's
+    # hypervisor) took at least the tick's lateness from the machine: time nothing inside the
+    # machine, no priority or process layout, could have won back
+    missed_host: int = 0
     late_max_s: float = 0.0  # the latest any tick ended past its deadline (0: none was)
     _recent: collections.deque = field(init=False)
     _lock: threading.Lock = field(default_factory=threading.Lock)
@@ -51,7 +55,10 @@ class Deadlines:
         if late_s <= 0:
             return
         with self._lock:
-            self.missed += int(late_s // self.period_s) + 1
+            missed = int(late_s // self.period_s) + 1
+            self.missed += missed
+            if stolen_s >= late_s:
+                self.missed_host += missed
             self.late_max_s = max(self.late_max_s, late_s)
             ms = [v * 1e3 for v in (late_s, woke_s, ran_s, stolen_s)]
             self._recent.append(LateTick(tick, *ms))

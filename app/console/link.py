@@ -86,6 +86,7 @@ def health_of(loop: ControlLoop) -> dict:
         "controller_pid": os.getpid(),
         "ticks": loop.ticks,
         "missed": loop.missed,
+        "missed_host": loop.deadlines.missed_host,  # of those, the host's steal explains
         "late_max_ms": loop.deadlines.late_max_s * 1e3,  # the worst miss: one stall or many
         "late_recent": loop.deadlines.recent(),  # the newest late ticks, each split in two
         "host_cpu": None if (cpu := host_cpu()) is None else asdict(cpu),  # steal included
