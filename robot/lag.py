@@ -34,7 +34,7 @@ class LagSettings:
     prior_s: float  # the lag assumed until the encoders have told
     min_gap_m: float = 10e-6  # a sample's gap at least this (the encoders count 1 um)
     forgetting: float = 0.995  # per period with a sample: it follows a lag that changes
-    # (forgotten at rest as well, a minute's pause lost the estimate and its sent-ahead lead)
+    # (forgotten at rest as well, a minute's pause lost the estimate and the MPC its model)
     min_excitation_m: float = 0.2e-3  # root of the summed squared gaps before it is used
 
 

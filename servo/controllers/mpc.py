@@ -137,8 +137,8 @@ class VisualMPC:
         """The drives' lag as their encoders tell it (robot/lag.py): the internal model takes
         it once it is 5 % off the model's (its QP's constant blocks are rebuilt, ~0.1 ms).
         The paper's model (``lag_time_constant_s`` = 0) is left as it was chosen. With the
-        plant's lag at 50 ms against the 30 ms assumed: static worst seed 0.27 -> 0.10 px
-        (IBVS 0.20), the biopsy's worst peak 46 -> 31 px (bench --seeds 5)."""
+        plant's lag at 50 ms against the 30 ms assumed: static worst seed 0.19 -> 0.13 px
+        (IBVS 0.17), the biopsy 3 steps / 46 px peak -> 1 step / 34 px (bench --seeds 5)."""
         tau = self.s.lag_time_constant_s
         if tau <= 0 or not time_constant_s > 0 or abs(time_constant_s - tau) <= 0.05 * tau:
             return
