@@ -101,20 +101,27 @@ def _hold_entry(observer: RemoteLink, after: float) -> dict | None:
 
 
 def _cycles_to_hold(rig: dict, sig: signal.Signals) -> tuple[int, dict]:
-    """The controller's own ticks from the fault to its first snapshot in HOLD (counted in
-    the ticks it published, so a controller slowed by a busy machine is judged in its
-    cycles, not in seconds)."""
+    """The controller's own ticks that started after the fault, up to and including the one
+    that went to HOLD (counted in the ticks it published, so a controller slowed by a busy
+    machine is judged in its cycles, not in seconds; a tick already under way when the signal
+    landed is not one of them: each snapshot carries its tick's CLOCK_MONOTONIC start)."""
     observer = rig["observer"]
-    seen: list[tuple[int, str | None]] = []  # (the controller's tick count, mode) per snapshot
-    observer.on_publish.append(lambda: seen.append((observer.health()["ticks"], _mode(observer))))
+    seen: list[tuple[int, float, str | None]] = []  # (tick count, its start, mode) per snapshot
+
+    def note() -> None:
+        health = observer.health()
+        seen.append((health["ticks"], health["tick_started_at"], _mode(observer)))
+
+    observer.on_publish.append(note)
     assert wait_for(lambda: len(seen) >= 2, 5)
-    ticks_at_fault = seen[-1][0]  # the newest the observer has: never later than the fault
     t_fault = time.monotonic()
     os.kill(rig["web"].pid, sig)
-    assert wait_for(lambda: any(mode == "HOLD" for _, mode in seen[-3:]), 5)
+    assert wait_for(lambda: any(mode == "HOLD" for *_, mode in seen[-3:]), 5)
     entry = _hold_entry(observer, t_fault)
     assert entry is not None
-    ticks_at_hold = next(ticks for ticks, mode in seen if ticks > ticks_at_fault and mode == "HOLD")
+    ticks_at_fault = max(ticks for ticks, started, _ in seen if started <= t_fault)
+    held = (ticks for ticks, _, mode in seen if ticks > ticks_at_fault and mode == "HOLD")
+    ticks_at_hold = next(held)
     return ticks_at_hold - ticks_at_fault, entry
 
 

@@ -9,7 +9,8 @@ The controller binds three sockets; web processes (or a headless client) connect
   copy (``copy=False``) and every page is sent the same bytes.
 - ``command`` (ROUTER <- DEALER): requests ``{"id", "op", ...}`` answered ``{"id", ...}``;
   ``"noreply": true`` for the ones nobody waits for (connect, disconnect, audit).
-- ``heartbeat`` (PULL <- PUSH): ``{"web": instance}`` every ``heartbeat_period_s``.
+- ``heartbeat`` (PULL <- PUSH): ``{"web": instance, "sent": time.monotonic()}`` every
+  ``heartbeat_period_s``; the controller takes the web process as alive at ``sent``.
 
 Why ZeroMQ (figures in docs/console.md, ``microneuro perf --ipc``): it never blocks the sender,
 frames cross without a copy on the sending side, reconnects by itself when a web process comes

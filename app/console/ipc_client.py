@@ -122,11 +122,13 @@ class RemoteLink:
         prioritise_this_thread(self.config.heartbeat_priority, 0)  # busy is not dead
         push = self._socket(zmq.PUSH, self.endpoints.heartbeat)
         push.setsockopt(zmq.SNDHWM, 2)
-        beat = json.dumps({"web": self.web_id}).encode()
         while not self._stop.wait(self.config.heartbeat_period_s):
             t = self._event_loop_t
             if t is not None and time.monotonic() - t > self.config.event_loop_stall_s:
                 continue  # the event loop hangs: let the controller see silence
+            # the time it was sent: a controller thread slow to read it must not make
+            # the web process look alive for longer than it was (one clock machine-wide)
+            beat = json.dumps({"web": self.web_id, "sent": time.monotonic()}).encode()
             try:
                 push.send(beat, zmq.NOBLOCK)
             except zmq.Again:

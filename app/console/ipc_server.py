@@ -9,6 +9,7 @@ bounded command queue) in the request thread; heartbeats only stamp a time the l
 from __future__ import annotations
 
 import json
+import math
 import queue
 import threading
 import time
@@ -121,12 +122,16 @@ class ControllerServer:
 
     def _heartbeat(self, data: bytes) -> None:
         try:
-            web = json.loads(data)["web"]
+            beat = json.loads(data)
+            web, sent = beat["web"], float(beat["sent"])
         except (ValueError, KeyError, TypeError):
             self.bad_requests += 1
             return
         if web == self.web:  # only the attached web process keeps the robot moving
-            self.last_heartbeat = time.monotonic()
+            # alive when it sent this (ipc:// is local: CLOCK_MONOTONIC is one clock), never
+            # later than now; a NaN or a stale time only shortens the link's life
+            alive_at = min(sent, time.monotonic()) if math.isfinite(sent) else float("-inf")
+            self.last_heartbeat = max(self.last_heartbeat, alive_at)
 
     def _request(self, data: bytes) -> dict | None:
         try:

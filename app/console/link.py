@@ -85,6 +85,7 @@ def health_of(loop: ControlLoop) -> dict:
     return {
         "controller_pid": os.getpid(),
         "ticks": loop.ticks,
+        "tick_started_at": loop.tick_started_at,  # CLOCK_MONOTONIC, comparable across processes
         "missed": loop.missed,
         "missed_host": loop.deadlines.missed_host,  # of those, the host's steal explains
         "late_max_ms": loop.deadlines.late_max_s * 1e3,  # the worst miss: one stall or many

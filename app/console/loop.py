@@ -118,6 +118,7 @@ class ControlLoop:
         self._thread: threading.Thread | None = None
         self._t0 = clock()
         self._ticks = 0
+        self.tick_started_at = float("nan")  # time.monotonic() at the newest tick's start
         self.deadlines = Deadlines(self.dt)
         self._errors: list[float] = []
         self._rate = 0.0
@@ -226,6 +227,7 @@ class ControlLoop:
 
     # ---- one tick -------------------------------------------------------------------------
     def tick(self) -> None:
+        self.tick_started_at = time.monotonic()  # CLOCK_MONOTONIC: one clock machine-wide
         now = self.clock()
         t = now - self._t0
         self._handle_commands(t)
