@@ -21,29 +21,29 @@ identified; the biopsy's 3 steps and 46 px peak -> 1 step, 34 px).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import threading
+from dataclasses import replace
 
 import numpy as np
 
-TAU_RANGE_S = (1e-3, 1.0)  # what an estimate is clipped to (a position loop, not a stall)
-
-
-@dataclass(frozen=True)
-class LagSettings:
-    period_s: float  # the loop's, over which a sample is taken
-    prior_s: float  # the lag assumed until the encoders have told
-    min_gap_m: float = 10e-6  # a sample's gap at least this (the encoders count 1 um)
-    forgetting: float = 0.995  # per period with a sample: it follows a lag that changes
-    # (forgotten at rest as well, a minute's pause lost the estimate and the MPC its model)
-    min_excitation_m: float = 0.2e-3  # root of the summed squared gaps before it is used
+from robot.driver import ActuatorLimits, AuxState, DriverHealth, RobotDriver, RobotState
+from robot.params import LagIdentification
 
 
 class LagIdentifier:
-    """Feed it each reading of the drives (``observe``); ``time_constant_s`` is the estimate."""
+    """Feed it each reading of the drives (``observe``); ``time_constant_s`` is the estimate.
+    ``period_s``: the loop's, over which a sample is taken; ``prior_s``: the lag assumed until
+    the encoders have told; ``settings``: robot/params.toml ``[drives]``."""
 
-    def __init__(self, settings: LagSettings, speed_limit_m_s: np.ndarray) -> None:
-        self.s = settings
-        self._fast = 0.9 * np.asarray(speed_limit_m_s, float) * settings.period_s
+    def __init__(
+        self,
+        settings: LagIdentification,
+        period_s: float,
+        prior_s: float,
+        speed_limit_m_s: np.ndarray,
+    ) -> None:
+        self.s, self.period_s, self.prior_s = settings, period_s, prior_s
+        self._fast = 0.9 * np.asarray(speed_limit_m_s, float) * period_s
         self._last: tuple[float, np.ndarray] | None = None  # (time, encoders) at the last read
         self._sxx = 0.0  # sum of (d(k) - c)^2, forgotten
         self._sxy = 0.0  # sum of (d(k) - c)(d(k+1) - c), forgotten
@@ -57,11 +57,11 @@ class LagIdentifier:
         if last is None:
             return
         t0, d0 = last
-        if not 0.75 * self.s.period_s <= t - t0 <= 1.25 * self.s.period_s:
+        if not 0.75 * self.period_s <= t - t0 <= 1.25 * self.period_s:
             return  # not one period apart (a pause, a restart): no sample
         c = np.asarray(setpoint, float)
         x, y = d0 - c, d - c
-        use = (np.abs(x) >= self.s.min_gap_m) & (np.abs(d - d0) < self._fast)
+        use = (np.abs(x) >= self.s.min_gap) & (np.abs(d - d0) < self._fast)
         if not use.any():
             return  # nothing learnt, nothing forgotten: drives at rest keep what they told
         self._sxx = self.s.forgetting * self._sxx + float(x[use] @ x[use])
@@ -70,15 +70,55 @@ class LagIdentifier:
 
     @property
     def identified(self) -> bool:
-        return self._sxx >= self.s.min_excitation_m**2
+        return self._sxx >= self.s.min_excitation**2
 
     @property
     def time_constant_s(self) -> float:
         """tau [s]: the least-squares one once identified, the prior before."""
         if not self.identified:
-            return self.s.prior_s
+            return self.prior_s
         a = self._sxy / self._sxx
+        lo, hi = self.s.tau_range
         if a <= 0.0:
-            return TAU_RANGE_S[0]
-        tau = -self.s.period_s / np.log(a) if a < 1.0 else TAU_RANGE_S[1]
-        return float(np.clip(tau, *TAU_RANGE_S))
+            return lo
+        tau = -self.period_s / np.log(a) if a < 1.0 else hi
+        return float(np.clip(tau, lo, hi))
+
+
+class LagObservingDriver:
+    """``inner`` as it is, its every reading observed by a ``LagIdentifier`` and reported as
+    ``RobotState.drive_lag_s``. It sits right on the drives (below the play's inverse,
+    robot/transmission.py, which shifts what the loop reads by the lead): the lag is the
+    drives' own."""
+
+    def __init__(self, inner: RobotDriver, lag: LagIdentifier) -> None:
+        self.inner, self.lag = inner, lag
+        self._lock = threading.Lock()  # the loop reads; a test or a bridge thread may too
+
+    @property
+    def limits(self) -> ActuatorLimits:
+        return self.inner.limits
+
+    def read_state(self) -> RobotState:
+        state = self.inner.read_state()
+        with self._lock:
+            self.lag.observe(state.t, state.q, state.setpoint)
+            return replace(state, drive_lag_s=self.lag.time_constant_s)
+
+    def command(self, q: np.ndarray) -> None:
+        self.inner.command(q)
+
+    def stop(self) -> None:
+        self.inner.stop()
+
+    def health(self) -> DriverHealth:
+        return self.inner.health()
+
+    def set_aux(self, aux: AuxState) -> None:
+        self.inner.set_aux(aux)
+
+    def close(self) -> None:
+        """Close the driver behind it where it holds a connection (the bridge's)."""
+        close = getattr(self.inner, "close", None)
+        if close is not None:
+            close()

@@ -23,6 +23,7 @@ CABLE_BEARINGS_RAD = np.deg2rad([-30.0, 90.0, 210.0])
 
 MM = 1e-3  # metres per millimetre: the one conversion (value_mm * MM is in metres)
 DEG = math.pi / 180.0
+MS = 1e-3  # seconds per millisecond (value_ms * MS is in seconds)
 
 
 class ParamsError(ValueError):
@@ -101,12 +102,27 @@ class CamerasFile(_Section):
     sheath_offset_mm: _num(-10, 10)
 
 
+class DrivesFile(_Section):
+    lag_min_gap_mm: _num(0, 10)
+    lag_forgetting: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)]
+    lag_min_excitation_mm: _num(0, 100)
+    lag_min_ms: _num(0.01, 10_000)
+    lag_max_ms: _num(0.01, 10_000)
+
+    @model_validator(mode="after")
+    def _ordered(self) -> DrivesFile:
+        if self.lag_max_ms <= self.lag_min_ms:
+            raise ValueError("lag_max_ms must be greater than lag_min_ms")
+        return self
+
+
 class ParamsFile(_Section):
     insertion: InsertionFile
     rigid_tube: RigidTubeFile
     sheath: SheathFile
     endoscope: EndoscopeFile
     cameras: CamerasFile
+    drives: DrivesFile
 
     @model_validator(mode="after")
     def _nested(self) -> ParamsFile:
@@ -128,6 +144,16 @@ class SegmentParams:
 
 
 @dataclass(frozen=True)
+class LagIdentification:
+    """How the drives' lag is identified from their encoders (robot/lag.py), in SI units."""
+
+    min_gap: float  # a sample's gap at least this [m]
+    forgetting: float  # per period with a sample
+    min_excitation: float  # root of the summed squared gaps before the estimate is used [m]
+    tau_range: tuple[float, float]  # an estimate is clipped to this [s]
+
+
+@dataclass(frozen=True)
 class RobotParams:
     """The device, in SI units (metres, radians, seconds). Build it with ``load()``."""
 
@@ -145,6 +171,7 @@ class RobotParams:
     endoscope_max_curvature: float  # [rad/m]
     inner_camera_offset: float  # d_e [m]
     sheath_camera_offset: float  # d_s [m]
+    lag_identification: LagIdentification
     source: str = "defaults"
 
     @property
@@ -223,6 +250,12 @@ def from_dict(data: dict[str, Any], source: str = "<dict>") -> RobotParams:
         endoscope_max_curvature=e.max_curvature_deg_per_mm * DEG / MM,
         inner_camera_offset=f.cameras.inner_offset_mm * MM,
         sheath_camera_offset=f.cameras.sheath_offset_mm * MM,
+        lag_identification=LagIdentification(
+            min_gap=f.drives.lag_min_gap_mm * MM,
+            forgetting=f.drives.lag_forgetting,
+            min_excitation=f.drives.lag_min_excitation_mm * MM,
+            tau_range=(f.drives.lag_min_ms * MS, f.drives.lag_max_ms * MS),
+        ),
         source=source,
     )
 

@@ -34,7 +34,7 @@ from dataclasses import replace
 import numpy as np
 
 from robot.driver import ActuatorLimits, AuxState, DriverHealth, RobotDriver, RobotState
-from robot.lag import LagIdentifier, LagSettings
+from robot.lag import LagIdentifier, LagObservingDriver
 from robot.params import RobotParams
 
 SHEATH_CABLES, INNER_CABLES = [1, 2, 3], [5, 6, 7]
@@ -59,15 +59,10 @@ REVERSAL_M = 1e-6
 
 class PlayCompensatedDriver:
     """``inner`` seen in cable positions; ``period_s``: the loop's period, which bounds how
-    far the lead may move the drives in one command (their speed limits). Its readings also
-    identify the drives' lag (robot/lag.py; ``lag_prior_s`` until then), reported with each
-    state for the MPC's internal model."""
+    far the lead may move the drives in one command (their speed limits)."""
 
-    def __init__(
-        self, inner: RobotDriver, params: RobotParams, period_s: float, lag_prior_s: float = 0.0
-    ) -> None:
+    def __init__(self, inner: RobotDriver, params: RobotParams, period_s: float) -> None:
         self.inner = inner
-        self.lag = LagIdentifier(LagSettings(period_s, lag_prior_s), inner.limits.qdot_max)
         self.half_play_m = np.zeros(8)
         self.half_play_m[SHEATH_CABLES] = 0.5 * params.sheath.play_compensation
         self.half_play_m[INNER_CABLES] = 0.5 * params.endoscope.play_compensation
@@ -89,16 +84,10 @@ class PlayCompensatedDriver:
     def read_state(self) -> RobotState:
         state = self.inner.read_state()
         with self._lock:
-            self.lag.observe(state.t, state.q, state.setpoint)
             lead = self._lead
             cables = self._cable_setpoint
             setpoint = state.setpoint - lead if cables is None else cables.copy()
-            return replace(
-                state,
-                q=state.q - lead,
-                setpoint=setpoint,
-                drive_lag_s=self.lag.time_constant_s,
-            )
+            return replace(state, q=state.q - lead, setpoint=setpoint)
 
     def command(self, q: np.ndarray) -> None:
         """A cable setpoint (8,) [m]: the drives get it plus the lead. A reversal moves the
@@ -143,10 +132,14 @@ class PlayCompensatedDriver:
 
 
 def compensated(
-    driver: RobotDriver, params: RobotParams, period_s: float, lag_prior_s: float = 0.0
+    driver: RobotDriver, params: RobotParams, period_s: float, lag_prior_s: float
 ) -> RobotDriver:
-    """``driver`` seen in cable positions, or itself where no play is identified."""
+    """The driver the loop works with: ``driver``'s lag identified from its encoders
+    (robot/lag.py; ``lag_prior_s`` until then, reported as ``RobotState.drive_lag_s``), and
+    over that the play's inverse where a play is identified (cable positions)."""
+    lag = LagIdentifier(params.lag_identification, period_s, lag_prior_s, driver.limits.qdot_max)
+    observed = LagObservingDriver(driver, lag)
     plays = (params.sheath.play_compensation, params.endoscope.play_compensation)
     if max(plays) == 0:
-        return driver
-    return PlayCompensatedDriver(driver, params, period_s, lag_prior_s)
+        return observed
+    return PlayCompensatedDriver(observed, params, period_s)

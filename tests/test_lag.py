@@ -3,14 +3,16 @@ robot/transmission.py), and who takes it: the MPC's internal model (servo/contro
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
-from robot.lag import LagIdentifier, LagSettings
+from robot.lag import LagIdentifier, LagObservingDriver
 from robot.params import MM, RobotParams
 from robot.plant import load_plant_config
 from robot.simulated_driver import SimulatedRobot
-from robot.transmission import PlayCompensatedDriver
+from robot.transmission import PlayCompensatedDriver, compensated
 from servo.controllers.mpc import MPCSettings, VisualMPC
 
 PERIOD_S = 1 / 30
@@ -21,6 +23,19 @@ def _robot(params: RobotParams, lag_ms: float) -> SimulatedRobot:
         {"actuators": {"lag_time_constant_ms": lag_ms}, "backlash": {"play_mm": 0.1}}
     )
     return SimulatedRobot(params, cfg, np.zeros(8))
+
+
+def _identifier(params: RobotParams, prior_s: float = 0.03) -> LagIdentifier:
+    return LagIdentifier(params.lag_identification, PERIOD_S, prior_s, params.qdot_max)
+
+
+def _observed(
+    params: RobotParams, robot: SimulatedRobot
+) -> tuple[PlayCompensatedDriver, LagIdentifier]:
+    """The loop's driver stack by hand: the lag observed on the drives, the play's inverse
+    over it (what the loop reads is in cable positions)."""
+    lag = _identifier(params)
+    return PlayCompensatedDriver(LagObservingDriver(robot, lag), params, PERIOD_S), lag
 
 
 def _strokes(driver, robot: SimulatedRobot, n: int = 90) -> np.ndarray:
@@ -47,17 +62,17 @@ def test_the_encoders_tell_the_drives_lag(params: RobotParams, lag_ms: float) ->
     """Whatever lag the plant's drives have, the driver finds it within 2 % from three
     seconds of strokes, starting from a prior of 30 ms."""
     robot = _robot(params, lag_ms)
-    driver = PlayCompensatedDriver(robot, params, PERIOD_S, lag_prior_s=0.03)
+    driver, lag = _observed(params, robot)
     assert driver.read_state().drive_lag_s == pytest.approx(0.03)  # the prior, before
     _strokes(driver, robot)
-    assert driver.lag.identified
+    assert lag.identified
     assert driver.read_state().drive_lag_s == pytest.approx(lag_ms * 1e-3, rel=0.02)
 
 
 def test_no_motion_no_estimate_and_a_pause_is_not_a_sample(params: RobotParams) -> None:
     """Readings of drives at rest, readings closer than a period, and one after a pause,
     identify nothing: the prior stands."""
-    lag = LagIdentifier(LagSettings(PERIOD_S, 0.03), params.qdot_max)
+    lag = _identifier(params)
     at_rest = np.zeros(8)
     for k in range(100):
         lag.observe(k * PERIOD_S, at_rest, at_rest)
@@ -72,13 +87,29 @@ def test_the_estimate_outlasts_a_rest(params: RobotParams) -> None:
     """Identified, then two minutes with the drives at rest: the estimate stands (forgetting
     only what new samples replace; forgotten every period, it was lost within a minute)."""
     robot = _robot(params, 50.0)
-    driver = PlayCompensatedDriver(robot, params, PERIOD_S, lag_prior_s=0.03)
+    driver, lag = _observed(params, robot)
     q = _strokes(driver, robot)
     tau = driver.read_state().drive_lag_s
     for _ in range(round(120 / PERIOD_S)):
         _period(driver, robot, q)
-    assert driver.lag.identified
+    assert lag.identified
     assert driver.read_state().drive_lag_s == pytest.approx(tau)
+
+
+def test_the_lag_is_identified_with_no_play_identified(params: RobotParams) -> None:
+    """The lag is the drives' own: the loop's driver reports it whether or not the play's
+    inverse is on (with ``play_compensation_mm = 0`` the MPC still learns the plant's lag)."""
+    no_play = dataclasses.replace(
+        params,
+        sheath=dataclasses.replace(params.sheath, play_compensation=0.0),
+        endoscope=dataclasses.replace(params.endoscope, play_compensation=0.0),
+    )
+    robot = _robot(no_play, 50.0)
+    driver = compensated(robot, no_play, PERIOD_S, 0.03)
+    assert not isinstance(driver, PlayCompensatedDriver)
+    assert driver.read_state().drive_lag_s == pytest.approx(0.03)
+    _strokes(driver, robot)
+    assert driver.read_state().drive_lag_s == pytest.approx(0.05, rel=0.02)
 
 
 def test_the_mpc_takes_the_identified_lag_unless_it_models_none() -> None:

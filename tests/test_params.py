@@ -50,6 +50,8 @@ def test_a_user_file_equal_to_the_defaults_loads(tmp_path: Path) -> None:
         ("extension_max_mm = 40.0", "extension_max_mm = nan", "endoscope.extension_max_mm"),
         ("max_mm = 80.0", "max_mm = -1.0", "insertion: Value error, max_mm must be greater"),
         ("[cameras]", "[camera]", "camera: unknown"),
+        ("lag_forgetting = 0.995", "lag_forgetting = 1.5", "drives.lag_forgetting"),
+        ("lag_max_ms = 1000.0", "lag_max_ms = 0.5", "drives: Value error, lag_max_ms must be"),
     ],
 )
 def test_bad_device_file_names_the_key(tmp_path: Path, old: str, new: str, named: str) -> None:

@@ -8,6 +8,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from robot.lag import LagObservingDriver
 from robot.params import MM, RobotParams
 from robot.plant import load_plant_config
 from robot.simulated_driver import SimulatedRobot
@@ -104,10 +105,13 @@ def test_a_setpoint_commanded_once_is_reached(params: RobotParams) -> None:
     assert driver.read_state().q[CABLE] == pytest.approx(1.0 * MM, abs=2e-6)
 
 
-def test_no_identified_play_no_wrapper(params: RobotParams) -> None:
+def test_no_identified_play_no_inverse(params: RobotParams) -> None:
+    """With no play identified the loop reads the drives as they are (only their lag is
+    observed, robot/lag.py); a bad setpoint is refused by the inverse."""
     p = _with_play(params, 0.0)
     robot = _robot(p, 0.1)
-    assert compensated(robot, p, PERIOD_S) is robot
+    driver = compensated(robot, p, PERIOD_S, 0.0)
+    assert isinstance(driver, LagObservingDriver) and driver.inner is robot
     with pytest.raises(ValueError, match="8 finite"):
         PlayCompensatedDriver(robot, params, PERIOD_S).command(np.full(8, np.nan))
 
