@@ -10,7 +10,7 @@ import pytest
 from app.console.clock import SimClock
 from app.console.factory import build_console
 from app.console.messages import parse_command
-from robot.meshes.clearance import ellipsoid_distance, union_distance
+from robot.meshes.clearance import _signed, ellipsoid_distance, union_distance
 from robot.meshes.phantom import Ellipsoid
 from robot.params import MM, RobotParams
 from servo.safety import WALL_STOP
@@ -30,6 +30,40 @@ def test_distances_to_a_sphere_and_an_ellipsoid_are_exact() -> None:
     signed = ellipsoid_distance(e, pts)
     assert np.abs(np.abs(signed) - nearest).max() < 0.02 * MM  # the mesh's own coarseness
     assert np.array_equal(signed > 0, e.contains(pts))
+
+
+def _bisected(p: np.ndarray, a: np.ndarray, halvings: int = 200) -> np.ndarray:
+    """The reference: the same Lagrange condition bisected to float64's last digit."""
+    p = np.where(np.abs(p) < 1e-9, 1e-9, p)
+    inside = ((p / a) ** 2).sum(-1) <= 1.0
+    lo = np.where(inside, -(a**2).min(-1) * (1 - 1e-12), 0.0)
+    hi = np.where(inside, 0.0, a.max(-1) * np.linalg.norm(p, axis=-1))
+    for _ in range(halvings):
+        t = 0.5 * (lo + hi)
+        above = ((a * p) ** 2 / (a**2 + t[..., None]) ** 2).sum(-1) > 1.0
+        lo, hi = np.where(above, t, lo), np.where(above, hi, t)
+    x = a**2 * p / (a**2 + 0.5 * (lo + hi)[..., None])
+    return np.where(inside, 1.0, -1.0) * np.linalg.norm(x - p, axis=-1)
+
+
+def test_distances_match_a_full_bisection_everywhere_even_on_the_medial_ridge() -> None:
+    """Newton's method on the secular function (clearance.py) against a 200-step bisection:
+    points far out, near the surface, at the centre and on principal planes (where the root
+    sits at the pole), in batches of several ellipsoids as union_distance asks: within a
+    nanometre (the 36-step bisection used before was up to 5 um off far out)."""
+    rng = np.random.default_rng(0)
+    worst = 0.0
+    for _ in range(200):
+        k, n = rng.integers(1, 6), rng.integers(4, 40)
+        a = rng.uniform(1e-3, 30e-3, (k, 1, 3))
+        p = rng.normal(scale=rng.uniform(1e-3, 40e-3), size=(k, n, 3))
+        p[:, : n // 4, rng.integers(0, 3)] = 0.0  # on a principal plane
+        p[:, n // 4 : n // 3] *= 1e-6  # at the centre
+        near = p[:, n // 3 : n // 2]  # within a micrometre of the surface
+        near /= np.sqrt(((near / a) ** 2).sum(-1, keepdims=True))
+        near *= 1 + rng.normal(scale=1e-6, size=(*near.shape[:-1], 1))
+        worst = max(worst, float(np.abs(_signed(p, a) - _bisected(p, a)).max()))
+    assert worst < 1e-9, worst
 
 
 def test_the_union_is_never_farther_than_the_truth() -> None:

@@ -2,11 +2,17 @@
 (the phantom's cavities, ellipsoids in the base frame), positive inside.
 
 For one ellipsoid with semi-axes a (in its own frame, point p) the nearest surface point is
-x_i = a_i^2 p_i / (a_i^2 + t), with t the root of F(t) = sum_i (a_i p_i / (a_i^2 + t))^2 - 1
-(the Lagrange condition of min |x - p| on the surface). F decreases monotonically for
-t > -min(a)^2, so the root is bracketed: in (-min(a)^2, 0] for a point inside, in
-[0, max(a) |p|] outside; bisection with a fixed number of steps solves it for every point at
-once (no per-point loop), to below a micrometre.
+x_i = a_i^2 p_i / (a_i^2 + t), with t the root of S(t) = sum_i (a_i p_i / (a_i^2 + t))^2 = 1
+(the Lagrange condition of min |x - p| on the surface), t > -min(a)^2. It is the trust-region
+subproblem's secular equation, so Moré and Sorensen's (1983) answer applies:
+psi(t) = S(t)^(-1/2) - 1 is increasing and concave there and nearly linear (one term of S
+makes it exactly linear), so Newton's method on psi from a t left of the root stays left of
+it and converges monotonically and quadratically (7 steps typically, 13 at most in the test,
+for every point at once; no per-point loop). Start: just right of the pole for a point
+inside, t = 0 for one outside (S(0) = sum (p/a)^2 > 1 there). Newton on S itself crawls near
+the pole, where a point near a principal plane puts the root (within 1e-7 of it); the
+bisection used before took 36 halvings and, for a point far outside a large ellipsoid whose
+bracket was wide, could be micrometres off (tests/test_anatomy.py).
 
 The access tract the sheath made through the brain (a capped cylinder) is free space too.
 The union: a point inside several spaces is at least as far from the union's wall as the
@@ -27,26 +33,31 @@ from robot.meshes.phantom import Cylinder, Ellipsoid
 from robot.meshes.robot_mesh import RobotMesh
 from robot.params import RobotParams
 
-BISECTIONS = 36  # the bracket (~1e-4 m^2 in t) halved 36 times: well below a micrometre
-# (Newton's method after fewer bisections was tried: near a principal plane the root sits
-# within 1e-7 of the pole at -min(a)^2, where Newton from the bracket crawls; bisection does not)
+NEWTON_TOLERANCE = 4 * np.finfo(float).eps  # a step this small relative to t's scale: done
+NEWTON_MAX_STEPS = 60  # a guard only (monotone and quadratic: 13 at most in the tests)
 _DEGENERATE_M = 1e-9  # a point exactly on a principal plane: nudged (the medial ridge)
 
 
 def _signed(p: np.ndarray, a: np.ndarray) -> np.ndarray:
     """Signed distances for points p (K, N, 3) in the frames of K ellipsoids with semi-axes
-    a (K, 1, 3): all K x N roots bisected together."""
+    a (K, 1, 3): all K x N roots found together by Newton's method on psi (above)."""
     p = np.where(np.abs(p) < _DEGENERATE_M, _DEGENERATE_M, p)
     inside = ((p / a) ** 2).sum(-1) <= 1.0
     a2 = a**2
-    ap2 = (a * p) ** 2  # F(t) + 1 = sum_i ap2_i / (a_i^2 + t)^2: the numerators once
-    lo = np.where(inside, -a2.min(-1) * (1 - 1e-12), 0.0)
-    hi = np.where(inside, 0.0, a.max(-1) * np.linalg.norm(p, axis=-1))
-    for _ in range(BISECTIONS):
-        t = 0.5 * (lo + hi)
-        above = (ap2 / (a2 + t[..., None]) ** 2).sum(-1) > 1.0  # F(t) > 0: the root is above t
-        lo, hi = np.where(above, t, lo), np.where(above, hi, t)
-    x = a2 * p / (a2 + 0.5 * (lo + hi)[..., None])
+    ap2 = (a * p) ** 2  # S(t) = sum_i ap2_i / (a_i^2 + t)^2: the numerators once
+    t = np.where(inside, -a2.min(-1) * (1 - 1e-12), 0.0)  # left of the root
+    scale = a2.max(-1)
+    for _ in range(NEWTON_MAX_STEPS):
+        w = 1.0 / (a2 + t[..., None])
+        s_w2 = ap2 * w * w
+        s = s_w2.sum(-1)  # S(t)
+        s3 = (s_w2 * w).sum(-1)  # -S'(t) / 2
+        root_s = np.sqrt(s)
+        step = (1.0 / root_s - 1.0) * s * root_s / s3  # psi / psi', psi' = s3 S^(-3/2)
+        t = t - step
+        if np.all(np.abs(step) <= NEWTON_TOLERANCE * (scale + np.abs(t))):
+            break
+    x = a2 * p / (a2 + t[..., None])
     d = np.linalg.norm(x - p, axis=-1)
     return np.where(inside, d, -d)
 
