@@ -74,3 +74,36 @@ class AuxState:
     illumination: float = 1.0  # LED level 0..1
     irrigation: bool = False
     suction: bool = False
+
+
+class DriverWrapper:
+    """A ``RobotDriver`` over ``inner`` that passes every call through; a wrapper (the lag's
+    observer, the play's inverse) overrides only what it changes."""
+
+    def __init__(self, inner: RobotDriver) -> None:
+        self.inner = inner
+
+    @property
+    def limits(self) -> ActuatorLimits:
+        return self.inner.limits
+
+    def read_state(self) -> RobotState:
+        return self.inner.read_state()
+
+    def command(self, q: np.ndarray) -> None:
+        self.inner.command(q)
+
+    def stop(self) -> None:
+        self.inner.stop()
+
+    def health(self) -> DriverHealth:
+        return self.inner.health()
+
+    def set_aux(self, aux: AuxState) -> None:
+        self.inner.set_aux(aux)
+
+    def close(self) -> None:
+        """Close the driver behind it where it holds a connection (the bridge's)."""
+        close = getattr(self.inner, "close", None)
+        if close is not None:
+            close()

@@ -26,7 +26,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from robot.driver import ActuatorLimits, AuxState, DriverHealth, RobotDriver, RobotState
+from robot.driver import DriverWrapper, RobotDriver, RobotState
 from robot.params import LagIdentification
 
 
@@ -85,40 +85,19 @@ class LagIdentifier:
         return float(np.clip(tau, lo, hi))
 
 
-class LagObservingDriver:
+class LagObservingDriver(DriverWrapper):
     """``inner`` as it is, its every reading observed by a ``LagIdentifier`` and reported as
     ``RobotState.drive_lag_s``. It sits right on the drives (below the play's inverse,
     robot/transmission.py, which shifts what the loop reads by the lead): the lag is the
     drives' own."""
 
     def __init__(self, inner: RobotDriver, lag: LagIdentifier) -> None:
-        self.inner, self.lag = inner, lag
+        super().__init__(inner)
+        self.lag = lag
         self._lock = threading.Lock()  # the loop reads; a test or a bridge thread may too
-
-    @property
-    def limits(self) -> ActuatorLimits:
-        return self.inner.limits
 
     def read_state(self) -> RobotState:
         state = self.inner.read_state()
         with self._lock:
             self.lag.observe(state.t, state.q, state.setpoint)
             return replace(state, drive_lag_s=self.lag.time_constant_s)
-
-    def command(self, q: np.ndarray) -> None:
-        self.inner.command(q)
-
-    def stop(self) -> None:
-        self.inner.stop()
-
-    def health(self) -> DriverHealth:
-        return self.inner.health()
-
-    def set_aux(self, aux: AuxState) -> None:
-        self.inner.set_aux(aux)
-
-    def close(self) -> None:
-        """Close the driver behind it where it holds a connection (the bridge's)."""
-        close = getattr(self.inner, "close", None)
-        if close is not None:
-            close()

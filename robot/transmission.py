@@ -33,7 +33,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from robot.driver import ActuatorLimits, AuxState, DriverHealth, RobotDriver, RobotState
+from robot.driver import DriverWrapper, RobotDriver, RobotState
 from robot.lag import LagIdentifier, LagObservingDriver
 from robot.params import RobotParams
 
@@ -57,12 +57,12 @@ REVERSAL_M = 1e-6
 # and worse again with a 5 um gap ignored (static 1.13 px)
 
 
-class PlayCompensatedDriver:
+class PlayCompensatedDriver(DriverWrapper):
     """``inner`` seen in cable positions; ``period_s``: the loop's period, which bounds how
     far the lead may move the drives in one command (their speed limits)."""
 
     def __init__(self, inner: RobotDriver, params: RobotParams, period_s: float) -> None:
-        self.inner = inner
+        super().__init__(inner)
         self.half_play_m = np.zeros(8)
         self.half_play_m[SHEATH_CABLES] = 0.5 * params.sheath.play_compensation
         self.half_play_m[INNER_CABLES] = 0.5 * params.endoscope.play_compensation
@@ -71,10 +71,6 @@ class PlayCompensatedDriver:
         self._lead = np.zeros(8)  # the lead the drives carry now (on its way to the direction's)
         self._cable_setpoint: np.ndarray | None = None  # None: the drives' own, less the lead
         self._lock = threading.Lock()
-
-    @property
-    def limits(self) -> ActuatorLimits:
-        return self.inner.limits
 
     def lead_m(self) -> np.ndarray:
         """The drives' lead over the cables [m] (8,)."""
@@ -117,18 +113,6 @@ class PlayCompensatedDriver:
         with self._lock:
             self._cable_setpoint = None
         self.inner.stop()
-
-    def health(self) -> DriverHealth:
-        return self.inner.health()
-
-    def set_aux(self, aux: AuxState) -> None:
-        self.inner.set_aux(aux)
-
-    def close(self) -> None:
-        """Close the driver behind it where it holds a connection (the bridge's)."""
-        close = getattr(self.inner, "close", None)
-        if close is not None:
-            close()
 
 
 def compensated(
