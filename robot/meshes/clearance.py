@@ -22,6 +22,7 @@ side. A point outside all of them is in tissue, at minus its distance to the nea
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TypeVar
@@ -62,16 +63,26 @@ def _signed(p: np.ndarray, a: np.ndarray) -> np.ndarray:
     return np.where(inside, d, -d)
 
 
-def _local(cavities: list[Ellipsoid], points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _stacked(cavities: Sequence[Ellipsoid]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The cavities' centres (K, 1, 3), rotations (K, 3, 3) and semi-axes (K, 1, 3)."""
+    centres = np.stack([np.asarray(e.centre, float) for e in cavities])[:, None, :]
+    rotations = np.stack([np.asarray(e.rotation, float) for e in cavities])
+    axes = np.stack([np.asarray(e.semi_axes, float) for e in cavities])[:, None, :]
+    return centres, rotations, axes
+
+
+def _local(
+    stacked: tuple[np.ndarray, np.ndarray, np.ndarray], points: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Points (N, 3) in each cavity's frame (K, N, 3), and the semi-axes (K, 1, 3)."""
+    centres, rotations, axes = stacked
     pts = np.atleast_2d(np.asarray(points, float))
-    p = np.stack([(pts - e.centre) @ e.rotation for e in cavities])
-    a = np.stack([np.asarray(e.semi_axes, float) for e in cavities])[:, None, :]
-    return p, a
+    return (pts[None] - centres) @ rotations, axes
 
 
 def ellipsoid_distance(e: Ellipsoid, points: np.ndarray) -> np.ndarray:
     """Signed distance [m] from points (N, 3) to the ellipsoid's surface, positive inside."""
-    return _signed(*_local([e], points))[0]
+    return _signed(*_local(_stacked([e]), points))[0]
 
 
 def cylinder_distance(c: Cylinder, points: np.ndarray) -> np.ndarray:
@@ -88,14 +99,11 @@ def cylinder_distance(c: Cylinder, points: np.ndarray) -> np.ndarray:
 
 
 def union_distance(
-    cavities: list[Ellipsoid], points: np.ndarray, tracts: Sequence[Cylinder] = ()
+    cavities: Sequence[Ellipsoid], points: np.ndarray, tracts: Sequence[Cylinder] = ()
 ) -> np.ndarray:
     """Signed distance [m] to the wall of the union of the cavities (and the access tracts),
     positive inside (a lower bound there)."""
-    d = _signed(*_local(cavities, points)).max(axis=0)
-    for c in tracts:
-        d = np.maximum(d, cylinder_distance(c, points))
-    return d
+    return Walls(tuple(cavities), tuple(tracts)).distance(points)
 
 
 R = TypeVar("R")
@@ -110,9 +118,16 @@ class Walls:
     cavities: tuple[Ellipsoid, ...]
     tracts: tuple[Cylinder, ...] = ()
 
+    @functools.cached_property
+    def _cavities(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return _stacked(self.cavities)  # once: a tick asks several times
+
     def distance(self, points: np.ndarray) -> np.ndarray:
         """Signed distance [m] of points (N, 3) to the walls, positive in the free space."""
-        return union_distance(list(self.cavities), points, self.tracts)
+        d = _signed(*_local(self._cavities, points)).max(axis=0)
+        for c in self.tracts:
+            d = np.maximum(d, cylinder_distance(c, points))
+        return d
 
     def normal(self, point: np.ndarray) -> np.ndarray:
         """The unit direction (3,) in which the distance grows fastest at ``point``: out of
