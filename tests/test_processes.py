@@ -284,7 +284,9 @@ def test_huge_token_less_bodies_cost_the_controller_nothing(tmp_path: Path) -> N
             finally:
                 observer.close()
                 stop_process(web)
-        assert after["missed"] - before["missed"] == 0
+        # a miss during which the hypervisor took the CPU (missed_host) is not the attack's
+        ours = [h["missed"] - h["missed_host"] for h in (before, after)]
+        assert ours[1] - ours[0] == 0, (before["late_recent"], after["late_recent"])
         assert after["ticks"] > before["ticks"]
     finally:
         stop_process(robot)
