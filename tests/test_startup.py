@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from app.console.harness import free_port
+from app.console.harness import free_port, free_ports
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -39,7 +39,8 @@ def assert_one_clear_line(done: subprocess.CompletedProcess, *named: str) -> Non
 
 
 def serve(*words: str) -> subprocess.CompletedProcess:
-    ports = ["--port", str(free_port()), "--viser-port", str(free_port())]
+    port, viser_port = free_ports(2)
+    ports = ["--port", str(port), "--viser-port", str(viser_port)]
     return microneuro("serve", *ports, *words)
 
 

@@ -12,7 +12,7 @@ import sys
 import threading
 import time
 import urllib.request
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -56,10 +56,28 @@ def chromium_path() -> str:
     return shutil.which("chromium") or "/usr/bin/chromium"
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+def free_ports(n: int, avoid: Sequence[int] = ()) -> list[int]:
+    """``n`` distinct free loopback ports, none of ``avoid`` (ports drawn earlier that nothing
+    has bound yet). Each is held until all are drawn: drawn one at a time and released, the
+    kernel may hand out the same port twice (a CI run got serve's web and viser ports equal)."""
+    held: list[socket.socket] = []
+    ports: list[int] = []
+    try:
+        while len(ports) < n:
+            sock = socket.socket()
+            held.append(sock)
+            sock.bind(("127.0.0.1", 0))
+            port = sock.getsockname()[1]
+            if port not in avoid:
+                ports.append(port)
+        return ports
+    finally:
+        for sock in held:
+            sock.close()
+
+
+def free_port(avoid: Sequence[int] = ()) -> int:
+    return free_ports(1, avoid)[0]
 
 
 def wait_for(pred: Callable[[], bool], timeout: float = 3.0, poll: float = 0.01) -> bool:
@@ -85,7 +103,7 @@ def serve_process(*extra: str) -> Iterator[tuple[subprocess.Popen, str]]:
     """``microneuro serve`` as its own process on free loopback ports; yields (process, the
     page's URL with the token) once the backend answers, and kills it afterwards if the
     caller did not stop it."""
-    port, viser_port = free_port(), free_port()
+    port, viser_port = free_ports(2)
     token = secrets.token_urlsafe(16)
     root = Path(__file__).resolve().parent.parent.parent
     # --token=T: a random token may start with "-"
@@ -163,7 +181,7 @@ def start_web_process(ipc_dir: Path, port: int, token: str, *extra: str) -> subp
         str(port),
         f"--token={token}",  # a random token may start with "-"
         "--viser-port",
-        str(free_port()),
+        str(free_port(avoid=(port,))),
         *extra,
     )
     url = f"http://127.0.0.1:{port}/?token={token}"
