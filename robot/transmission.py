@@ -47,7 +47,10 @@ SHEATH_CABLES, INNER_CABLES = [1, 2, 3], [5, 6, 7]
 # creep back flips the lead too, which per step it does not: the drive slides up to 20 um into
 # the play), a settled servo's micrometre dither flipped the lead every few periods: its drives
 # travelled 1.7-2.2 mm/s crossing the play back and forth (0.01-0.03 mm/s judged per step), and
-# the static terminal error rose (docs/servoing.md, "settled drive travel"). Not kept.
+# the static terminal error rose (docs/servoing.md, "settled drive travel"). Not kept. Nor was
+# the per-step rule plus a flip once the setpoint crept back 5 or 10 um from its farthest: a
+# settled servo's setpoint wanders by more than that inside the play, and each flip moved the
+# drives across it (0.4-1.2 mm/s settled, terminal error 0.07-0.11 -> 0.14-0.29 px).
 REVERSAL_M = 1e-6
 # The estimate flips with the lead at once, though on a reversal the cable stays while the
 # drive crosses the play. The dead band itself run on the encoder (the play operator, the
