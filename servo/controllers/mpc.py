@@ -100,6 +100,15 @@ class VisualMPC:
         self.rows_p = 3 * n if camera_box else 0
         self.rows_w = n
         self.na = self.rows_q + self.rows_y + self.rows_p + self.rows_w
+        wall = self.na - self.rows_w
+        self._groups = [  # the constraint groups ``active`` reports, by their rows
+            ("actuator", slice(0, self.rows_q)),
+            ("image", slice(self.rows_q, self.rows_q + self.rows_y)),
+            ("camera box", slice(self.rows_q + self.rows_y, wall)),
+            # the wall: only when the step about to be taken meets it (a plan that reaches it
+            # at the horizon's end is still on its way, not held there)
+            ("wall", slice(wall, wall + 1)),
+        ]
         r_w = np.full(nu, float(self.s.r_weight))
         r_w[[0, 4]] += self.s.insertion_weight
         self.weights = Weights(
@@ -219,7 +228,7 @@ class VisualMPC:
         # limit, an actuator cannot reach it within the horizon) are left out: the feasible
         # set, hence the solution, is the same, and DAQP's setup (~2 us a row) is shorter.
         # Simple bounds first: DAQP takes the leading entries of the bounds as bounds on U.
-        reach = np.abs(qp.a) @ qp.ubx  # the largest |a U| in the box (lbx = -ubx)
+        reach = self.condensed.reach(args)  # the largest |a U| in the box (lbx = -ubx)
         keep = (qp.lba > -reach) | (qp.uba < reach)
         u, _, exitflag, _ = daqp.solve(
             qp.h,
@@ -235,34 +244,17 @@ class VisualMPC:
         if self.budget.late(elapsed):
             return ServoOutput(np.zeros(8), "late", elapsed)
         dq = u[: self.nu] / MM_PER_M
-        # predictions and active constraints from the inputs (cheap in numpy): the setpoints'
-        # cumulative sum, and the actuators' own motion through the lag's response L
+        # predictions and active constraints: the rows' values are a U (the setpoints'
+        # cumulative sum, and the actuators' own motion through the lag's response L)
         steps = u.reshape(self.s.horizon, self.nu)
         cum = np.cumsum(steps, axis=0)  # [mm]
-        moved = self.condensed.resp @ steps  # [mm], the pending motion's part apart
-        arrived = moved + self.condensed.pend_resp[:, None] * args.pending[None, :]
+        arrived = self.condensed.resp @ steps  # [mm], the pending motion's part apart
+        arrived += self.condensed.pend_resp[:, None] * args.pending[None, :]
         predicted = inp.features + arrived @ args.b.T  # s_L + model motion + e
-        rows = [cum.ravel(), (moved @ args.b.T).ravel()]
-        if self.camera_box:
-            rows.append((moved @ args.jp.T).ravel())
-        rows.append(moved @ args.jp.T @ args.wall_n)  # the wall rows
-        act = np.concatenate(rows)
-        lo, hi = qp.lba, qp.uba
+        act = qp.a @ u
         tol = 1e-6
-        active = []
-        groups = (
-            ("actuator", 0, self.rows_q),
-            ("image", self.rows_q, self.rows_q + self.rows_y),
-            ("camera box", self.rows_q + self.rows_y, self.na - self.rows_w),
-            # the wall: only when the step about to be taken meets it (a plan that reaches it
-            # at the horizon's end is still on its way, not held there)
-            ("wall", self.na - self.rows_w, self.na - self.rows_w + 1),
-        )
-        for name, a0, a1 in groups:
-            if a1 > a0 and np.any(
-                (act[a0:a1] <= lo[a0:a1] + tol) | (act[a0:a1] >= hi[a0:a1] - tol)
-            ):
-                active.append(name)
+        at_bound = (act <= qp.lba + tol) | (act >= qp.uba - tol)
+        active = [name for name, rows in self._groups if at_bound[rows].any()]
         if np.any(np.abs(u) >= qp.ubx - tol):
             active.append("rate")
         self._advance(dq, inp.jacobian)

@@ -119,9 +119,17 @@ class CondensedQP:
         self._blocks = [
             self._a[a:b].reshape(n, -1, n, nu) for a, b in itertools.pairwise(edges[1:])
         ]
+        # the bounds, written in place each step: per group a (stage, row) view
+        self._lba, self._uba = np.empty(len(self._a)), np.empty(len(self._a))
+        self._lo = [self._lba[a:b].reshape(n, -1) for a, b in itertools.pairwise(edges)]
+        self._hi = [self._uba[a:b].reshape(n, -1) for a, b in itertools.pairwise(edges)]
+        self._uba[edges[-2] :] = OPEN  # the wall's upper side
+        self._ubx = np.empty(n * nu)
+        # for ``reach``: the cumulative sum's i + 1 steps, and L's row sums (L >= 0)
+        self._steps_to, self._resp_sum = np.arange(1, n + 1.0), self.resp.sum(1)
 
     def build(self, x: QPArgs) -> QP:
-        n, nf, w = self.w.horizon, self.nf, self.w
+        n, w = self.w.horizon, self.w
         bq = x.b.T @ self.q_blk  # (nu, nf)
         np.multiply(
             self._ltl4,
@@ -133,30 +141,38 @@ class CondensedQP:
         # ... plus the pending motion's part, f(i) = (1 - a^(i+1)) B g0
         pend = self.pend_resp[:, None] * x.pending[None, :]  # (n, nu) still to arrive [mm]
         free_y = pend @ x.b.T  # (n, nf)
-        dev = x.feat - x.goals.reshape(n, nf) + w.decay[:, None] * (x.goal - x.feat) + free_y
+        dev = x.feat - x.goals.reshape(n, self.nf) + w.decay[:, None] * (x.goal - x.feat)
+        dev += free_y
         g = 2 * (bq @ dev.T @ self.resp).T.ravel() - self.rate_u0 @ x.u_prev
         out_y, *rest = self._blocks
         np.multiply(self._resp4, x.b[None, :, None, :], out=out_y)
-        y_lo, y_hi = np.fmin(x.y_lo, x.feat) - x.feat, np.fmax(x.y_hi, x.feat) - x.feat
-        lo = [np.tile(x.q_lo - x.q, n), (y_lo - free_y).ravel()]
-        hi = [np.tile(x.q_hi - x.q, n), (y_hi - free_y).ravel()]
+        lo, hi = self._lo, self._hi
+        np.subtract(x.q_lo, x.q, out=lo[0][:])
+        np.subtract(x.q_hi, x.q, out=hi[0][:])
+        np.subtract(np.fmin(x.y_lo, x.feat) - x.feat, free_y, out=lo[1])
+        np.subtract(np.fmax(x.y_hi, x.feat) - x.feat, free_y, out=hi[1])
         free_p = pend @ x.jp.T  # (n, 3)
         if w.camera_box:
             np.multiply(self._resp4, x.jp[None, :, None, :], out=rest[0])
-            lo.append((np.fmin(x.p_lo, x.p) - x.p - free_p).ravel())
-            hi.append((np.fmax(x.p_hi, x.p) - x.p - free_p).ravel())
+            np.subtract(np.fmin(x.p_lo, x.p) - x.p, free_p, out=lo[2])
+            np.subtract(np.fmax(x.p_hi, x.p) - x.p, free_p, out=hi[2])
         np.multiply(self._resp4, (x.wall_n @ x.jp)[None, None, None, :], out=rest[-1])
-        lo.append(x.wall_lo - free_p @ x.wall_n)
-        hi.append(np.full(n, OPEN))
-        return QP(
-            self._h,
-            g,
-            self._a,
-            np.fmin(np.concatenate(lo), 0.0),  # u = 0 is feasible
-            np.fmax(np.concatenate(hi), 0.0),
-            -np.tile(x.rate, n),
-            np.tile(x.rate, n),
-        )
+        lo[-1][:, 0] = x.wall_lo - free_p @ x.wall_n
+        np.fmin(self._lba, 0.0, out=self._lba)  # u = 0 is feasible
+        np.fmax(self._uba, 0.0, out=self._uba)
+        self._ubx.reshape(n, self.nu)[:] = x.rate
+        return QP(self._h, g, self._a, self._lba, self._uba, -self._ubx, self._ubx)
+
+    def reach(self, x: QPArgs) -> np.ndarray:
+        """The largest |a U| over the box |U| <= rate, per row of ``a`` (a row that cannot
+        reach its bounds there can be left out): by blocks, |L (x) M| rate = L's row sums
+        times |M| rate, instead of |a| @ ubx over the whole matrix."""
+        lagged = [np.abs(x.b) @ x.rate]
+        if self.w.camera_box:
+            lagged.append(np.abs(x.jp) @ x.rate)
+        lagged.append(np.abs(x.wall_n @ x.jp)[None] @ x.rate)
+        blocks = [np.outer(self._steps_to, x.rate)] + [np.outer(self._resp_sum, m) for m in lagged]
+        return np.concatenate([b.ravel() for b in blocks])  # rows by (block, stage, row)
 
 
 def casadi_qp_function(w: Weights, nu: int = 8) -> ca.Function:
