@@ -83,9 +83,6 @@ def test_the_numpy_qp_is_the_casadi_one_and_its_solution_the_conic_one(params, c
     new, ref = mpc.qp(inp), mpc.reference_qp(inp)
     for k in new:
         np.testing.assert_allclose(new[k], ref[k], rtol=1e-12, atol=1e-12 * np.abs(ref[k]).max())
-    # the rows' reach by blocks is the whole matrix's |a| @ ubx (which rows DAQP is given)
-    reach = mpc.condensed.reach(mpc._qp_args(inp))
-    np.testing.assert_allclose(reach, np.abs(ref["a"]) @ ref["ubx"], rtol=1e-12, atol=1e-15)
     before = casadi_conic_step(mpc)(inp).reshape(mpc.s.horizon, 8)
     out = mpc.step(inp)
     assert out.status == "ok"

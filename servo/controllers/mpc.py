@@ -228,7 +228,7 @@ class VisualMPC:
         # limit, an actuator cannot reach it within the horizon) are left out: the feasible
         # set, hence the solution, is the same, and DAQP's setup (~2 us a row) is shorter.
         # Simple bounds first: DAQP takes the leading entries of the bounds as bounds on U.
-        reach = self.condensed.reach(args)  # the largest |a U| in the box (lbx = -ubx)
+        reach = np.abs(qp.a) @ qp.ubx  # the largest |a U| in the box (lbx = -ubx)
         keep = (qp.lba > -reach) | (qp.uba < reach)
         u, _, exitflag, _ = daqp.solve(
             qp.h,

@@ -125,8 +125,6 @@ class CondensedQP:
         self._hi = [self._uba[a:b].reshape(n, -1) for a, b in itertools.pairwise(edges)]
         self._uba[edges[-2] :] = OPEN  # the wall's upper side
         self._ubx = np.empty(n * nu)
-        # for ``reach``: the cumulative sum's i + 1 steps, and L's row sums (L >= 0)
-        self._steps_to, self._resp_sum = np.arange(1, n + 1.0), self.resp.sum(1)
 
     def build(self, x: QPArgs) -> QP:
         n, w = self.w.horizon, self.w
@@ -162,17 +160,6 @@ class CondensedQP:
         np.fmax(self._uba, 0.0, out=self._uba)
         self._ubx.reshape(n, self.nu)[:] = x.rate
         return QP(self._h, g, self._a, self._lba, self._uba, -self._ubx, self._ubx)
-
-    def reach(self, x: QPArgs) -> np.ndarray:
-        """The largest |a U| over the box |U| <= rate, per row of ``a`` (a row that cannot
-        reach its bounds there can be left out): by blocks, |L (x) M| rate = L's row sums
-        times |M| rate, instead of |a| @ ubx over the whole matrix."""
-        lagged = [np.abs(x.b) @ x.rate]
-        if self.w.camera_box:
-            lagged.append(np.abs(x.jp) @ x.rate)
-        lagged.append(np.abs(x.wall_n @ x.jp)[None] @ x.rate)
-        blocks = [np.outer(self._steps_to, x.rate)] + [np.outer(self._resp_sum, m) for m in lagged]
-        return np.concatenate([b.ravel() for b in blocks])  # rows by (block, stage, row)
 
 
 def casadi_qp_function(w: Weights, nu: int = 8) -> ca.Function:
