@@ -24,6 +24,7 @@ from servo.config import default_servo_config
 from servo.controllers.base import ServoController, ServoInput, SolveStatus
 from servo.controllers.ibvs import AdaptiveGain, IBVSController
 from servo.controllers.mpc import MPCSettings, VisualMPC
+from servo.controllers.trend import TrendSettings
 from servo.estimator import JacobianEstimator
 from servo.features import feature_vector, goal_vector
 from servo.safety import SafetyLayer
@@ -54,6 +55,7 @@ def _mpc(scenario: Scenario, period_s: float) -> ServoController:
         frame_s=period_s,
         preview=c.preview,
         lag_time_constant_s=c.lag_time_constant_s,
+        trend=TrendSettings(c.trend_decay, c.trend_smoothing, c.trend_noise_px),
     )
     return VisualMPC(2 if scenario.features == "centre" else 8, settings, camera_box=c.camera_box)
 

@@ -58,6 +58,7 @@ def test_qp_solution_matches_an_independent_solver(params: RobotParams) -> None:
 
 
 CASES = ["as perf", "no camera box", "a wall and a path ahead", "the lag and motion pending"]
+CASES += ["the predictive error drifting"]
 
 
 @pytest.mark.parametrize("case", CASES)
@@ -80,6 +81,11 @@ def test_the_numpy_qp_is_the_casadi_one_and_its_solution_the_conic_one(params, c
     if settings is not None:  # motion the model's lag still owes
         mpc._gap = np.array([0.0, 2e-5, -1e-5, 0.0, 1e-4, 3e-5, 0.0, -2e-5])
     mpc._u_prev = np.full(8, 1e-5)  # and a previous step: the rate term's D^T u0
+    if case == "the predictive error drifting":  # e's trend (trend.py) in the cost and rows
+        mpc.trend._change = np.array([3.0, -2.0])
+        # what the step observes keeps that change: e(k) - e(k-1) = v
+        mpc.trend._previous = inp.features - mpc.model - mpc.trend._change
+        assert mpc.trend.predicted().any()
     new, ref = mpc.qp(inp), mpc.reference_qp(inp)
     for k in new:
         np.testing.assert_allclose(new[k], ref[k], rtol=1e-12, atol=1e-12 * np.abs(ref[k]).max())

@@ -11,7 +11,11 @@ plus the owed motion's (1 - a^(i+1)) B g (mpc_qp.py); a = 0 is the paper's model
 under the forceps 26.7 (33.1) -> 24.2 (27.7) px, CAIR's worst letter 2.53 -> 2.25 px; static
 0.17 (0.29) -> 0.18 (0.19) px, dynamic SD 1.48 (1.56) -> 1.46 (1.59) px. The predictive error
 e(k) = s(k) - s_L(k) shifts the reference, eq. (referenceimage): s_R = s_G - e, so a constant
-model-plant offset is rejected (the IMC property, tested).
+model-plant offset is rejected (the IMC property, tested). The paper holds e constant over the
+horizon; here, once it changes by more than the detector's noise, its damped trend is carried
+forward too, s_R(i) = s_G(k+i) - e(k+i|k) (trend.py: a drift the paper's model chases a period
+late, such as the biopsy forceps' push, is partly anticipated; ``TrendSettings(decay=0)`` is
+the paper's).
 
 Objective, eq. (objective), tracking a reference trajectory from s_L toward s_R with time
 constant ``reference_time_s`` (0 gives the paper's step reference). When the goal's path ahead
@@ -55,6 +59,7 @@ import numpy as np
 from servo.config import default_servo_config
 from servo.controllers.base import BUDGET_S, ComputeBudget, ServoInput, ServoOutput
 from servo.controllers.mpc_qp import OPEN, CondensedQP, QPArgs, Weights, casadi_qp_function
+from servo.controllers.trend import DisturbanceTrend, TrendSettings
 
 MM_PER_M = 1e3  # QP inputs in millimetres
 DAQP_OPTIMAL = 1  # DAQP's exit flag for a solved QP
@@ -78,6 +83,9 @@ class MPCSettings:
     # the actuators' position loops' time constant the internal model assumes (0: the paper's
     # model, a setpoint step arrives within the period it is sent)
     lag_time_constant_s: float = 0.0
+    # how the predictive error e is predicted to move over the horizon (trend.py); decay 0:
+    # held constant, the paper's
+    trend: TrendSettings = field(default_factory=TrendSettings)
 
 
 class VisualMPC:
@@ -122,6 +130,7 @@ class VisualMPC:
             lag=self._lag(),
         )
         self.condensed = CondensedQP(self.weights, nu)
+        self.trend = DisturbanceTrend(self.s.trend, n, n_features)
         self._reference: ca.Function | None = None  # built when first asked for
         self.reset(np.zeros(n_features))
 
@@ -136,6 +145,7 @@ class VisualMPC:
         # made the letters' RMSE 2.1 -> 8.0 px and the biopsy lose its marker; bench --seeds 5)
         self._gap = np.zeros(self.nu)
         self._at_step = (self.model, self._gap)  # the model before the last step
+        self.trend.reset()
 
     def _lag(self) -> float:
         """exp(-T / tau): the share of a setpoint step still to arrive one period later."""
@@ -162,7 +172,9 @@ class VisualMPC:
             return np.ones(self.s.horizon)
         return 1.0 - np.exp(-i * self.s.frame_s / self.s.reference_time_s)
 
-    def _qp_args(self, inp: ServoInput) -> QPArgs:
+    def _qp_args(self, inp: ServoInput, drift: np.ndarray | None = None) -> QPArgs:
+        """The step's numbers; ``drift``: the predictive error's trend (the current one's when
+        None, without observing this step's)."""
         nf = self.nf
         big = np.full(3, OPEN)
         wall_n, wall_lo = self._wall_args(inp)
@@ -186,6 +198,7 @@ class VisualMPC:
             wall_n=wall_n,
             wall_lo=wall_lo,
             pending=self._gap * MM_PER_M,
+            drift=(self.trend.predicted() if drift is None else drift).ravel(),
         )
 
     def _goals_ahead(self, inp: ServoInput) -> np.ndarray:
@@ -222,7 +235,8 @@ class VisualMPC:
     def step(self, inp: ServoInput) -> ServoOutput:
         t0 = time.perf_counter()
         self._at_step = (self.model, self._gap)  # ``applied`` advances from here
-        args = self._qp_args(inp)
+        drift = self.trend.observe(np.asarray(inp.features, float) - self.model)  # e(k)
+        args = self._qp_args(inp, drift)
         qp = self.condensed.build(args)
         # Rows the bounds on U already imply (no U in lbx..ubx can violate them: far from a
         # limit, an actuator cannot reach it within the horizon) are left out: the feasible

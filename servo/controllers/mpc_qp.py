@@ -7,8 +7,8 @@ period: of a setpoint step taken at stage j, 1 - a^(i-j+1) has arrived by the en
 and of the motion still pending now (g0: the internal model's setpoints less its actuators,
 not the encoders', mpc.py) 1 - a^(i+1). So with L the (Np, Np) lower-triangular response
 (L_ij = 1 - a^(i-j+1); a = 0, no lag: the cumulative sum T of the paper's model), the
-predicted features are y = x0 + f + Gamma U with Gamma = L (x) B and f(i) = (1 - a^(i+1)) B g0,
-and
+predicted features are y = x0 + f + Gamma U with Gamma = L (x) B and f(i) = (1 - a^(i+1)) B g0
++ d(i), d the predictive error's trend (trend.py; zero in the paper's model), and
 
     H = 2 [ (L^T L) (x) (B^T Q B) + I (x) R + S D^T D ]          (D: u(i) - u(i-1))
     g = 2 vec(B^T Q V L) - 2 S D^T u0                               (V: deviations, (nf, Np))
@@ -56,6 +56,7 @@ class QPArgs:
     wall_n: np.ndarray  # (3,) the wall's normal, out of the tissue
     wall_lo: float  # keep - clearance [m]: n^T J_p sum u >= wall_lo
     pending: np.ndarray  # (nu,) the motion the lag still owes, the internal model's [mm]
+    drift: np.ndarray  # (Np nf,) the predictive error's change ahead, stacked [px] (trend.py)
 
     def as_list(self) -> list:
         return [getattr(self, k) for k in self.__dataclass_fields__]
@@ -138,7 +139,7 @@ class CondensedQP:
         # x0 - y_ref(i) = s - s_G(k+i) + (1 - a^i)(s_G - s): eq. (referenceimage) shifted
         # ... plus the pending motion's part, f(i) = (1 - a^(i+1)) B g0
         pend = self.pend_resp[:, None] * x.pending[None, :]  # (n, nu) still to arrive [mm]
-        free_y = pend @ x.b.T  # (n, nf)
+        free_y = pend @ x.b.T + x.drift.reshape(n, self.nf)  # (n, nf), and e's trend
         dev = x.feat - x.goals.reshape(n, self.nf) + w.decay[:, None] * (x.goal - x.feat)
         dev += free_y
         g = 2 * (bq @ dev.T @ self.resp).T.ravel() - self.rate_u0 @ x.u_prev
@@ -169,6 +170,7 @@ def casadi_qp_function(w: Weights, nu: int = 8) -> ca.Function:
     sym = ca.MX.sym
     names = list(QPArgs.__dataclass_fields__)
     shapes = {"b": (nf, nu), "jp": (3, nu), "goals": (nf * n, 1), "wall_lo": (1, 1)}
+    shapes["drift"] = (nf * n, 1)
     sizes = {"model": nf, "feat": nf, "goal": nf, "y_lo": nf, "y_hi": nf, "p": 3, "p_lo": 3}
     sizes |= {"p_hi": 3, "wall_n": 3}
     ins = {k: sym(k, *shapes.get(k, (sizes.get(k, nu), 1))) for k in names}
@@ -182,7 +184,8 @@ def casadi_qp_function(w: Weights, nu: int = 8) -> ca.Function:
         + ca.diag(np.tile(w.r_weight, n))
         + w.rate_weight * ca.DM(d.T @ d)
     )
-    free_y = ca.kron(pend_r, x["b"] @ x["pending"])  # the pending motion's part, stacked
+    # the pending motion's part and the predictive error's trend, stacked
+    free_y = ca.kron(pend_r, x["b"] @ x["pending"]) + x["drift"]
     free_p = ca.kron(pend_r, x["jp"] @ x["pending"])
     dev = ca.kron(ones, x["feat"]) - x["goals"] + ca.kron(ca.DM(w.decay), x["goal"] - x["feat"])
     dev = dev + free_y

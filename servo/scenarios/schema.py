@@ -168,6 +168,12 @@ class Controller(_S):
     # MPC: the actuators' position-loop time constant its internal model assumes [s] (0: the
     # paper's model, no lag); the device's identified value, not the simulated plant's truth
     lag_time_constant_s: NonNeg = 0.03
+    # MPC: the predictive error's trend over the horizon (servo/controllers/trend.py): its
+    # decay per period (0: held constant, the paper's), the smoothing of its change per period,
+    # and the change below which it is the detector's noise [px per period]
+    trend_decay: Annotated[float, Field(ge=0, lt=1, allow_inf_nan=False)] = 0.3
+    trend_smoothing: Annotated[float, Field(ge=0, lt=1, allow_inf_nan=False)] = 0.5
+    trend_noise_px: NonNeg = 0.5
     gain_per_s: Positive = 2.0  # IBVS constant gain, or lambda(inf) when adaptive
     adaptive_gain: bool = True  # IBVS: ViSP's vpAdaptiveGain
     gain_at_zero_per_s: Positive = 4.0
