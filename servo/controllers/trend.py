@@ -31,7 +31,7 @@ import numpy as np
 class TrendSettings:
     decay: float = 0.3  # rho: the predicted change's decay per period (0: the paper's model)
     smoothing: float = 0.5  # beta: the previous estimate's weight in the change per period
-    noise_px: float = 0.5  # delta: changes per period below this are the detector's noise
+    noise_px: float = 1.0  # delta: changes per period below this are the detector's noise
 
 
 class DisturbanceTrend:

@@ -173,7 +173,7 @@ class Controller(_S):
     # and the change below which it is the detector's noise [px per period]
     trend_decay: Annotated[float, Field(ge=0, lt=1, allow_inf_nan=False)] = 0.3
     trend_smoothing: Annotated[float, Field(ge=0, lt=1, allow_inf_nan=False)] = 0.5
-    trend_noise_px: NonNeg = 0.5
+    trend_noise_px: NonNeg = 1.0
     gain_per_s: Positive = 2.0  # IBVS constant gain, or lambda(inf) when adaptive
     adaptive_gain: bool = True  # IBVS: ViSP's vpAdaptiveGain
     gain_at_zero_per_s: Positive = 4.0
