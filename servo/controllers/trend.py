@@ -11,13 +11,15 @@ forward with a damped trend:
     v(k)      <- v(k) max(0, 1 - delta / |v(k)|)                   below delta: detection noise
     e(k+i | k) = e(k) + v(k) (rho + rho^2 + ... + rho^i)          at most rho / (1 - rho) periods
 
-rho = 0 is the paper's constant error. Measured (bench --seeds 5, MPC, worst seed; rho 0 ->
-0.3, beta 0.5, delta 0.5 px): the biopsy's peak under the forceps 29.5 -> 28.4 px, with -10 %
-curvature 41.4 -> 32.8 px, with 20 N/mm cables 5 -> 2 steps over the MPE (peak 39.2 -> 39.1
-px); static, dynamic and CAIR within 0.1 px of before. Stronger trends lost the marker (rho
-0.8 with beta 0: every biopsy seed; rho 0.8, beta 0.5: two of five at -10 % curvature), and
-without the noise threshold a static seed's terminal error doubled; rho 0.2-0.4 gave within
-2 px of each other on the biopsy (docs/servoing.md).
+rho = 0 is the paper's constant error. Measured (bench, MPC, 5 seeds, worst seed; rho 0 ->
+0.3, beta 0.5, delta 1 px): the biopsy's peak under the forceps 29.5 -> 27.2 px, with -10 %
+curvature 41.4 -> 32.6 px, with 20 N/mm cables 5 -> 1 steps over the MPE but a peak of 39.2 ->
+42.1 px; the static terminal error 0.11 -> 0.11 px (docs/servoing.md has the rest). Stronger
+trends lost the marker (rho 0.8 with beta 0: every biopsy seed; rho 0.8, beta 0.5: two of five
+at -10 % curvature). A lower noise threshold read the patch tracker's re-key steps as a trend
+(delta 0.5 px: a markerless seed's point back over 10 px at 5.3 s); with none, a static seed's
+terminal error rose 0.10 -> 0.16 px. rho 0.2-0.4 (no threshold) gave biopsy peaks within 2 px
+of each other: the value is not a knife edge.
 """
 
 from __future__ import annotations
