@@ -264,7 +264,7 @@ class VisualMPC:
         cum = np.cumsum(steps, axis=0)  # [mm]
         arrived = self.condensed.resp @ steps  # [mm], the pending motion's part apart
         arrived += self.condensed.pend_resp[:, None] * args.pending[None, :]
-        predicted = inp.features + arrived @ args.b.T  # s_L + model motion + e
+        predicted = inp.features + arrived @ args.b.T + drift  # s_L + motion + e(k+i|k)
         act = qp.a @ u
         tol = 1e-6
         at_bound = (act <= qp.lba + tol) | (act >= qp.uba - tol)
