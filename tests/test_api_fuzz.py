@@ -83,7 +83,11 @@ def test_twenty_thousand_random_messages_with_the_loop_at_rate() -> None:
         ws_url = base.replace("http://", "ws://") + "ws?" + query
         health0 = _json(api_url(url, "health"))
         replies = 0
-        with connect(ws_url, origin=base.rstrip("/"), max_size=2**22) as ws:
+        # max_queue=None: the client's reader keeps reading (and answering the server's
+        # keepalive pings) while this thread sends, as a page does; with its default 16-frame
+        # queue it stopped reading once the replies filled it, and an idle run was closed
+        # with 1011 "keepalive ping timeout" before the replies were read
+        with connect(ws_url, origin=base.rstrip("/"), max_size=2**22, max_queue=None) as ws:
             t0 = time.monotonic()
             for k in range(MESSAGES):
                 ws.send(_random_message(rng))
