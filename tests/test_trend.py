@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_servo import _offset_loop
 
 from app.perf.servo_sections import _example_input
 from robot.params import RobotParams
@@ -76,15 +77,7 @@ def test_the_trend_holds_a_drifting_target_closer_than_a_constant_error(params) 
 
 @pytest.mark.parametrize("decay", [0.0, 0.3])
 def test_a_constant_offset_is_still_rejected_with_the_trend(params, decay) -> None:
-    """Offset-free, the IMC property, with the trend on: a constant error has no change."""
-    inp0 = _example_input(params)
+    """Offset-free, the IMC property, with the trend on: a constant error has no change
+    (test_servo's linear plant, 30 % weaker than the model, with a constant offset)."""
     mpc = VisualMPC(2, MPCSettings(trend=TrendSettings(decay=decay)), camera_box=False)
-    mpc.reset(inp0.features)
-    mpc.budget = mpc.budget.simulated()
-    q, plant, offset = inp0.q.copy(), inp0.features.copy(), np.array([12.0, -9.0])
-    for _ in range(150):
-        free = {"q": q, "features": plant + offset, "camera_position": None}
-        free |= {"camera_jacobian": None, "q_lo": params.q_min, "q_hi": params.q_max}
-        out = mpc.step(type(inp0)(**{**inp0.__dict__, **free}))
-        q, plant = q + out.dq, plant + 0.7 * inp0.jacobian @ out.dq  # a 30 % weaker plant
-    assert np.linalg.norm(plant + offset - inp0.goal) < 0.5
+    assert _offset_loop(mpc, params) < 0.5

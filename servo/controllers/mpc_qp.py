@@ -146,8 +146,8 @@ class CondensedQP:
         out_y, *rest = self._blocks
         np.multiply(self._resp4, x.b[None, :, None, :], out=out_y)
         lo, hi = self._lo, self._hi
-        np.subtract(x.q_lo, x.q, out=lo[0][:])
-        np.subtract(x.q_hi, x.q, out=hi[0][:])
+        np.subtract(x.q_lo, x.q, out=lo[0])
+        np.subtract(x.q_hi, x.q, out=hi[0])
         np.subtract(np.fmin(x.y_lo, x.feat) - x.feat, free_y, out=lo[1])
         np.subtract(np.fmax(x.y_hi, x.feat) - x.feat, free_y, out=hi[1])
         free_p = pend @ x.jp.T  # (n, 3)
