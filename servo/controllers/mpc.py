@@ -58,7 +58,14 @@ import numpy as np
 
 from servo.config import default_servo_config
 from servo.controllers.base import BUDGET_S, ComputeBudget, ServoInput, ServoOutput
-from servo.controllers.mpc_qp import OPEN, CondensedQP, QPArgs, Weights, casadi_qp_function
+from servo.controllers.mpc_qp import (
+    OPEN,
+    QP,
+    CondensedQP,
+    QPArgs,
+    Weights,
+    casadi_qp_function,
+)
 from servo.controllers.trend import DisturbanceTrend, TrendSettings
 
 MM_PER_M = 1e3  # QP inputs in millimetres
@@ -86,6 +93,12 @@ class MPCSettings:
     # how the predictive error e is predicted to move over the horizon (trend.py); decay 0:
     # held constant, the paper's
     trend: TrendSettings = field(default_factory=TrendSettings)
+
+
+def _per_feature(bound: np.ndarray, nf: int) -> np.ndarray:
+    """A bound given once for all features, or per feature, as one per feature."""
+    bound = np.asarray(bound, float)
+    return bound if bound.shape == (nf,) else np.resize(bound, nf)
 
 
 class VisualMPC:
@@ -132,6 +145,12 @@ class VisualMPC:
         self.condensed = CondensedQP(self.weights, nu)
         self.trend = DisturbanceTrend(self.s.trend, n, n_features)
         self._reference: ca.Function | None = None  # built when first asked for
+        # the bounds that cannot bind, where a step's input has none (read only)
+        self._open3, self._open_y = np.full(3, OPEN), np.full(n_features, OPEN)
+        self._no_jp = np.zeros((3, nu))
+        self._group_rows = np.zeros((len(self._groups), self.na), bool)  # membership
+        for i, (_, rows) in enumerate(self._groups):
+            self._group_rows[i, rows] = True
         self.reset(np.zeros(n_features))
 
     def reset(self, features: np.ndarray) -> None:
@@ -175,8 +194,7 @@ class VisualMPC:
     def _qp_args(self, inp: ServoInput, drift: np.ndarray | None = None) -> QPArgs:
         """The step's numbers; ``drift``: the predictive error's trend (the current one's when
         None, without observing this step's)."""
-        nf = self.nf
-        big = np.full(3, OPEN)
+        nf, big = self.nf, self._open3
         wall_n, wall_lo = self._wall_args(inp)
         return QPArgs(
             b=np.asarray(inp.jacobian, float) / MM_PER_M,
@@ -188,11 +206,11 @@ class VisualMPC:
             q_lo=inp.q_lo * MM_PER_M,
             q_hi=inp.q_hi * MM_PER_M,
             rate=inp.qdot_max * inp.dt * MM_PER_M,
-            y_lo=np.full(nf, -OPEN) if inp.image_lo is None else np.resize(inp.image_lo, nf),
-            y_hi=np.full(nf, OPEN) if inp.image_hi is None else np.resize(inp.image_hi, nf),
+            y_lo=-self._open_y if inp.image_lo is None else _per_feature(inp.image_lo, nf),
+            y_hi=self._open_y if inp.image_hi is None else _per_feature(inp.image_hi, nf),
             u_prev=self._u_prev * MM_PER_M,
-            p=np.zeros(3) if inp.camera_position is None else inp.camera_position,
-            jp=np.zeros((3, 8)) if inp.camera_jacobian is None else inp.camera_jacobian / MM_PER_M,
+            p=big * 0.0 if inp.camera_position is None else inp.camera_position,
+            jp=self._no_jp if inp.camera_jacobian is None else inp.camera_jacobian / MM_PER_M,
             p_lo=-big if inp.camera_lo is None else inp.camera_lo,
             p_hi=big if inp.camera_hi is None else inp.camera_hi,
             wall_n=wall_n,
@@ -204,7 +222,9 @@ class VisualMPC:
     def _goals_ahead(self, inp: ServoInput) -> np.ndarray:
         """s_G(k+1..k+Np) stacked: the path ahead when known and used, else the goal held."""
         if inp.goal_ahead is None or not self.s.preview:
-            return np.tile(np.asarray(inp.goal, float), self.s.horizon)
+            held = np.empty((self.s.horizon, self.nf))
+            held[:] = inp.goal
+            return held.ravel()
         ahead = np.asarray(inp.goal_ahead, float)
         if ahead.shape != (self.s.horizon, self.nf):
             raise ValueError(f"goal_ahead {ahead.shape}: expected ({self.s.horizon}, {self.nf})")
@@ -238,22 +258,9 @@ class VisualMPC:
         drift = self.trend.observe(np.asarray(inp.features, float) - self.model)  # e(k)
         args = self._qp_args(inp, drift)
         qp = self.condensed.build(args)
-        # Rows the bounds on U already imply (no U in lbx..ubx can violate them: far from a
-        # limit, an actuator cannot reach it within the horizon) are left out: the feasible
-        # set, hence the solution, is the same, and DAQP's setup (~2 us a row) is shorter.
-        # Simple bounds first: DAQP takes the leading entries of the bounds as bounds on U.
-        reach = np.abs(qp.a) @ qp.ubx  # the largest |a U| in the box (lbx = -ubx)
-        keep = (qp.lba > -reach) | (qp.uba < reach)
-        u, _, exitflag, _ = daqp.solve(
-            qp.h,
-            qp.g,
-            qp.a[keep],
-            np.concatenate([qp.ubx, qp.uba[keep]]),
-            np.concatenate([qp.lbx, qp.lba[keep]]),
-        )
-        ok = exitflag == DAQP_OPTIMAL
+        u, ok = self._solve(qp)
         elapsed = time.perf_counter() - t0
-        if not ok or not np.all(np.isfinite(u)):
+        if not ok or not np.isfinite(u).all():
             return ServoOutput(np.zeros(8), "failed", elapsed)
         if self.budget.late(elapsed):
             return ServoOutput(np.zeros(8), "late", elapsed)
@@ -261,20 +268,52 @@ class VisualMPC:
         # predictions and active constraints: the rows' values are a U (the setpoints'
         # cumulative sum, and the actuators' own motion through the lag's response L)
         steps = u.reshape(self.s.horizon, self.nu)
-        cum = np.cumsum(steps, axis=0)  # [mm]
+        cum = self.condensed.tril @ steps  # [mm]
         arrived = self.condensed.resp @ steps  # [mm], the pending motion's part apart
         arrived += self.condensed.pend_resp[:, None] * args.pending[None, :]
         predicted = inp.features + arrived @ args.b.T + drift  # s_L + motion + e(k+i|k)
         act = qp.a @ u
         tol = 1e-6
         at_bound = (act <= qp.lba + tol) | (act >= qp.uba - tol)
-        active = [name for name, rows in self._groups if at_bound[rows].any()]
-        if np.any(np.abs(u) >= qp.ubx - tol):
+        hit = self._group_rows @ at_bound  # does any of a group's rows hold at a bound
+        active = [name for (name, _), h in zip(self._groups, hit, strict=True) if h]
+        if (np.abs(u) >= qp.ubx - tol).any():
             active.append("rate")
         self._advance(dq, inp.jacobian)
         return ServoOutput(
             dq, "ok", elapsed, predicted, predicted_dq=cum / MM_PER_M, active=tuple(active)
         )
+
+    def _solve(self, qp: QP) -> tuple[np.ndarray, bool]:
+        """U for the QP, by DAQP, and whether it solved; two reductions first, neither of
+        which changes the QP's solution:
+        - an actuator whose cumulative box is [0, 0] for the whole horizon (pinned: the
+          endoscope's cables while it is retracted, whose bend the exposed length limits to
+          zero; or a zero rate) takes no step at any stage, so its Np columns are left out and
+          its steps are 0. With the endoscope retracted this makes 80 variables 50, and
+          DAQP's setup (a Cholesky factor and its inverse, then A R^-1 row by row) shrinks
+          with the square to the cube of that;
+        - rows the bounds on U already imply (no U in lbx..ubx can violate them: far from a
+          limit, an actuator cannot reach it within the horizon) are left out, so the
+          feasible set is the same and DAQP's setup (~2 us a row) is shorter."""
+        h, g, a, lbx, ubx = qp.h, qp.g, qp.a, qp.lbx, qp.ubx
+        pinned = (qp.lba[: self.nu] >= 0.0) & (qp.uba[: self.nu] <= 0.0) | (ubx[: self.nu] <= 0)
+        free = None
+        if pinned.any():
+            free = np.tile(~pinned, self.s.horizon)
+            h, g, a = h[np.ix_(free, free)], g[free], a[:, free]
+            lbx, ubx = lbx[free], ubx[free]
+        reach = np.abs(a) @ ubx  # the largest |a U| in the box (lbx = -ubx)
+        keep = (qp.lba > -reach) | (qp.uba < reach)
+        # simple bounds first: DAQP takes the leading entries of the bounds as bounds on U
+        x, _, exitflag, _ = daqp.solve(
+            h, g, a[keep], np.concatenate([ubx, qp.uba[keep]]), np.concatenate([lbx, qp.lba[keep]])
+        )
+        if free is None:
+            return x, exitflag == DAQP_OPTIMAL
+        u = np.zeros(self.nv)
+        u[free] = x
+        return u, exitflag == DAQP_OPTIMAL
 
     def applied(self, dq: np.ndarray, jacobian: np.ndarray) -> None:
         """Tell the internal model what was actually applied when the safety layer changed
