@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_servo import _offset_loop
+from test_servo import _free_input, _offset_loop
 
 from app.perf.servo_sections import _example_input
 from robot.params import RobotParams
@@ -52,13 +52,7 @@ def _drift_loop(settings: MPCSettings, params: RobotParams, steps: int = 150) ->
     drift = np.array([90.0, -45.0]) * inp0.dt  # px per period
     for k in range(steps):
         seen = plant + k * drift
-        out = mpc.step(
-            type(inp0)(
-                **{**inp0.__dict__, "q": q, "features": seen, "q_lo": params.q_min}
-                | {"q_hi": params.q_max, "image_lo": None, "image_hi": None}
-                | {"camera_position": None, "camera_jacobian": None}
-            )
-        )
+        out = mpc.step(_free_input(params, inp0, q, seen, inp0.goal, b))
         assert out.status == "ok"
         q, plant = q + out.dq, plant + b @ out.dq
         if k >= steps - 60:
