@@ -42,7 +42,9 @@ The QP is condensed (U = u(0..Np-1) with Nc = Np), built in numpy by its structu
 80 x 80 matrices) and solved by DAQP, a dual active-set solver made for MPC, called directly
 from numpy. Before, CasADi built it and DAQP solved it through ``casadi.conic``: the same QP
 (``mpc_qp.casadi_qp_function``, kept as the reference; the two agree to 1e-12 and their
-solutions to 1e-9, tested) in about twice the time (``microneuro perf``: 0.4-0.9 ms now). Inputs
+solutions to 1e-9, tested) in about twice the time; actuators pinned for the whole horizon
+(the retracted endoscope's cables) are left out of the QP before DAQP sees it (``_solve``:
+2.9x the solve before, ``microneuro perf``). Inputs
 are scaled to millimetres inside the QP for conditioning. A failed, infeasible or late solve
 returns no motion and says so.
 """
