@@ -150,6 +150,7 @@ class VisualMPC:
         # the bounds that cannot bind, where a step's input has none (read only)
         self._open3, self._open_y = np.full(3, OPEN), np.full(n_features, OPEN)
         self._no_jp = np.zeros((3, nu))
+        self._free: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}  # by pinned pattern
         self._group_rows = np.zeros((len(self._groups), self.na), bool)  # membership
         for i, (_, rows) in enumerate(self._groups):
             self._group_rows[i, rows] = True
@@ -299,12 +300,14 @@ class VisualMPC:
           limit, an actuator cannot reach it within the horizon) are left out, so the
           feasible set is the same and DAQP's setup (~2 us a row) is shorter."""
         h, g, a, lbx, ubx = qp.h, qp.g, qp.a, qp.lbx, qp.ubx
-        pinned = (qp.lba[: self.nu] >= 0.0) & (qp.uba[: self.nu] <= 0.0) | (ubx[: self.nu] <= 0)
+        nu = self.nu
+        # the cumulative box is lba <= 0 <= uba (u = 0 is feasible): [0, 0] where they meet
+        pinned = np.minimum(qp.uba[:nu] - qp.lba[:nu], ubx[:nu]) <= 0.0
         free = None
         if pinned.any():
-            free = np.tile(~pinned, self.s.horizon)
-            h, g, a = h[np.ix_(free, free)], g[free], a[:, free]
-            lbx, ubx = lbx[free], ubx[free]
+            free, idx = self._free_columns(pinned)
+            h, g, a = h.take(idx, 0).take(idx, 1), g[idx], a[:, free]
+            lbx, ubx = lbx[idx], ubx[idx]
         reach = np.abs(a) @ ubx  # the largest |a U| in the box (lbx = -ubx)
         keep = (qp.lba > -reach) | (qp.uba < reach)
         # simple bounds first: DAQP takes the leading entries of the bounds as bounds on U
@@ -316,6 +319,15 @@ class VisualMPC:
         u = np.zeros(self.nv)
         u[free] = x
         return u, exitflag == DAQP_OPTIMAL
+
+    def _free_columns(self, pinned: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """U's columns of the actuators not ``pinned`` (nu,), as a mask and as indices (a
+        few patterns recur: retracted or not, so each is built once)."""
+        key = pinned.tobytes()
+        if key not in self._free:
+            free = np.tile(~pinned, self.s.horizon)
+            self._free[key] = (free, np.flatnonzero(free))
+        return self._free[key]
 
     def applied(self, dq: np.ndarray, jacobian: np.ndarray) -> None:
         """Tell the internal model what was actually applied when the safety layer changed
