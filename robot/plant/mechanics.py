@@ -23,10 +23,12 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
 _SUBSETS = np.array(list(itertools.product([False, True], repeat=3)))  # (8, 3) taut masks
+_EYE3 = np.eye(3)  # read only
 
 
 @dataclass(frozen=True)
@@ -39,7 +41,7 @@ class SegmentModel:
     bending_stiffness: float  # EI [N m^2]
     max_curvature: float  # notch closure [rad/m]; inf disables the hard stop
 
-    @property
+    @cached_property
     def directions(self) -> np.ndarray:
         """(3, 2) unit vectors e_m."""
         return np.stack([np.cos(self.bearing), np.sin(self.bearing)], -1)
@@ -61,11 +63,9 @@ class SegmentSolution:
 
 def _solve_lcp(m: np.ndarray, q: np.ndarray) -> np.ndarray:
     """w = M T + q, T >= 0, w >= 0, T.w = 0 for a 3x3 P-matrix, by active-set enumeration."""
-    a = np.broadcast_to(np.eye(3), (8, 3, 3)).copy()
-    rhs = np.zeros((8, 3))
-    taut = _SUBSETS
-    a[taut] = np.broadcast_to(m, (8, 3, 3))[taut]
-    rhs[taut] = np.broadcast_to(-q, (8, 3))[taut]
+    # per active set: a taut cable's row is its equation, a slack one's T_m = 0
+    a = np.where(_SUBSETS[:, :, None], m[None], _EYE3[None])
+    rhs = np.where(_SUBSETS, -q[None], 0.0)
     t = np.linalg.solve(a, rhs[..., None])[..., 0]
     w = t @ m.T + q
     # exactly one active set is feasible for a P-matrix; argmin also survives round-off
@@ -157,7 +157,7 @@ def solve_segment(
     unit_gain = cj[:, None, None] * (f.T * seg.rho[None, :])[:, :, None] * e[None, :, :]
     total_gain = unit_gain.sum(axis=0)  # (3 cables n, 2)
     m = (seg.rho[:, None] * e) @ total_gain.T  # M_mn = rho_m e_m . sum_j gain_jn
-    m = m + axial_compliance * fbar[None, :] + cable_compliance * np.eye(3)
+    m = m + axial_compliance * fbar[None, :] + cable_compliance * _EYE3
     ext_total = external_bends.sum(axis=0)
     q = seg.rho * (e @ ext_total) - pull
     t = _solve_lcp(m, q)

@@ -45,6 +45,16 @@ def _rz(angle: float) -> np.ndarray:
     return t
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b for rows a (K, 3) and one vector b (3,): np.cross's numbers without its axis
+    handling, which cost more than the products here."""
+    out = np.empty_like(a)
+    out[:, 0] = a[:, 1] * b[2] - a[:, 2] * b[1]
+    out[:, 1] = a[:, 2] * b[0] - a[:, 0] * b[2]
+    out[:, 2] = a[:, 0] * b[1] - a[:, 1] * b[0]
+    return out
+
+
 def _chain(start: np.ndarray, arcs: np.ndarray) -> np.ndarray:
     """Frames (K+1, 4, 4): start, then start @ arcs[0] @ ... (K is 10-20 units)."""
     out = np.empty((arcs.shape[0] + 1, 4, 4))
@@ -341,8 +351,8 @@ class Plant:
         # sum over distal units i >= j of m_i (c_i - o_j) x g, by reverse cumulative sums
         m_rev = np.cumsum(mass[::-1])[::-1]
         mc_rev = np.cumsum((mass[:, None] * centres)[::-1], axis=0)[::-1]
-        moment = np.cross(mc_rev - m_rev[:, None] * origins, g)
-        moment += np.cross(inner[-1, :3, 3][None, :] - origins, force)
+        moment = _cross(mc_rev - m_rev[:, None] * origins, g)
+        moment += _cross(inner[-1, :3, 3][None, :] - origins, force)
         local = np.einsum("kji,kj->ki", frames[:, :3, :3], moment)  # R^T M
         ns = len(sheath) - 1
         for seg, sl, out in (
