@@ -59,6 +59,7 @@ def test_qp_solution_matches_an_independent_solver(params: RobotParams) -> None:
 
 CASES = ["as perf", "no camera box", "a wall and a path ahead", "the lag and motion pending"]
 CASES += ["the predictive error drifting", "the endoscope out, no actuator pinned"]
+CASES += ["the endoscope out, a sheath cable with no speed (pinned by its rate)"]
 
 
 @pytest.mark.parametrize("case", CASES)
@@ -70,11 +71,12 @@ def test_the_numpy_qp_is_the_casadi_one_and_its_solution_the_conic_one(params, c
     inp = _example_input(params)
     # the example's endoscope is retracted: its cables' box is [0, 0] (pinned, left out of
     # the QP the MPC solves); 10 mm out, they may bend
-    if case == "the endoscope out, no actuator pinned":
+    if case.startswith("the endoscope out"):
         q = inp.q + np.eye(8)[4] * 0.01
         lo, hi = SafetyLayer(params).limits_at(q)
         assert np.all(hi[5:] - q[5:] > 0) and np.all(lo[5:] - q[5:] < 0)
-        inp = ServoInput(**{**inp.__dict__, "q": q, "q_lo": lo, "q_hi": hi})
+        rate = inp.qdot_max * (np.arange(8) != 2) if "no speed" in case else inp.qdot_max
+        inp = ServoInput(**{**inp.__dict__, "q": q, "q_lo": lo, "q_hi": hi, "qdot_max": rate})
         ahead = inp.goal + np.outer(np.arange(1, 11), [3.0, -2.0])
         wall = {"wall_normal": np.array([0.0, 0.6, 0.8]), "wall_clearance_m": 0.8e-3}
         inp = ServoInput(**{**inp.__dict__, **wall, "wall_keep_m": 0.5e-3, "goal_ahead": ahead})
@@ -100,7 +102,7 @@ def test_the_numpy_qp_is_the_casadi_one_and_its_solution_the_conic_one(params, c
     assert out.status == "ok"
     planned = np.diff(out.predicted_dq * 1e3, axis=0, prepend=0.0)
     np.testing.assert_allclose(planned, before, atol=1e-9 * max(1.0, np.abs(before).max()))
-    pinned = (inp.q_lo >= inp.q) & (inp.q_hi <= inp.q)
+    pinned = (inp.q_lo >= inp.q) & (inp.q_hi <= inp.q) | (inp.qdot_max <= 0)
     assert pinned.any() == (case != "the endoscope out, no actuator pinned")
     assert np.all(planned[:, pinned] == 0.0)
 
