@@ -97,6 +97,30 @@ def test_page_loads_and_the_image_changes(console_url, page) -> None:
     assert page.inner_text("#mode") == "HOLD"
 
 
+def _click_until_servoed(loop, page, x: float, y: float, clicks: int = 5) -> None:
+    """Click (x, y) until the servo holds the tag within 30 px. A late camera frame pauses
+    SERVO (servo.toml ``camera_max_age_periods``: the camera watchdog), and on a starved
+    machine the simulated camera's renderer, below the loop's priority, is late now and then:
+    the surgeon clicks again, and so does this. Any other pause fails, with the events."""
+
+    def events() -> list[tuple[float, str]]:
+        return [(e["t"], e["text"]) for e in _telemetry(loop)["events"]]
+
+    def servoed() -> bool:
+        return loop.mode == "SERVO" and (_telemetry(loop).get("error_px") or 1e9) < 30.0
+
+    def late_frame_since(before: set[tuple[float, str]]) -> bool:
+        return any("camera frame" in e[1] for e in events() if e not in before)
+
+    for _ in range(clicks):
+        before = set(events())
+        page.mouse.click(x, y)
+        assert wait_for(lambda b=before: servoed() or late_frame_since(b), PAGE_WAIT_S), events()
+        if servoed():
+            return
+    raise AssertionError(f"{clicks} clicks, each paused for a late camera frame: {events()}")
+
+
 def test_click_on_a_tag_servos_it_then_estop_latches(console_url, page) -> None:
     url, loop = console_url
     page.goto(url)
@@ -105,9 +129,9 @@ def test_click_on_a_tag_servos_it_then_estop_latches(console_url, page) -> None:
     tag = _telemetry(loop)["detections"][0]
     box = page.locator("#cam-inner").bounding_box()
     scale = box["width"] / 710
-    page.mouse.click(box["x"] + tag["centre"][0] * scale, box["y"] + tag["centre"][1] * scale)
-    assert wait_for(lambda: loop.mode == "SERVO", PAGE_WAIT_S), _telemetry(loop)["events"]
-    assert wait_for(lambda: (_telemetry(loop).get("error_px") or 1e9) < 30.0, PAGE_WAIT_S)
+    _click_until_servoed(
+        loop, page, box["x"] + tag["centre"][0] * scale, box["y"] + tag["centre"][1] * scale
+    )
     page.keyboard.press(" ")  # the E-STOP key
     assert wait_for(lambda: loop.mode == "ESTOP", PAGE_WAIT_S)
     q = loop.driver.read_state().setpoint.copy()
