@@ -57,28 +57,23 @@ def shape_functions(
     """Return (f1, f2, g1, g2), or (f1, f2) without derivatives, finite and smooth everywhere."""
     t2 = np.asarray(u, float) ** 2 + np.asarray(v, float) ** 2
     small = t2 < _SERIES_BELOW**2
+    names = ("f1", "f2", "g1", "g2") if derivatives else ("f1", "f2")
     # one branch only where every entry takes it: the same numbers, half the work (a batch
     # of poses is bent or straight as a whole; a 0-d input keeps np.where's 0-d arrays)
     if t2.ndim and not small.any():
         return _closed_forms(t2, derivatives)
     if t2.ndim and small.all():
-        names = ("f1", "f2", "g1", "g2") if derivatives else ("f1", "f2")
         return tuple(_series(t2, _C[k]) for k in names)
     t2s = np.where(small, t2, 0.0)
     t2b = np.where(small, 1.0, t2)  # keeps the closed forms away from 0/0 on masked entries
-    t = np.sqrt(t2b)
-    s, c = np.sin(t), np.cos(t)
-    f1 = np.where(small, _series(t2s, _C["f1"]), s / t)
-    f2 = np.where(small, _series(t2s, _C["f2"]), (1.0 - c) / t2b)
-    if not derivatives:
-        return f1, f2
-    g1 = np.where(small, _series(t2s, _C["g1"]), (t * c - s) / (t2b * t))
-    g2 = np.where(small, _series(t2s, _C["g2"]), (t * s - 2.0 * (1.0 - c)) / (t2b * t2b))
-    return f1, f2, g1, g2
+    closed = _closed_forms(t2b, derivatives)
+    return tuple(
+        np.where(small, _series(t2s, _C[k]), c) for k, c in zip(names, closed, strict=True)
+    )
 
 
 def _closed_forms(t2: np.ndarray, derivatives: bool) -> tuple[np.ndarray, ...]:
-    """``shape_functions``' closed forms alone, for bends all above the series' range."""
+    """``shape_functions``' closed forms (f1, f2[, g1, g2]) of t^2 > 0."""
     t = np.sqrt(t2)
     s, c = np.sin(t), np.cos(t)
     f1, f2 = s / t, (1.0 - c) / t2

@@ -212,7 +212,7 @@ class VisualMPC:
             y_lo=-self._open_y if inp.image_lo is None else _per_feature(inp.image_lo, nf),
             y_hi=self._open_y if inp.image_hi is None else _per_feature(inp.image_hi, nf),
             u_prev=self._u_prev * MM_PER_M,
-            p=big * 0.0 if inp.camera_position is None else inp.camera_position,
+            p=np.zeros(3) if inp.camera_position is None else inp.camera_position,
             jp=self._no_jp if inp.camera_jacobian is None else inp.camera_jacobian / MM_PER_M,
             p_lo=-big if inp.camera_lo is None else inp.camera_lo,
             p_hi=big if inp.camera_hi is None else inp.camera_hi,
@@ -314,11 +314,12 @@ class VisualMPC:
         x, _, exitflag, _ = daqp.solve(
             h, g, a[keep], np.concatenate([ubx, qp.uba[keep]]), np.concatenate([lbx, qp.lba[keep]])
         )
+        ok = exitflag == DAQP_OPTIMAL
         if free is None:
-            return x, exitflag == DAQP_OPTIMAL
-        u = np.zeros(self.nv)
+            return x, ok
+        u = np.zeros(self.nv)  # the pinned actuators' steps are 0
         u[free] = x
-        return u, exitflag == DAQP_OPTIMAL
+        return u, ok
 
     def _free_columns(self, pinned: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """U's columns of the actuators not ``pinned`` (nu,), as a mask and as indices (a
