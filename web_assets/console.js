@@ -30,6 +30,7 @@ function connect() {
     if (m.kind === "text") onText(m.data, m.gen);
     else if (m.kind === "frame") onFrame(m.data, m.gen);
     else if (m.kind === "open") $("conn").textContent = "connected";
+    else if (m.kind === "unsent") addEvent(`not connected: ${JSON.parse(m.text).type} was not sent`, "alarm");
     else if (m.kind === "close") {  // the close code says who ended it (1006: the link dropped)
       $("conn").textContent = `disconnected (code ${m.code}${m.reason ? `: ${m.reason}` : ""}): retrying`;
       console.warn(`console WebSocket closed: code ${m.code} ${m.reason}`);
@@ -215,11 +216,13 @@ function drawPlot(errors) {
 // page's own notes are stamped with the latest telemetry's time); the newest mode changes
 // and alarms are pinned at the top, whatever came after them
 const SAFETY_KINDS = ["mode", "alarm"];
-function addEvent(text) {
+function addEvent(text, kind = "page") {
   const t = state.tel ? state.tel.t : 0;
-  (state.pageEvents = state.pageEvents || []).push({ t, kind: "page", text });
+  const events = (state.pageEvents = state.pageEvents || []);
+  if (events.length && events[events.length - 1].text === text) events.pop();  // repeated: once
+  events.push({ t, kind, text });
   state.pageEvents = state.pageEvents.slice(-12);
-  if (state.tel) renderEvents(state.tel);
+  renderEvents(state.tel || {});  // shown before any telemetry too (not yet connected)
 }
 
 function clock(seconds) {

@@ -16,6 +16,7 @@
 // Messages from the page: {kind: "start", url}, {kind: "send", text} (a command),
 // {kind: "decoded", gen} (a frame), {kind: "handled", gen} (a telemetry message).
 // To the page: {kind: "open"}, {kind: "close", code, reason}, {kind: "text", data, gen},
+// {kind: "unsent", text} (a command that found no open connection: the page says so),
 // {kind: "frame", data, gen} (data: the frame message as the server sent it, transferred;
 // gen: the connection's number, which the page's acks name).
 "use strict";
@@ -26,7 +27,9 @@ let received = 0, telemetryHandled = 0;  // flow control: what this page handled
 let generation = 0;  // the connection's: an ack for a message of an earlier one is dropped
 
 function send(text) {
-  if (ws && ws.readyState === WebSocket.OPEN) ws.send(text);
+  if (!ws || ws.readyState !== WebSocket.OPEN) return false;
+  ws.send(text);
+  return true;
 }
 
 function ack() {
@@ -58,7 +61,7 @@ onmessage = (ev) => {
     url = msg.url;
     connect();
   } else if (msg.kind === "send") {
-    send(msg.text);
+    if (!send(msg.text)) postMessage({ kind: "unsent", text: msg.text });
   } else if (msg.kind === "decoded" && msg.gen === generation) {
     received++; ack();
   } else if (msg.kind === "handled" && msg.gen === generation) {
