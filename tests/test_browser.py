@@ -68,6 +68,39 @@ def _telemetry(loop) -> dict:
     return loop.snapshot().telemetry
 
 
+class ServoWatch:
+    """What the servo did while a test waited for it (polled with the wait): the mode and
+    the error whenever either changed, so a wait that fails says whether the loop paused,
+    stopped ticking or kept servoing without converging."""
+
+    def __init__(self, loop) -> None:
+        self.loop = loop
+        self.trace: list[tuple[float, str, float | None, int]] = []
+        self.t0 = time.monotonic()
+
+    def error_px(self) -> float | None:
+        e = _telemetry(self.loop).get("error_px")
+        mode, ticks = str(self.loop.mode), self.loop.ticks
+        last = self.trace[-1] if self.trace else None
+        rounded = None if e is None else round(e, 1)
+        if last is None or (last[1], last[2]) != (mode, rounded):
+            self.trace.append((round(time.monotonic() - self.t0, 2), mode, rounded, ticks))
+        return e
+
+    def servoed(self, within_px: float) -> bool:
+        return self.loop.mode == "SERVO" and (self.error_px() or 1e9) < within_px
+
+    def __str__(self) -> str:
+        loop = self.loop
+        since = time.monotonic() - loop.tick_started_at
+        events = [(round(e["t"], 2), e["text"]) for e in _telemetry(loop)["events"]]
+        return (
+            f"mode {loop.mode}, {loop.ticks} ticks, the last begun {since:.2f} s ago, "
+            f"{loop.missed} missed; (t, mode, error, ticks) {self.trace[:12]} ... "
+            f"{self.trace[-6:]}; events {events}"
+        )
+
+
 def _has_control(page) -> None:
     """The page claimed the free lease on connect: it may command."""
     page.wait_for_function("document.getElementById('lease').textContent === 'you have control'")
@@ -106,8 +139,10 @@ def _click_until_servoed(loop, page, x: float, y: float, clicks: int = 5) -> Non
     def events() -> list[tuple[float, str]]:
         return [(e["t"], e["text"]) for e in _telemetry(loop)["events"]]
 
+    watch = ServoWatch(loop)
+
     def servoed() -> bool:
-        return loop.mode == "SERVO" and (_telemetry(loop).get("error_px") or 1e9) < 30.0
+        return watch.servoed(30.0)
 
     def late_frame_since(before: set[tuple[float, str]]) -> bool:
         return any("camera frame" in e[1] for e in events() if e not in before)
@@ -115,10 +150,10 @@ def _click_until_servoed(loop, page, x: float, y: float, clicks: int = 5) -> Non
     for _ in range(clicks):
         before = set(events())
         page.mouse.click(x, y)
-        assert wait_for(lambda b=before: servoed() or late_frame_since(b), PAGE_WAIT_S), events()
+        assert wait_for(lambda b=before: servoed() or late_frame_since(b), PAGE_WAIT_S), watch
         if servoed():
             return
-    raise AssertionError(f"{clicks} clicks, each paused for a late camera frame: {events()}")
+    raise AssertionError(f"{clicks} clicks, each paused for a late camera frame: {watch}")
 
 
 def test_click_on_a_tag_servos_it_then_estop_latches(console_url, page) -> None:
@@ -221,13 +256,16 @@ def test_replay_seek_changes_the_image_and_the_3d_pose(page, tmp_path) -> None:
             )
             # the robot servos until the tag is centred: the image and the pose change (a
             # wait for that, not a sleep: a first solve in a fresh process takes seconds)
+            watch = ServoWatch(loop)
             capture_px = loop.servo.scenario.capture_px
-            err = lambda: _telemetry(loop).get("error_px")  # noqa: E731
-            assert wait_for(lambda: (e := err()) is not None and e < capture_px, PAGE_WAIT_S)
+            assert wait_for(lambda: watch.servoed(capture_px), PAGE_WAIT_S), watch
             recording.stop()
             loop.submit(parse_command({"type": "hold"}))
             assert wait_for(lambda: loop.mode == "HOLD", PAGE_WAIT_S)
             page.goto(url)
+            # a command sent before the page's WebSocket is open is not sent (the page says
+            # so): a busy machine may take seconds to connect
+            page.wait_for_function("document.getElementById('conn').textContent === 'connected'")
             page.click("#sessions-panel summary")  # a folded panel
             page.click("#sessions-refresh")
             page.locator("[data-open]").first.click()
@@ -405,3 +443,21 @@ def test_insertion_into_the_wall_is_stopped_and_the_page_says_so(page) -> None:
         anatomy = console.loop.config.servo.anatomy
         setpoint = console.loop.driver.read_state().setpoint
         assert console.loop.clearance.at(setpoint).tip_m * 1e3 >= anatomy.wall_margin_mm
+
+
+def test_a_command_with_no_connection_is_not_sent_and_the_page_says_so(page) -> None:
+    """The console goes away under a connected page: the page says it is retrying, and an
+    E-STOP pressed meanwhile is reported as not sent (the surgeon must know), not dropped."""
+    console = build_console(load(), load_scenario("static"))
+    with _serving(console.loop) as url:
+        page.goto(url)
+        page.wait_for_function("document.getElementById('conn').textContent === 'connected'")
+    page.wait_for_function("document.getElementById('conn').textContent.includes('retrying')")
+    page.click("#estop")
+    page.click("#estop")  # twice: said once
+    page.wait_for_function(
+        "document.getElementById('events').textContent"
+        ".includes('not connected: estop was not sent')"
+    )
+    text = page.inner_text("#events")
+    assert text.count("estop was not sent") == 1, text
