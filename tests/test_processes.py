@@ -93,6 +93,12 @@ def _mode(observer: RemoteLink) -> str | None:
     return observer.snapshot().telemetry.get("mode")
 
 
+def _trail(observer: RemoteLink) -> str:
+    """The audit trail's newest entries: what a failed wait for a mode shows (a string:
+    pytest shows it whole)."""
+    return "; ".join(f"{e['t']:.2f} {e['text']}" for e in observer.audit_tail(40))
+
+
 def _hold_entry(observer: RemoteLink, after: float) -> dict | None:
     for e in observer.audit_tail(200):
         if e["kind"] == "mode" and "-> HOLD" in e["text"] and e["t"] >= after:
@@ -268,7 +274,7 @@ def test_huge_token_less_bodies_cost_the_controller_nothing(tmp_path: Path) -> N
                     assert _ask(ws, {"type": "lease_claim"})["type"] == "ack"
                     teleop = {"type": "teleop", "insertion": 0.1, "deadman": True}
                     assert _ask(ws, teleop)["type"] == "ack"
-                    assert wait_for(lambda: _mode(observer) == "TELEOP", 5)
+                    assert wait_for(lambda: _mode(observer) == "TELEOP", 5), _trail(observer)
                     before = observer.health()
                     for n in (10, 20):  # megabytes
                         body = (
@@ -280,7 +286,7 @@ def test_huge_token_less_bodies_cost_the_controller_nothing(tmp_path: Path) -> N
                     ticks = observer.health()["ticks"]
                     assert wait_for(lambda: observer.health()["ticks"] > ticks + 5, 5)
                     after = observer.health()
-                    assert _mode(observer) == "TELEOP"
+                    assert _mode(observer) == "TELEOP", _trail(observer)
             finally:
                 observer.close()
                 stop_process(web)
