@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import time
 
 import numpy as np
@@ -16,6 +17,7 @@ import pytest
 from app.console.clock import SimClock
 from app.console.config import load_console_config
 from app.console.factory import build_console
+from app.console.harness import wait_for
 from app.console.ipc_server import ControllerServer
 from app.console.messages import parse_command
 from robot.driver import RobotState
@@ -312,3 +314,46 @@ def test_the_web_process_is_alive_when_its_heartbeat_was_sent_not_when_it_was_re
         server._heartbeat(data)
     assert server.last_heartbeat == alive and server.bad_requests == len(bad)
     assert start <= alive
+
+
+def test_a_process_runs_until_it_is_stopped_killed_or_gone() -> None:
+    """liveness.process_running: this process runs; a child stopped (SIGSTOP) does not, nor a
+    killed one before it is reaped (a zombie), nor after; an unknown pid is taken as dead."""
+    import signal
+    import subprocess
+    import sys
+
+    from app.console.liveness import process_running
+
+    assert process_running(os.getpid())
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        assert process_running(child.pid)
+        os.kill(child.pid, signal.SIGSTOP)
+        assert wait_for(lambda: not process_running(child.pid), 10)
+        os.kill(child.pid, signal.SIGCONT)
+        assert wait_for(lambda: process_running(child.pid), 10)
+        os.kill(child.pid, signal.SIGKILL)
+        assert wait_for(lambda: not process_running(child.pid), 10)  # a zombie: not running
+    finally:
+        child.kill()
+        child.wait()
+    assert not process_running(child.pid)  # reaped: gone
+    assert not process_running(None) and not process_running(0) and not process_running(-1)
+
+
+@pytest.mark.parametrize("running", [False, True], ids=["killed-or-frozen", "busy"])
+def test_a_late_heartbeat_holds_at_once_if_the_web_process_is_not_running(console, running):
+    """SERVO, the web process's heartbeat late: one that is not running (killed, frozen)
+    holds the robot in the first cycle past web_silence_s; one that runs (starved for the
+    interpreter on a busy machine) keeps servoing until web_busy_silence_s."""
+    loop = console.loop
+    cfg = loop.config.watchdogs
+    servo_a_tag(loop)
+    last_beat = loop.clock()  # on the loop's simulated clock: the silence counts its cycles
+    loop.web_heartbeat = lambda: time.monotonic() - (loop.clock() - last_beat)
+    loop.web_running = lambda: running
+    k = ticks_until(loop, lambda: loop.mode == "HOLD", 100)
+    bound_s = cfg.web_busy_silence_s if running else cfg.web_silence_s
+    assert bound_s < k * loop.dt <= bound_s + loop.dt, (k, alarms(loop))
+    assert ("though running" if running else "and not running") in alarms(loop)[-1]

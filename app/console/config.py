@@ -9,7 +9,7 @@ import tomllib
 from pathlib import Path
 from typing import Annotated
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from robot.params import format_validation_error
 from servo.config import ServoConfig, servo_defaults
@@ -47,6 +47,13 @@ class WatchdogConfig(_C):
     tracking_error_max_m: Pos
     tracking_error_time_s: Pos
     web_silence_s: Pos
+    web_busy_silence_s: Pos
+
+    @model_validator(mode="after")
+    def _busy_not_shorter(self) -> WatchdogConfig:
+        if self.web_busy_silence_s < self.web_silence_s:
+            raise ValueError("web_busy_silence_s must be at least web_silence_s")
+        return self
 
 
 class LinkConfig(_C):

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import os
 import secrets
 import threading
 import time
@@ -69,7 +70,9 @@ class RemoteLink:
     def _hello(self, timeout_s: float) -> ControllerInfo:
         end = time.monotonic() + timeout_s
         while time.monotonic() < end:
-            reply = self._request({"op": "hello", "web": self.web_id, "observe": self.observer})
+            reply = self._request(
+                {"op": "hello", "web": self.web_id, "observe": self.observer, "pid": os.getpid()}
+            )
             if reply is not None:
                 i = reply["info"]
                 return ControllerInfo(

@@ -21,6 +21,7 @@ from app.console.config import LinkConfig
 from app.console.gate import CommandGate, error_reply
 from app.console.ipc import NOTE, Endpoints, encode_tick
 from app.console.link import ControllerInfo, audit_dicts, health_of
+from app.console.liveness import process_running
 from app.console.loop import ControlLoop
 from app.console.realtime import prioritise_this_thread
 from app.console.sessions_api import Recording
@@ -39,6 +40,7 @@ class ControllerServer:
     config: LinkConfig
     endpoints: Endpoints
     web: str | None = None  # the web process instance attached (its last hello)
+    web_pid: int | None = None  # its process id (its hello's), for liveness.process_running
     last_heartbeat: float = field(default_factory=time.monotonic)
     published: int = 0
     bad_requests: int = 0
@@ -64,6 +66,7 @@ class ControllerServer:
         self.gate.notify = lambda client, msg: (self._notes.put((client, msg)), self._wake.set())
         self.loop.on_publish.append(self._wake.set)
         self.loop.web_heartbeat = lambda: self.last_heartbeat
+        self.loop.web_running = lambda: process_running(self.web_pid)
         for target, name in ((self._publish, "link-publish"), (self._serve, "link-requests")):
             thread = threading.Thread(target=target, name=name, daemon=True)
             thread.start()
@@ -156,6 +159,8 @@ class ControllerServer:
                     gate.disconnect_all(f"web process {self.web} replaced by {web}")
                 self.loop.audit.log("info", f"web process {web} attached", "loop", None)
                 self.web = web
+                pid = req.get("pid")
+                self.web_pid = pid if isinstance(pid, int) and not isinstance(pid, bool) else None
                 self.last_heartbeat = time.monotonic()
             return {"info": self.info.as_dict()}
         if op == "command":

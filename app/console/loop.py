@@ -132,6 +132,7 @@ class ControlLoop:
         # () -> time.monotonic() of the web process's last heartbeat, when one is watched
         # (the controller process; see watchdogs.WebLinkWatchdog)
         self.web_heartbeat: Callable[[], float] | None = None
+        self.web_running: Callable[[], bool] = lambda: False  # is it scheduled (liveness.py)
         self.link_state = "not watched"
 
     # ---- the one way in ------------------------------------------------------------------
@@ -272,7 +273,8 @@ class ControlLoop:
         """The web process went silent (killed, frozen): whatever it was driving stops."""
         if self.web_heartbeat is None:
             return
-        problem = self.watchdogs.web_link.update(time.monotonic() - self.web_heartbeat())
+        silence_s = time.monotonic() - self.web_heartbeat()
+        problem = self.watchdogs.web_link.update(silence_s, self.web_running)
         self.link_state = "silent" if problem else "alive"
         if problem is not None and self.mode in ("TELEOP", "SERVO", "RETRACT"):
             self._pause(problem)

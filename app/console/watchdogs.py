@@ -8,6 +8,7 @@ the robot's own (no state, tracking error), zero velocity for teleop (in the loo
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,18 +36,25 @@ class TrackingWatchdog:
 
 @dataclass
 class WebLinkWatchdog:
-    """The web process's heartbeat older than ``max_silence_s`` (it was killed or frozen):
-    TELEOP and SERVO go to HOLD, recording goes on. The controller never waits for it."""
+    """The web process's heartbeat late: TELEOP and SERVO go to HOLD, recording goes on. Late
+    by ``max_silence_s`` and the process is not running (killed or frozen: ``running()``, read
+    only once the heartbeat is late), or late by ``max_busy_silence_s`` though it runs (hung,
+    or starved for the interpreter on a busy machine: busy is not dead, but not for long).
+    The controller never waits for it."""
 
     max_silence_s: float
+    max_busy_silence_s: float
 
-    def update(self, silence_s: float) -> str | None:
-        if silence_s > self.max_silence_s:
-            return (
-                f"web process silent for {silence_s * 1e3:.0f} ms "
-                f"(bound {self.max_silence_s * 1e3:.0f} ms)"
-            )
-        return None
+    def update(self, silence_s: float, running: Callable[[], bool]) -> str | None:
+        if silence_s <= self.max_silence_s:
+            return None
+        if silence_s > self.max_busy_silence_s:
+            how, bound = "though running", self.max_busy_silence_s
+        elif not running():
+            how, bound = "and not running", self.max_silence_s
+        else:
+            return None
+        return f"web process silent for {silence_s * 1e3:.0f} ms {how} (bound {bound * 1e3:.0f} ms)"
 
 
 @dataclass
@@ -64,5 +72,5 @@ class Watchdogs:
             TrackingWatchdog(c.tracking_error_max_m, Persistence(c.tracking_error_time_s)),
             c.teleop_timeout_s,
             c.teleop_release_hold_s,
-            WebLinkWatchdog(c.web_silence_s),
+            WebLinkWatchdog(c.web_silence_s, c.web_busy_silence_s),
         )
