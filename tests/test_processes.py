@@ -13,6 +13,7 @@ import json
 import os
 import secrets
 import signal
+import threading
 import time
 import urllib.error
 import urllib.request
@@ -246,6 +247,36 @@ def _post_raw(url: str, body: bytes) -> int:
         return 0
 
 
+def _real_time_allowed() -> bool:
+    """Whether this process may take SCHED_FIFO (root or CAP_SYS_NICE): tried on a thread
+    that ends at once, so the test's own threads keep their policy."""
+    allowed: list[bool] = []
+
+    def attempt() -> None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+            allowed.append(True)
+        except OSError:
+            allowed.append(False)
+
+    trial = threading.Thread(target=attempt)
+    trial.start()
+    trial.join()
+    return allowed[0]
+
+
+def _thread_policies(pid: int) -> set[int]:
+    """The scheduling policies of ``pid``'s threads; one that ended meanwhile (the session
+    thread of a connection just closed) is left out."""
+    policies = set()
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            policies.add(os.sched_getscheduler(int(tid)))
+        except ProcessLookupError:
+            pass
+    return policies
+
+
 def test_huge_token_less_bodies_cost_the_controller_nothing(tmp_path: Path) -> None:
     """The issue's reproduction, with the robot on the TCP bridge in TELEOP: 10 MB and 20 MB
     of JSON without a token. Refused from the headers (never read), 0 missed deadlines, no
@@ -258,6 +289,10 @@ def test_huge_token_less_bodies_cost_the_controller_nothing(tmp_path: Path) -> N
     ipc = tmp_path / "ipc"
     try:
         assert wait_for(lambda: _connectable(robot_port), 30)
+        # the simulated robot runs as a robot's own controller would, ahead of the machine's
+        # other work: at normal priority beside two hogs its state came 115-124 ms late
+        if _real_time_allowed():
+            assert _thread_policies(robot.pid) == {os.SCHED_FIFO}
         # one teleop command puts it in TELEOP; the deadman's own return to HOLD (input stale
         # for 0.75 s) is pushed past the test, which is about the attack, not the deadman
         slow_release = tmp_path / "slow_release.toml"

@@ -73,6 +73,11 @@ def test_virtual_robot_on_a_busy_port() -> None:
         assert_one_clear_line(microneuro("virtual-robot", "--port", port), port, "--port")
 
 
+def test_virtual_robot_with_a_bad_priority() -> None:
+    done = microneuro("virtual-robot", "--port", str(free_port()), "--realtime-priority", "150")
+    assert_one_clear_line(done, "--realtime-priority", "150")
+
+
 def test_an_unknown_scenario_lists_the_shipped_ones() -> None:
     done = serve("--scenario", "nosuch")
     assert_one_clear_line(done, "nosuch", "static", "biopsy")

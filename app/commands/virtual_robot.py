@@ -22,10 +22,23 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="start where the console's simulation of this scenario starts, in its anatomy "
         "(default: %(default)s)",
     )
+    p.add_argument(
+        "--realtime-priority",
+        type=int,
+        default=45,
+        help="SCHED_FIFO priority of the simulated robot's threads, as a real robot's "
+        "controller runs on its own hardware: below the console loop's 50, above the web "
+        "process's heartbeat at 40 (0: normal priority; default: %(default)s)",
+    )
     p.set_defaults(handler=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    from app.console.realtime import (
+        prioritise_every_thread,
+        shorten_gil_switch,
+        single_threaded_native_libraries,
+    )
     from robot.virtual_robot import VirtualRobot
     from servo.scenarios.runner import start_q
     from servo.scenarios.schema import load_scenario
@@ -35,8 +48,20 @@ def run(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
     q0, walls = start_q(scenario, params), walls_of(scenario, params)
     plant = load_plant_config(args.plant)
+    if not 0 <= args.realtime_priority <= 99:
+        raise ValueError(f"--realtime-priority must be 0..99, not {args.realtime_priority}")
+    # A real robot's controller does not share a CPU with the console; this one does, and at
+    # normal priority two CPU-bound processes beside it delayed its state past the console's
+    # 100 ms bound ("bridge silent for 115-124 ms": an E-STOP with no fault). Raised before
+    # the server's threads start, so the session and reader threads inherit the policy.
+    shorten_gil_switch()
+    single_threaded_native_libraries()
+    scheduling = prioritise_every_thread(args.realtime_priority)
     vr = VirtualRobot(params, plant, args.host, args.port, args.rate, q0=q0, walls=walls).start()
-    print(f"virtual robot on tcp://{args.host}:{vr.port} (Ctrl-C stops it)", flush=True)
+    print(
+        f"virtual robot on tcp://{args.host}:{vr.port}, {scheduling} (Ctrl-C stops it)",
+        flush=True,
+    )
     try:
         while True:
             time.sleep(1.0)
