@@ -127,7 +127,7 @@ def test_page_loads_and_the_image_changes(console_url, page) -> None:
     assert wait_for(
         lambda: np.abs(_canvas(page) - a).mean() > 0.0, PAGE_WAIT_S
     )  # live (noise at least)
-    assert page.inner_text("#mode") == "HOLD"
+    page.wait_for_function("document.getElementById('mode').textContent === 'HOLD'")
 
 
 def _click_until_servoed(loop, page, x: float, y: float, clicks: int = 5) -> None:
@@ -446,8 +446,9 @@ def test_insertion_into_the_wall_is_stopped_and_the_page_says_so(page) -> None:
 
 
 def test_a_command_with_no_connection_is_not_sent_and_the_page_says_so(page) -> None:
-    """The console goes away under a connected page: the page says it is retrying, and an
-    E-STOP pressed meanwhile is reported as not sent (the surgeon must know), not dropped."""
+    """The console goes away under a connected page: the page says it is retrying and shows
+    nothing as live (the mode banner, the lease, the dimmed images and figures), and an E-STOP
+    pressed meanwhile is reported as not sent (the surgeon must know), not dropped."""
     console = build_console(load(), load_scenario("static"))
     with _serving(console.loop) as url:
         page.goto(url)
@@ -461,3 +462,7 @@ def test_a_command_with_no_connection_is_not_sent_and_the_page_says_so(page) -> 
     )
     text = page.inner_text("#events")
     assert text.count("estop was not sent") == 1, text
+    # nothing on the page claims to be live: the banner says why, the lease is not "yours"
+    assert page.inner_text("#mode") == "NO CONNECTION"
+    assert page.inner_text("#lease") == "not connected"
+    assert page.evaluate("document.body.classList.contains('controller-down')")

@@ -29,11 +29,12 @@ function connect() {
     const m = ev.data;
     if (m.kind === "text") onText(m.data, m.gen);
     else if (m.kind === "frame") onFrame(m.data, m.gen);
-    else if (m.kind === "open") $("conn").textContent = "connected";
+    else if (m.kind === "open") { $("conn").textContent = "connected"; state.linkDown = false; renderLink(); }
     else if (m.kind === "unsent") addEvent(`not connected: ${JSON.parse(m.text).type} was not sent`, "alarm");
     else if (m.kind === "close") {  // the close code says who ended it (1006: the link dropped)
       $("conn").textContent = `disconnected (code ${m.code}${m.reason ? `: ${m.reason}` : ""}): retrying`;
       console.warn(`console WebSocket closed: code ${m.code} ${m.reason}`);
+      state.linkDown = true; renderLink();
     }
   };
   worker.postMessage({ kind: "start", url });
@@ -81,9 +82,8 @@ function onText(data, gen) {
   else if (msg.type === "lease_lost") { addEvent(`${msg.by} took over control of the robot`); }
   else if (msg.type === "controller") {  // the controller process went down or came back
     state.controllerDown = !msg.up;
-    document.body.classList.toggle("controller-down", !msg.up);  // the images are stale
     addEvent(msg.up ? "controller up" : "CONTROLLER DOWN: nothing can be commanded");
-    if (state.tel) renderStatus();
+    renderLink();
   }
   else onReply(msg);
 }
@@ -152,11 +152,29 @@ function wallClass(t) {
   return active.includes("slowed near the ventricle wall") ? "warn" : "";
 }
 
+// what keeps this page from knowing the robot's state: its own link to the console (the web
+// process gone, the network) or the controller behind it; null when the telemetry is live
+function linkDownText() {
+  return state.linkDown ? "NO CONNECTION" : state.controllerDown ? "CONTROLLER DOWN" : null;
+}
+
+// a page that hears nothing shows nothing as live: the mode says why, the last images and
+// figures are dimmed, the lease is not claimed to be held
+function renderLink() {
+  const down = linkDownText();
+  document.body.classList.toggle("controller-down", down !== null);
+  if (state.tel) renderStatus();
+  else if (down) { setIfChanged($("mode"), "textContent", down); setIfChanged($("mode"), "className", "mode DOWN"); }
+  if (state.linkDown) {
+    setIfChanged($("lease"), "textContent", "not connected");
+    setIfChanged($("lease"), "className", "lease other");
+  }
+}
+
 function renderStatus() {
-  const t = state.tel;
-  const mode = state.controllerDown ? "CONTROLLER DOWN" : t.mode;
-  setIfChanged($("mode"), "textContent", mode);
-  setIfChanged($("mode"), "className", `mode ${state.controllerDown ? "DOWN" : t.mode}`);
+  const t = state.tel, down = linkDownText();
+  setIfChanged($("mode"), "textContent", down || t.mode);
+  setIfChanged($("mode"), "className", `mode ${down ? "DOWN" : t.mode}`);
   const fmt = (v, d = 1) => (v === null || v === undefined ? "-" : Number(v).toFixed(d));
   const rows = [
     ["tracking error", `${fmt(t.error_px)} px / ${fmt(t.error_mm, 2)} mm`],
@@ -170,7 +188,7 @@ function renderStatus() {
   ];
   setIfChanged($("status"), "innerHTML", rows.map(([k, v, cls]) => `<tr class="${cls || ""}"><td>${esc(k)}</td><td>${esc(v)}</td></tr>`).join(""));
   renderEvents(t);
-  drawPlot(t.errors || []);
+  drawPlot($("plot"), t.errors || [], (state.cfg && state.cfg.mpe_px) || 30);
 }
 
 // the control lease: one operator commands, others observe. A free lease is claimed on
@@ -184,32 +202,6 @@ function renderLease(lease) {
   setIfChanged($("lease"), "className", `lease ${lease.you ? "you" : "other"}`);
   setIfChanged($("claim"), "hidden", lease.you);
   if (!lease.holder && !lease.stale && !state.autoClaimed) { state.autoClaimed = true; send({ type: "lease_claim" }); }
-}
-
-// the tracking error over the last 150 measured frames (5 s at 30 Hz), with its axes and the
-// maximum permissible error labelled
-function drawPlot(errors) {
-  const c = $("plot"), ctx = c.getContext("2d");
-  const L = 40, B = 20, T = 8, R = 8, w = c.width - L - R, h = c.height - T - B;
-  const top = 120, mpe = (state.cfg && state.cfg.mpe_px) || 30;
-  const y = (v) => T + h - (Math.min(v, top) / top) * h, x = (i) => L + (i / 149) * w;
-  ctx.fillStyle = "#111"; ctx.fillRect(0, 0, c.width, c.height);
-  ctx.font = "11px sans-serif"; ctx.fillStyle = "#aaa"; ctx.strokeStyle = "#333";
-  ctx.textAlign = "right"; ctx.textBaseline = "middle";
-  for (const v of [0, 30, 60, 90, 120]) {
-    ctx.beginPath(); ctx.moveTo(L, y(v)); ctx.lineTo(L + w, y(v)); ctx.stroke();
-    ctx.fillText(`${v}`, L - 4, y(v));
-  }
-  ctx.save(); ctx.translate(10, T + h / 2); ctx.rotate(-Math.PI / 2); ctx.textAlign = "center";
-  ctx.fillText("error [px]", 0, 0); ctx.restore();
-  ctx.textAlign = "left"; ctx.textBaseline = "top"; ctx.fillText("5 s ago", L, T + h + 4);
-  ctx.textAlign = "right"; ctx.fillText("now", L + w, T + h + 4);
-  ctx.strokeStyle = "#f33"; ctx.beginPath(); ctx.moveTo(L, y(mpe)); ctx.lineTo(L + w, y(mpe)); ctx.stroke();
-  ctx.fillStyle = "#f66"; ctx.textBaseline = "bottom"; ctx.fillText(`MPE ${mpe} px`, L + w, y(mpe) - 2);
-  ctx.strokeStyle = "#3f3"; ctx.lineWidth = 1.5; ctx.beginPath();
-  const shown = errors.slice(-150), off = 150 - shown.length;
-  shown.forEach((v, i) => (i ? ctx.lineTo(x(off + i), y(v)) : ctx.moveTo(x(off + i), y(v))));
-  ctx.stroke(); ctx.lineWidth = 1;
 }
 
 // Events in one time base, the session's (the controller's clock since it started; the
