@@ -95,9 +95,12 @@ def _mode(observer: RemoteLink) -> str | None:
 
 
 def _trail(observer: RemoteLink) -> str:
-    """The audit trail's newest entries: what a failed wait for a mode shows (a string:
-    pytest shows it whole)."""
-    return "; ".join(f"{e['t']:.2f} {e['text']}" for e in observer.audit_tail(40))
+    """The audit trail's newest entries and the controller's missed deadlines (the host's
+    steal among them): what a failed wait for a mode shows (a string: pytest shows it
+    whole)."""
+    health = observer.health()
+    missed = {k: health.get(k) for k in ("ticks", "missed", "missed_host", "late_recent")}
+    return f"{missed}; " + "; ".join(f"{e['t']:.2f} {e['text']}" for e in observer.audit_tail(40))
 
 
 def _hold_entry(observer: RemoteLink, after: float) -> dict | None:
@@ -107,11 +110,39 @@ def _hold_entry(observer: RemoteLink, after: float) -> dict | None:
     return None
 
 
-def _cycles_to_hold(rig: dict, sig: signal.Signals) -> tuple[int, dict]:
+def _paused_for_the_camera(observer: RemoteLink, after: float) -> bool:
+    entry = _hold_entry(observer, after)
+    return entry is not None and "camera frame" in entry["text"]
+
+
+def _servo_a_tag(ws: ClientConnection, observer: RemoteLink, clicks: int = 5) -> None:
+    """Click the first tag until the controller is in SERVO. A late camera frame pauses SERVO
+    (servo.toml ``camera_max_age_periods``: the camera watchdog, by design), and the simulated
+    camera's renderer, below the loop's priority, is late now and then (an idle fresh-clone
+    run lost both SERVO cases of the fault test to pauses before the fault): the surgeon
+    clicks again, and so does this. Any other pause fails, with the audit trail."""
+    assert wait_for(lambda: len(observer.snapshot().telemetry.get("detections") or []), 10)
+    for _ in range(clicks):
+        clicked = time.monotonic()
+        tag = observer.snapshot().telemetry["detections"][0]
+        click = {"type": "click", "x": tag["centre"][0], "y": tag["centre"][1]}
+        assert _ask(ws, click)["type"] == "ack"
+
+        def servoing_or_paused(t: float = clicked) -> bool:
+            return _mode(observer) == "SERVO" or _paused_for_the_camera(observer, t)
+
+        assert wait_for(servoing_or_paused, 5), _trail(observer)
+        if _mode(observer) == "SERVO":
+            return
+    raise AssertionError(f"{clicks} clicks, each paused by a late camera frame: {_trail(observer)}")
+
+
+def _cycles_to_hold(rig: dict, sig: signal.Signals, mode: str) -> tuple[int, dict] | None:
     """The controller's own ticks that started after the fault, up to and including the one
     that went to HOLD (counted in the ticks it published, so a controller slowed by a busy
     machine is judged in its cycles, not in seconds; a tick already under way when the signal
-    landed is not one of them: each snapshot carries its tick's CLOCK_MONOTONIC start)."""
+    landed is not one of them: each snapshot carries its tick's CLOCK_MONOTONIC start).
+    None, and no fault, if the controller left ``mode`` before the fault (a camera pause)."""
     observer = rig["observer"]
     seen: list[tuple[int, float, str | None]] = []  # (tick count, its start, mode) per snapshot
 
@@ -121,11 +152,14 @@ def _cycles_to_hold(rig: dict, sig: signal.Signals) -> tuple[int, dict]:
 
     observer.on_publish.append(note)
     assert wait_for(lambda: len(seen) >= 2, 5)
+    if seen[-1][2] != mode:
+        observer.on_publish.remove(note)
+        return None
     t_fault = time.monotonic()
     os.kill(rig["web"].pid, sig)
     assert wait_for(lambda: any(mode == "HOLD" for *_, mode in seen[-3:]), 5)
     entry = _hold_entry(observer, t_fault)
-    assert entry is not None
+    assert entry is not None, _trail(observer)
     ticks_at_fault = max(ticks for ticks, started, _ in seen if started <= t_fault)
     held = (ticks for ticks, _, mode in seen if ticks > ticks_at_fault and mode == "HOLD")
     ticks_at_hold = next(held)
@@ -155,16 +189,21 @@ def test_every_controller_thread_is_real_time_and_none_above_the_loop(rig) -> No
 def test_a_dead_or_frozen_web_process_holds_the_robot_within_3_cycles(rig, mode, sig) -> None:
     with page(rig["url"]) as ws:
         assert _ask(ws, {"type": "lease_claim"})["type"] == "ack"
-        if mode == "TELEOP":
-            assert _ask(ws, {"type": "teleop", "insertion": 0.2, "deadman": True})["type"] == "ack"
-        else:
-            obs = rig["observer"]
-            assert wait_for(lambda: len(obs.snapshot().telemetry.get("detections") or []), 10)
-            tag = obs.snapshot().telemetry["detections"][0]
-            click = {"type": "click", "x": tag["centre"][0], "y": tag["centre"][1]}
-            assert _ask(ws, click)["type"] == "ack"
-        assert wait_for(lambda: _mode(rig["observer"]) == mode, 5)
-        cycles, entry = _cycles_to_hold(rig, sig)
+        faulted = None
+        for _ in range(5):  # again only if a camera pause ended SERVO before the fault
+            attempt = time.monotonic()
+            if mode == "TELEOP":
+                teleop = {"type": "teleop", "insertion": 0.2, "deadman": True}
+                assert _ask(ws, teleop)["type"] == "ack"
+            else:
+                _servo_a_tag(ws, rig["observer"])
+            assert wait_for(lambda: _mode(rig["observer"]) == mode, 5), _trail(rig["observer"])
+            faulted = _cycles_to_hold(rig, sig, mode)
+            if faulted is not None:
+                break
+            assert mode == "SERVO" and _paused_for_the_camera(rig["observer"], attempt)
+        assert faulted is not None, _trail(rig["observer"])
+        cycles, entry = faulted
         assert cycles <= 3, entry
         assert "web process silent" in entry["text"]
         setpoint = rig["observer"].snapshot().telemetry["q"]
