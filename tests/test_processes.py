@@ -111,8 +111,10 @@ def _hold_entry(observer: RemoteLink, after: float) -> dict | None:
 
 
 def _paused_for_the_camera(observer: RemoteLink, after: float) -> bool:
-    entry = _hold_entry(observer, after)
-    return entry is not None and "camera frame" in entry["text"]
+    """The newest HOLD since ``after`` was the camera watchdog's."""
+    holds = [e for e in observer.audit_tail(200) if e["kind"] == "mode" and e["t"] >= after]
+    holds = [e for e in holds if "-> HOLD" in e["text"]]
+    return bool(holds) and "camera frame" in holds[-1]["text"]
 
 
 def _servo_a_tag(ws: ClientConnection, observer: RemoteLink, clicks: int = 5) -> None:
@@ -195,9 +197,9 @@ def test_a_dead_or_frozen_web_process_holds_the_robot_within_3_cycles(rig, mode,
             if mode == "TELEOP":
                 teleop = {"type": "teleop", "insertion": 0.2, "deadman": True}
                 assert _ask(ws, teleop)["type"] == "ack"
+                assert wait_for(lambda: _mode(rig["observer"]) == mode, 5), _trail(rig["observer"])
             else:
-                _servo_a_tag(ws, rig["observer"])
-            assert wait_for(lambda: _mode(rig["observer"]) == mode, 5), _trail(rig["observer"])
+                _servo_a_tag(ws, rig["observer"])  # returns in SERVO
             faulted = _cycles_to_hold(rig, sig, mode)
             if faulted is not None:
                 break
