@@ -103,17 +103,23 @@ def _trail(observer: RemoteLink) -> str:
     return f"{missed}; " + "; ".join(f"{e['t']:.2f} {e['text']}" for e in observer.audit_tail(40))
 
 
+def _holds(observer: RemoteLink, after: float) -> list[dict]:
+    """The audit trail's transitions to HOLD since ``after``, oldest first."""
+    return [
+        e
+        for e in observer.audit_tail(200)
+        if e["kind"] == "mode" and "-> HOLD" in e["text"] and e["t"] >= after
+    ]
+
+
 def _hold_entry(observer: RemoteLink, after: float) -> dict | None:
-    for e in observer.audit_tail(200):
-        if e["kind"] == "mode" and "-> HOLD" in e["text"] and e["t"] >= after:
-            return e
-    return None
+    holds = _holds(observer, after)
+    return holds[0] if holds else None
 
 
 def _paused_for_the_camera(observer: RemoteLink, after: float) -> bool:
     """The newest HOLD since ``after`` was the camera watchdog's."""
-    holds = [e for e in observer.audit_tail(200) if e["kind"] == "mode" and e["t"] >= after]
-    holds = [e for e in holds if "-> HOLD" in e["text"]]
+    holds = _holds(observer, after)
     return bool(holds) and "camera frame" in holds[-1]["text"]
 
 
@@ -168,6 +174,18 @@ def _cycles_to_hold(rig: dict, sig: signal.Signals, mode: str) -> tuple[int, dic
     return ticks_at_hold - ticks_at_fault, entry
 
 
+def _thread_scheduling(pid: int) -> dict[int, tuple[int, int]]:
+    """Each of ``pid``'s threads: (policy, priority). One that ended meanwhile (the session
+    thread of a connection just closed) is left out."""
+    scheduling = {}
+    for tid in map(int, os.listdir(f"/proc/{pid}/task")):
+        try:
+            scheduling[tid] = (os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority)
+        except ProcessLookupError:
+            pass
+    return scheduling
+
+
 def test_every_controller_thread_is_real_time_and_none_above_the_loop(rig) -> None:
     """Under the GIL a normal-priority thread that an ordinary process preempts while it holds
     the GIL stalls the loop (realtime.py): every thread of the controller, ZMQ's and the
@@ -176,10 +194,7 @@ def test_every_controller_thread_is_real_time_and_none_above_the_loop(rig) -> No
     health = rig["observer"].health()
     if not health["scheduling"].startswith("SCHED_FIFO"):
         pytest.skip(f"real-time scheduling is not allowed here: {health['scheduling']}")
-    pid = rig["controller"].pid
-    policies = {}
-    for tid in map(int, os.listdir(f"/proc/{pid}/task")):
-        policies[tid] = (os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority)
+    policies = _thread_scheduling(rig["controller"].pid)
     assert {policy for policy, _ in policies.values()} == {os.SCHED_FIFO}, policies
     loop_priority = int(health["scheduling"].split(",")[0].split()[-1])
     assert max(priority for _, priority in policies.values()) == loop_priority
@@ -306,18 +321,6 @@ def _real_time_allowed() -> bool:
     return allowed[0]
 
 
-def _thread_policies(pid: int) -> set[int]:
-    """The scheduling policies of ``pid``'s threads; one that ended meanwhile (the session
-    thread of a connection just closed) is left out."""
-    policies = set()
-    for tid in os.listdir(f"/proc/{pid}/task"):
-        try:
-            policies.add(os.sched_getscheduler(int(tid)))
-        except ProcessLookupError:
-            pass
-    return policies
-
-
 def test_huge_token_less_bodies_cost_the_controller_nothing(tmp_path: Path) -> None:
     """The issue's reproduction, with the robot on the TCP bridge in TELEOP: 10 MB and 20 MB
     of JSON without a token. Refused from the headers (never read), 0 missed deadlines, no
@@ -333,7 +336,8 @@ def test_huge_token_less_bodies_cost_the_controller_nothing(tmp_path: Path) -> N
         # the simulated robot runs as a robot's own controller would, ahead of the machine's
         # other work: at normal priority beside two hogs its state came 115-124 ms late
         if _real_time_allowed():
-            assert _thread_policies(robot.pid) == {os.SCHED_FIFO}
+            policies = {policy for policy, _ in _thread_scheduling(robot.pid).values()}
+            assert policies == {os.SCHED_FIFO}
         # one teleop command puts it in TELEOP; the deadman's own return to HOLD (input stale
         # for 0.75 s) is pushed past the test, which is about the attack, not the deadman
         slow_release = tmp_path / "slow_release.toml"

@@ -161,20 +161,25 @@ function linkDownText() {
 // a page that hears nothing shows nothing as live: the mode says why, the last images and
 // figures are dimmed, the lease is not claimed to be held
 function renderLink() {
-  const down = linkDownText();
-  document.body.classList.toggle("controller-down", down !== null);
-  if (state.tel) renderStatus();
-  else if (down) { setIfChanged($("mode"), "textContent", down); setIfChanged($("mode"), "className", "mode DOWN"); }
+  document.body.classList.toggle("controller-down", linkDownText() !== null);
+  renderMode();
   if (state.linkDown) {
     setIfChanged($("lease"), "textContent", "not connected");
     setIfChanged($("lease"), "className", "lease other");
   }
 }
 
+// the mode banner: why the page knows nothing, else the telemetry's mode (none before any)
+function renderMode() {
+  const down = linkDownText(), mode = down || (state.tel && state.tel.mode);
+  if (!mode) return;
+  setIfChanged($("mode"), "textContent", mode);
+  setIfChanged($("mode"), "className", `mode ${down ? "DOWN" : mode}`);
+}
+
 function renderStatus() {
-  const t = state.tel, down = linkDownText();
-  setIfChanged($("mode"), "textContent", down || t.mode);
-  setIfChanged($("mode"), "className", `mode ${down ? "DOWN" : t.mode}`);
+  const t = state.tel;
+  renderMode();
   const fmt = (v, d = 1) => (v === null || v === undefined ? "-" : Number(v).toFixed(d));
   const rows = [
     ["tracking error", `${fmt(t.error_px)} px / ${fmt(t.error_mm, 2)} mm`],

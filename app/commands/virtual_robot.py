@@ -34,6 +34,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if not 0 <= args.realtime_priority <= 99:
+        raise ValueError(f"--realtime-priority must be 0..99, not {args.realtime_priority}")
     from app.console.realtime import (
         prioritise_every_thread,
         shorten_gil_switch,
@@ -48,8 +50,6 @@ def run(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
     q0, walls = start_q(scenario, params), walls_of(scenario, params)
     plant = load_plant_config(args.plant)
-    if not 0 <= args.realtime_priority <= 99:
-        raise ValueError(f"--realtime-priority must be 0..99, not {args.realtime_priority}")
     # A real robot's controller does not share a CPU with the console; this one does, and at
     # normal priority two CPU-bound processes beside it delayed its state past the console's
     # 100 ms bound ("bridge silent for 115-124 ms": an E-STOP with no fault). Raised before
