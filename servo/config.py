@@ -26,6 +26,7 @@ class TickConfig(_C):
 
 class ServoWatchdogConfig(_C):
     camera_max_age_periods: Pos
+    camera_stale_max: Annotated[int, Field(ge=1)]
     target_lost_frames: Annotated[int, Field(ge=0)]
     solver_failures_max: Annotated[int, Field(ge=1)]
     limit_hold_s: Pos

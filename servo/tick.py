@@ -1,12 +1,15 @@
 """The one SERVO tick: what the console's control loop and the bench's trials both run.
 
-    camera watchdog (the frame's age) -> VisualServo.step (detect, estimate, control, safety)
+    camera watchdog (the frame's age: a stale one is skipped)
+    -> VisualServo.step (detect, estimate, control, safety)
     -> target-lost, solver and limit watchdogs -> what to do
 
 ``ServoTick.run`` decides and the caller acts, on its driver (the console) or its simulated
 robot (the bench): ``send`` a setpoint, or ``stop`` (hold where it is), and ``pause`` (leave
 SERVO for HOLD with an alarm: the operator must click again). A stale frame, a lost target, a
-bad solve or an actuator pinned at its limit never turns into motion.
+bad solve or an actuator pinned at its limit never turns into motion. A stale frame, a lost
+target and a bad solve are waited out with the robot still for a few ticks in a row (their
+bounds in servo.toml) before SERVO pauses: one late frame or one bad solve ends nothing.
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ class ServoOutcome:
     send: CommandRecord | None = None  # the setpoint to command (``send.commanded``)
     stop: bool = False  # hold where it is (the target is out of sight)
     pause: str | None = None  # a watchdog's reason to leave SERVO
+    stale: str | None = None  # why the frame was not servoed on (no step ran, nothing sent)
 
 
 class ServoTick:
@@ -61,9 +65,10 @@ class ServoTick:
         goal_ahead_px: np.ndarray | None = None,  # (Np, 2) the goal's path ahead, if known
     ) -> ServoOutcome:
         wd = self.watchdogs
-        problem = wd.camera.update(frame_age_s)
-        if problem is not None or frame is None:
-            return ServoOutcome(None, pause=problem or "no camera frame")
+        stale = wd.camera.stale(None if frame is None else frame_age_s)
+        if stale is not None or frame is None:  # nothing to servo on: hold still
+            return ServoOutcome(None, stop=True, pause=wd.camera.update(stale), stale=stale)
+        wd.camera.update(None)
         step = self.servo.step(
             frame.image,
             state.q,

@@ -37,16 +37,32 @@ class Persistence:
 
 @dataclass
 class CameraWatchdog:
-    """SERVO on a frame older than ``max_age_s``: HOLD (resume on fresh frames and a click)."""
+    """A frame older than ``max_age_s`` (or none) is not servoed on: nothing is sent, the
+    robot holds still that tick; ``max_in_a_row`` of them in a row: HOLD (resume on fresh
+    frames and a click). One late frame is no reason to end SERVO (a renderer or a capture
+    thread is late now and then on a busy machine), as one bad solve is not."""
 
     max_age_s: float
+    max_in_a_row: int
+    in_a_row: int = 0
 
-    def update(self, frame_age_s: float | None) -> str | None:
+    def stale(self, frame_age_s: float | None) -> str | None:
+        """What is wrong with a frame of this age (None: it is fresh enough to servo on)."""
         if frame_age_s is None:
             return "no camera frame"
         if frame_age_s > self.max_age_s * (1.0 + 1e-9):  # exactly the bound (rounding): within
             return f"camera frame {frame_age_s * 1e3:.0f} ms old (bound {self.max_age_s * 1e3:.0f})"
         return None
+
+    def update(self, problem: str | None) -> str | None:
+        """``problem``: this tick's ``stale``; the reason to leave SERVO, or None."""
+        self.in_a_row = 0 if problem is None else self.in_a_row + 1
+        if self.in_a_row >= self.max_in_a_row:
+            return f"{problem}: {self.in_a_row} stale frames in a row"
+        return None
+
+    def reset(self) -> None:
+        self.in_a_row = 0
 
 
 @dataclass
@@ -142,7 +158,7 @@ class ServoWatchdogs:
     @classmethod
     def from_config(cls, c: ServoWatchdogConfig, period_s: float) -> ServoWatchdogs:
         return cls(
-            CameraWatchdog(c.camera_max_age_periods * period_s),
+            CameraWatchdog(c.camera_max_age_periods * period_s, c.camera_stale_max),
             TargetLostWatchdog(c.target_lost_frames),
             SolverWatchdog(c.solver_failures_max),
             LimitWatchdog(Persistence(c.limit_hold_s), c.limit_push_min_m),
@@ -151,6 +167,7 @@ class ServoWatchdogs:
 
     def reset(self) -> None:
         """A new SERVO starts with clean counters."""
+        self.camera.reset()
         self.target_lost.reset()
         self.solver.reset()
         self.limit.persistence.reset()

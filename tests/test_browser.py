@@ -131,9 +131,9 @@ def test_page_loads_and_the_image_changes(console_url, page) -> None:
 
 
 def _click_until_servoed(loop, page, x: float, y: float, clicks: int = 5) -> None:
-    """Click (x, y) until the servo holds the tag within 30 px. A late camera frame pauses
-    SERVO (servo.toml ``camera_max_age_periods``: the camera watchdog), and on a starved
-    machine the simulated camera's renderer, below the loop's priority, is late now and then:
+    """Click (x, y) until the servo holds the tag within 30 px. Three late camera frames in a
+    row pause SERVO (servo.toml ``camera_stale_max``: the camera watchdog), and on a starved
+    machine the simulated camera's renderer, below the loop's priority, may be late that long:
     the surgeon clicks again, and so does this. Any other pause fails, with the events."""
 
     def events() -> list[tuple[float, str]]:

@@ -99,7 +99,8 @@ def test_gain_scales_the_brightness(params: RobotParams) -> None:
 
 def test_the_bench_judges_latency_by_the_frame_s_age(params: RobotParams) -> None:
     """Two frames late is within the camera watchdog's bound (servo.toml, 2 periods): the
-    marker is still brought in. Three is over it: SERVO pauses, as it would in the console."""
+    marker is still brought in. Three is over it: nothing is sent, and the third such frame
+    in a row pauses SERVO, as it would in the console."""
     late = scenario_from_dict(_static(latency_frames=2))
     trace = Trial(late, params, target=0).run(duration_s=4.0)
     assert not trace.alarms and np.nanmin(trace.error_px[-10:]) < late.capture_px

@@ -124,11 +124,11 @@ def _paused_for_the_camera(observer: RemoteLink, after: float) -> bool:
 
 
 def _servo_a_tag(ws: ClientConnection, observer: RemoteLink, clicks: int = 5) -> None:
-    """Click the first tag until the controller is in SERVO. A late camera frame pauses SERVO
-    (servo.toml ``camera_max_age_periods``: the camera watchdog, by design), and the simulated
-    camera's renderer, below the loop's priority, is late now and then (an idle fresh-clone
-    run lost both SERVO cases of the fault test to pauses before the fault): the surgeon
-    clicks again, and so does this. Any other pause fails, with the audit trail."""
+    """Click the first tag until the controller is in SERVO. Three late camera frames in a row
+    pause SERVO (servo.toml ``camera_stale_max``: the camera watchdog, by design), and the
+    simulated camera's renderer, below the loop's priority, may be late that long on a busy
+    machine: the surgeon clicks again, and so does this. Any other pause fails, with the
+    audit trail."""
     assert wait_for(lambda: len(observer.snapshot().telemetry.get("detections") or []), 10)
     for _ in range(clicks):
         clicked = time.monotonic()

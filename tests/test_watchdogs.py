@@ -142,7 +142,7 @@ def test_teleop_returns_to_hold_after_the_release_delay(console, release: str) -
     assert any("TELEOP -> HOLD" in e.text for e in loop.audit.entries())
 
 
-def test_stale_camera_frame_holds_within_one_cycle(console) -> None:
+def test_stale_camera_frames_send_nothing_and_three_in_a_row_hold(console) -> None:
     loop = console.loop
     servo_a_tag(loop)
     cam = loop.cameras["inner"]
@@ -150,14 +150,39 @@ def test_stale_camera_frame_holds_within_one_cycle(console) -> None:
     old = grab()
     cam.grab = lambda **_: dataclasses.replace(old, t_capture=loop.clock() - 0.2)  # frozen
     count = Counter(loop.driver)
-    # the next tick reads the frame exposed before the freeze (exposure.py); the one after
-    # gets the stale frame and holds in that same tick
-    assert ticks_until(loop, lambda: loop.mode == "HOLD", 3) == 2
-    assert count.sent == 1  # on the fresh frame; nothing on the stale one
-    assert any("camera frame" in a for a in alarms(loop))
+    bound = loop.servo_tick.watchdogs.camera.max_in_a_row
+    # the next tick reads the frame exposed before the freeze (exposure.py); each one after
+    # gets a stale frame, sends nothing, and the third of them in a row holds
+    assert ticks_until(loop, lambda: loop.mode == "HOLD", bound + 3) == 1 + bound == 4
+    assert count.sent == 1  # on the fresh frame; nothing on the stale ones
+    assert "camera frame 233 ms old" in alarms(loop)[-1]  # 0.2 s before the grab, a tick ago
+    assert f"{bound} stale frames in a row" in alarms(loop)[-1]
     cam.grab = grab  # fresh frames again: still HOLD until the operator acts
     paced(loop, 5)
     assert loop.mode == "HOLD" and count.sent == 1
+
+
+def test_one_late_camera_frame_is_skipped_and_servo_goes_on(console) -> None:
+    """A renderer or a capture thread late once on a busy machine is no reason to end SERVO:
+    that tick sends nothing, the next fresh frame is servoed on."""
+    loop = console.loop
+    servo_a_tag(loop)
+    cam = loop.cameras["inner"]
+    grab = cam.grab
+    late = iter([True])
+
+    def once_late(**kw):
+        frame = grab(**kw)
+        if next(late, False):
+            return dataclasses.replace(frame, t_capture=frame.t_capture - 0.1)
+        return frame
+
+    cam.grab = once_late
+    count = Counter(loop.driver)
+    paced(loop, 6)  # the late frame is exposed now and read by the second of these ticks
+    assert loop.mode == "SERVO" and count.sent == 5
+    assert not any("camera frame" in a for a in alarms(loop))
+    assert loop.servo_tick.watchdogs.camera.in_a_row == 0
 
 
 def test_target_lost_for_more_than_5_frames_holds_with_an_alarm(console) -> None:

@@ -120,7 +120,7 @@ class CommandHandler:
         frame = lp.cameras["inner"].latest() if "inner" in lp.cameras else None
         # the latest frame was grabbed in the previous tick: one period older than in SERVO
         age = None if frame is None else lp.clock() - frame.t_capture - lp.dt
-        problem = lp.servo_tick.watchdogs.camera.update(age)
+        problem = lp.servo_tick.watchdogs.camera.stale(age)
         if problem is not None:
             lp.event("refused", f"cannot servo: {problem}")
             return None

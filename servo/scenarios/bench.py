@@ -28,6 +28,7 @@ WORST_OF_TRIALS = (
     "limit_violation_mm",
     "out_of_bounds_frames",
     "lost_frames",
+    "stale_frames",
     "alarms",
     "settled_drive_travel_mm_per_s",
 )

@@ -270,7 +270,10 @@ class Trial:
             trace.feature.append(step.centre_px if seen else np.full(2, np.nan))
             trace.goal.append(goal)
             trace.q.append(motor.copy())
-            trace.status.append(str(step.status) if step is not None else "paused")
+            stale = out is not None and out.stale is not None  # a frame not servoed on
+            trace.status.append(
+                str(step.status) if step is not None else "stale" if stale else "paused"
+            )
             trace.solve_s.append(step.solve_time_s if step is not None else 0.0)
             trace.active.append(step.active if step is not None else ())
             trace.following.append(world.following(t))
