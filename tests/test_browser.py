@@ -465,4 +465,4 @@ def test_a_command_with_no_connection_is_not_sent_and_the_page_says_so(page) -> 
     # nothing on the page claims to be live: the banner says why, the lease is not "yours"
     assert page.inner_text("#mode") == "NO CONNECTION"
     assert page.inner_text("#lease") == "not connected"
-    assert page.evaluate("document.body.classList.contains('controller-down')")
+    assert page.evaluate("document.body.classList.contains('not-live')")

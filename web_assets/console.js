@@ -161,7 +161,7 @@ function linkDownText() {
 // a page that hears nothing shows nothing as live: the mode says why, the last images and
 // figures are dimmed, the lease is not claimed to be held
 function renderLink() {
-  document.body.classList.toggle("controller-down", linkDownText() !== null);
+  document.body.classList.toggle("not-live", linkDownText() !== null);
   renderMode();
   if (state.linkDown) {
     setIfChanged($("lease"), "textContent", "not connected");
