@@ -66,8 +66,9 @@ class ServoTick:
     ) -> ServoOutcome:
         wd = self.watchdogs
         stale = wd.camera.stale(None if frame is None else frame_age_s)
-        if stale is not None or frame is None:  # nothing to servo on: hold still
-            return ServoOutcome(None, stop=True, pause=wd.camera.update(stale), stale=stale)
+        if stale is not None or frame is None:  # nothing to servo on: nothing is sent
+            # (as on a bad solve: the drives finish the last step, planned on a fresh frame)
+            return ServoOutcome(None, pause=wd.camera.update(stale), stale=stale)
         wd.camera.update(None)
         step = self.servo.step(
             frame.image,

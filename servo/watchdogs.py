@@ -37,10 +37,11 @@ class Persistence:
 
 @dataclass
 class CameraWatchdog:
-    """A frame older than ``max_age_s`` (or none) is not servoed on: nothing is sent, the
-    robot holds still that tick; ``max_in_a_row`` of them in a row: HOLD (resume on fresh
-    frames and a click). One late frame is no reason to end SERVO (a renderer or a capture
-    thread is late now and then on a busy machine), as one bad solve is not."""
+    """A frame older than ``max_age_s`` (or none) is not servoed on: nothing is sent that
+    tick (the drives finish the step planned on the last fresh frame, as after a bad solve);
+    ``max_in_a_row`` of them in a row: HOLD (resume on fresh frames and a click). One late
+    frame is no reason to end SERVO (a renderer or a capture thread is late now and then on
+    a busy machine), as one bad solve is not."""
 
     max_age_s: float
     max_in_a_row: int

@@ -109,6 +109,37 @@ def test_the_bench_judges_latency_by_the_frame_s_age(params: RobotParams) -> Non
     assert len(trace.alarms) == 1 and "camera frame 100 ms old" in trace.alarms[0][1]
 
 
+def _longest_stale_run(status: list[str]) -> int:
+    best = run = 0
+    for s in status:
+        run = run + 1 if s == "stale" else 0
+        best = max(best, run)
+    return best
+
+
+@pytest.mark.parametrize("dropped", [0.2, 0.5])
+def test_lost_frames_are_waited_out_and_three_stale_in_a_row_pause(
+    params: RobotParams, dropped: float
+) -> None:
+    """A frame lost on its way leaves the one before, a period older: two frames of latency
+    and one loss put it over the camera watchdog's bound. Such a frame sends nothing and SERVO
+    goes on; the third in a row pauses (servo.toml ``camera_stale_max``), as in the console."""
+    sc = scenario_from_dict(
+        _static(latency_frames=2 if dropped < 0.5 else 1, dropped_fraction=dropped)
+    )
+    trace = Trial(sc, params, target=0).run(duration_s=4.0)
+    stale = [k for k, s in enumerate(trace.status) if s == "stale"]
+    assert stale  # the seeded losses did put frames over the bound
+    longest = _longest_stale_run(trace.status)
+    if longest < 3:
+        assert not trace.alarms  # each stale frame waited out ...
+        assert "paused" not in trace.status and "ok" in trace.status[stale[0] + 1 :]
+        assert np.nanmin(trace.error_px[-10:]) < sc.capture_px  # ... and the marker brought in
+    else:
+        assert len(trace.alarms) == 1 and "3 stale frames in a row" in trace.alarms[0][1]
+        assert trace.status[-1] == "paused"
+
+
 def test_the_simulated_console_shows_the_scenario_s_effects(params: RobotParams) -> None:
     sc = scenario_from_dict(_static(**EFFECTS))
     console = build_console(params, sc)

@@ -184,7 +184,7 @@ def safety_metrics(trace: Trace) -> dict[str, float]:
         "limit_violation_mm": trace.limit_violation_m * 1e3,
         "out_of_bounds_frames": float(trace.out_of_bounds),
         "lost_frames": float(trace.status.count("lost")),
-        "stale_frames": float(trace.status.count("stale")),  # not servoed on: the robot still
+        "stale_frames": float(trace.status.count("stale")),  # not servoed on: nothing sent
         "solve_median_ms": float(np.median(solve) * 1e3) if len(solve) else float("nan"),
         "alarms": float(len(trace.alarms)),  # watchdogs that paused SERVO (as in the console)
         "realtime_factor": len(trace.t) * trace.period_s / max(trace.wall_s, 1e-9),
