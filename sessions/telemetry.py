@@ -39,10 +39,12 @@ def tick_telemetry(
     image_age_ms: float | None,
     clearance: ClearanceReading | None = None,
     limits: tuple[str, ...] = (),
+    stale: bool = False,
 ) -> dict:
     """``detections``: this tick's, or the dicts of an earlier tick's message (the overlay
     runs at 5 Hz); ``limits``: what the safety layer changed in a teleoperation command
-    (shown among the active constraints). Returns the message as a dict (validated against
+    (shown among the active constraints); ``stale``: SERVO ran no step on a stale frame
+    (status "stale"). Returns the message as a dict (validated against
     ``TelemetryMsg``)."""
     err = float("nan") if step is None else step.error_px
     seen = bool(np.isfinite(err))
@@ -59,7 +61,7 @@ def tick_telemetry(
         predicted=None if step is None or step.predicted_px is None else step.predicted_px.tolist(),
         predicted_tip=None if step is None else predicted_camera_path(step.predicted_q, params),
         solve_ms=None if step is None else step.solve_time_s * 1e3,
-        status=None if step is None else str(step.status),
+        status="stale" if stale else None if step is None else str(step.status),
         active=[*([] if step is None else step.active), *limits],
         loop_hz=loop_hz,
         missed=missed,

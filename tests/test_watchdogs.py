@@ -179,8 +179,12 @@ def test_one_late_camera_frame_is_skipped_and_servo_goes_on(console) -> None:
 
     cam.grab = once_late
     count = Counter(loop.driver)
-    paced(loop, 6)  # the late frame is exposed now and read by the second of these ticks
+    shown = []  # what the page is told each tick
+    for _ in range(6):  # the late frame is exposed now and read by the second of these ticks
+        paced(loop, 1)
+        shown.append(loop.snapshot().telemetry["status"])
     assert loop.mode == "SERVO" and count.sent == 5
+    assert shown[1] == "stale" and shown.count("stale") == 1, shown
     assert not any("camera frame" in a for a in alarms(loop))
     assert loop.servo_tick.watchdogs.camera.in_a_row == 0
 

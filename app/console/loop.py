@@ -49,7 +49,7 @@ from servo.retract import RetractTrail
 from servo.safety import CommandRecord, SafetyLayer
 from servo.scenarios.schema import Scenario
 from servo.scenarios.world import robot_clearance, sample_path, wall_fixture
-from servo.tick import ServoTick
+from servo.tick import ServoOutcome, ServoTick
 from servo.visual_servo import ServoStep, VisualServo
 from sessions.tap import AuditEntry
 
@@ -238,9 +238,9 @@ class ControlLoop:
         frames = self.exposure.frames(t, now, self._ticks, self.state.aux.illumination)
         self._tick_simulator_s = time.monotonic() - waited if self.exposure.simulated else 0.0
         inner = frames.get("inner")
-        step = None
+        servoed: ServoOutcome | None = None
         if self.mode == "SERVO":
-            step = self._servo_step(t, state, inner)
+            servoed = self._servo_step(t, state, inner)
         elif self.mode == "TELEOP":
             self.handler.teleop_step(t, state.setpoint)
         elif self.mode == "RETRACT":
@@ -248,7 +248,7 @@ class ControlLoop:
         if self.trail is not None and self.mode != "RETRACT":
             self.trail.offer(state.setpoint)
         # HOLD and ESTOP: the driver holds its last setpoint (ESTOP stopped it on entry)
-        self._publish(t, state, frames, step)
+        self._publish(t, state, frames, servoed)
         self.command_log = self.operator_log = None
         self._ticks += 1
         if self.simulator is not None:  # its time passes while the loop sleeps
@@ -284,7 +284,7 @@ class ControlLoop:
         self.event("alarm", reason)
         self.driver.stop()
 
-    def _servo_step(self, t: float, state, inner) -> ServoStep | None:
+    def _servo_step(self, t: float, state, inner) -> ServoOutcome:
         """One SERVO tick (servo/tick.py, the bench's too), acted on here."""
         age = None if inner is None else self.clock() - inner.t_capture
         ahead = self._goal(self.servo.ahead_times(t, self.dt))  # a path's: known ahead
@@ -296,7 +296,7 @@ class ControlLoop:
             self.command_log = self.state.last_command = out.send
         if out.pause is not None:
             self._pause(out.pause)
-        return out.step
+        return out
 
     def _pause(self, reason: str) -> None:
         """SERVO or TELEOP -> HOLD with an alarm; it resumes only on an operator action."""
@@ -356,7 +356,8 @@ class ControlLoop:
         if recorder is not None:
             recorder.audit(entry)
 
-    def _publish(self, t: float, state, frames: dict, step: ServoStep | None) -> None:
+    def _publish(self, t: float, state, frames: dict, servoed: ServoOutcome | None) -> None:
+        step = None if servoed is None else servoed.step
         prev = self._snapshot
         jseq, jtime = dict(prev.jpeg_seq), dict(prev.jpeg_time)
         new = new_frames(frames, jseq, self.clock, self.exposure.jpegs)  # or on first read
@@ -369,7 +370,7 @@ class ControlLoop:
         if step is not None and np.isfinite(step.error_px):
             self._errors.append(step.error_px)
             del self._errors[:-300]
-        telemetry = build_telemetry(self, t, state, frames, step, detections, prev.telemetry)
+        telemetry = build_telemetry(self, t, state, frames, servoed, detections, prev.telemetry)
         self._record(t, state, new, step, telemetry)
         page = {  # the recorded message is the strict one; the page also gets these
             **telemetry,

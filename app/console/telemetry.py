@@ -15,6 +15,7 @@ from sessions.telemetry import tick_telemetry
 
 if TYPE_CHECKING:
     from app.console.loop import ControlLoop
+    from servo.tick import ServoOutcome
     from servo.visual_servo import ServoStep
 
 
@@ -41,11 +42,12 @@ def build_telemetry(
     t: float,
     state: RobotState,
     frames: dict[str, Frame],
-    step: ServoStep | None,
+    servoed: ServoOutcome | None,
     detections: list[Detection] | None,
     previous: dict,
 ) -> dict:
-    """The telemetry message of one tick (``detections`` None: the previous tick's)."""
+    """The telemetry message of one tick (``servoed``: the SERVO tick's outcome, None out of
+    SERVO; ``detections`` None: the previous tick's)."""
     inner = frames.get("inner")
     last = loop.state.last_command
     teleop = last if last is not None and last.source == "teleop" else None
@@ -56,7 +58,8 @@ def build_telemetry(
         desired_px=loop.state.desired_px,
         path_px=None if loop.state.path is None else loop.state.path.points_px,
         target=loop.servo.target if loop.mode == "SERVO" else None,
-        step=step,
+        step=None if servoed is None else servoed.step,
+        stale=servoed is not None and servoed.stale is not None,
         detections=previous.get("detections", []) if detections is None else detections,
         aux=loop.state.aux,
         params=loop.params,
