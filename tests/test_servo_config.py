@@ -20,12 +20,15 @@ def test_a_loop_rate_override_reaches_the_loop_the_watchdogs_and_the_mpc(
     tmp_path: Path, params: RobotParams
 ) -> None:
     over = tmp_path / "fast.toml"
-    over.write_text("[servo.tick]\nrate_hz = 60.0\n[servo.watchdogs]\ntarget_lost_frames = 9\n")
+    over.write_text(
+        "[servo.tick]\nrate_hz = 60.0\n[servo.watchdogs]\ntarget_lost_frames = 9\n"
+        "camera_stale_max = 5\n"
+    )
     config = load_console_config(over)
     loop = build_console(params, load_scenario("static"), config=config, clock=SimClock()).loop
     assert loop.dt == pytest.approx(1 / 60)
     wd = loop.servo_tick.watchdogs
-    assert wd.target_lost.max_frames == 9
+    assert wd.target_lost.max_frames == 9 and wd.camera.max_in_a_row == 5
     assert wd.camera.max_age_s == pytest.approx(config.servo.watchdogs.camera_max_age_periods / 60)
     assert loop.servo.controller.s.frame_s == pytest.approx(1 / 60)  # the reference trajectory
 
