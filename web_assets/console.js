@@ -185,7 +185,7 @@ function renderStatus() {
     ["tracking error", `${fmt(t.error_px)} px / ${fmt(t.error_mm, 2)} mm`],
     ["loop rate", `${fmt(t.loop_hz)} Hz (missed ${t.missed})`],
     ["solve time", `${fmt(t.solve_ms, 2)} ms (${t.status || "-"})`],
-    ["image latency", `${fmt(t.image_age_ms)} ms${t.status === "stale" ? ": too old to servo on" : ""}`,
+    ["image latency", `${fmt(t.image_age_ms)} ms${t.status === "stale" ? " (stale)" : ""}`,
       t.status === "stale" ? "alarm" : ""],
     ["distance to wall", wallText(t.wall_mm), wallClass(t)],
     ["active constraints", (t.active || []).join(", ") || "-"],
