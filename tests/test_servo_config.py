@@ -3,15 +3,18 @@ watchdogs and the bench's trials all follow it, and an override names what it go
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
 
+from app.cli import main
 from app.console.clock import SimClock
 from app.console.config import load_console_config
 from app.console.factory import build_console
 from robot.params import RobotParams
 from servo.config import default_servo_config, load_servo_config, servo_defaults
+from servo.scenarios.bench import run_scenario
 from servo.scenarios.runner import Trial
 from servo.scenarios.schema import load_scenario
 
@@ -56,3 +59,25 @@ def test_a_bad_override_names_its_key(tmp_path: Path, text: str, named: str) -> 
     over.write_text(text)
     with pytest.raises(ValueError, match=named.replace(".", r"\.")):
         load_console_config(over)
+
+
+def test_the_bench_runs_the_tick_with_a_console_override_file(
+    tmp_path: Path, params: RobotParams, capsys
+) -> None:
+    """``bench --console-config FILE``: the tick the console would run with that file (e.g. a
+    60 Hz camera), and a bad file one line naming the key before any work."""
+    fast = tmp_path / "fast.toml"
+    fast.write_text("[servo.tick]\nrate_hz = 60.0\n")
+    config = load_console_config(fast).servo
+    res = run_scenario(
+        load_scenario("static"), params, "mpc", duration_s=0.5, max_trials=1, config=config
+    )
+    (trace,) = res.traces.values()
+    assert trace.period_s == pytest.approx(1 / 60) and len(trace.t) == 30
+    argv = ["bench", "static", "--controller", "mpc", "--short", "0.5", "--seeds", "1"]
+    assert main([*argv, "--console-config", str(fast), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["simulated_s"] == pytest.approx(6 * 0.5)
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[servo.tick]\nrate_hz = 0\n")
+    assert main([*argv, "--console-config", str(bad)]) == 2
+    assert "servo.tick.rate_hz" in capsys.readouterr().err

@@ -17,11 +17,12 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from app.console.config import load_console_config
 from robot.params import load
+from servo.config import ServoConfig
 from servo.scenarios.bench import ScenarioResult, over_seeds, run_scenario
 from servo.scenarios.metrics import PAPER
 from servo.scenarios.robustness import HEADLINE
-from servo.scenarios.runner import FRAME_S
 from servo.scenarios.schema import load_scenario, shipped
 from servo.scenarios.world import check_targets
 
@@ -88,6 +89,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "so results do not depend on the machine's load)",
     )
     p.add_argument(
+        "--console-config",
+        type=Path,
+        metavar="FILE",
+        help="the console's overrides (serve --console-config): the bench runs the servo tick "
+        "with its [servo.tick], [servo.watchdogs] and [servo.anatomy] (e.g. rate_hz = 60 for "
+        "a 60 Hz camera)",
+    )
+    p.add_argument(
         "--jobs",
         type=int,
         default=min(2, os.cpu_count() or 1),
@@ -96,8 +105,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=run)
 
 
+def _servo_config(path: Path | None) -> ServoConfig | None:
+    """The servo tick's settings from a console override file (None: servo.toml's)."""
+    return None if path is None else load_console_config(path).servo
+
+
 def _task(args: tuple) -> ScenarioResult:
-    name, ctrl, seed, jacobian, short, params_path, record, wall_clock = args
+    name, ctrl, seed, jacobian, short, params_path, record, wall_clock, console = args
     scenario, params = load_scenario(name), load(params_path)
     recorders = None
     if record is not None:
@@ -106,7 +120,15 @@ def _task(args: tuple) -> ScenarioResult:
         update = jacobian or scenario.jacobian.update
         recorders = recorders_in(record, params, scenario, ctrl, update, seed)
     return run_scenario(
-        scenario, params, ctrl, seed, jacobian, short, recorders=recorders, wall_clock=wall_clock
+        scenario,
+        params,
+        ctrl,
+        seed,
+        jacobian,
+        short,
+        recorders=recorders,
+        wall_clock=wall_clock,
+        config=_servo_config(console),
     )
 
 
@@ -199,6 +221,9 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--jobs must be at least 1")
     if args.sweep and args.robustness:
         raise ValueError("--sweep and --robustness: one or the other (--robustness is a sweep)")
+    if args.console_config is not None and (args.sweep or args.robustness):
+        raise ValueError("--console-config goes with a plain bench run (not --sweep, --robustness)")
+    _servo_config(args.console_config)  # a bad file fails before any work starts
     if args.sweep:
         from app.commands.bench_sweep import run_from_args
 
@@ -240,7 +265,7 @@ def run(args: argparse.Namespace) -> int:
             if u not in ("analytic", "blend", "broyden"):
                 raise ValueError(f"--jacobian: unknown update {u!r} (analytic, blend, broyden)")
     tasks = [
-        (n, c, seed, u, args.short, args.params, args.record, args.wall_clock)
+        (n, c, seed, u, args.short, args.params, args.record, args.wall_clock, args.console_config)
         for n in names
         for c in controllers
         for u in updates
@@ -249,7 +274,7 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     results = run_tasks(_task, tasks, args.jobs)
     wall = time.perf_counter() - t0
-    simulated = sum(len(tr.t) for r in results for tr in r.traces.values()) * FRAME_S
+    simulated = sum(len(tr.t) * tr.period_s for r in results for tr in r.traces.values())
     report = []
     for name in names:
         sc = load_scenario(name)

@@ -9,6 +9,7 @@ from typing import Protocol
 import numpy as np
 
 from robot.params import RobotParams
+from servo.config import ServoConfig
 from servo.scenarios import metrics as M
 from servo.scenarios.runner import Trace, Trial
 from servo.scenarios.schema import Scenario
@@ -54,12 +55,14 @@ def run_scenario(
     max_trials: int | None = None,
     recorders: Callable[[str, Trial], TrialObserver] | None = None,
     wall_clock: bool = False,
+    config: ServoConfig | None = None,
 ) -> ScenarioResult:
     """All trials of ``scenario`` (six markers, a trial per path, ...); ``duration_s`` and
     ``max_trials`` shorten it (the test suite's short form). With ``recorders`` (label, trial)
     -> an observer, e.g. ``sessions.bench_record.recorders_in(DIR, ...)``, each trial
     is recorded there as a session (replayable in the console). ``wall_clock``: judge solves
-    late by the measured time (the default charges a simulated compute time: runner.py)."""
+    late by the measured time (the default charges a simulated compute time: runner.py).
+    ``config``: the servo tick's settings (its rate, its watchdogs; default servo.toml's)."""
     check_targets(scenario, params)
     ctrl = controller or scenario.controller.kind
     upd = jacobian or scenario.jacobian.update
@@ -75,6 +78,8 @@ def run_scenario(
     per: list[dict[str, float]] = []
     for i, (label, target, letter, patch) in enumerate(trials):
         trial = Trial(scenario, params, target, letter, ctrl, seed * 100 + i, upd)
+        if config is not None:  # the tick's rate and watchdogs (default: servo.toml's)
+            trial.config = config
         trial.wall_clock, trial.patch_px = wall_clock, patch
         recorder = None if recorders is None else recorders(label, trial)
         trial.observer = recorder
