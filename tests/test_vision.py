@@ -23,6 +23,8 @@ from servo.render.textures import (
     checkerboard_texture,
     tissue_texture,
 )
+from servo.scenarios.runner import Trial
+from servo.scenarios.schema import load_scenario, scenario_from_dict
 from servo.vision.apriltag import TagDetector
 from servo.vision.patch_tracker import PatchTracker
 
@@ -104,6 +106,29 @@ def test_patch_tracker_follows_a_50px_motion_then_loses_it() -> None:
             break
     assert res.state == "lost" and res.point_px is None
     assert tracker.update(renderer.render(np.eye(4), scene)).state == "lost"
+
+
+def test_a_patch_on_an_edge_is_lost_not_followed_along_it(params: RobotParams) -> None:
+    """A click on the static board's rim against the dark (480, 300) px: its features lie
+    along the edge, where Lucas-Kanade cannot see motion. Without the check the servo held a
+    point that had slid 192 px from the true one, with no alarm; now the patch is lost and
+    SERVO pauses with an alarm. Features strung on a line have a small aspect, a round patch
+    of texture a large one."""
+    from servo.vision.patch_tracker import _aspect
+
+    line = np.column_stack([np.linspace(0, 40, 20), 0.5 * np.sin(np.arange(20))])
+    disc = np.random.default_rng(0).uniform(-20, 20, (40, 2))
+    assert _aspect(line) < 0.05 and _aspect(disc) > 0.6
+    sc = scenario_from_dict(
+        {**load_scenario("static").model_dump(), "targets": [], "patches_px": [[480.0, 300.0]]}
+    )
+    trial = Trial(sc, params, None, seed=300)
+    trial.patch_px = (480.0, 300.0)
+    trace = trial.run(duration_s=1.0)
+    assert len(trace.alarms) == 1 and "target lost" in trace.alarms[0][1]
+    seen = np.asarray(trace.true_error_px)[np.asarray(trace.status) == "ok"]
+    tracked = np.asarray(trace.error_px)[np.asarray(trace.status) == "ok"]
+    assert np.max(np.abs(seen - tracked)) < 40.0  # lost before it had slid far
 
 
 def test_opencv_source_reads_a_video_file(tmp_path: Path) -> None:

@@ -10,7 +10,15 @@ across a wall seen at a grazing angle ended 18 px from the true point. When too 
 survive the key frame's appearance (the view has changed too much), the survivors are
 tracked from the previous frame instead and the new frame becomes the key frame. Too few
 features either way, or the point leaving the circular field, is an explicit "lost" that
-stays until the next ``start``.
+stays until the next ``start``. So is a fit that rests on fewer than ``min_features`` inliers,
+or on inliers strung along a line (their positions' spread across it under ``min_aspect`` of
+the spread along it): those are an edge's features (the rim of a board against the dark,
+say), which Lucas-Kanade cannot follow along the edge, and a point tracked by them slides
+along it while the servo holds it "on target". A click on the static board's edge at
+(480, 300) px ended 192 px from the true point that way, reporting no alarm; with the checks
+(either one alone) the patch is lost and SERVO pauses with "target lost". On the markerless
+bench's patches (5 seeds, MPC and IBVS) the inliers never fell below 13 nor the aspect below
+0.24, and their figures are unchanged to the digit; on that edge they fell to 7 and 0.10.
 """
 
 from __future__ import annotations
@@ -73,6 +81,13 @@ def _lk(
     return p1.reshape(-1, 2), status.ravel() == 1
 
 
+def _aspect(points: np.ndarray) -> float:
+    """The spread of ``points`` (N, 2) across their main axis over the spread along it: 1 for
+    a round cloud, ~0 for points on an edge."""
+    spread = np.linalg.svd(points - points.mean(axis=0), compute_uv=False)
+    return float(spread[1] / max(spread[0], 1e-9))
+
+
 @dataclass(frozen=True)
 class TrackResult:
     state: TrackState
@@ -90,6 +105,7 @@ class PatchTracker:
         max_fb_error_px: float = 2.0,
         field_margin_px: float = 10.0,
         min_contrast: float = 6.0,  # grey-level SD a patch needs to be trackable
+        min_aspect: float = 0.15,  # the inliers' spread across their main axis / along it
     ) -> None:
         self.camera = camera
         self.radius = patch_radius_px
@@ -97,6 +113,7 @@ class PatchTracker:
         self.max_fb = max_fb_error_px
         self.margin = field_margin_px
         self.min_contrast = min_contrast
+        self.min_aspect = min_aspect
         self._state: TrackState = "idle"
         self._prev: _Frame | None = None
         self._pts: np.ndarray | None = None
@@ -177,6 +194,8 @@ class PatchTracker:
         if not self.camera.in_field(point[None], self.margin)[0]:
             return self._lose(good.sum())
         inl = inliers.ravel().astype(bool)
+        if inl.sum() < self.min_features or _aspect(now[good][inl]) < self.min_aspect:
+            return self._lose(int(inl.sum()))  # too few to rest on, or an edge's
         confidence = float(inl.mean() * min(1.0, inl.sum() / self._n0))
         if rekey:  # the inliers, replenished around the point, in the new key frame
             pts = now[good][inl]
