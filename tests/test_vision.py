@@ -113,7 +113,7 @@ def test_a_patch_on_an_edge_is_lost_not_followed_along_it(params: RobotParams) -
     along the edge, where Lucas-Kanade cannot see motion. Without the check the servo held a
     point that had slid 192 px from the true one, with no alarm; now the patch is lost and
     SERVO pauses with an alarm. Features strung on a line have a small aspect, a round patch
-    of texture a large one."""
+    of texture a large one (the check: min_aspect; 0 switches it off, and this fails)."""
     from servo.vision.patch_tracker import _aspect
 
     line = np.column_stack([np.linspace(0, 40, 20), 0.5 * np.sin(np.arange(20))])

@@ -10,15 +10,17 @@ across a wall seen at a grazing angle ended 18 px from the true point. When too 
 survive the key frame's appearance (the view has changed too much), the survivors are
 tracked from the previous frame instead and the new frame becomes the key frame. Too few
 features either way, or the point leaving the circular field, is an explicit "lost" that
-stays until the next ``start``. So is a fit that rests on fewer than ``min_features`` inliers,
-or on inliers strung along a line (their positions' spread across it under ``min_aspect`` of
-the spread along it): those are an edge's features (the rim of a board against the dark,
-say), which Lucas-Kanade cannot follow along the edge, and a point tracked by them slides
-along it while the servo holds it "on target". A click on the static board's edge at
-(480, 300) px ended 192 px from the true point that way, reporting no alarm; with the checks
-(either one alone) the patch is lost and SERVO pauses with "target lost". On the markerless
-bench's patches (5 seeds, MPC and IBVS) the inliers never fell below 13 nor the aspect below
-0.24, and their figures are unchanged to the digit; on that edge they fell to 7 and 0.10.
+stays until the next ``start``. So is a fit that rests on inliers strung along a line (their
+positions' spread across it under ``min_aspect`` of the spread along it, as for texture seen
+more than ~80 deg off the view axis): those are an edge's features (the rim of a board
+against the dark, say), which Lucas-Kanade cannot follow along the edge, and a point tracked
+by them slides along it while the servo holds it "on target". A click on the static board's edge at
+(480, 300) px ended 192 px from the true point that way, reporting no alarm; with the check
+the patch is lost and SERVO pauses with "target lost". On the markerless bench's patches
+(5 seeds, MPC and IBVS) the aspect never fell below 0.24, and their figures are unchanged to
+the digit; on that edge it fell to 0.10. (Losing a fit on fewer than ``min_features`` inliers
+too was tried: it also lost tissue patches on the biopsy's third-ventricle wall that the
+servo holds, 7 of 15 clicked around (80, 420) px, so it was not kept.)
 """
 
 from __future__ import annotations
@@ -194,8 +196,8 @@ class PatchTracker:
         if not self.camera.in_field(point[None], self.margin)[0]:
             return self._lose(good.sum())
         inl = inliers.ravel().astype(bool)
-        if inl.sum() < self.min_features or _aspect(now[good][inl]) < self.min_aspect:
-            return self._lose(int(inl.sum()))  # too few to rest on, or an edge's
+        if _aspect(now[good][inl]) < self.min_aspect:
+            return self._lose(int(inl.sum()))  # an edge's features
         confidence = float(inl.mean() * min(1.0, inl.sum() / self._n0))
         if rekey:  # the inliers, replenished around the point, in the new key frame
             pts = now[good][inl]
