@@ -8,8 +8,9 @@
 robot (the bench): ``send`` a setpoint, or ``stop`` (hold where it is), and ``pause`` (leave
 SERVO for HOLD with an alarm: the operator must click again). A stale frame, a lost target, a
 bad solve or an actuator pinned at its limit never turns into motion. A stale frame, a lost
-target and a bad solve are waited out with the robot still for a few ticks in a row (their
-bounds in servo.toml) before SERVO pauses: one late frame or one bad solve ends nothing.
+target and a bad solve are waited out for a few ticks in a row, nothing new sent meanwhile
+(their bounds in servo.toml), before SERVO pauses: one late frame or one bad solve ends
+nothing.
 """
 
 from __future__ import annotations
