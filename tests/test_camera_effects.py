@@ -14,6 +14,7 @@ from servo.camera.model import default_camera
 from servo.camera.sources import SimulatedCamera
 from servo.render.renderer import EndoscopeRenderer, RenderSettings, Scene
 from servo.render.textures import board_texture
+from servo.scenarios.metrics import _runs
 from servo.scenarios.runner import Trial
 from servo.scenarios.schema import ScenarioError, load_scenario, scenario_from_dict
 
@@ -109,14 +110,6 @@ def test_the_bench_judges_latency_by_the_frame_s_age(params: RobotParams) -> Non
     assert len(trace.alarms) == 1 and "camera frame 100 ms old" in trace.alarms[0][1]
 
 
-def _longest_stale_run(status: list[str]) -> int:
-    best = run = 0
-    for s in status:
-        run = run + 1 if s == "stale" else 0
-        best = max(best, run)
-    return best
-
-
 @pytest.mark.parametrize("dropped", [0.2, 0.5])
 def test_lost_frames_are_waited_out_and_three_stale_in_a_row_pause(
     params: RobotParams, dropped: float
@@ -130,7 +123,7 @@ def test_lost_frames_are_waited_out_and_three_stale_in_a_row_pause(
     trace = Trial(sc, params, target=0).run(duration_s=4.0)
     stale = [k for k, s in enumerate(trace.status) if s == "stale"]
     assert stale  # the seeded losses did put frames over the bound
-    longest = _longest_stale_run(trace.status)
+    longest = max((n for _, n in _runs(np.asarray(trace.status) == "stale")), default=0)
     if longest < 3:
         assert not trace.alarms  # each stale frame waited out ...
         assert "paused" not in trace.status and "ok" in trace.status[stale[0] + 1 :]

@@ -178,15 +178,14 @@ function renderMode() {
 }
 
 function renderStatus() {
-  const t = state.tel;
+  const t = state.tel, stale = t.status === "stale";  // a SERVO tick not run on a too-old frame
   renderMode();
   const fmt = (v, d = 1) => (v === null || v === undefined ? "-" : Number(v).toFixed(d));
   const rows = [
     ["tracking error", `${fmt(t.error_px)} px / ${fmt(t.error_mm, 2)} mm`],
     ["loop rate", `${fmt(t.loop_hz)} Hz (missed ${t.missed})`],
     ["solve time", `${fmt(t.solve_ms, 2)} ms (${t.status || "-"})`],
-    ["image latency", `${fmt(t.image_age_ms)} ms${t.status === "stale" ? " (stale)" : ""}`,
-      t.status === "stale" ? "alarm" : ""],
+    ["image latency", `${fmt(t.image_age_ms)} ms${stale ? " (stale)" : ""}`, stale ? "alarm" : ""],
     ["distance to wall", wallText(t.wall_mm), wallClass(t)],
     ["active constraints", (t.active || []).join(", ") || "-"],
     ["illumination", fmt(t.aux.illumination, 2)],

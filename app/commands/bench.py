@@ -111,7 +111,7 @@ def _servo_config(path: Path | None) -> ServoConfig | None:
 
 
 def _task(args: tuple) -> ScenarioResult:
-    name, ctrl, seed, jacobian, short, params_path, record, wall_clock, console = args
+    name, ctrl, seed, jacobian, short, params_path, record, wall_clock, config = args
     scenario, params = load_scenario(name), load(params_path)
     recorders = None
     if record is not None:
@@ -128,7 +128,7 @@ def _task(args: tuple) -> ScenarioResult:
         short,
         recorders=recorders,
         wall_clock=wall_clock,
-        config=_servo_config(console),
+        config=config,
     )
 
 
@@ -223,7 +223,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--sweep and --robustness: one or the other (--robustness is a sweep)")
     if args.console_config is not None and (args.sweep or args.robustness):
         raise ValueError("--console-config goes with a plain bench run (not --sweep, --robustness)")
-    _servo_config(args.console_config)  # a bad file fails before any work starts
+    config = _servo_config(args.console_config)  # read once: a bad file fails before any work
     if args.sweep:
         from app.commands.bench_sweep import run_from_args
 
@@ -265,7 +265,7 @@ def run(args: argparse.Namespace) -> int:
             if u not in ("analytic", "blend", "broyden"):
                 raise ValueError(f"--jacobian: unknown update {u!r} (analytic, blend, broyden)")
     tasks = [
-        (n, c, seed, u, args.short, args.params, args.record, args.wall_clock, args.console_config)
+        (n, c, seed, u, args.short, args.params, args.record, args.wall_clock, config)
         for n in names
         for c in controllers
         for u in updates
