@@ -26,6 +26,7 @@ from servo.render.textures import (
 from servo.scenarios.runner import Trial
 from servo.scenarios.schema import load_scenario, scenario_from_dict
 from servo.vision.apriltag import TagDetector
+from servo.vision.patch_anchor import AnchorSettings, PatchAnchor
 from servo.vision.patch_tracker import PatchTracker
 
 
@@ -129,6 +130,65 @@ def test_a_patch_on_an_edge_is_lost_not_followed_along_it(params: RobotParams) -
     seen = np.asarray(trace.true_error_px)[np.asarray(trace.status) == "ok"]
     tracked = np.asarray(trace.error_px)[np.asarray(trace.status) == "ok"]
     assert np.max(np.abs(seen - tracked)) < 40.0  # lost before it had slid far
+
+
+def _tissue_frame(size: int) -> np.ndarray:
+    grey = cv2.cvtColor(np.tile(tissue_texture(512, seed=4), (2, 2, 1)), cv2.COLOR_BGR2GRAY)
+    return grey[:size, :size].copy()
+
+
+def test_the_anchor_finds_the_clicked_point_under_a_scaled_turned_patch() -> None:
+    """The click's template aligned (ECC, affine) to a frame in which the patch is 8 % larger,
+    turned 6 deg and moved (26, -17) px: from a start 4 px off (the features' motion with
+    an error in it), the point lands within 0.3 px. Told a motion 10 px wrong while the point
+    barely moved, the alignment would move it 10 px, more than a settled frame's bound (3 px
+    plus a quarter of the motion): not kept, and the point stays where the motion put it."""
+    cam = default_camera()
+    frame0 = _tissue_frame(cam.width)
+    click = np.array([355.0, 355.0])
+    warp = cv2.getRotationMatrix2D(tuple(click), 6.0, 1.08)
+    warp[:, 2] += [26.0, -17.0]
+    frame1 = cv2.warpAffine(frame0, warp, (cam.width, cam.height), flags=cv2.INTER_LINEAR)
+    truth = warp @ np.append(click, 1.0)
+    anchor = PatchAnchor(cam, frame0, click, 30.0, AnchorSettings())
+    assert PatchAnchor.fits(cam, click, 30.0) and not PatchAnchor.fits(cam, [20.0, 355.0], 30.0)
+    point = anchor.follow(frame1, truth - click + [3.0, -2.6])
+    assert anchor.aligned and np.linalg.norm(point - truth) < 0.3
+    assert anchor.last_correlation > 0.95
+    still = PatchAnchor(cam, frame0, click, 30.0, AnchorSettings())
+    told = np.array([10.0, 0.0])  # the features' motion, 10 px wrong: the point did not move
+    point = still.follow(frame0, told)
+    assert not still.aligned and still.last_step_px > 9.0
+    assert np.allclose(point, click + told)
+    blank = PatchAnchor(cam, frame0, click, 30.0, AnchorSettings())
+    point = blank.follow(np.full_like(frame0, 128), np.zeros(2))  # nothing to align to
+    assert not blank.aligned and np.allclose(point, click)
+
+
+def test_a_markerless_point_brought_to_the_centre_does_not_drift_silently(
+    params: RobotParams, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A click at (300, 525) px on seed 700 (a seed the bench never runs), brought ~200 px to
+    the centre through re-keyed frames: the tracker's features alone held it "on target"
+    while the true point was 12 px away, with no alarm. Corrected against the click's own
+    template, the tracked point stays within 3 px of the true one over the last 0.5 s."""
+    import functools
+
+    import servo.visual_servo as visual_servo
+
+    def gap(anchor: AnchorSettings | None) -> float:
+        tracker = functools.partial(PatchTracker, anchor=anchor)
+        monkeypatch.setattr(visual_servo, "PatchTracker", tracker)
+        trial = Trial(load_scenario("markerless"), params, None, seed=700)
+        trial.patch_px = (300.0, 525.0)
+        trace = trial.run(duration_s=1.5)
+        assert not trace.alarms
+        last = slice(-round(0.5 / trace.period_s), None)
+        off = np.asarray(trace.true_feature)[last] - np.asarray(trace.feature)[last]
+        return float(np.max(np.linalg.norm(off, axis=1)))
+
+    assert gap(AnchorSettings()) < 3.0
+    assert gap(None) > 8.0  # the features alone: what it was
 
 
 def test_opencv_source_reads_a_video_file(tmp_path: Path) -> None:

@@ -21,6 +21,13 @@ the patch is lost and SERVO pauses with "target lost". On the markerless bench's
 the digit; on that edge it fell to 0.10. (Losing a fit on fewer than ``min_features`` inliers
 too was tried: it also lost tissue patches on the biopsy's third-ventricle wall that the
 servo holds, 7 of 15 clicked around (80, 420) px, so it was not kept.)
+
+The features' answer carries a small error that stays (Lucas-Kanade's bias as the patch's
+scale and shape change, a re-keyed frame's error kept): on 36 clicks across the markerless
+view, three points were held "on target" 10-16 px from the true one. So the point reported is
+the features' answer corrected against the click's own template (``patch_anchor.py``: the
+features give the motion, the template's ECC alignment the position); those three end
+0.7-1.6 px away.
 """
 
 from __future__ import annotations
@@ -32,6 +39,7 @@ import cv2
 import numpy as np
 
 from servo.camera.model import CameraModel
+from servo.vision.patch_anchor import AnchorSettings, PatchAnchor
 
 TrackState = Literal["tracking", "lost", "idle"]
 
@@ -108,6 +116,8 @@ class PatchTracker:
         field_margin_px: float = 10.0,
         min_contrast: float = 6.0,  # grey-level SD a patch needs to be trackable
         min_aspect: float = 0.15,  # the inliers' spread across their main axis / along it
+        # the drift's correction against the click's template (patch_anchor.py); None: off
+        anchor: AnchorSettings | None = AnchorSettings(),  # noqa: B008 (frozen)
     ) -> None:
         self.camera = camera
         self.radius = patch_radius_px
@@ -116,6 +126,8 @@ class PatchTracker:
         self.margin = field_margin_px
         self.min_contrast = min_contrast
         self.min_aspect = min_aspect
+        self.anchor = anchor
+        self._anchor: PatchAnchor | None = None
         self._state: TrackState = "idle"
         self._prev: _Frame | None = None
         self._pts: np.ndarray | None = None
@@ -148,6 +160,11 @@ class PatchTracker:
             self._state = "lost"
             return TrackResult("lost", None, 0.0, len(pts))
         self._key(frame, pts, point)
+        self._anchor = (
+            PatchAnchor(self.camera, grey, point, self.radius, self.anchor)
+            if self.anchor is not None and PatchAnchor.fits(self.camera, point, self.radius)
+            else None
+        )
         self._state = "tracking"
         return TrackResult("tracking", point.copy(), 1.0, len(pts))
 
@@ -155,6 +172,7 @@ class PatchTracker:
         """``frame`` becomes the key frame, with its features and the point in it."""
         self._key_frame, self._key_pts, self._key_point = frame, pts.astype(np.float32), point
         self._prev, self._pts, self._point, self._n0 = frame, self._key_pts.copy(), point, len(pts)
+        self._feature_point = point  # where the features put the point, in this key's terms
 
     def _track(
         self, src_frame: _Frame, frame: _Frame, src: np.ndarray, guess: np.ndarray
@@ -177,11 +195,11 @@ class PatchTracker:
             return TrackResult(self._state, None, 0.0, 0)
         frame = _Frame.of(image)
         now, good = self._track(self._key_frame, frame, self._key_pts, self._pts)
-        src, origin = self._key_pts, self._key_point
+        src, origin, last = self._key_pts, self._key_point, self._feature_point
         if good.sum() < max(self.min_features, self._n0 // 2):
             # the key frame no longer looks like the view: from the previous frame, re-key
             now, good = self._track(self._prev, frame, self._pts, self._pts)
-            src, origin = self._pts, self._point
+            src, origin, last = self._pts, self._point, self._point
             rekey = True
         else:
             rekey = False
@@ -192,7 +210,12 @@ class PatchTracker:
         )
         if m is None:
             return self._lose(good.sum())
-        point = m[:, :2] @ origin + m[:, 2]
+        feature_point = m[:, :2] @ origin + m[:, 2]
+        point = (
+            feature_point
+            if self._anchor is None
+            else self._anchor.follow(frame.full, feature_point - last)
+        )
         if not self.camera.in_field(point[None], self.margin)[0]:
             return self._lose(good.sum())
         inl = inliers.ravel().astype(bool)
@@ -207,7 +230,7 @@ class PatchTracker:
         # the key frame's features where the fit puts the lost ones: the next initial guess
         predicted = src @ m[:, :2].T + m[:, 2]
         self._pts = np.where(good[:, None], now, predicted).astype(np.float32)
-        self._prev, self._point = frame, point
+        self._prev, self._point, self._feature_point = frame, point, feature_point
         return TrackResult("tracking", point.copy(), confidence, int(good.sum()))
 
     def _lose(self, n: int) -> TrackResult:
