@@ -123,17 +123,18 @@ def test_holding_insertion_stops_the_tip_before_the_wall_and_backing_out_is_free
     assert tel["wall_mm"][0] * MM >= start - 0.1 * MM, (start, tel["wall_mm"])
 
 
-def test_servoing_to_a_patch_behind_the_wall_stops_the_tip_and_pauses(params: RobotParams) -> None:
-    """A tissue patch far to the left can only be centred by swinging the tip into the third
-    ventricle's wall: the MPC's own wall constraint holds its plan at the margin (the fixture
-    behind it), it slides along the wall as far as it can, and held there short of the
-    target for limit_hold_s, SERVO pauses with an alarm that says why (the wall, or the bend
-    limit the slide ends at). (A patch at (140, 420) px was this test's until the MPC modelled
-    the actuators' lag: it now reaches that one, sliding along the wall and drawing the
-    endoscope back, with the tip outside the margin throughout. The patch at (80, 420) px
-    followed it until the renderer drew the wall's tissue where the geometry puts it: that
-    patch is nearly blank, and the tracker, which had held it at 2-10 % confidence, lost it
-    in the second frame of the fastest swing. (70, 420) px holds.)"""
+def test_servoing_to_a_point_behind_the_wall_stops_the_tip_and_pauses(params: RobotParams) -> None:
+    """The pineal marker clicked with the desired point moved to (560, 550) px: the marker can
+    only be brought there by swinging the tip into the third ventricle's wall. The MPC's own
+    wall constraint holds its plan at the margin (the fixture behind it), it slides along
+    the wall as far as it can, and held there short of the target for limit_hold_s, SERVO
+    pauses with an alarm that says why (the wall, or the bend limit the slide ends at).
+    (This test clicked tissue patches far to the left until 2026-12-21, last (70, 420) px.
+    Run on the bench, which knows where the clicked point really is, that patch's features
+    carried the point 117 px away within ten frames while the click's own template did not
+    match where they went; since the tracker loses a patch on which the two disagree
+    (servo/vision/patch_anchor.py), every patch out there is lost before the wall is
+    reached. The marker is tracked for sure, so the test is about the wall.)"""
     loop = build_console(params, load_scenario("biopsy"), clock=SimClock()).loop
     margin_m = loop.config.servo.anatomy.wall_margin_mm * MM
 
@@ -151,7 +152,8 @@ def test_servoing_to_a_patch_behind_the_wall_stops_the_tip_and_pauses(params: Ro
         return tips
 
     ticks(3)
-    loop.submit(parse_command({"type": "click", "x": 70.0, "y": 420.0}))
+    loop.submit(parse_command({"type": "desired", "x": 560.0, "y": 550.0}))
+    loop.submit(parse_command({"type": "click", "x": 349.0, "y": 438.0}))  # the marker
     tips = ticks(round(3.0 / loop.dt))
     assert min(tips) >= margin_m - 0.05 * MM and _tip_in_cavities(loop) > 0
     assert loop.mode == "HOLD" and planned_at_the_wall

@@ -165,6 +165,63 @@ def test_the_anchor_finds_the_clicked_point_under_a_scaled_turned_patch() -> Non
     assert not blank.aligned and np.allclose(point, click)
 
 
+def test_the_anchor_counts_alignments_not_kept_in_a_row() -> None:
+    """The rule, with ECC's answers given: a kept alignment resets the count, one not kept
+    adds to it, a frame it could not run on (the crop off the image) does neither; 10 in a
+    row is a disagreement (which loses the patch)."""
+    cam = default_camera()
+    frame = _tissue_frame(cam.width)
+    click = np.array([355.0, 355.0])
+    answers: list[tuple[float, np.ndarray] | None] = []
+
+    class Given(PatchAnchor):
+        def _align(self, grey: np.ndarray, w0: np.ndarray) -> tuple[float, np.ndarray] | None:
+            return answers.pop(0)
+
+    anchor = Given(cam, frame, click, 30.0, AnchorSettings())
+    here = np.hstack([np.eye(2), np.zeros((2, 1))])
+    far = here + np.array([[0, 0, 12.0], [0, 0, 0]])  # 12 px from W0: over a settled frame's bound
+    answers += [(0.9, far)] * 9 + [None] + [(0.9, here)] + [(0.5, here)] * 9 + [(0.9, far)]
+    counts = []
+    for _ in range(len(answers)):
+        anchor.follow(frame, np.zeros(2))
+        counts.append((anchor.rejected_in_a_row, anchor.disagrees))
+    assert counts[8] == (9, False) and counts[9] == (9, False)  # ECC did not run: no change
+    assert counts[10] == (0, False)  # kept
+    assert counts[19] == (9, False) and counts[20] == (10, True)  # low correlation, then far
+
+
+def test_a_markerless_point_the_features_carry_off_is_lost_not_held(
+    params: RobotParams, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A click on the static board at (280, 200) px (seed 700, a tag's neighbourhood): the
+    features carried the point away while the click's template disagreed frame after frame,
+    and the servo held it "on target" 70 px from the true point with no alarm. Ten frames
+    of disagreement in a row lose the patch: SERVO pauses with "target lost"."""
+    import dataclasses
+    import functools
+
+    import servo.visual_servo as visual_servo
+
+    sc = scenario_from_dict(
+        {**load_scenario("static").model_dump(), "targets": [], "patches_px": [[280.0, 200.0]]}
+    )
+
+    def run(settings: AnchorSettings) -> tuple[list[str], float]:
+        tracker = functools.partial(PatchTracker, anchor=settings)
+        monkeypatch.setattr(visual_servo, "PatchTracker", tracker)
+        trial = Trial(sc, params, None, seed=700)
+        trial.patch_px = (280.0, 200.0)
+        trace = trial.run(duration_s=2.0)
+        off = np.asarray(trace.true_feature) - np.asarray(trace.feature)
+        return [text for _, text in trace.alarms], float(np.nanmax(np.linalg.norm(off, axis=1)))
+
+    alarms, _ = run(AnchorSettings())
+    assert len(alarms) == 1 and "target lost" in alarms[0]
+    alarms, drift = run(dataclasses.replace(AnchorSettings(), max_rejected_frames=10**6))
+    assert not alarms and drift > 30.0  # the rule off: held, far from the true point
+
+
 def test_a_markerless_point_brought_to_the_centre_does_not_drift_silently(
     params: RobotParams, monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -29,6 +29,14 @@ single vertical vessel in the template's square, and one alignment moved the poi
 it in a frame in which the point moved 3 px (the true point then ended 13 px away, until an
 alignment brought it back ten frames later).
 
+When the alignments are not kept for ``max_rejected_frames`` (10) frames in a row, the
+template and the features disagree about where the point is, and the patch is lost (SERVO
+pauses with "target lost"), as when too few features survive. One of the two is then
+following something else, and neither can say which. Held clicks whose point ended within
+3 px had at most 6 such frames in a row (the markerless grid on seeds 700-702, the shipped
+scenario's two patches on plant seeds 0-4); the held clicks that ended 5-71 px off had 24-122
+(washed-out walls, 5.4-8.4 px; a click on the static board at (280, 200) px, 71 px).
+
 A click whose square is not wholly inside the circular field gets no anchor: its template
 would hold the field's black rim, which is fixed in the image, not on the tissue.
 """
@@ -54,6 +62,8 @@ class AnchorSettings:
     min_correlation: float = 0.75
     max_step_px: float = 3.0  # the move from W0 a settled frame's alignment may make ...
     max_step_fraction: float = 0.25  # ... plus this share of the point's motion in the frame
+    # the template and the features disagreeing this many frames in a row loses the patch
+    max_rejected_frames: int = 10
 
 
 class PatchAnchor:
@@ -78,6 +88,7 @@ class PatchAnchor:
         self._W = np.hstack([np.eye(2), np.zeros((2, 1))])
         self.aligned = True  # this frame's alignment was kept (the click's frame: itself)
         self.last_correlation, self.last_step_px = 1.0, 0.0
+        self.rejected_in_a_row = 0  # frames whose alignment ran and was not kept, in a row
 
     @staticmethod
     def fits(camera: CameraModel, point_px: np.ndarray, radius_px: float) -> bool:
@@ -107,7 +118,14 @@ class PatchAnchor:
             bound = s.max_step_px + s.max_step_fraction * float(np.linalg.norm(motion_px))
             if cc >= s.min_correlation and self.last_step_px <= bound:
                 self._W, self.aligned = w, True
+            self.rejected_in_a_row = 0 if self.aligned else self.rejected_in_a_row + 1
         return self.point_px
+
+    @property
+    def disagrees(self) -> bool:
+        """The template has not confirmed the features' point for ``max_rejected_frames``
+        frames in a row: one of them follows something else."""
+        return self.rejected_in_a_row >= self.settings.max_rejected_frames
 
     def _align(self, grey: np.ndarray, w0: np.ndarray) -> tuple[float, np.ndarray] | None:
         """ECC of the template in a crop of ``grey`` around where ``w0`` puts it: the

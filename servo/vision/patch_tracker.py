@@ -218,6 +218,8 @@ class PatchTracker:
         )
         if not self.camera.in_field(point[None], self.margin)[0]:
             return self._lose(good.sum())
+        if self._anchor is not None and self._anchor.disagrees:
+            return self._lose(good.sum())  # the features follow what the template is not
         inl = inliers.ravel().astype(bool)
         if _aspect(now[good][inl]) < self.min_aspect:
             return self._lose(int(inl.sum()))  # an edge's features
