@@ -27,7 +27,7 @@ scale and shape change, a re-keyed frame's error kept): on 36 clicks across the 
 view, three points were held "on target" 10-16 px from the true one. So the point reported is
 the features' answer corrected against the click's own template (``patch_anchor.py``: the
 features give the motion, the template's ECC alignment the position); those three end
-0.7-1.6 px away.
+0.7-1.6 px away. A patch on which the two disagree for ten frames in a row is lost.
 """
 
 from __future__ import annotations
