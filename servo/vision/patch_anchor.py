@@ -81,6 +81,7 @@ class PatchAnchor:
         self.camera = camera
         self.settings = settings
         self.click = np.asarray(point_px, float).reshape(2)
+        self._click_h = np.append(self.click, 1.0)  # homogeneous: W @ it is the point now
         r = round(radius_px)
         self._origin = np.round(self.click).astype(int) - r  # the template's corner
         x0, y0 = self._origin
@@ -100,7 +101,7 @@ class PatchAnchor:
 
     @property
     def point_px(self) -> np.ndarray:
-        return self._W @ np.append(self.click, 1.0)
+        return self._W @ self._click_h
 
     def follow(self, grey: np.ndarray, motion_px: np.ndarray) -> np.ndarray:
         """The clicked point in ``grey``: the last warp moved by the feature tracker's motion
@@ -113,7 +114,7 @@ class PatchAnchor:
         if found is not None:
             cc, w = found
             self.last_correlation = cc
-            self.last_step_px = float(np.linalg.norm((w - w0) @ np.append(self.click, 1.0)))
+            self.last_step_px = float(np.linalg.norm((w - w0) @ self._click_h))
             s = self.settings
             bound = s.max_step_px + s.max_step_fraction * float(np.linalg.norm(motion_px))
             if cc >= s.min_correlation and self.last_step_px <= bound:
@@ -133,7 +134,7 @@ class PatchAnchor:
         not converge). The crop reaches a template's side beyond the predicted point, and
         the field's black rim in it is masked out."""
         side = 2 * self._template.shape[0]
-        i0 = np.round(w0 @ np.append(self.click, 1.0)).astype(int) - side // 2  # its corner
+        i0 = np.round(w0 @ self._click_h).astype(int) - side // 2  # its corner
         h, w = grey.shape
         if i0.min() < 0 or i0[0] + side > w or i0[1] + side > h:
             return None

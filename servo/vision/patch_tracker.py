@@ -126,7 +126,7 @@ class PatchTracker:
         self.margin = field_margin_px
         self.min_contrast = min_contrast
         self.min_aspect = min_aspect
-        self.anchor = anchor
+        self.anchor_settings = anchor
         self._anchor: PatchAnchor | None = None
         self._state: TrackState = "idle"
         self._prev: _Frame | None = None
@@ -161,8 +161,9 @@ class PatchTracker:
             return TrackResult("lost", None, 0.0, len(pts))
         self._key(frame, pts, point)
         self._anchor = (
-            PatchAnchor(self.camera, grey, point, self.radius, self.anchor)
-            if self.anchor is not None and PatchAnchor.fits(self.camera, point, self.radius)
+            PatchAnchor(self.camera, grey, point, self.radius, self.anchor_settings)
+            if self.anchor_settings is not None
+            and PatchAnchor.fits(self.camera, point, self.radius)
             else None
         )
         self._state = "tracking"
