@@ -112,7 +112,15 @@ class PlayCompensatedDriver(DriverWrapper):
         self.inner.command(drives)
 
     def stop(self) -> None:
-        """Hold: the drives where they are, the cables where the lead puts them."""
+        """Hold: the drives where they are, the cables where the lead puts them. A hold in
+        the tick that reversed a cable reads it a play away from where it stands (the lead
+        flipped, the drive not yet across): a pausing servo tick sends nothing for that
+        reason (servo/tick.py). A hold one tick later reads what is left of the crossing.
+        The play operator on the encoders as the held reading was tried (2026-12-21): right
+        for the reading, but the servo resumes from it after every lost frame, and the
+        plant's cables do not follow the operator exactly (friction and stretch add lost
+        motion): bench --seeds 5, MPC, worst seed, static 0.106 -> 0.131 px, the biopsy's
+        seed 0 peak 18.6 -> 20.2 px. Not kept."""
         with self._lock:
             self._cable_setpoint = None
         self.inner.stop()

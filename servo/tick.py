@@ -92,6 +92,11 @@ class ServoTick:
         # held at the wall: by the fixture's cut, or by the controller's own wall constraint
         held = WALL_STOP in step.reasons or "wall" in step.active
         at_wall = wd.wall.update(held, short, t)
-        return ServoOutcome(
-            step, send, pause=wd.limit.update(step.limit_clip_m, short, t) or at_wall
-        )
+        pause = wd.limit.update(step.limit_clip_m, short, t) or at_wall
+        if pause is not None:
+            # a pause holds the drives in this same tick, so the step would never be carried
+            # out; sent, all it left was the play's lead flipped on the drives (robot/
+            # transmission.py), and the held cables read a play away from where they stood
+            # (a tip 2.05 mm from a wall read 1.78 mm, inside the 2 mm margin)
+            return ServoOutcome(step, pause=pause)
+        return ServoOutcome(step, send)

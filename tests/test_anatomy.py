@@ -123,7 +123,10 @@ def test_holding_insertion_stops_the_tip_before_the_wall_and_backing_out_is_free
     assert tel["wall_mm"][0] * MM >= start - 0.1 * MM, (start, tel["wall_mm"])
 
 
-def test_servoing_to_a_point_behind_the_wall_stops_the_tip_and_pauses(params: RobotParams) -> None:
+@pytest.mark.parametrize("desired_px", [(560.0, 550.0), (640.0, 250.0)])
+def test_servoing_to_a_point_behind_the_wall_stops_the_tip_and_pauses(
+    params: RobotParams, desired_px: tuple[float, float]
+) -> None:
     """The pineal marker clicked with the desired point moved to (560, 550) px: the marker can
     only be brought there by swinging the tip into the third ventricle's wall. The MPC's own
     wall constraint holds its plan at the margin (the fixture behind it), it slides along
@@ -134,7 +137,10 @@ def test_servoing_to_a_point_behind_the_wall_stops_the_tip_and_pauses(params: Ro
     carried the point 117 px away within ten frames while the click's own template did not
     match where they went; since the tracker loses a patch on which the two disagree
     (servo/vision/patch_anchor.py), every patch out there is lost before the wall is
-    reached. The marker is tracked for sure, so the test is about the wall.)"""
+    reached. The marker is tracked for sure, so the test is about the wall.)
+    At (640, 250) px the pause came in a tick whose step reversed a sheath cable; that step
+    was sent before the hold, and the held tip's clearance read 1.78 mm (0.27 mm nearer than
+    it stood) until 2026-12-21: held, the reading must not move (servo/tick.py)."""
     loop = build_console(params, load_scenario("biopsy"), clock=SimClock()).loop
     margin_m = loop.config.servo.anatomy.wall_margin_mm * MM
 
@@ -152,11 +158,16 @@ def test_servoing_to_a_point_behind_the_wall_stops_the_tip_and_pauses(params: Ro
         return tips
 
     ticks(3)
-    loop.submit(parse_command({"type": "desired", "x": 560.0, "y": 550.0}))
+    loop.submit(parse_command({"type": "desired", "x": desired_px[0], "y": desired_px[1]}))
     loop.submit(parse_command({"type": "click", "x": 349.0, "y": 438.0}))  # the marker
-    tips = ticks(round(3.0 / loop.dt))
+    tips, modes = [], []
+    for _ in range(round(3.0 / loop.dt)):
+        tips += ticks(1)
+        modes.append(loop.mode)
     assert min(tips) >= margin_m - 0.05 * MM and _tip_in_cavities(loop) > 0
     assert loop.mode == "HOLD" and planned_at_the_wall
+    paused = modes.index("HOLD")
+    assert max(tips[paused:]) - min(tips[paused:]) < 0.01 * MM  # held: the reading stays
     alarms = [e.text for e in loop.audit.entries() if e.kind == "alarm"]
     assert alarms and ("ventricle wall" in alarms[-1] or "against its limit" in alarms[-1])
 

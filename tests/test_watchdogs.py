@@ -273,6 +273,27 @@ def test_actuator_held_at_its_limit_for_1_s_pauses_servo(console) -> None:
     assert "short of the target" in alarms(loop)[-1]
 
 
+def test_the_tick_that_pauses_sends_nothing(console) -> None:
+    """A pause holds the drives in the tick that decides it, so that tick's step is not sent:
+    sent, it would only have moved the play's lead on the drives, and the held cables would
+    read a play away from where they stand (servo/tick.py)."""
+    loop = console.loop
+    servo_a_tag(loop)
+    pin_at_a_limit(loop, error_px=50.0)
+    count = Counter(loop.driver)
+    sent_per_tick = []
+    while loop.mode == "SERVO" and len(sent_per_tick) < 60:
+        before = count.sent
+        paced(loop, 1)
+        sent_per_tick.append(count.sent - before)
+    assert loop.mode == "HOLD" and "pushed against its limit" in alarms(loop)[-1]
+    assert sent_per_tick[-1] == 0  # the pausing tick
+    assert sum(sent_per_tick[:-1]) >= len(sent_per_tick) - 3  # the ticks before it did send
+    held = loop.driver.read_state()
+    paced(loop, 3)
+    assert np.array_equal(loop.driver.read_state().q, held.q)  # the hold reads still
+
+
 def test_a_servo_resting_at_a_limit_within_its_tolerance_keeps_tracking(console) -> None:
     loop = console.loop
     servo_a_tag(loop)
