@@ -14,7 +14,8 @@ retract trail, the recorder) works in cable positions through this one wrapper, 
 readers disagree about where the robot is; only the drives' commands carry the lead. The
 insertion stages (actuators 0 and 4) have no cable and no play. The play compensated is the
 one identified on the device (``play_compensation_mm`` per segment, robot/params.toml), not the
-plant's true one, which the bench varies.
+plant's true one, which the bench varies (or the sheath's identified on the trial's plant
+first: servo/play_identification.py).
 
 On as shipped (0.1 mm, the plant's default play). Measured (``bench --seeds 5``, MPC, median
 (worst seed), off -> on, 2026-12-20): CAIR's worst letter RMSE 2.09 (2.26) -> 0.54 (0.78) px,

@@ -23,7 +23,7 @@ from servo.config import ServoConfig
 from servo.scenarios.bench import ScenarioResult, over_seeds, run_scenario
 from servo.scenarios.metrics import PAPER
 from servo.scenarios.robustness import HEADLINE
-from servo.scenarios.schema import load_scenario, shipped
+from servo.scenarios.schema import Calibration, Scenario, load_scenario, shipped
 from servo.scenarios.world import check_targets
 
 
@@ -97,6 +97,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "a 60 Hz camera)",
     )
     p.add_argument(
+        "--identify-play",
+        action="store_true",
+        help="before each trial, identify the sheath cables' play on its plant (a marker taken "
+        "around a diamond on a still board) and compensate that instead of the device file's "
+        "(every scenario's [calibration] play = 'identified')",
+    )
+    p.add_argument(
         "--jobs",
         type=int,
         default=min(2, os.cpu_count() or 1),
@@ -110,9 +117,17 @@ def _servo_config(path: Path | None) -> ServoConfig | None:
     return None if path is None else load_console_config(path).servo
 
 
+def identified_play(scenario: Scenario) -> Scenario:
+    """``--identify-play``: the scenario with its play identified before each trial."""
+    calibration = Calibration(play="identified")
+    return scenario.model_copy(update={"calibration": calibration})
+
+
 def _task(args: tuple) -> ScenarioResult:
-    name, ctrl, seed, jacobian, short, params_path, record, wall_clock, config = args
+    name, ctrl, seed, jacobian, short, params_path, record, wall_clock, config, identify = args
     scenario, params = load_scenario(name), load(params_path)
+    if identify:
+        scenario = identified_play(scenario)
     recorders = None
     if record is not None:
         from sessions.bench_record import recorders_in
@@ -223,6 +238,8 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--sweep and --robustness: one or the other (--robustness is a sweep)")
     if args.console_config is not None and (args.sweep or args.robustness):
         raise ValueError("--console-config goes with a plain bench run (not --sweep, --robustness)")
+    if args.identify_play and args.sweep:
+        raise ValueError("--identify-play: a sweep file sets calibration.play itself")
     config = _servo_config(args.console_config)  # read once: a bad file fails before any work
     if args.sweep:
         from app.commands.bench_sweep import run_from_args
@@ -265,7 +282,18 @@ def run(args: argparse.Namespace) -> int:
             if u not in ("analytic", "blend", "broyden"):
                 raise ValueError(f"--jacobian: unknown update {u!r} (analytic, blend, broyden)")
     tasks = [
-        (n, c, seed, u, args.short, args.params, args.record, args.wall_clock, config)
+        (
+            n,
+            c,
+            seed,
+            u,
+            args.short,
+            args.params,
+            args.record,
+            args.wall_clock,
+            config,
+            args.identify_play,
+        )
         for n in names
         for c in controllers
         for u in updates

@@ -48,8 +48,11 @@ def with_worst_path(metrics: dict[str, float]) -> dict[str, float]:
 def _runs(
     scenarios: dict[str, Scenario], cases: dict[str, list[Case]], controllers, args
 ) -> Labelled:
+    # --identify-play: every run identifies its plant's play first (a scenario key, so the
+    # runs' ids, and the result files, are their own)
+    extra = {"calibration.play": "identified"} if args.identify_play else {}
     out = [
-        (case.label, Run(name, case.point, ctrl, seed, args.short))
+        (case.label, Run(name, {**case.point, **extra}, ctrl, seed, args.short))
         for name, sc in scenarios.items()
         for case in cases[name]
         for ctrl in controllers

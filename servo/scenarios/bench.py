@@ -11,6 +11,7 @@ import numpy as np
 from robot.params import RobotParams
 from servo.config import ServoConfig
 from servo.scenarios import metrics as M
+from servo.scenarios.calibration import identify_sheath_play
 from servo.scenarios.runner import Trace, Trial
 from servo.scenarios.schema import Scenario
 from servo.scenarios.world import check_targets
@@ -62,7 +63,10 @@ def run_scenario(
     -> an observer, e.g. ``sessions.bench_record.recorders_in(DIR, ...)``, each trial
     is recorded there as a session (replayable in the console). ``wall_clock``: judge solves
     late by the measured time (the default charges a simulated compute time: runner.py).
-    ``config``: the servo tick's settings (its rate, its watchdogs; default servo.toml's)."""
+    ``config``: the servo tick's settings (its rate, its watchdogs; default servo.toml's).
+    With ``[calibration] play = "identified"`` each trial first runs the play calibration on
+    its plant (servo/scenarios/calibration.py), compensates the sheath's play found there and
+    reports it (``identified_sheath_play_mm``)."""
     check_targets(scenario, params)
     ctrl = controller or scenario.controller.kind
     upd = jacobian or scenario.jacobian.update
@@ -77,7 +81,11 @@ def run_scenario(
     traces: dict[str, Trace] = {}
     per: list[dict[str, float]] = []
     for i, (label, target, letter, patch) in enumerate(trials):
-        trial = Trial(scenario, params, target, letter, ctrl, seed * 100 + i, upd)
+        plant_seed = seed * 100 + i
+        trial_params, found = params, None
+        if scenario.calibration.play == "identified":
+            trial_params, found = identify_sheath_play(scenario, params, plant_seed)
+        trial = Trial(scenario, trial_params, target, letter, ctrl, plant_seed, upd)
         if config is not None:  # the tick's rate and watchdogs (default: servo.toml's)
             trial.config = config
         trial.wall_clock, trial.patch_px = wall_clock, patch
@@ -99,6 +107,8 @@ def run_scenario(
             m = {f"rmse_{letter}_px": M.cair_metrics(tr)["rmse_px"]}
         else:
             m = M.biopsy_metrics(tr, scenario.disturbances)
+        if found is not None:
+            m["identified_sheath_play_mm"] = found.play_mm
         per.append({**m, **M.safety_metrics(tr)})
     keys = sorted({k for m in per for k in m})
     summary: dict[str, float] = {}

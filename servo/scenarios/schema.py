@@ -195,6 +195,17 @@ class JacobianCfg(_S):
     tracker_settle_s: Positive = 1.0  # after each step, before reading
 
 
+class Calibration(_S):
+    """What is identified on a trial's plant before it runs (the device file gives the
+    rest). ``play``: "device" compensates the sheath cables' play of robot/params.toml;
+    "identified" first takes a marker around a diamond on a still board on the same plant
+    (servo/scenarios/play_calibration.toml) and compensates the play told from that
+    (servo/play_identification.py; the device's value is kept unless the data clearly
+    differ)."""
+
+    play: Literal["device", "identified"] = "device"
+
+
 class Scenario(_S):
     name: str
     description: str = ""
@@ -220,6 +231,7 @@ class Scenario(_S):
     disturbances: list[Disturbance] = []
     controller: Controller = Controller()
     jacobian: JacobianCfg = JacobianCfg()
+    calibration: Calibration = Calibration()
 
     @model_validator(mode="after")
     def _something_to_servo(self) -> Scenario:

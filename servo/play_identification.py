@@ -1,0 +1,117 @@
+"""The cables' play told from a record of the robot moving a tag on a still board.
+
+On a reversal the drive crosses the play before the cable follows (the plant's dead band,
+robot/plant/simulator.py), so the image stands still while the encoder moves. A bank of play
+operators, one per candidate play, is run on the recorded encoders: each gives the cables'
+positions that candidate implies. Each candidate's cable motion is then fitted to the
+image's motion by least squares (the image Jacobian is unknown and changes along the path,
+so the fit is local: windows of ``window`` frames, with a constant term for the board's
+drift), and the candidate whose fit leaves the least residual is the play. The image lags
+the encoders by the camera's latency, which the fit tries (``lags``) rather than assumes.
+
+Only where the target stands still: a target moving of its own (the dynamic board, tissue)
+puts its motion in the residual, and a bank run during such a trial picked 0.3-0.4 mm on a
+0.1 mm plant (docs/servoing.md). So it runs as a calibration before the experiments, on a
+board that does not move (servo/scenarios/calibration.py), as the device's play is
+identified once and written to its parameters (robot/params.toml ``play_compensation_mm``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from robot.params import MM
+
+CANDIDATES_MM = np.round(np.arange(0.0, 0.4001, 0.025), 3)  # the plant's documented range
+# the prior's residual may be this much over the best candidate's and the prior is kept: on
+# the default plant (0.1 mm) the best was 0.025-0.075 mm on some plants, with the true play's
+# residual 1.11-1.13x the best's (a calibration that reversed the cables less clearly), while
+# on 0.2-0.3 mm plants the device's 0.1 mm sat 1.9-3.1x over the best
+KEEP_PRIOR_WITHIN = 1.25
+
+
+@dataclass(frozen=True)
+class PlayEstimate:
+    play_mm: float  # the play to compensate: the prior, unless the data clearly say otherwise
+    best_mm: float  # the candidate with the least residual
+    candidates_mm: np.ndarray  # (C,)
+    residual: np.ndarray  # (C,) each candidate's residual over the best's (the best is 1)
+    frames: int  # frames with the tag seen that the fit used
+
+    @property
+    def margin(self) -> float:
+        """The next-best candidate's residual over the best's, among those more than one
+        grid step away (neighbours of the true play fit almost as well)."""
+        far = np.abs(self.candidates_mm - self.best_mm) > 0.026
+        return float(np.min(self.residual[far])) if far.any() else float("inf")
+
+
+def cable_positions(motor_m: np.ndarray, half_play_m: np.ndarray) -> np.ndarray:
+    """The play operator (a dead band of half-width h) run on the encoders ``motor_m`` (T,
+    n) for each candidate half-play (C,): the cables' positions (C, T, n). Each cable starts
+    centred on its drive."""
+    h = np.asarray(half_play_m, float)[:, None]
+    cables = np.empty((len(h), *motor_m.shape))
+    cable = np.broadcast_to(motor_m[0], (len(h), motor_m.shape[1])).copy()
+    for k, drive in enumerate(motor_m):  # a recursion in time: each step needs the last
+        cable = np.clip(cable, drive - h, drive + h)
+        cables[:, k] = cable
+    return cables
+
+
+def _residual(dx: np.ndarray, dy: np.ndarray, window: int) -> float:
+    """Sum of squared residuals of dy ~ [dx, 1] fitted in windows of ``window`` rows, half
+    overlapping (each window its own local Jacobian)."""
+    total = 0.0
+    for start in range(0, max(len(dx) - window, 0) + 1, window // 2):
+        a = np.column_stack([dx[start : start + window], np.ones(len(dx[start : start + window]))])
+        b = dy[start : start + window]
+        sol, *_ = np.linalg.lstsq(a, b, rcond=None)
+        total += float(np.sum((a @ sol - b) ** 2))
+    return total
+
+
+def identify_play(
+    motor_m: np.ndarray,
+    features_px: np.ndarray,
+    cables: list[int],
+    candidates_mm: np.ndarray = CANDIDATES_MM,
+    window: int = 60,
+    lags: range = range(4),
+    prior_mm: float | None = None,
+) -> PlayEstimate:
+    """The play of ``cables`` (columns of ``motor_m`` (T, 8) [m]) from the tag centre
+    ``features_px`` (T, 2) in the same frames (NaN where unseen). ``prior_mm``: the play
+    identified before (the device file's), kept unless its residual is more than
+    ``KEEP_PRIOR_WITHIN`` times the best candidate's."""
+    motor = np.asarray(motor_m, float)[:, cables]
+    s = np.asarray(features_px, float)
+    if motor.shape[0] != s.shape[0] or s.shape[1:] != (2,):
+        raise ValueError(
+            f"expected (T, n) encoders and (T, 2) features, got {motor.shape}, {s.shape}"
+        )
+    eff = cable_positions(motor, 0.5 * np.asarray(candidates_mm) * MM)
+    d_eff, ds = np.diff(eff, axis=1), np.diff(s, axis=0)
+    residual = np.full(len(candidates_mm), np.inf)
+    used = 0
+    for lag in lags:  # the image shows the plant ``lag`` frames late
+        n = len(ds) - lag
+        y = ds[lag:]
+        seen = np.all(np.isfinite(y), axis=1)
+        if seen.sum() < window:
+            continue
+        used = max(used, int(seen.sum()))
+        for c in range(len(candidates_mm)):
+            residual[c] = min(residual[c], _residual(d_eff[c, :n][seen], y[seen], window))
+    if not np.isfinite(residual).any():
+        raise ValueError(f"too few frames with the tag seen to tell the play ({used} < {window})")
+    best = int(np.argmin(residual))
+    ratio = residual / (residual[best] if residual[best] > 0 else 1.0)
+    chosen = float(candidates_mm[best])
+    if prior_mm is not None:
+        prior = int(np.argmin(np.abs(np.asarray(candidates_mm) - prior_mm)))
+        if ratio[prior] <= KEEP_PRIOR_WITHIN:
+            chosen = float(prior_mm)
+    return PlayEstimate(chosen, float(candidates_mm[best]), np.asarray(candidates_mm), ratio, used)

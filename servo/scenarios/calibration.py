@@ -1,0 +1,41 @@
+"""Calibrations run on an experiment's plant before it: the cables' play
+(servo/play_identification.py), told from the servo taking a marker around a diamond on a
+still board (play_calibration.toml)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from robot.params import MM, RobotParams
+from robot.transmission import SHEATH_CABLES
+from servo.play_identification import PlayEstimate, identify_play
+from servo.scenarios.runner import Trial
+from servo.scenarios.schema import Scenario, load_scenario
+
+PLAY_CALIBRATION = Path(__file__).with_name("play_calibration.toml")
+
+
+def identify_sheath_play(
+    scenario: Scenario, params: RobotParams, seed: int
+) -> tuple[RobotParams, PlayEstimate]:
+    """``params`` with the sheath's play compensation identified on ``scenario``'s plant
+    (its overrides, plant seed ``seed``, its camera effects); the device file's value is the
+    prior, kept unless the calibration clearly says otherwise. The endoscope's stays the
+    device's: the calibration moves the sheath only (the endoscope retracted, as in the
+    CAIR experiment), so its cables never reverse."""
+    cal = load_scenario(PLAY_CALIBRATION).model_copy(
+        update={"plant": scenario.plant, "camera_effects": scenario.camera_effects}
+    )
+    assert cal.trajectory is not None and cal.targets
+    trace = Trial(cal, params, cal.targets[0], cal.trajectory.paths[0], seed=seed).run()
+    device_mm = params.sheath.play_compensation / MM
+    found = identify_play(
+        np.asarray(trace.q), np.asarray(trace.feature), SHEATH_CABLES, prior_mm=device_mm
+    )
+    if found.play_mm == device_mm:  # kept: the device file's own value, to the bit
+        return params, found
+    sheath = replace(params.sheath, play_compensation=found.play_mm * MM)
+    return replace(params, sheath=sheath), found

@@ -1,0 +1,111 @@
+"""The cables' play told from a record (servo/play_identification.py) and the calibration that
+records it on a trial's plant (servo/scenarios/calibration.py)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from robot.params import MM, RobotParams
+from servo.play_identification import cable_positions, identify_play
+from servo.scenarios.bench import run_scenario
+from servo.scenarios.calibration import identify_sheath_play
+from servo.scenarios.schema import ScenarioError, load_scenario, scenario_from_dict
+
+
+def test_the_play_operator_holds_the_cable_until_the_drive_crosses_the_play() -> None:
+    drive = np.array([0.0, 0.5, 1.0, 0.95, 0.85, 0.7, 0.9])[:, None] * MM
+    cable = cable_positions(drive, np.array([0.0, 0.1 * MM]))
+    assert np.allclose(cable[0], drive)  # no play: the cable is the drive
+    expected = np.array([0.0, 0.4, 0.9, 0.9, 0.9, 0.8, 0.8]) * MM  # half-play 0.1 mm
+    assert np.allclose(cable[1, :, 0], expected)
+
+
+def _record(play_mm: float, lag: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Three cables driven back and forth at different rates (every one reverses), the image
+    moving with the cables behind a ``play_mm`` dead band through a slowly turning Jacobian,
+    seen ``lag`` frames late, with 0.1 px of detector noise and a few frames unseen."""
+    t = np.arange(400) / 30.0
+    motor = np.zeros((len(t), 8))
+    for i, (cable, hz) in enumerate(zip([1, 2, 3], [0.31, 0.47, 0.23], strict=True)):
+        motor[:, cable] = 0.4 * MM * np.sin(2 * np.pi * hz * t + i)
+    cables = cable_positions(motor[:, [1, 2, 3]], np.array([0.5 * play_mm * MM]))[0]
+    turn = 0.3 * np.sin(0.2 * t)
+    jac = np.stack(
+        [
+            np.stack([np.cos(turn), np.sin(turn), -np.cos(turn)], -1),
+            np.stack([-np.sin(turn), np.cos(turn), 0.5 * np.ones_like(t)], -1),
+        ],
+        1,
+    )
+    image = 355.0 + np.einsum("tij,tj->ti", jac, cables) / MM * 60.0  # 60 px per mm of cable
+    rng = np.random.default_rng(seed)
+    seen = np.roll(image, lag, axis=0) + rng.normal(0.0, 0.1, image.shape)
+    seen[:lag] = np.nan
+    seen[rng.choice(len(t), 10, replace=False)] = np.nan  # frames the tag was lost
+    return motor, seen
+
+
+@pytest.mark.parametrize(("play_mm", "lag"), [(0.1, 0), (0.2, 1), (0.3, 2)])
+def test_the_play_is_told_from_a_record_whatever_the_camera_lag(play_mm: float, lag: int) -> None:
+    motor, image = _record(play_mm, lag)
+    found = identify_play(motor, image, [1, 2, 3])
+    assert found.best_mm == pytest.approx(play_mm) and found.play_mm == pytest.approx(play_mm)
+    assert found.margin > 1.2 and found.frames > 300
+
+
+def test_the_device_value_is_kept_unless_the_record_clearly_differs() -> None:
+    near = identify_play(*_record(0.125, 1), [1, 2, 3], prior_mm=0.1)
+    assert near.best_mm == pytest.approx(0.125)
+    far = identify_play(*_record(0.3, 1), [1, 2, 3], prior_mm=0.1)
+    assert far.play_mm == pytest.approx(0.3)  # the prior's fit is far worse
+    assert far.residual[np.argmin(np.abs(far.candidates_mm - 0.1))] > 1.25
+    # the prior is kept exactly when its residual is within the bound of the best's
+    kept = near.residual[np.argmin(np.abs(near.candidates_mm - 0.1))] <= 1.25
+    assert near.play_mm == pytest.approx(0.1 if kept else 0.125)
+
+
+def test_a_record_with_the_tag_hardly_seen_is_refused() -> None:
+    motor, image = _record(0.1, 0)
+    image[40:] = np.nan
+    with pytest.raises(ValueError, match="too few frames with the tag seen"):
+        identify_play(motor, image, [1, 2, 3])
+    with pytest.raises(ValueError, match="expected"):
+        identify_play(motor, image[:, :1], [1, 2, 3])
+
+
+def test_the_calibration_finds_the_plants_play_and_keeps_the_device_file_s(
+    params: RobotParams,
+) -> None:
+    """On the simulated plant (plant seed 1): 0.3 mm of play is found and compensated; on
+    the default plant (0.1 mm, the device file's value) the parameters stay as they are."""
+    data = load_scenario("cair").model_dump()
+    data["plant"] = {"backlash": {"play_mm": 0.3}}
+    worn = scenario_from_dict(data)
+    tuned, found = identify_sheath_play(worn, params, 1)
+    assert found.play_mm == pytest.approx(0.3)
+    assert tuned.sheath.play_compensation == pytest.approx(0.3 * MM)
+    assert tuned.endoscope == params.endoscope  # the calibration moves the sheath only
+    same, kept = identify_sheath_play(load_scenario("cair"), params, 1)
+    assert kept.play_mm == pytest.approx(0.1) and same is params
+
+
+def test_the_calibration_key_is_checked() -> None:
+    data = load_scenario("static").model_dump()
+    assert scenario_from_dict(data).calibration.play == "device"
+    data["calibration"] = {"play": "identified"}
+    assert scenario_from_dict(data).calibration.play == "identified"
+    data["calibration"] = {"play": "guessed"}
+    with pytest.raises(ScenarioError, match=r"calibration\.play"):
+        scenario_from_dict(data)
+
+
+def test_a_bench_trial_with_its_play_identified_reports_it(params: RobotParams) -> None:
+    """``[calibration] play = "identified"``: the bench calibrates each trial's plant first
+    and reports the play it compensated (the default plant's, 0.1 mm, kept)."""
+    data = load_scenario("static").model_dump()
+    data["calibration"] = {"play": "identified"}
+    result = run_scenario(scenario_from_dict(data), params, "mpc", 0, max_trials=1, duration_s=1)
+    assert result.metrics["identified_sheath_play_mm"] == pytest.approx(0.1)
+    plain = run_scenario(load_scenario("static"), params, "mpc", 0, max_trials=1, duration_s=1)
+    assert "identified_sheath_play_mm" not in plain.metrics
