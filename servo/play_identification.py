@@ -44,7 +44,8 @@ class PlayEstimate:
     def margin(self) -> float:
         """The next-best candidate's residual over the best's, among those more than one
         grid step away (neighbours of the true play fit almost as well)."""
-        far = np.abs(self.candidates_mm - self.best_mm) > 0.026
+        step = float(np.min(np.diff(self.candidates_mm)))
+        far = np.abs(self.candidates_mm - self.best_mm) > 1.5 * step
         return float(np.min(self.residual[far])) if far.any() else float("inf")
 
 
