@@ -109,3 +109,16 @@ def test_a_bench_trial_with_its_play_identified_reports_it(params: RobotParams) 
     assert result.metrics["identified_sheath_play_mm"] == pytest.approx(0.1)
     plain = run_scenario(load_scenario("static"), params, "mpc", 0, max_trials=1, duration_s=1)
     assert "identified_sheath_play_mm" not in plain.metrics
+
+
+def test_a_calibration_that_cannot_tell_keeps_the_device_file_s_play(
+    params: RobotParams, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import servo.scenarios.calibration as calibration
+
+    def refuse(*args, **kwargs):
+        raise ValueError("too few frames with the tag seen to tell the play (12 < 60)")
+
+    monkeypatch.setattr(calibration, "identify_play", refuse)
+    same, found = calibration.identify_sheath_play(load_scenario("cair"), params, 1)
+    assert same is params and found is None

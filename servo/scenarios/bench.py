@@ -107,8 +107,8 @@ def run_scenario(
             m = {f"rmse_{letter}_px": M.cair_metrics(tr)["rmse_px"]}
         else:
             m = M.biopsy_metrics(tr, scenario.disturbances)
-        if found is not None:
-            m["identified_sheath_play_mm"] = found.play_mm
+        if scenario.calibration.play == "identified":  # NaN: not told, the device's used
+            m["identified_sheath_play_mm"] = float("nan") if found is None else found.play_mm
         per.append({**m, **M.safety_metrics(tr)})
     keys = sorted({k for m in per for k in m})
     summary: dict[str, float] = {}

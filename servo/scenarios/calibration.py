@@ -20,10 +20,11 @@ PLAY_CALIBRATION = Path(__file__).with_name("play_calibration.toml")
 
 def identify_sheath_play(
     scenario: Scenario, params: RobotParams, seed: int
-) -> tuple[RobotParams, PlayEstimate]:
+) -> tuple[RobotParams, PlayEstimate | None]:
     """``params`` with the sheath's play compensation identified on ``scenario``'s plant
     (its overrides, plant seed ``seed``, its camera effects); the device file's value is the
-    prior, kept unless the calibration clearly says otherwise. The endoscope's stays the
+    prior, kept unless the calibration clearly says otherwise, and kept (with None for the
+    estimate) when the calibration saw the marker too little to tell. The endoscope's stays the
     device's: the calibration moves the sheath only (the endoscope retracted, as in the
     CAIR experiment), so its cables never reverse."""
     cal = load_scenario(PLAY_CALIBRATION).model_copy(
@@ -32,9 +33,12 @@ def identify_sheath_play(
     assert cal.trajectory is not None and cal.targets
     trace = Trial(cal, params, cal.targets[0], cal.trajectory.paths[0], seed=seed).run()
     device_mm = params.sheath.play_compensation / MM
-    found = identify_play(
-        np.asarray(trace.q), np.asarray(trace.feature), SHEATH_CABLES, prior_mm=device_mm
-    )
+    try:
+        found = identify_play(
+            np.asarray(trace.q), np.asarray(trace.feature), SHEATH_CABLES, prior_mm=device_mm
+        )
+    except ValueError:  # the marker seen too little to tell: the device's value stands
+        return params, None
     if found.play_mm == device_mm:  # kept: the device file's own value, to the bit
         return params, found
     sheath = replace(params.sheath, play_compensation=found.play_mm * MM)
