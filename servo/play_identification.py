@@ -67,8 +67,9 @@ def _residual(dx: np.ndarray, dy: np.ndarray, window: int) -> float:
     overlapping (each window its own local Jacobian)."""
     total = 0.0
     for start in range(0, max(len(dx) - window, 0) + 1, window // 2):
-        a = np.column_stack([dx[start : start + window], np.ones(len(dx[start : start + window]))])
-        b = dy[start : start + window]
+        rows = slice(start, start + window)
+        a = np.column_stack([dx[rows], np.ones(len(dx[rows]))])
+        b = dy[rows]
         sol, *_ = np.linalg.lstsq(a, b, rcond=None)
         total += float(np.sum((a @ sol - b) ** 2))
     return total

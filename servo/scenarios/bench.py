@@ -80,10 +80,11 @@ def run_scenario(
     trials = trials[:max_trials] if max_trials else trials
     traces: dict[str, Trace] = {}
     per: list[dict[str, float]] = []
+    identify = scenario.calibration.play == "identified"
     for i, (label, target, letter, patch) in enumerate(trials):
         plant_seed = seed * 100 + i
         trial_params, found = params, None
-        if scenario.calibration.play == "identified":
+        if identify:
             trial_params, found = identify_sheath_play(scenario, params, plant_seed)
         trial = Trial(scenario, trial_params, target, letter, ctrl, plant_seed, upd)
         if config is not None:  # the tick's rate and watchdogs (default: servo.toml's)
@@ -107,7 +108,7 @@ def run_scenario(
             m = {f"rmse_{letter}_px": M.cair_metrics(tr)["rmse_px"]}
         else:
             m = M.biopsy_metrics(tr, scenario.disturbances)
-        if scenario.calibration.play == "identified":  # NaN: not told, the device's used
+        if identify:  # NaN: not told, the device's value used
             m["identified_sheath_play_mm"] = float("nan") if found is None else found.play_mm
         per.append({**m, **M.safety_metrics(tr)})
     keys = sorted({k for m in per for k in m})
