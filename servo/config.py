@@ -8,6 +8,7 @@ import tomllib
 from pathlib import Path
 from typing import Annotated, Any
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from robot.params import format_validation_error
@@ -50,10 +51,33 @@ class AnatomyConfig(_C):
         return self
 
 
+class PlayIdentificationConfig(_C):
+    candidates_max_mm: Annotated[float, Field(gt=0, le=5, allow_inf_nan=False)]
+    candidates_step_mm: Annotated[float, Field(gt=0, le=5, allow_inf_nan=False)]
+    window_s: Annotated[float, Field(gt=0, le=60, allow_inf_nan=False)]
+    max_lag_frames: Annotated[int, Field(ge=0, le=30)]
+    keep_prior_within: Annotated[float, Field(ge=1, le=100, allow_inf_nan=False)]
+
+    @model_validator(mode="after")
+    def _a_grid(self) -> PlayIdentificationConfig:
+        if self.candidates_max_mm / self.candidates_step_mm > 400:
+            raise ValueError("candidates_step_mm gives more than 400 candidates")
+        return self
+
+    def candidates_mm(self) -> np.ndarray:
+        """The candidate plays [mm]: 0 to ``candidates_max_mm`` in ``candidates_step_mm``."""
+        n = int(np.floor(self.candidates_max_mm / self.candidates_step_mm + 1e-9))
+        return np.round(np.arange(n + 1) * self.candidates_step_mm, 6)
+
+    def window_frames(self, period_s: float) -> int:
+        return max(2, round(self.window_s / period_s))
+
+
 class ServoConfig(_C):
     tick: TickConfig
     watchdogs: ServoWatchdogConfig
     anatomy: AnatomyConfig
+    play_identification: PlayIdentificationConfig
 
     @property
     def period_s(self) -> float:

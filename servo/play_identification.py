@@ -5,9 +5,10 @@ robot/plant/simulator.py), so the image stands still while the encoder moves. A 
 operators, one per candidate play, is run on the recorded encoders: each gives the cables'
 positions that candidate implies. Each candidate's cable motion is then fitted to the
 image's motion by least squares (the image Jacobian is unknown and changes along the path,
-so the fit is local: windows of ``window`` frames, with a constant term for the board's
-drift), and the candidate whose fit leaves the least residual is the play. The image lags
-the encoders by the camera's latency, which the fit tries (``lags``) rather than assumes.
+so the fit is local: windows of ``window_s``, with a constant term for the board's drift),
+and the candidate whose fit leaves the least residual is the play. The image lags the
+encoders by the camera's latency, which the fit tries (up to ``max_lag_frames``) rather than
+assumes. The settings: servo/servo.toml [play_identification].
 
 Only where the target stands still: a target moving of its own (the dynamic board, tissue)
 puts its motion in the residual, and a bank run during such a trial picked 0.3-0.4 mm on a
@@ -23,13 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from robot.params import MM
-
-CANDIDATES_MM = np.round(np.arange(0.0, 0.4001, 0.025), 3)  # the plant's documented range
-# the prior's residual may be this much over the best candidate's and the prior is kept: on
-# the default plant (0.1 mm) the best was 0.025-0.075 mm on some plants, with the true play's
-# residual 1.11-1.13x the best's (a calibration that reversed the cables less clearly), while
-# on 0.2-0.3 mm plants the device's 0.1 mm sat 1.9-3.1x over the best
-KEEP_PRIOR_WITHIN = 1.25
+from servo.config import PlayIdentificationConfig
 
 
 @dataclass(frozen=True)
@@ -79,15 +74,18 @@ def identify_play(
     motor_m: np.ndarray,
     features_px: np.ndarray,
     cables: list[int],
-    candidates_mm: np.ndarray = CANDIDATES_MM,
-    window: int = 60,
-    lags: range = range(4),
+    config: PlayIdentificationConfig,
+    period_s: float,
     prior_mm: float | None = None,
 ) -> PlayEstimate:
     """The play of ``cables`` (columns of ``motor_m`` (T, 8) [m]) from the tag centre
-    ``features_px`` (T, 2) in the same frames (NaN where unseen). ``prior_mm``: the play
-    identified before (the device file's), kept unless its residual is more than
-    ``KEEP_PRIOR_WITHIN`` times the best candidate's."""
+    ``features_px`` (T, 2) in the same frames, one each ``period_s`` (NaN where unseen).
+    ``config``: the candidates, the fit's window and the lags tried (servo.toml
+    [play_identification]). ``prior_mm``: the play identified before (the device file's), kept
+    unless its residual is more than ``config.keep_prior_within`` times the best candidate's."""
+    candidates_mm = config.candidates_mm()
+    window = config.window_frames(period_s)
+    lags = range(config.max_lag_frames + 1)
     motor = np.asarray(motor_m, float)[:, cables]
     s = np.asarray(features_px, float)
     if motor.shape[0] != s.shape[0] or s.shape[1:] != (2,):
@@ -114,6 +112,6 @@ def identify_play(
     chosen = float(candidates_mm[best])
     if prior_mm is not None:
         prior = int(np.argmin(np.abs(np.asarray(candidates_mm) - prior_mm)))
-        if ratio[prior] <= KEEP_PRIOR_WITHIN:
+        if ratio[prior] <= config.keep_prior_within:
             chosen = float(prior_mm)
     return PlayEstimate(chosen, float(candidates_mm[best]), np.asarray(candidates_mm), ratio, used)

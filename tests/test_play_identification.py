@@ -7,10 +7,14 @@ import numpy as np
 import pytest
 
 from robot.params import MM, RobotParams
+from servo.config import default_servo_config, load_servo_config, servo_defaults
 from servo.play_identification import cable_positions, identify_play
 from servo.scenarios.bench import run_scenario
 from servo.scenarios.calibration import identify_sheath_play
 from servo.scenarios.schema import ScenarioError, load_scenario, scenario_from_dict
+
+# the identification's settings (servo.toml [play_identification]) and the records' frame period
+_SETTINGS = (default_servo_config().play_identification, 1 / 30.0)
 
 
 def test_the_play_operator_holds_the_cable_until_the_drive_crosses_the_play() -> None:
@@ -49,29 +53,51 @@ def _record(play_mm: float, lag: int, seed: int = 0) -> tuple[np.ndarray, np.nda
 @pytest.mark.parametrize(("play_mm", "lag"), [(0.1, 0), (0.2, 1), (0.3, 2)])
 def test_the_play_is_told_from_a_record_whatever_the_camera_lag(play_mm: float, lag: int) -> None:
     motor, image = _record(play_mm, lag)
-    found = identify_play(motor, image, [1, 2, 3])
+    found = identify_play(motor, image, [1, 2, 3], *_SETTINGS)
     assert found.best_mm == pytest.approx(play_mm) and found.play_mm == pytest.approx(play_mm)
     assert found.margin > 1.2 and found.frames > 300
 
 
 def test_the_device_value_is_kept_unless_the_record_clearly_differs() -> None:
-    near = identify_play(*_record(0.125, 1), [1, 2, 3], prior_mm=0.1)
+    near = identify_play(*_record(0.125, 1), [1, 2, 3], *_SETTINGS, prior_mm=0.1)
     assert near.best_mm == pytest.approx(0.125)
-    far = identify_play(*_record(0.3, 1), [1, 2, 3], prior_mm=0.1)
+    far = identify_play(*_record(0.3, 1), [1, 2, 3], *_SETTINGS, prior_mm=0.1)
     assert far.play_mm == pytest.approx(0.3)  # the prior's fit is far worse
-    assert far.residual[np.argmin(np.abs(far.candidates_mm - 0.1))] > 1.25
+    assert far.residual[np.argmin(np.abs(far.candidates_mm - 0.1))] > _SETTINGS[0].keep_prior_within
     # the prior is kept exactly when its residual is within the bound of the best's
-    kept = near.residual[np.argmin(np.abs(near.candidates_mm - 0.1))] <= 1.25
+    kept = (
+        near.residual[np.argmin(np.abs(near.candidates_mm - 0.1))] <= _SETTINGS[0].keep_prior_within
+    )
     assert near.play_mm == pytest.approx(0.1 if kept else 0.125)
+
+
+def test_the_settings_are_the_servo_files() -> None:
+    """The candidates, the window, the lags and the prior's bound come from servo.toml: a
+    bound of 10 keeps the device's 0.1 mm on a record of 0.3 mm; a grid to 0.2 mm cannot
+    find 0.3 mm; no lag tried cannot fit a record seen two frames late as well."""
+    cfg = default_servo_config().play_identification
+    assert np.allclose(cfg.candidates_mm(), np.arange(17) * 0.025)  # 0 to 0.4 mm
+    record = _record(0.3, 2)
+    data = servo_defaults()
+    data["play_identification"].update(keep_prior_within=10.0, candidates_max_mm=0.2)
+    loose = load_servo_config(data).play_identification
+    found = identify_play(*record, [1, 2, 3], loose, 1 / 30.0, prior_mm=0.1)
+    assert found.play_mm == 0.1 and found.candidates_mm.max() == pytest.approx(0.2)
+    data = servo_defaults()
+    data["play_identification"]["max_lag_frames"] = 0
+    no_lag = load_servo_config(data).play_identification
+    lagged = identify_play(*record, [1, 2, 3], *_SETTINGS)
+    unlagged = identify_play(*record, [1, 2, 3], no_lag, 1 / 30.0)
+    assert lagged.best_mm == pytest.approx(0.3) and unlagged.best_mm != pytest.approx(0.3)
 
 
 def test_a_record_with_the_tag_hardly_seen_is_refused() -> None:
     motor, image = _record(0.1, 0)
     image[40:] = np.nan
     with pytest.raises(ValueError, match="too few frames with the tag seen"):
-        identify_play(motor, image, [1, 2, 3])
+        identify_play(motor, image, [1, 2, 3], *_SETTINGS)
     with pytest.raises(ValueError, match="expected"):
-        identify_play(motor, image[:, :1], [1, 2, 3])
+        identify_play(motor, image[:, :1], [1, 2, 3], *_SETTINGS)
 
 
 def test_the_calibration_finds_the_plants_play_and_keeps_the_device_file_s(

@@ -85,7 +85,7 @@ def run_scenario(
         plant_seed = seed * 100 + i
         trial_params, found = params, None
         if identify:
-            trial_params, found = identify_sheath_play(scenario, params, plant_seed)
+            trial_params, found = identify_sheath_play(scenario, params, plant_seed, config)
         trial = Trial(scenario, trial_params, target, letter, ctrl, plant_seed, upd)
         if config is not None:  # the tick's rate and watchdogs (default: servo.toml's)
             trial.config = config

@@ -11,6 +11,7 @@ import numpy as np
 
 from robot.params import MM, RobotParams
 from robot.transmission import SHEATH_CABLES
+from servo.config import ServoConfig, default_servo_config
 from servo.play_identification import PlayEstimate, identify_play
 from servo.scenarios.runner import Trial
 from servo.scenarios.schema import Scenario, load_scenario
@@ -19,10 +20,12 @@ PLAY_CALIBRATION = Path(__file__).with_name("play_calibration.toml")
 
 
 def identify_sheath_play(
-    scenario: Scenario, params: RobotParams, seed: int
+    scenario: Scenario, params: RobotParams, seed: int, config: ServoConfig | None = None
 ) -> tuple[RobotParams, PlayEstimate | None]:
     """``params`` with the sheath's play compensation identified on ``scenario``'s plant
-    (its overrides, plant seed ``seed``, its camera effects); the device file's value is the
+    (its overrides, plant seed ``seed``, its camera effects), the calibration run on the tick
+    ``config`` (default servo.toml's), which also holds the identification's settings; the
+    device file's value is the
     prior, kept unless the calibration clearly says otherwise, and kept (with None for the
     estimate) when the calibration saw the marker too little to tell. The endoscope's stays the
     device's: the calibration moves the sheath only (the endoscope retracted, as in the
@@ -31,11 +34,19 @@ def identify_sheath_play(
         update={"plant": scenario.plant, "camera_effects": scenario.camera_effects}
     )
     assert cal.trajectory is not None and cal.targets
-    trace = Trial(cal, params, cal.targets[0], cal.trajectory.paths[0], seed=seed).run()
+    config = config or default_servo_config()
+    trial = Trial(cal, params, cal.targets[0], cal.trajectory.paths[0], seed=seed)
+    trial.config = config
+    trace = trial.run()
     device_mm = params.sheath.play_compensation / MM
     try:
         found = identify_play(
-            np.asarray(trace.q), np.asarray(trace.feature), SHEATH_CABLES, prior_mm=device_mm
+            np.asarray(trace.q),
+            np.asarray(trace.feature),
+            SHEATH_CABLES,
+            config.play_identification,
+            config.period_s,
+            prior_mm=device_mm,
         )
     except ValueError:  # the marker seen too little to tell: the device's value stands
         return params, None
