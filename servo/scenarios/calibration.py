@@ -39,10 +39,15 @@ def identify_sheath_play(
     trial.config = config
     trace = trial.run()
     device_mm = params.sheath.play_compensation / MM
+    # one instant per row: the trace's q[k] is the plant after tick k's motion, its
+    # feature[k] from the frame shot before it (as q[k - 1]); paired as recorded, the fit's
+    # lag 0 would let the image lead the encoders by a frame, which no camera does (the
+    # console's record reads both at one instant, app/console/play_calibration.py)
+    motor, centres = np.asarray(trace.q)[:-1], np.asarray(trace.feature)[1:]
     try:
         found = identify_play(
-            np.asarray(trace.q),
-            np.asarray(trace.feature),
+            motor,
+            centres,
             SHEATH_CABLES,
             config.play_identification,
             config.period_s,
