@@ -45,6 +45,9 @@ class RobotState:
     # the drives' position-loop time constant [s] as their encoders tell it (robot/lag.py;
     # None: this driver does not identify it)
     drive_lag_s: float | None = None
+    # (8,) the drives' own encoders [m] where ``q`` is not them (the play's inverse reads q
+    # as the cables' positions, robot/transmission.py); None: q is the encoders
+    drives_q: np.ndarray | None = field(default=None, repr=False)
 
 
 @runtime_checkable

@@ -81,13 +81,27 @@ class PlayCompensatedDriver(DriverWrapper):
         with self._lock:
             return self._lead.copy()
 
+    def play_m(self) -> np.ndarray:
+        """The play compensated on each actuator [m] (8,)."""
+        with self._lock:
+            return 2.0 * self.half_play_m
+
+    def set_play(self, actuators: list[int], play_m: float) -> None:
+        """Compensate ``play_m`` on ``actuators`` from the next command on (a play calibrated
+        during a session): the lead moves to its new size as a reversal's does, at most one
+        period's travel per command."""
+        if not (np.isfinite(play_m) and 0.0 <= play_m <= 0.005):
+            raise ValueError(f"a play must be 0-5 mm, got {play_m!r} m")
+        with self._lock:
+            self.half_play_m[actuators] = 0.5 * play_m
+
     def read_state(self) -> RobotState:
         state = self.inner.read_state()
         with self._lock:
             lead = self._lead
             cables = self._cable_setpoint
             setpoint = state.setpoint - lead if cables is None else cables.copy()
-            return replace(state, q=state.q - lead, setpoint=setpoint)
+            return replace(state, q=state.q - lead, setpoint=setpoint, drives_q=state.q)
 
     def command(self, q: np.ndarray) -> None:
         """A cable setpoint (8,) [m]: the drives get it plus the lead. A reversal moves the
@@ -139,3 +153,14 @@ def compensated(
     if max(plays) == 0:
         return observed
     return PlayCompensatedDriver(observed, params, period_s)
+
+
+def play_compensation_of(driver: RobotDriver) -> PlayCompensatedDriver | None:
+    """The play's inverse among ``driver``'s wrappers (None: no play compensated)."""
+    while True:
+        if isinstance(driver, PlayCompensatedDriver):
+            return driver
+        inner = getattr(driver, "inner", None)
+        if inner is None:
+            return None
+        driver = inner

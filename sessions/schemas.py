@@ -206,6 +206,11 @@ class TelemetryMsg(_Model):
     # the sheath] [mm] (None: no anatomy, or a session recorded before it was measured;
     # sessions recorded before the segments were measured have [tip, whole body])
     wall_mm: Vec | None = None
+    # the cables' play the drives compensate, [sheath, endoscope] [mm], and where it came
+    # from or the calibration under way (None: none compensated, the bench, or a session
+    # recorded before the console could calibrate it)
+    play_mm: Vec | None = None
+    play: str | None = None
 
 
 Channel = tuple[str, type[BaseModel]]  # schema name, model

@@ -40,12 +40,14 @@ def tick_telemetry(
     clearance: ClearanceReading | None = None,
     limits: tuple[str, ...] = (),
     stale: bool = False,
+    play_mm: list[float] | None = None,
+    play: str | None = None,
 ) -> dict:
     """``detections``: this tick's, or the dicts of an earlier tick's message (the overlay
     runs at 5 Hz); ``limits``: what the safety layer changed in a teleoperation command
     (shown among the active constraints); ``stale``: SERVO ran no step on a stale frame
-    (status "stale"). Returns the message as a dict (validated against
-    ``TelemetryMsg``)."""
+    (status "stale"); ``play_mm``, ``play``: the play compensated and its source. Returns
+    the message as a dict (validated against ``TelemetryMsg``)."""
     err = float("nan") if step is None else step.error_px
     seen = bool(np.isfinite(err))
     dets = detections if not detections or isinstance(detections[0], dict) else None
@@ -67,6 +69,8 @@ def tick_telemetry(
         missed=missed,
         image_age_ms=image_age_ms,
         wall_mm=None if clearance is None else wall_mm(clearance),
+        play_mm=play_mm,
+        play=play,
         detections=dets if dets is not None else detection_dicts(detections),  # type: ignore[arg-type]
         aux={
             "illumination": aux.illumination,

@@ -177,6 +177,13 @@ function renderMode() {
   setIfChanged($("mode"), "className", `mode ${down ? "DOWN" : mode}`);
 }
 
+// the play the drives compensate, [sheath, endoscope] mm, and where it came from
+function playText(t) {
+  if (!t.play_mm) return "-";
+  const [sheath, endo] = t.play_mm.map((v) => v.toFixed(3));
+  return `sheath ${sheath} / endoscope ${endo} mm, ${t.play || "-"}`;
+}
+
 function renderStatus() {
   const t = state.tel, stale = t.status === "stale";  // a SERVO tick not run on a too-old frame
   renderMode();
@@ -188,6 +195,7 @@ function renderStatus() {
     ["image latency", `${fmt(t.image_age_ms)} ms${stale ? " (stale)" : ""}`, stale ? "alarm" : ""],
     ["distance to wall", wallText(t.wall_mm), wallClass(t)],
     ["active constraints", (t.active || []).join(", ") || "-"],
+    ["cable play", playText(t), (t.play || "").startsWith("calibrating") ? "busy" : ""],
     ["illumination", fmt(t.aux.illumination, 2)],
     ["irrigation / suction", `${t.aux.irrigation ? "on" : "off"} / ${t.aux.suction ? "on" : "off"}`],
   ];
@@ -336,6 +344,7 @@ function setupControls() {
   $("reset").onclick = () => send({ type: "reset" });
   $("hold").onclick = () => send({ type: "hold" });
   $("retract").onclick = () => send({ type: "retract" });
+  $("calibrate-play").onclick = () => send({ type: "calibrate_play" });
   const dm = $("deadman");
   dm.onmousedown = () => { state.deadmanButton = true; };
   dm.onmouseup = dm.onmouseleave = () => { state.deadmanButton = false; };

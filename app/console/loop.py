@@ -29,6 +29,7 @@ from app.console.messages import Command, EStop
 from app.console.modes import Actor, Mode, transition
 from app.console.operator import CommandHandler
 from app.console.overlay import TagOverlay
+from app.console.play_calibration import PlayCalibration
 from app.console.realtime import (
     prioritise_this_process,
     prioritise_this_thread,
@@ -105,6 +106,7 @@ class ControlLoop:
             self.trail = RetractTrail(anatomy.trail_spacing_mm * MM, anatomy.trail_points)
         self.watchdogs = Watchdogs.from_config(self.config.watchdogs)
         self.handler = CommandHandler(self)
+        self.calibration = PlayCalibration(self)  # "Calibrate play" (play_calibration.py)
         self.audit = AuditLog(sink=self._to_recorder)
         self.state = LoopState(Mode.HOLD, np.asarray(scenario.desired_px, float))
         self.recorder: Recorder | None = None  # set by the server; read once per tick
@@ -186,6 +188,7 @@ class ControlLoop:
     def stop_workers(self) -> None:
         self.exposure.stop()
         self.overlay.stop()
+        self.calibration.stop()
 
     def stop(self) -> None:
         self._stop.set()
@@ -247,6 +250,7 @@ class ControlLoop:
             self.handler.retract_step(state.setpoint)
         if self.trail is not None and self.mode != "RETRACT":
             self.trail.offer(state.setpoint)
+        self.calibration.tick(t, state, servoed)
         # HOLD and ESTOP: the driver holds its last setpoint (ESTOP stopped it on entry)
         self._publish(t, state, frames, servoed)
         self.command_log = self.operator_log = None

@@ -43,6 +43,12 @@ class Retract(_Msg):
     type: Literal["retract"]
 
 
+class CalibratePlay(_Msg):
+    """Calibrate the cables' play: the servoed tag taken around a diamond (play_calibration.py)."""
+
+    type: Literal["calibrate_play"]
+
+
 class Click(_Msg):
     """Click on a camera image: servo the tag under or nearest it to the desired point."""
 
@@ -96,9 +102,9 @@ class Aux(_Msg):
     suction: bool | None = None
 
 
-ROBOT_COMMANDS = (EStop, Reset, Hold, Retract, Click, Desired, Path, Teleop, Aux)  # the loop's
-Command = Annotated[
-    EStop | Reset | Hold | Retract | Click | Desired | Path | Teleop | Aux,
+ROBOT_COMMANDS = (EStop, Reset, Hold, Retract, Click, Desired, Path, Teleop, Aux, CalibratePlay)
+Command = Annotated[  # the loop's
+    EStop | Reset | Hold | Retract | Click | Desired | Path | Teleop | Aux | CalibratePlay,
     Field(discriminator="type"),
 ]
 _ADAPTER: TypeAdapter[Any] = TypeAdapter(Command)

@@ -10,6 +10,7 @@ import numpy as np
 
 from app.console.messages import (
     Aux,
+    CalibratePlay,
     Click,
     Command,
     Desired,
@@ -68,6 +69,10 @@ class CommandHandler:
             self._retract()
         elif isinstance(c, Click):
             self._click(c)
+        elif isinstance(c, CalibratePlay):
+            refused = lp.calibration.start(t)
+            if refused is not None:
+                lp.event("refused", f"play calibration: {refused}")
         elif isinstance(c, Path):
             lp.state.path = DrawnPath(np.asarray(c.points, float), c.speed_px_s, t)
             if lp.mode != "SERVO":

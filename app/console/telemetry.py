@@ -68,6 +68,8 @@ def build_telemetry(
         image_age_ms=None if inner is None else (loop.clock() - inner.t_capture) * 1e3,
         clearance=None if loop.clearance is None else loop.clearance.at(state.q),
         limits=teleop.reasons if loop.mode == "TELEOP" and teleop is not None else (),
+        play_mm=loop.calibration.play_mm(),
+        play=loop.calibration.status(t),
     )
 
 
