@@ -70,6 +70,28 @@ def _residual(dx: np.ndarray, dy: np.ndarray, window: int) -> float:
     return total
 
 
+def _fit(
+    eff: np.ndarray, s: np.ndarray, seen: np.ndarray, max_gap: int, lags: range, window: int
+) -> tuple[np.ndarray, int]:
+    """Each candidate's residual (C,) (inf: too few steps), and the steps the fit used: the
+    image's steps between frames ``seen`` at most ``max_gap`` apart against the candidate
+    cables' steps between the frames ``lag`` earlier, the best lag per candidate."""
+    near = np.diff(seen) <= max_gap
+    before, after = seen[:-1][near], seen[1:][near]
+    ds = s[after] - s[before]
+    residual = np.full(len(eff), np.inf)
+    used = 0
+    for lag in lags:  # the image shows the plant ``lag`` frames late
+        rows = before >= lag
+        if rows.sum() < window:
+            continue
+        used = max(used, int(rows.sum()))
+        d_eff = eff[:, after[rows] - lag] - eff[:, before[rows] - lag]
+        for c in range(len(eff)):
+            residual[c] = min(residual[c], _residual(d_eff[c], ds[rows], window))
+    return residual, used
+
+
 def identify_play(
     motor_m: np.ndarray,
     features_px: np.ndarray,
@@ -80,9 +102,10 @@ def identify_play(
 ) -> PlayEstimate:
     """The play of ``cables`` (columns of ``motor_m`` (T, 8) [m]) from the tag centre
     ``features_px`` (T, 2) in the same frames, one each ``period_s`` (NaN where unseen).
-    ``config``: the candidates, the fit's window and the lags tried (servo.toml
-    [play_identification]). ``prior_mm``: the play identified before (the device file's), kept
-    unless its residual is more than ``config.keep_prior_within`` times the best candidate's."""
+    ``config``: the candidates, the fit's window, the lags tried and the gaps bridged
+    where too few steps are frame to frame (servo.toml [play_identification]).
+    ``prior_mm``: the play identified before (the device file's), kept unless its residual
+    is more than ``config.keep_prior_within`` times the best candidate's."""
     candidates_mm = config.candidates_mm()
     window = config.window_frames(period_s)
     lags = range(config.max_lag_frames + 1)
@@ -93,18 +116,16 @@ def identify_play(
             f"expected (T, n) encoders and (T, 2) features, got {motor.shape}, {s.shape}"
         )
     eff = cable_positions(motor, 0.5 * np.asarray(candidates_mm) * MM)
-    d_eff, ds = np.diff(eff, axis=1), np.diff(s, axis=0)
-    residual = np.full(len(candidates_mm), np.inf)
-    used = 0
-    for lag in lags:  # the image shows the plant ``lag`` frames late
-        n = len(ds) - lag
-        y = ds[lag:]
-        seen = np.all(np.isfinite(y), axis=1)
-        if seen.sum() < window:
-            continue
-        used = max(used, int(seen.sum()))
-        for c in range(len(candidates_mm)):
-            residual[c] = min(residual[c], _residual(d_eff[c, :n][seen], y[seen], window))
+    seen = np.flatnonzero(np.all(np.isfinite(s), axis=1))
+    steps = int(np.sum(np.diff(seen) == 1))  # the image's steps frame to frame
+    if steps < config.bridge_below * len(seen) and config.max_gap_frames > 1:
+        # the tag lost every other frame (motion blur in a limit cycle: a drive compensating
+        # more play than the cables have jumps the image at each reversal): steps across the
+        # lost frames. Only then: a step across a frame lost in a fast approach is an
+        # outlier, and two of them turned a 0.3 mm plant's 0.3 into 0.2 mm
+        residual, used = _fit(eff, s, seen, config.max_gap_frames, lags, window)
+    else:
+        residual, used = _fit(eff, s, seen, 1, lags, window)
     if not np.isfinite(residual).any():
         raise ValueError(f"too few frames with the tag seen to tell the play ({used} < {window})")
     best = int(np.argmin(residual))

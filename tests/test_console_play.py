@@ -6,7 +6,6 @@ from __future__ import annotations
 
 from dataclasses import replace
 
-import numpy as np
 import pytest
 
 from app.console.clock import SimClock
@@ -55,13 +54,15 @@ def _texts(loop: ControlLoop, kind: str) -> list[str]:
     return [e.text for e in loop.audit.entries() if e.kind == kind]
 
 
-@pytest.mark.parametrize(("plant_play_mm", "expected_mm"), [(0.3, 0.3), (None, 0.1)])
+@pytest.mark.parametrize(("plant_play_mm", "expected_mm"), [(0.3, 0.3), (None, 0.1), (0.0, 0.0)])
 def test_calibrating_in_the_console_finds_a_worn_plants_play_and_keeps_the_device_s(
     params: RobotParams, plant_play_mm: float | None, expected_mm: float
 ) -> None:
     """0.3 mm of play on the plant: found and compensated from then on; the default plant
-    (0.1 mm, the device file's): kept. SERVO holds throughout, with no alarm, and the goal is
-    the desired point again at the end."""
+    (0.1 mm, the device file's): kept; cables without play, which the device file's 0.1 mm
+    throws into a limit cycle (the tag blurred away every other frame): none found, and the
+    cycle ends. SERVO holds throughout, with no alarm, and the tag is held on the desired
+    point, seen every frame, at the end."""
     loop = _servoing_tag_20(params, plant_play_mm, seed=1)
     loop.submit(parse_command({"type": "calibrate_play"}))
     _tick(loop)
@@ -86,8 +87,11 @@ def test_calibrating_in_the_console_finds_a_worn_plants_play_and_keeps_the_devic
     assert f"the sheath's play {verb} {expected_mm:.3f} mm" in infos[-1]
     assert loop.mode == "SERVO" and not _texts(loop, "alarm")
     assert end > 12.0  # the record ran the whole diamond: 3 s at its corner, then 9.5 s
-    errors = loop.snapshot().telemetry["errors"]
-    assert np.isfinite(errors[-1]) and errors[-1] < 5.0  # back on the desired point
+    held = []
+    for _ in range(round(2.0 / loop.dt)):
+        _tick(loop)
+        held.append(loop.snapshot().telemetry["error_px"])
+    assert None not in held and max(held) < 5.0, held  # seen each frame, on the desired point
 
 
 def test_calibrating_is_refused_outside_servo_and_abandoned_when_servo_ends(

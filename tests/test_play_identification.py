@@ -91,6 +91,32 @@ def test_the_settings_are_the_servo_files() -> None:
     assert lagged.best_mm == pytest.approx(0.3) and unlagged.best_mm != pytest.approx(0.3)
 
 
+def test_a_tag_lost_every_other_frame_is_bridged_only_when_it_must_be() -> None:
+    """Every other frame unseen (a limit cycle's motion blur): no two frames in a row, so
+    steps across the lost frame tell the play; with no gap allowed the record is refused."""
+    motor, image = _record(0.2, 1)
+    image[1::2] = np.nan
+    found = identify_play(motor, image, [1, 2, 3], *_SETTINGS)
+    assert found.best_mm == pytest.approx(0.2) and found.frames > 150
+    data = servo_defaults()
+    data["play_identification"]["max_gap_frames"] = 1
+    strict = load_servo_config(data).play_identification
+    with pytest.raises(ValueError, match="too few frames"):
+        identify_play(motor, image, [1, 2, 3], strict, 1 / 30.0)
+
+
+def test_a_drive_compensating_play_the_cables_lack_is_found_out(params: RobotParams) -> None:
+    """A plant without play under the device file's 0.1 mm compensation (plant seed 2): held
+    at the diamond's first corner the servo falls into a two-frame limit cycle (each reversal
+    flips the drives' lead, which on these cables moves the tip), the tag blurred away every
+    other frame. The calibration tells it: no play, and the compensation goes."""
+    data = load_scenario("cair").model_dump()
+    data["plant"] = {"backlash": {"play_mm": 0.0}}
+    tuned, found = identify_sheath_play(scenario_from_dict(data), params, 2)
+    assert found is not None and found.play_mm == 0.0
+    assert tuned.sheath.play_compensation == 0.0
+
+
 def test_a_record_with_the_tag_hardly_seen_is_refused() -> None:
     motor, image = _record(0.1, 0)
     image[40:] = np.nan
