@@ -13,7 +13,7 @@ from app.console.factory import build_console
 from app.console.loop import ControlLoop
 from app.console.messages import parse_command
 from robot.params import RobotParams
-from servo.scenarios.schema import load_scenario, scenario_from_dict
+from servo.scenarios.schema import Scenario, load_scenario, scenario_from_dict
 from sessions.schemas import TelemetryMsg
 
 
@@ -23,23 +23,28 @@ def _tick(loop: ControlLoop, n: int = 1) -> None:
         loop.tick()
 
 
-def _servoing_tag_20(params: RobotParams, play_mm: float | None, seed: int) -> ControlLoop:
-    """The letters' board (tag 20, the calibration's own), its plant with ``play_mm`` of
-    play (None: the default plant's), the tag clicked and servoed for a second."""
-    data = load_scenario("cair").model_dump()
-    if play_mm is not None:
-        data["plant"] = {"backlash": {"play_mm": play_mm}}
-    loop = build_console(params, scenario_from_dict(data), clock=SimClock(), seed=seed).loop
+def _servoing(params: RobotParams, scenario: Scenario, target: int, seed: int) -> ControlLoop:
+    """``scenario``'s console, ``target`` clicked and servoed for a second."""
+    loop = build_console(params, scenario, clock=SimClock(), seed=seed).loop
     for _ in range(200):
         _tick(loop)
         tags = {d["id"]: d for d in loop.snapshot().telemetry.get("detections", [])}
-        if 20 in tags:
+        if target in tags:
             break
-    x, y = tags[20]["centre"]
+    x, y = tags[target]["centre"]
     loop.submit(parse_command({"type": "click", "x": x, "y": y}))
     _tick(loop, round(1.0 / loop.dt))
     assert loop.mode == "SERVO"
     return loop
+
+
+def _servoing_tag_20(params: RobotParams, play_mm: float | None, seed: int) -> ControlLoop:
+    """The letters' board (tag 20, the calibration's own), its plant with ``play_mm`` of
+    play (None: the default plant's)."""
+    data = load_scenario("cair").model_dump()
+    if play_mm is not None:
+        data["plant"] = {"backlash": {"play_mm": play_mm}}
+    return _servoing(params, scenario_from_dict(data), 20, seed)
 
 
 def _shown(loop: ControlLoop) -> TelemetryMsg:
@@ -117,6 +122,17 @@ def test_calibrating_is_refused_outside_servo_and_abandoned_when_servo_ends(
     assert loop.calibration.record is None and loop.state.path is None
     assert loop.calibration.play_mm() == pytest.approx([0.1, 0.1])  # as it was
     assert loop.calibration.status(0.0) == "device file"
+
+
+def test_calibrating_on_a_moving_board_is_refused(params: RobotParams) -> None:
+    """The dynamic scenario's board rides its guide: its motion would be taken for the
+    cables' (a bank run during such trials picked 0.3-0.4 mm on a 0.1 mm plant)."""
+    scenario = load_scenario("dynamic")
+    loop = _servoing(params, scenario, scenario.targets[0], seed=0)
+    loop.submit(parse_command({"type": "calibrate_play"}))
+    _tick(loop)
+    assert "the simulated board moves" in _texts(loop, "refused")[-1]
+    assert loop.calibration.record is None
 
 
 def test_changing_the_desired_point_abandons_the_calibration(params: RobotParams) -> None:

@@ -100,6 +100,9 @@ class PlayCalibration:
             return "a play calibration is already under way"
         if lp.mode != Mode.SERVO or lp.servo.target is None:
             return "servo a tag on a board that stands still first (click it)"
+        world = lp.servo.scenario
+        if lp.exposure.simulated and (world.motion is not None or world.disturbances):
+            return "the simulated board moves in this scenario: calibrate on one that stands still"
         cal = self.trajectory
         assert cal.trajectory is not None
         tr = cal.trajectory.model_copy(update={"origin_px": list(lp.state.desired_px)})
