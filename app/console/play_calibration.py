@@ -66,7 +66,7 @@ class PlayCalibration:
     def __init__(self, loop: ControlLoop) -> None:
         self.loop = loop
         self.compensation: PlayCompensatedDriver | None = play_compensation_of(loop.driver)
-        self.trajectory = load_scenario(PLAY_CALIBRATION)
+        self.calibration = load_scenario(PLAY_CALIBRATION)  # its diamond, size, speed, settle
         self.source = "device file"  # where the compensated play came from
         self.record: CalibrationRecord | None = None
         self._path: DrawnPath | None = None  # the run's own path (another ends the run)
@@ -103,7 +103,7 @@ class PlayCalibration:
         world = lp.servo.scenario
         if lp.exposure.simulated and (world.motion is not None or world.disturbances):
             return "the simulated board moves in this scenario: calibrate on one that stands still"
-        cal = self.trajectory
+        cal = self.calibration
         assert cal.trajectory is not None
         tr = cal.trajectory.model_copy(update={"origin_px": list(lp.state.desired_px)})
         points = letter_path(cal.model_copy(update={"trajectory": tr}), tr.paths[0])
