@@ -80,8 +80,8 @@ class PlayCalibration:
         """The play compensated now, [sheath, endoscope] [mm] (None: none compensated)."""
         if self.compensation is None:
             return None
-        play = self.compensation.play_m()
-        return [float(play[SHEATH_CABLES[0]] / MM), float(play[INNER_CABLES[0]] / MM)]
+        play = self.compensation.play_m() / MM
+        return [float(play[SHEATH_CABLES[0]]), float(play[INNER_CABLES[0]])]
 
     def status(self, t: float) -> str:
         if self.record is not None:
@@ -160,8 +160,9 @@ class PlayCalibration:
 
     def _identify(self) -> None:
         record, self.record = self.record, None
-        assert record is not None and self.compensation is not None
-        self._prior_mm = float(self.compensation.play_m()[SHEATH_CABLES[0]] / MM)
+        now_mm = self.play_mm()
+        assert record is not None and now_mm is not None
+        self._prior_mm = now_mm[0]  # the sheath's, compensated now
         cfg = self.loop.config.servo
         motor, centres = record.arrays()
         if self._executor is None:  # the fit takes longer than a tick: off the loop

@@ -25,18 +25,16 @@ def identify_sheath_play(
     """``params`` with the sheath's play compensation identified on ``scenario``'s plant
     (its overrides, plant seed ``seed``, its camera effects), the calibration run on the tick
     ``config`` (default servo.toml's), which also holds the identification's settings; the
-    device file's value is the
-    prior, kept unless the calibration clearly says otherwise, and kept (with None for the
-    estimate) when the calibration saw the marker too little to tell. The endoscope's stays the
-    device's: the calibration moves the sheath only (the endoscope retracted, as in the
-    CAIR experiment), so its cables never reverse."""
+    device file's value is the prior, kept unless the calibration clearly says otherwise, and
+    kept (with None for the estimate) when the calibration saw the marker too little to tell.
+    The endoscope's stays the device's: the calibration moves the sheath only (the endoscope
+    retracted, as in the CAIR experiment), so its cables never reverse."""
     cal = load_scenario(PLAY_CALIBRATION).model_copy(
         update={"plant": scenario.plant, "camera_effects": scenario.camera_effects}
     )
     assert cal.trajectory is not None and cal.targets
     config = config or default_servo_config()
-    trial = Trial(cal, params, cal.targets[0], cal.trajectory.paths[0], seed=seed)
-    trial.config = config
+    trial = Trial(cal, params, cal.targets[0], cal.trajectory.paths[0], seed=seed, config=config)
     trace = trial.run()
     device_mm = params.sheath.play_compensation / MM
     # one instant per row: the trace's q[k] is the plant after tick k's motion, its
