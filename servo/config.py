@@ -57,8 +57,8 @@ class PlayIdentificationConfig(_C):
     window_s: Annotated[float, Field(gt=0, le=60, allow_inf_nan=False)]
     max_lag_frames: Annotated[int, Field(ge=0, le=30)]
     max_gap_frames: Annotated[int, Field(ge=1, le=30)]
-    bridge_below: Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)]
     keep_prior_within: Annotated[float, Field(ge=1, le=100, allow_inf_nan=False)]
+    huber_k: Annotated[float, Field(gt=0, le=100, allow_inf_nan=False)]
 
     @model_validator(mode="after")
     def _a_grid(self) -> PlayIdentificationConfig:

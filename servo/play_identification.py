@@ -4,11 +4,13 @@ On a reversal the drive crosses the play before the cable follows (the plant's d
 robot/plant/simulator.py), so the image stands still while the encoder moves. A bank of play
 operators, one per candidate play, is run on the recorded encoders: each gives the cables'
 positions that candidate implies. Each candidate's cable motion is then fitted to the
-image's motion by least squares (the image Jacobian is unknown and changes along the path,
-so the fit is local: windows of ``window_s``, with a constant term for the board's drift),
-and the candidate whose fit leaves the least residual is the play. The image lags the
-encoders by the camera's latency, which the fit tries (up to ``max_lag_frames``) rather than
-assumes. The settings: servo/servo.toml [play_identification].
+image's motion (the image Jacobian is unknown and changes along the path, so the fit is
+local: windows of ``window_s``, with a constant term for the board's drift), and the
+candidate whose fit leaves the least loss is the play. The loss is Huber's (``huber_k``): a
+frame the detector got wrong weighs as its error, not its square, and cannot move the play
+as under least squares one could. The image lags the encoders by the camera's latency,
+which the fit tries (up to ``max_lag_frames``) rather than assumes.
+The settings: servo/servo.toml [play_identification].
 
 Only where the target stands still: a target moving of its own (the dynamic board, tissue)
 puts its motion in the residual, and a bank run during such a trial picked 0.3-0.4 mm on a
@@ -25,6 +27,8 @@ import numpy as np
 
 from robot.params import MM
 from servo.config import PlayIdentificationConfig
+
+_IRLS_STEPS = 5  # Huber's reweighted least squares: the loss ratios settled to 1e-5 within 3
 
 
 @dataclass(frozen=True)
@@ -57,39 +61,76 @@ def cable_positions(motor_m: np.ndarray, half_play_m: np.ndarray) -> np.ndarray:
     return cables
 
 
-def _residual(dx: np.ndarray, dy: np.ndarray, window: int) -> float:
-    """Sum of squared residuals of dy ~ [dx, 1] fitted in windows of ``window`` rows, half
-    overlapping (each window its own local Jacobian)."""
-    total = 0.0
-    for start in range(0, max(len(dx) - window, 0) + 1, window // 2):
-        rows = slice(start, start + window)
-        a = np.column_stack([dx[rows], np.ones(len(dx[rows]))])
-        b = dy[rows]
-        sol, *_ = np.linalg.lstsq(a, b, rcond=None)
-        total += float(np.sum((a @ sol - b) ** 2))
-    return total
+def _windows(rows: int, window: int) -> np.ndarray:
+    """Windows of ``window`` rows, half overlapping (W, window) (each its own local Jacobian)."""
+    starts = np.arange(0, max(rows - window, 0) + 1, window // 2)
+    return starts[:, None] + np.arange(window)
+
+
+def _local_residuals(d_eff: np.ndarray, ds: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Each candidate's residuals (C, W, L, 2) of the image's steps ``ds`` (W, L, 2) fitted
+    as ``[d_eff, 1] @ x`` per window and image axis (``d_eff`` (C, W, L, n), in mm so that
+    its columns and the constant's are of one scale), each row weighted by ``weights`` (C, W,
+    L, 2): a weighted least-squares solve per window and axis, all at once through their
+    normal equations (the pseudo-inverse: a window where a cable stood still is rank short)."""
+    a = np.concatenate([d_eff, np.ones((*d_eff.shape[:-1], 1))], axis=-1)  # (C, W, L, p)
+    weighted = np.moveaxis(weights, -1, 2)[..., None] * a[:, :, None]  # (C, W, 2, L, p)
+    normal = np.swapaxes(weighted, -1, -2) @ a[:, :, None]  # (C, W, 2, p, p)
+    rhs = np.swapaxes(weighted, -1, -2) @ np.moveaxis(ds, -1, 1)[None, ..., None]  # (C, W, 2, p, 1)
+    x = np.linalg.pinv(normal, hermitian=True) @ rhs
+    return np.moveaxis((a[:, :, None] @ x)[..., 0], 2, -1) - ds[None]
+
+
+def _huber(r: np.ndarray, k: float) -> np.ndarray:
+    """Huber's loss of residuals ``r`` in units of their scale (quadratic to ``k``, then linear)."""
+    a = np.abs(r)
+    return np.where(a <= k, 0.5 * a**2, k * a - 0.5 * k**2)
 
 
 def _fit(
-    eff: np.ndarray, s: np.ndarray, seen: np.ndarray, max_gap: int, lags: range, window: int
+    eff: np.ndarray,
+    s: np.ndarray,
+    seen: np.ndarray,
+    max_gap: int,
+    lags: range,
+    window: int,
+    huber_k: float,
 ) -> tuple[np.ndarray, int]:
-    """Each candidate's residual (C,) (inf: too few steps), and the steps the fit used: the
+    """Each candidate's loss (C,) (inf: too few steps), and the steps the fit used: the
     image's steps between frames ``seen`` at most ``max_gap`` apart against the candidate
-    cables' steps between the frames ``lag`` earlier, the best lag per candidate."""
+    cables' steps between the frames ``lag`` earlier, the best lag per candidate. The loss is
+    Huber's, linear past ``huber_k`` times the residuals' scale: one scale for every
+    candidate, so that their losses compare, taken (the median absolute deviation) from the
+    best candidate's least-squares fit. A step the detector got wrong then weighs as its
+    size rather than its square: under least squares one such row could move the play."""
     near = np.diff(seen) <= max_gap
     before, after = seen[:-1][near], seen[1:][near]
     ds = s[after] - s[before]
-    residual = np.full(len(eff), np.inf)
+    fits: list[tuple[np.ndarray, np.ndarray]] = []
     used = 0
     for lag in lags:  # the image shows the plant ``lag`` frames late
         rows = before >= lag
         if rows.sum() < window:
             continue
         used = max(used, int(rows.sum()))
-        d_eff = eff[:, after[rows] - lag] - eff[:, before[rows] - lag]
-        for c in range(len(eff)):
-            residual[c] = min(residual[c], _residual(d_eff[c], ds[rows], window))
-    return residual, used
+        windows = _windows(int(rows.sum()), window)
+        d_eff = (eff[:, after[rows] - lag] - eff[:, before[rows] - lag]) / MM
+        fits.append((d_eff[:, windows], ds[rows][windows]))
+    if not fits:
+        return np.full(len(eff), np.inf), used
+    squares = [_local_residuals(d, b, np.ones((*d.shape[:3], 2))) for d, b in fits]
+    sse = np.array([np.sum(r**2, axis=(1, 2, 3)) for r in squares])  # (lags, C)
+    lag, best = np.unravel_index(np.argmin(sse), sse.shape)
+    scale = 1.4826 * float(np.median(np.abs(squares[lag][best])))
+    if scale == 0.0:  # an exact fit: nothing to weigh down
+        return sse.min(axis=0), used
+    losses = []
+    for (d, b), r in zip(fits, squares, strict=True):
+        for _ in range(_IRLS_STEPS):  # Huber's weights: 1 inside k scales, k / |r| beyond
+            weights = np.minimum(1.0, huber_k / np.maximum(np.abs(r / scale), 1e-12))
+            r = _local_residuals(d, b, weights)
+        losses.append(np.sum(_huber(r / scale, huber_k), axis=(1, 2, 3)))
+    return np.min(losses, axis=0), used
 
 
 def identify_play(
@@ -117,15 +158,12 @@ def identify_play(
         )
     eff = cable_positions(motor, 0.5 * np.asarray(candidates_mm) * MM)
     seen = np.flatnonzero(np.all(np.isfinite(s), axis=1))
-    steps = int(np.sum(np.diff(seen) == 1))  # the image's steps frame to frame
-    if steps < config.bridge_below * len(seen) and config.max_gap_frames > 1:
-        # the tag lost every other frame (motion blur in a limit cycle: a drive compensating
-        # more play than the cables have jumps the image at each reversal): steps across the
-        # lost frames. Only then: a step across a frame lost in a fast approach is an
-        # outlier, and two of them turned a 0.3 mm plant's 0.3 into 0.2 mm
-        residual, used = _fit(eff, s, seen, config.max_gap_frames, lags, window)
-    else:
-        residual, used = _fit(eff, s, seen, 1, lags, window)
+    # the image's steps span up to max_gap_frames lost frames: in a limit cycle (a drive
+    # compensating more play than the cables have jumps the image at each reversal) the tag
+    # is blurred away every other frame, and no step is frame to frame. Least squares could
+    # take them only then: two steps across frames lost in a fast approach turned a 0.3 mm
+    # plant's 0.3 into 0.2 mm; under Huber's loss 0.3 (plant seeds 0-4, 2026-12-22)
+    residual, used = _fit(eff, s, seen, config.max_gap_frames, lags, window, config.huber_k)
     if not np.isfinite(residual).any():
         raise ValueError(f"too few frames with the tag seen to tell the play ({used} < {window})")
     best = int(np.argmin(residual))

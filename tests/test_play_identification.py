@@ -91,7 +91,7 @@ def test_the_settings_are_the_servo_files() -> None:
     assert lagged.best_mm == pytest.approx(0.3) and unlagged.best_mm != pytest.approx(0.3)
 
 
-def test_a_tag_lost_every_other_frame_is_bridged_only_when_it_must_be() -> None:
+def test_a_tag_lost_every_other_frame_is_told_across_the_lost_frames() -> None:
     """Every other frame unseen (a limit cycle's motion blur): no two frames in a row, so
     steps across the lost frame tell the play; with no gap allowed the record is refused."""
     motor, image = _record(0.2, 1)
@@ -103,6 +103,24 @@ def test_a_tag_lost_every_other_frame_is_bridged_only_when_it_must_be() -> None:
     strict = load_servo_config(data).play_identification
     with pytest.raises(ValueError, match="too few frames"):
         identify_play(motor, image, [1, 2, 3], strict, 1 / 30.0)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_frames_the_detector_got_wrong_do_not_move_the_play(seed: int) -> None:
+    """Ten frames of a 0.3 mm record with the tag's centre 8 px off (a detector's glitch):
+    under Huber's loss each weighs as its size, and 0.3 mm is found on every record. Least
+    squares in effect (``huber_k`` 100) lets them move it on three: 0.225 mm on seed 2."""
+    motor, image = _record(0.3, 1, seed)
+    rng = np.random.default_rng(100 + seed)
+    glitched = rng.choice(np.arange(5, 395), 10, replace=False)
+    image[glitched] += rng.normal(0.0, 8.0, (10, 2))
+    assert identify_play(motor, image, [1, 2, 3], *_SETTINGS).best_mm == pytest.approx(0.3)
+    if seed == 2:
+        data = servo_defaults()
+        data["play_identification"]["huber_k"] = 100.0
+        squares = load_servo_config(data).play_identification
+        found = identify_play(motor, image, [1, 2, 3], squares, 1 / 30.0)
+        assert found.best_mm == pytest.approx(0.225)
 
 
 def test_a_drive_compensating_play_the_cables_lack_is_found_out(params: RobotParams) -> None:
@@ -129,8 +147,9 @@ def test_a_record_with_the_tag_hardly_seen_is_refused() -> None:
 def test_the_calibration_finds_the_plants_play_and_keeps_the_device_file_s(
     params: RobotParams,
 ) -> None:
-    """On the simulated plant (plant seed 1): 0.3 mm of play is found and compensated; on
-    the default plant (0.1 mm, the device file's value) the parameters stay as they are."""
+    """On the simulated plant (plant seed 1): 0.3 mm of play is found and compensated (the
+    record has steps across lost frames, which under least squares gave 0.2 mm); on the
+    default plant (0.1 mm, the device file's value) the parameters stay as they are."""
     data = load_scenario("cair").model_dump()
     data["plant"] = {"backlash": {"play_mm": 0.3}}
     worn = scenario_from_dict(data)
