@@ -108,6 +108,7 @@ class DrivesFile(_Section):
     lag_min_excitation_mm: _num(0, 100)
     lag_min_ms: _num(0.01, 10_000)
     lag_max_ms: _num(0.01, 10_000)
+    play_cycle_flips: Annotated[int, Field(ge=2, le=1000, strict=True)]
 
     @model_validator(mode="after")
     def _ordered(self) -> DrivesFile:
@@ -172,6 +173,7 @@ class RobotParams:
     inner_camera_offset: float  # d_e [m]
     sheath_camera_offset: float  # d_s [m]
     lag_identification: LagIdentification
+    play_cycle_flips: int  # lead flips in a row that suspend a cable's play inverse
     source: str = "defaults"
 
     @property
@@ -256,6 +258,7 @@ def from_dict(data: dict[str, Any], source: str = "<dict>") -> RobotParams:
             min_excitation=f.drives.lag_min_excitation_mm * MM,
             tau_range=(f.drives.lag_min_ms * MS, f.drives.lag_max_ms * MS),
         ),
+        play_cycle_flips=f.drives.play_cycle_flips,
         source=source,
     )
 

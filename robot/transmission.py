@@ -25,6 +25,12 @@ its RMS 10.7 (14.8) -> 11.7 (16.9) px. It shipped off until the plant's friction
 flip at once on any reversal (robot/plant/mechanics.py ``friction_direction``): the inverse
 passes the servo's micrometre reversals through to the cables, and each flipped the whole
 friction, so the markerless servo limit-cycled (2 <-> 17 px for 4 s).
+
+A device with less play than compensated limit-cycles too: each reversal flips the lead, which
+on its cables moves the tip, and the servo reverses on the next frame. A cable whose lead
+flipped on ``play_cycle_flips`` commands in a row (robot/params.toml) has it suspended until
+it travels a whole play one way (``cycling``; the console raises an alarm and offers the
+calibration).
 """
 
 from __future__ import annotations
@@ -72,6 +78,12 @@ class PlayCompensatedDriver(DriverWrapper):
         self.half_play_m[INNER_CABLES] = 0.5 * params.endoscope.play_compensation
         self.period_s = period_s
         self._direction = np.zeros(8)  # -1, 0 (not moved since the start) or +1 per actuator
+        # a limit cycle's guard: the lead's flips in a row, where the cable last turned, and
+        # the cables whose lead is suspended (``cycling``)
+        self.cycle_flips = params.play_cycle_flips
+        self._flips = np.zeros(8, int)
+        self._turned_at = np.zeros(8)
+        self._cycling = np.zeros(8, bool)
         self._lead = np.zeros(8)  # the lead the drives carry now (on its way to the direction's)
         self._cable_setpoint: np.ndarray | None = None  # None: the drives' own, less the lead
         self._lock = threading.Lock()
@@ -86,14 +98,24 @@ class PlayCompensatedDriver(DriverWrapper):
         with self._lock:
             return 2.0 * self.half_play_m
 
+    def cycling(self) -> np.ndarray:
+        """The actuators whose lead is suspended (8,) bool: flipped on ``cycle_flips``
+        commands in a row (robot/params.toml ``play_cycle_flips``), until the cable travels a
+        whole play one way. A drive that compensates more play than its cable has moves the
+        tip at each flip, and the servo reverses: a limit cycle (a play-free plant under the
+        device file's 0.1 mm: 8-17 px jumps every frame, the tag blurred away every other)."""
+        with self._lock:
+            return self._cycling.copy()
+
     def set_play(self, actuators: list[int], play_m: float) -> None:
         """Compensate ``play_m`` on ``actuators`` from the next command on (a play calibrated
         during a session): the lead moves to its new size as a reversal's does, at most one
-        period's travel per command."""
+        period's travel per command; a suspension there ends (``cycling``)."""
         if not (np.isfinite(play_m) and 0.0 <= play_m <= 0.005):
             raise ValueError(f"a play must be 0-5 mm, got {play_m!r} m")
         with self._lock:
             self.half_play_m[actuators] = 0.5 * play_m
+            self._cycling[actuators], self._flips[actuators] = False, 0  # a new play, afresh
 
     def read_state(self) -> RobotState:
         state = self.inner.read_state()
@@ -118,9 +140,15 @@ class PlayCompensatedDriver(DriverWrapper):
                 last = self.inner.read_state().setpoint - self._lead
             step = q - last
             moved = (np.abs(step) > REVERSAL_M) & (self.half_play_m > 0)
-            self._direction = np.where(moved, np.sign(step), self._direction)
+            direction = np.where(moved, np.sign(step), self._direction)
+            flipped = moved & (self._direction != 0) & (direction != self._direction)
+            self._direction = direction
+            self._turned_at = np.where(flipped, last, self._turned_at)
+            self._flips = np.where(flipped, self._flips + 1, np.where(moved, 0, self._flips))
+            self._cycling |= self._flips >= self.cycle_flips
+            self._cycling &= np.abs(q - self._turned_at) < 2.0 * self.half_play_m
             bound = self.limits.qdot_max * self.period_s
-            wanted = self._direction * self.half_play_m
+            wanted = np.where(self._cycling, 0.0, self._direction * self.half_play_m)
             self._lead = self._lead + np.clip(wanted - self._lead, -bound, bound)
             drives = np.clip(q + self._lead, self.limits.q_min, self.limits.q_max)
             self._cable_setpoint = q.copy()

@@ -65,9 +65,9 @@ def test_calibrating_in_the_console_finds_a_worn_plants_play_and_keeps_the_devic
 ) -> None:
     """0.3 mm of play on the plant: found and compensated from then on; the default plant
     (0.1 mm, the device file's): kept; cables without play, which the device file's 0.1 mm
-    throws into a limit cycle (the tag blurred away every other frame): none found, and the
-    cycle ends. SERVO holds throughout, with no alarm, and the tag is held on the desired
-    point, seen every frame, at the end."""
+    throws into a limit cycle (the transmission suspends their lead, with an alarm that says
+    so): none found. SERVO holds throughout, and the tag is held on the desired point, seen
+    every frame, at the end."""
     loop = _servoing_tag_20(params, plant_play_mm, seed=1)
     loop.submit(parse_command({"type": "calibrate_play"}))
     _tick(loop)
@@ -90,7 +90,12 @@ def test_calibrating_in_the_console_finds_a_worn_plants_play_and_keeps_the_devic
     infos = [t for t in _texts(loop, "info") if t.startswith("play calibration:")]
     verb = "stays" if plant_play_mm is None else "is"
     assert f"the sheath's play {verb} {expected_mm:.3f} mm" in infos[-1]
-    assert loop.mode == "SERVO" and not _texts(loop, "alarm")
+    alarms = _texts(loop, "alarm")
+    if plant_play_mm == 0.0:  # the cycle: the lead suspended on the sheath, told once
+        assert len(alarms) == 1 and alarms[0].startswith("the sheath's cables reverse"), alarms
+    else:
+        assert not alarms, alarms
+    assert loop.mode == "SERVO"
     assert end > 12.0  # the record ran the whole diamond: 3 s at its corner, then 9.5 s
     held = []
     for _ in range(round(2.0 / loop.dt)):

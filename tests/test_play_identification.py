@@ -125,13 +125,15 @@ def test_frames_the_detector_got_wrong_do_not_move_the_play(seed: int) -> None:
 
 def test_a_drive_compensating_play_the_cables_lack_is_found_out(params: RobotParams) -> None:
     """A plant without play under the device file's 0.1 mm compensation (plant seed 2): held
-    at the diamond's first corner the servo falls into a two-frame limit cycle (each reversal
+    at the diamond's first corner the servo fell into a two-frame limit cycle (each reversal
     flips the drives' lead, which on these cables moves the tip), the tag blurred away every
-    other frame. The calibration tells it: no play, and the compensation goes."""
+    other frame (202 of 389 seen). The lead is now suspended on a cable that flips on every
+    command (robot/transmission.py), and the tag is seen on nearly every frame; the
+    calibration tells the rest: no play, and the compensation goes."""
     data = load_scenario("cair").model_dump()
     data["plant"] = {"backlash": {"play_mm": 0.0}}
     tuned, found = identify_sheath_play(scenario_from_dict(data), params, 2)
-    assert found is not None and found.play_mm == 0.0
+    assert found is not None and found.play_mm == 0.0 and found.frames > 350
     assert tuned.sheath.play_compensation == 0.0
 
 

@@ -163,3 +163,35 @@ def test_a_hold_mid_swing_is_not_a_reversal(params: RobotParams) -> None:
     robot.advance(PERIOD_S)
     assert driver.lead_m()[CABLE] == pytest.approx(lead)
     assert driver.read_state().setpoint[CABLE] == pytest.approx(q[CABLE])
+
+
+def test_a_cable_reversing_on_every_command_has_its_lead_suspended(params: RobotParams) -> None:
+    """A drive compensating play its cable lacks (0.1 mm on a play-free plant) in a servo's
+    limit cycle, the setpoint reversing every tick: after ``play_cycle_flips`` flips in a row
+    the cable's lead goes to nothing, and comes back once the cable travels a whole play one
+    way. Reversals with steps in between (a servo turning round) never suspend it."""
+    p = _with_play(params, 0.1)
+    robot = _robot(p, 0.0)
+    driver = PlayCompensatedDriver(robot, p, PERIOD_S)
+    q = np.zeros(8)
+    q[CABLE] = 0.5 * MM
+    driver.command(q)
+    n = p.play_cycle_flips
+    for k in range(n):  # a dither of 5 um: a flip on every command
+        q[CABLE] = (0.5 - (0.005 if k % 2 == 0 else 0.0)) * MM
+        driver.command(q)
+        assert driver.cycling()[CABLE] == (k + 1 >= n)
+    assert not driver.cycling()[[1, 3, 5, 6, 7]].any()  # only the cable that cycles
+    driver.command(q)
+    assert driver.lead_m()[CABLE] == 0.0  # 0.05 mm gone within a period's travel
+    for step in range(1, 4):  # 0.12 mm one way: past the whole play, the lead is back
+        q[CABLE] = (0.5 + 0.04 * step) * MM
+        driver.command(q)
+    assert not driver.cycling()[CABLE]
+    driver.command(q)
+    assert driver.lead_m()[CABLE] == pytest.approx(0.05 * MM)
+    turning = PlayCompensatedDriver(_robot(p, 0.0), p, PERIOD_S)
+    for k in range(40):  # a reversal every third command: turning round, not a cycle
+        q[CABLE] = (0.5 + 0.01 * [0, 1, 2, 1, 0, 1][k % 6]) * MM
+        turning.command(q)
+        assert not turning.cycling().any()

@@ -74,6 +74,7 @@ class PlayCalibration:
         self._pending: Future[PlayEstimate] | None = None
         self._prior_mm = float("nan")
         self._executor: ThreadPoolExecutor | None = None
+        self._cycling_told: set[str] = set()  # segments whose suspended lead was announced
 
     # ---- what the page shows ------------------------------------------------------------------
     def play_mm(self) -> list[float] | None:
@@ -88,7 +89,19 @@ class PlayCalibration:
             return f"calibrating: {max(self.record.t_end_s - t, 0.0):.0f} s left"
         if self._pending is not None:
             return "identifying"
+        cycling = self._cycling_segments()
+        if cycling:
+            return f"{self.source}; suspended on the {' and '.join(cycling)} (reversing)"
         return self.source
+
+    def _cycling_segments(self) -> list[str]:
+        """The segments whose lead the transmission suspended (robot/transmission.py
+        ``cycling``: a limit cycle, cables reversing on every command)."""
+        if self.compensation is None:
+            return []
+        cycling = self.compensation.cycling()
+        segments = {"sheath": SHEATH_CABLES, "endoscope": INNER_CABLES}
+        return [name for name, cables in segments.items() if cycling[cables].any()]
 
     # ---- the command ------------------------------------------------------------------------
     def start(self, t: float) -> str | None:
@@ -142,6 +155,23 @@ class PlayCalibration:
             self._path = None
         if self._pending is not None and self._pending.done():
             self._apply(self._pending)
+        self._tell_cycling()
+
+    def _tell_cycling(self) -> None:
+        """An alarm the first time a segment's lead is suspended (until a calibration): the
+        play compensated there is likely more than its cables have."""
+        plays = self.play_mm()
+        for segment in self._cycling_segments():
+            if segment in self._cycling_told or plays is None:
+                continue
+            self._cycling_told.add(segment)
+            play = plays[0 if segment == "sheath" else 1]
+            self.loop.event(
+                "alarm",
+                f"the {segment}'s cables reverse on every command: the play compensation "
+                f"({play:.3f} mm) is suspended on them until they move a play one way; it is "
+                f"likely more than they have (Calibrate cable play)",
+            )
 
     def wait(self, timeout_s: float) -> None:
         """Block until a pending identification is done (a loop ticked by hand, in tests)."""
@@ -203,3 +233,4 @@ class PlayCalibration:
                 f"{was:.3f} mm), compensated from now on",
             )
         self.source = f"calibrated ({found.frames} frames)"
+        self._cycling_told.discard("sheath")  # a suspension after this one is news
