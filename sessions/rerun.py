@@ -4,8 +4,10 @@ simulator with another controller, and compare the two side by side.
 The segment is the session's first stretch of SERVO on a tag. The re-run starts the simulated
 robot at the recorded configuration at its start, in the session's scenario world (moving
 boards where they were at that moment), servos the same tag to the same desired point over
-time, for as long as the recording did. The result is itself a session (replay it next to the
-original in two browser tabs), and a table of both runs' figures.
+time, for as long as the recording did, with the cables' play compensated as the console
+did (a play calibrated in the session, not the device file's). The result is itself a
+session (replay it next to the original in two browser tabs), and a table of both runs'
+figures.
 """
 
 from __future__ import annotations
@@ -33,6 +35,9 @@ class Segment:
     desired_px: np.ndarray  # (n, 2)
     q0: np.ndarray  # (8,) the measured actuators at the start
     target: int
+    # (n, 2) the play compensated, [sheath, endoscope] [mm] (None: not recorded, an older
+    # session, or a device that compensates none)
+    play_mm: np.ndarray | None = None
 
 
 def servo_segment(path: Path) -> Segment:
@@ -49,6 +54,7 @@ def servo_segment(path: Path) -> Segment:
     seg = tel[start : end + 1]
     t0 = seg[0]["t"]
     err = [np.nan if m["error_px"] is None else m["error_px"] for m in seg]
+    plays = [m.get("play_mm") for m in seg]
     return Segment(
         t0,
         np.arange(len(seg)) * FRAME_S,  # one tick per frame (the loop's period)
@@ -56,6 +62,7 @@ def servo_segment(path: Path) -> Segment:
         np.array([m["desired"] for m in seg], float),
         np.array(tel[max(start - 1, 0)]["q"], float),
         int(seg[0]["target"]),
+        None if None in plays else np.array(plays, float),
     )
 
 
@@ -91,8 +98,13 @@ def rerun(
     seed = int(meta.get("plant_seed", "0"))
     seg = servo_segment(path)
 
+    def at(t: float | np.ndarray) -> np.ndarray:  # the recorded tick at t (or at times t)
+        return np.maximum(np.searchsorted(seg.t, t, "right") - 1, 0)
+
     def goal(t: float | np.ndarray) -> np.ndarray:  # the recorded goal at t (or at times t)
-        return np.asarray(seg.desired_px)[np.maximum(np.searchsorted(seg.t, t, "right") - 1, 0)]
+        return np.asarray(seg.desired_px)[at(t)]
+
+    plays = seg.play_mm
 
     trial = Trial(
         scenario,
@@ -103,6 +115,8 @@ def rerun(
         q0=seg.q0,
         goal_fn=goal,
         t_offset_s=seg.start_s,
+        # the play the console compensated (a calibration changes it): not the device file's
+        play_mm_fn=None if plays is None else lambda t: plays[at(t)],
     )
     lib = SessionLibrary(out_dir or path.parent)
     out = lib.new_path(f"{Path(path).stem}_rerun-{controller}")

@@ -337,3 +337,28 @@ def test_rerun_with_another_controller_side_by_side(recorded, tmp_path, params, 
     assert cli([*args, "--plot", str(plot)]) == 0
     out = capsys.readouterr().out
     assert "recorded (mpc)" in out and "re-run (ibvs)" in out and plot.stat().st_size > 1000
+
+
+def test_a_rerun_compensates_the_play_the_session_did(recorded, params) -> None:
+    """The segment carries the play the console compensated (telemetry ``play_mm``), and a
+    trial given it over time compensates it as the console did: a play calibrated in the
+    session (0.1 -> 0.3 mm at 0.5 s here) is what the re-run's drives lead by from then on."""
+    from servo.scenarios.runner import Trial
+    from sessions.rerun import servo_segment
+
+    path, _ = recorded
+    seg = servo_segment(path)
+    assert seg.play_mm is not None and np.allclose(seg.play_mm, 0.1)  # the device file's
+    leads: list[tuple[float, float]] = []
+
+    def observe(t, state, image, outcome, goal, target) -> None:
+        leads.append((t, float(np.max(np.abs(state.drives_q - state.q)[1:4]))))
+
+    def play(t: float) -> np.ndarray:
+        return np.array([0.1 if t < 0.5 else 0.3, 0.1])
+
+    trial = Trial(load_scenario("static"), params, seg.target, play_mm_fn=play, observer=observe)
+    trial.run(1.5)
+    before = max(lead for t, lead in leads if t < 0.5)
+    after = max(lead for t, lead in leads if t > 0.7)
+    assert before == pytest.approx(0.05e-3, abs=1e-9) and after == pytest.approx(0.15e-3, abs=1e-9)

@@ -21,7 +21,7 @@ from robot import kinematics as K
 from robot.params import MM, RobotParams
 from robot.plant import EMTracker, ForcepsDisturbance, load_plant_config
 from robot.simulated_driver import SimulatedRobot
-from robot.transmission import compensated
+from robot.transmission import INNER_CABLES, SHEATH_CABLES, compensated, play_compensation_of
 from servo.camera.model import CameraModel, default_camera
 from servo.camera.sources import Frame, SimulatedCamera
 from servo.config import ServoConfig, default_servo_config
@@ -159,6 +159,9 @@ class Trial:
     q0: np.ndarray | None = None
     goal_fn: Callable[[float | np.ndarray], np.ndarray] | None = None  # s_G at t (or times t)
     t_offset_s: float = 0.0
+    # a re-run: the play the session compensated at t, [sheath, endoscope] [mm] (a play
+    # calibrated in the console changes it); applied where the device compensates one
+    play_mm_fn: Callable[[float], np.ndarray] | None = None
     # False (the default): a solve is "late" by a simulated compute time, so a run gives the
     # same numbers on a busy machine; True: by the measured time, as on the robot
     wall_clock: bool = False
@@ -219,6 +222,8 @@ class Trial:
             servo.controller.budget = servo.controller.budget.simulated()
         tick = ServoTick(servo, self.config)
         tick.start()
+        play_fn = self.play_mm_fn
+        compensation = None if play_fn is None else play_compensation_of(driver)
         trace = Trace(period_s=dt)
         servoing = True
         wall0 = time.perf_counter()
@@ -229,6 +234,12 @@ class Trial:
             tf = time.perf_counter()
             t = k * dt
             world.update(t + self.t_offset_s)
+            if compensation is not None and play_fn is not None:  # as the session's console
+                play_m = np.asarray(play_fn(t), float) * MM
+                now = compensation.play_m()
+                for cables, value in zip((SHEATH_CABLES, INNER_CABLES), play_m, strict=True):
+                    if now[cables[0]] != value:
+                        compensation.set_play(cables, float(value))
             state = driver.read_state()
             frame = camera.grab(at=t)  # the newest frame that has arrived, stamped when shot
             if k < n_hold:  # before the click: the robot holds, the world goes on
