@@ -184,6 +184,9 @@ function playText(t) {
   return `sheath ${sheath} / endoscope ${endo} mm, ${t.play || "-"}`;
 }
 
+// calibrating: blue; the lead suspended on cables that reverse every tick: amber
+const playClass = (play) => (play.startsWith("calibrating") ? "busy" : play.includes("suspended") ? "warn" : "");
+
 function renderStatus() {
   const t = state.tel, stale = t.status === "stale";  // a SERVO tick not run on a too-old frame
   renderMode();
@@ -195,7 +198,7 @@ function renderStatus() {
     ["image latency", `${fmt(t.image_age_ms)} ms${stale ? " (stale)" : ""}`, stale ? "alarm" : ""],
     ["distance to wall", wallText(t.wall_mm), wallClass(t)],
     ["active constraints", (t.active || []).join(", ") || "-"],
-    ["cable play", playText(t), (t.play || "").startsWith("calibrating") ? "busy" : ""],
+    ["cable play", playText(t), playClass(t.play || "")],
     ["illumination", fmt(t.aux.illumination, 2)],
     ["irrigation / suction", `${t.aux.irrigation ? "on" : "off"} / ${t.aux.suction ? "on" : "off"}`],
   ];
