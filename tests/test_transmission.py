@@ -31,6 +31,15 @@ def _robot(params: RobotParams, true_play_mm: float) -> SimulatedRobot:
     return SimulatedRobot(params, cfg, np.zeros(8))
 
 
+def _compensating(
+    params: RobotParams, play_mm: float, true_play_mm: float
+) -> tuple[RobotParams, SimulatedRobot, PlayCompensatedDriver]:
+    """A plant with ``true_play_mm`` of play, driven through an inverse of ``play_mm``."""
+    p = _with_play(params, play_mm)
+    robot = _robot(p, true_play_mm)
+    return p, robot, PlayCompensatedDriver(robot, p, PERIOD_S)
+
+
 def _cable_after(driver, robot: SimulatedRobot, strokes_mm: list[float]) -> float:
     """Drive the cable through ``strokes_mm`` (each reached and settled) [mm]: where the
     plant's cable (after its dead band) ends, less the last setpoint."""
@@ -62,9 +71,7 @@ def test_the_loop_reads_cables_and_the_drives_carry_the_lead(params: RobotParams
     """read_state gives the cable estimate (the encoder less the lead) and the cable setpoint,
     as commanded; the drives' setpoint carries the lead; a reversal flips it, no faster than
     the drives' speed limit; stop holds the drives and keeps the estimate."""
-    p = _with_play(params, 0.3)
-    robot = _robot(p, 0.3)
-    driver = PlayCompensatedDriver(robot, p, PERIOD_S)
+    p, robot, driver = _compensating(params, 0.3, 0.3)
     q = np.zeros(8)
     q[CABLE] = 0.1 * MM
     driver.command(q)
@@ -170,9 +177,7 @@ def test_a_cable_reversing_on_every_command_has_its_lead_suspended(params: Robot
     limit cycle, the setpoint reversing every tick: after ``play_cycle_flips`` flips in a row
     the cable's lead goes to nothing, and comes back once the cable travels a whole play one
     way. Reversals with steps in between (a servo turning round) never suspend it."""
-    p = _with_play(params, 0.1)
-    robot = _robot(p, 0.0)
-    driver = PlayCompensatedDriver(robot, p, PERIOD_S)
+    p, _, driver = _compensating(params, 0.1, 0.0)
     q = np.zeros(8)
     q[CABLE] = 0.5 * MM
     driver.command(q)
@@ -190,7 +195,7 @@ def test_a_cable_reversing_on_every_command_has_its_lead_suspended(params: Robot
     assert not driver.cycling()[CABLE]
     driver.command(q)
     assert driver.lead_m()[CABLE] == pytest.approx(0.05 * MM)
-    turning = PlayCompensatedDriver(_robot(p, 0.0), p, PERIOD_S)
+    _, _, turning = _compensating(params, 0.1, 0.0)
     for k in range(40):  # a reversal every third command: turning round, not a cycle
         q[CABLE] = (0.5 + 0.01 * [0, 1, 2, 1, 0, 1][k % 6]) * MM
         turning.command(q)
