@@ -52,8 +52,8 @@ def test_a_user_file_equal_to_the_defaults_loads(tmp_path: Path) -> None:
         ("[cameras]", "[camera]", "camera: unknown"),
         ("lag_forgetting = 0.995", "lag_forgetting = 1.5", "drives.lag_forgetting"),
         ("lag_max_ms = 1000.0", "lag_max_ms = 0.5", "drives: Value error, lag_max_ms must be"),
-        ("play_cycle_flips = 10", "play_cycle_flips = 1", "drives.play_cycle_flips"),
-        ("play_cycle_flips = 10", "play_cycle_flips = 4.5", "drives.play_cycle_flips"),
+        ("play_cycle_flips = 20", "play_cycle_flips = 1", "drives.play_cycle_flips"),
+        ("play_cycle_flips = 20", "play_cycle_flips = 4.5", "drives.play_cycle_flips"),
     ],
 )
 def test_bad_device_file_names_the_key(tmp_path: Path, old: str, new: str, named: str) -> None:
