@@ -29,6 +29,7 @@ from robot.params import MM
 from servo.config import PlayIdentificationConfig
 
 _IRLS_STEPS = 5  # Huber's reweighted least squares: the loss ratios settled to 1e-5 within 3
+_MAD_TO_SD = 1.4826  # a normal distribution's standard deviation per median absolute deviation
 
 
 @dataclass(frozen=True)
@@ -121,7 +122,7 @@ def _fit(
     squares = [_local_residuals(d, b, np.ones((*d.shape[:3], 2))) for d, b in fits]
     sse = np.array([np.sum(r**2, axis=(1, 2, 3)) for r in squares])  # (lags, C)
     lag, best = np.unravel_index(np.argmin(sse), sse.shape)
-    scale = 1.4826 * float(np.median(np.abs(squares[lag][best])))
+    scale = _MAD_TO_SD * float(np.median(np.abs(squares[lag][best])))
     if scale == 0.0:  # an exact fit: nothing to weigh down
         return sse.min(axis=0), used
     losses = []
@@ -158,11 +159,12 @@ def identify_play(
         )
     eff = cable_positions(motor, 0.5 * np.asarray(candidates_mm) * MM)
     seen = np.flatnonzero(np.all(np.isfinite(s), axis=1))
-    # the image's steps span up to max_gap_frames lost frames: in a limit cycle (a drive
-    # compensating more play than the cables have jumps the image at each reversal) the tag
-    # is blurred away every other frame, and no step is frame to frame. Least squares could
-    # take them only then: two steps across frames lost in a fast approach turned a 0.3 mm
-    # plant's 0.3 into 0.2 mm; under Huber's loss 0.3 (plant seeds 0-4, 2026-12-22)
+    # the image's steps span up to max_gap_frames frames, across lost ones: in a limit
+    # cycle (a drive compensating more play than the cables have jumps the image at each
+    # reversal) the tag is blurred away every other frame, and no step is frame to frame.
+    # Least squares could take them only then: two steps across frames lost in a fast
+    # approach turned a 0.3 mm plant's 0.3 into 0.2 mm; under Huber's loss 0.3 (plant seeds
+    # 0-4, 2026-12-22)
     residual, used = _fit(eff, s, seen, config.max_gap_frames, lags, window, config.huber_k)
     if not np.isfinite(residual).any():
         raise ValueError(f"too few frames with the tag seen to tell the play ({used} < {window})")
