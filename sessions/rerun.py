@@ -55,6 +55,7 @@ def servo_segment(path: Path) -> Segment:
     t0 = seg[0]["t"]
     err = [np.nan if m["error_px"] is None else m["error_px"] for m in seg]
     plays = [m.get("play_mm") for m in seg]
+    play_mm = None if None in plays else _plays(path, plays)
     return Segment(
         t0,
         np.arange(len(seg)) * FRAME_S,  # one tick per frame (the loop's period)
@@ -62,8 +63,19 @@ def servo_segment(path: Path) -> Segment:
         np.array([m["desired"] for m in seg], float),
         np.array(tel[max(start - 1, 0)]["q"], float),
         int(seg[0]["target"]),
-        None if None in plays else np.array(plays, float),
+        play_mm,
     )
+
+
+def _plays(path: Path, plays: list[object]) -> np.ndarray:
+    """The segment's recorded plays (n, 2) [mm], checked: a re-run compensates them."""
+    try:
+        out = np.array(plays, float)
+    except (TypeError, ValueError):
+        out = np.empty(0)
+    if out.ndim != 2 or out.shape[1] != 2 or not np.all((out >= 0) & (out <= 5)):
+        raise SessionError(f"{path.name}: telemetry play_mm is not two plays of 0-5 mm a tick")
+    return out
 
 
 def figures(t: np.ndarray, error_px: np.ndarray) -> dict[str, float]:

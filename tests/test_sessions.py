@@ -362,3 +362,20 @@ def test_a_rerun_compensates_the_play_the_session_did(recorded, params) -> None:
     before = max(lead for t, lead in leads if t < 0.5)
     after = max(lead for t, lead in leads if t > 0.7)
     assert before == pytest.approx(0.05e-3, abs=1e-9) and after == pytest.approx(0.15e-3, abs=1e-9)
+
+
+@pytest.mark.parametrize("play_mm", [[0.1, 7.0], [0.1, float("nan")], [0.1], ["a", "b"]])
+def test_a_session_with_a_damaged_play_is_not_rerun(
+    recorded, monkeypatch: pytest.MonkeyPatch, play_mm: list
+) -> None:
+    """The re-run would compensate the recorded play: one out of 0-5 mm, not a number or not
+    a pair is named in one line, and nothing runs."""
+    import sessions.rerun as rerun_module
+
+    path, _ = recorded
+    tel = [m for _, m in load(path, "/console/telemetry")]
+    servoing = next(i for i, m in enumerate(tel) if m["mode"] == "SERVO")
+    tel[servoing + 3] = {**tel[servoing + 3], "play_mm": play_mm}
+    monkeypatch.setattr(rerun_module, "load", lambda *_: [(0, m) for m in tel])
+    with pytest.raises(SessionError, match="play_mm is not two plays of 0-5 mm"):
+        rerun_module.servo_segment(path)
