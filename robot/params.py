@@ -13,7 +13,9 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import numpy as np
+import tomlkit
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from tomlkit.items import Item, Table
 
 DEFAULT_PATH = Path(__file__).with_name("params.toml")
 
@@ -272,6 +274,26 @@ def read_toml(path: Path) -> dict[str, Any]:
         raise ParamsError(f"{path}: no such file") from None
     except tomllib.TOMLDecodeError as err:
         raise ParamsError(f"{path}: not valid TOML: {err}") from None
+
+
+def with_play_compensation(text: str, sheath_mm: float, endoscope_mm: float, source: str) -> str:
+    """A device file's ``text`` with each segment's ``play_compensation_mm`` set (a play
+    calibrated in the console), its layout and comments kept; checked by loading it."""
+    try:
+        doc = tomlkit.parse(text)
+    except tomlkit.exceptions.TOMLKitError as err:
+        raise ParamsError(f"{source}: not valid TOML ({err})") from None
+    for segment, value in (("sheath", sheath_mm), ("endoscope", endoscope_mm)):
+        table = doc.get(segment)
+        old = table.get("play_compensation_mm") if isinstance(table, Table) else None
+        if not isinstance(old, Item):
+            raise ParamsError(f"{source}: no {segment}.play_compensation_mm to set")
+        new = tomlkit.item(round(float(value), 6))
+        new.trivia.comment, new.trivia.comment_ws = old.trivia.comment, old.trivia.comment_ws
+        table["play_compensation_mm"] = new
+    out = tomlkit.dumps(doc)
+    from_dict(tomllib.loads(out), source)  # a bad value (out of 0-5 mm) names its key
+    return out
 
 
 def load(path: str | Path | None = None) -> RobotParams:

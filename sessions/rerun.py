@@ -22,6 +22,7 @@ from servo.scenarios.runner import FRAME_S, Trace, Trial
 from servo.scenarios.schema import Scenario
 from sessions.bench_record import TrialRecorder
 from sessions.library import SessionLibrary
+from sessions.play_history import checked_plays
 from sessions.reader import SessionError, info, load
 
 MPE_PX = 30.0
@@ -55,7 +56,7 @@ def servo_segment(path: Path) -> Segment:
     t0 = seg[0]["t"]
     err = [np.nan if m["error_px"] is None else m["error_px"] for m in seg]
     plays = [m.get("play_mm") for m in seg]
-    play_mm = None if None in plays else _plays(path, plays)
+    play_mm = None if None in plays else checked_plays(path, plays)
     return Segment(
         t0,
         np.arange(len(seg)) * FRAME_S,  # one tick per frame (the loop's period)
@@ -65,17 +66,6 @@ def servo_segment(path: Path) -> Segment:
         int(seg[0]["target"]),
         play_mm,
     )
-
-
-def _plays(path: Path, plays: list[object]) -> np.ndarray:
-    """The segment's recorded plays (n, 2) [mm], checked: a re-run compensates them."""
-    try:
-        out = np.array(plays, float)
-    except (TypeError, ValueError):
-        out = np.empty(0)
-    if out.ndim != 2 or out.shape[1] != 2 or not np.all((out >= 0) & (out <= 5)):
-        raise SessionError(f"{path.name}: telemetry play_mm is not two plays of 0-5 mm a tick")
-    return out
 
 
 def figures(t: np.ndarray, error_px: np.ndarray) -> dict[str, float]:

@@ -379,3 +379,34 @@ def test_a_session_with_a_damaged_play_is_not_rerun(
     monkeypatch.setattr(rerun_module, "load", lambda *_: [(0, m) for m in tel])
     with pytest.raises(SessionError, match="play_mm is not two plays of 0-5 mm"):
         rerun_module.servo_segment(path)
+
+
+def test_the_play_a_session_calibrated_goes_into_a_new_device_file(
+    recorded, tmp_path, monkeypatch: pytest.MonkeyPatch, capsys
+) -> None:
+    """``sessions play``: the play compensated at the start and at each change; with
+    ``--write-params`` a new device file, the shipped one's layout and comments kept, with
+    the session's last play, which then loads. An existing file is not overwritten."""
+    import sessions.play_history as history_module
+    from robot.params import DEFAULT_PATH
+    from robot.params import load as load_params
+
+    path, _ = recorded
+    tel = [m for _, m in load(path, "/console/telemetry")]
+    changes = history_module.play_history(path)
+    assert [(c.sheath_mm, c.endoscope_mm) for c in changes] == [(0.1, 0.1)]  # never calibrated
+    later = len(tel) // 2  # a calibration found 0.3 mm there
+    tel = tel[:later] + [{**m, "play_mm": [0.3, 0.1]} for m in tel[later:]]
+    monkeypatch.setattr(history_module, "load", lambda *_: [(0, m) for m in tel])
+    out = tmp_path / "device.toml"
+    assert cli(["sessions", "play", str(path), "--write-params", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert f"from {tel[later]['t']:8.1f} s: sheath 0.300 mm, endoscope 0.100 mm" in printed
+    written = load_params(out)
+    assert written.sheath.play_compensation == pytest.approx(0.3e-3)
+    assert written.endoscope.play_compensation == pytest.approx(0.1e-3)
+    shipped = DEFAULT_PATH.read_text().splitlines()
+    changed = [a for a, b in zip(shipped, out.read_text().splitlines(), strict=True) if a != b]
+    assert len(changed) == 1 and changed[0].startswith("play_compensation_mm = 0.1 ")
+    assert cli(["sessions", "play", str(path), "--write-params", str(out)]) == 2
+    assert "exists; not overwritten" in capsys.readouterr().err

@@ -31,6 +31,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         ("recover", "copy what is readable from an interrupted file into a complete one"),
         ("export-csv", "one CSV per channel (and the JPEGs) in a directory"),
         ("rerun", "re-run the session's servoing with another controller and compare"),
+        ("play", "the cables' play the console compensated; --write-params: into a device file"),
     ):
         v = verbs.add_parser(name, help=text)
         v.add_argument("file", type=Path)
@@ -42,7 +43,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
             v.add_argument("--controller", choices=["mpc", "ibvs"], required=True)
             v.add_argument("-o", "--out", type=Path, help="directory (default: FILE's)")
             v.add_argument("--plot", type=Path, help="PNG of both error curves")
-            v.add_argument("--params", help="device parameter TOML")
+        if name in ("rerun", "play"):
+            v.add_argument("--params", help="device parameter TOML (default: the shipped one)")
+        if name == "play":
+            v.add_argument(
+                "--write-params",
+                type=Path,
+                metavar="OUT",
+                help="a new device file: --params's with the session's last play",
+            )
     p.set_defaults(handler=run)
 
 
@@ -174,6 +183,35 @@ def _rerun(args: argparse.Namespace) -> int:
     return 0
 
 
+def _play(args: argparse.Namespace) -> int:
+    from robot.params import DEFAULT_PATH, with_play_compensation
+    from sessions.play_history import play_history
+
+    history = play_history(args.file)
+    for change in history:
+        print(
+            f"from {change.t_s:8.1f} s: sheath {change.sheath_mm:.3f} mm, "
+            f"endoscope {change.endoscope_mm:.3f} mm"
+        )
+    if args.write_params is None:
+        return 0
+    out: Path = args.write_params
+    if out.exists():
+        raise ValueError(f"{out}: exists; not overwritten (name a new device file)")
+    source = Path(args.params) if args.params else DEFAULT_PATH
+    try:
+        text = source.read_text()
+    except OSError as err:
+        raise ValueError(f"{source}: {err.strerror}") from None
+    last = history[-1]
+    out.write_text(with_play_compensation(text, last.sheath_mm, last.endoscope_mm, str(source)))
+    print(
+        f"wrote {out}: {source.name} with sheath {last.sheath_mm:.3f} mm and endoscope "
+        f"{last.endoscope_mm:.3f} mm of play (serve --params {out})"
+    )
+    return 0
+
+
 VERBS = {
     "list": _list,
     "info": _info,
@@ -181,4 +219,5 @@ VERBS = {
     "recover": _recover,
     "export-csv": _export,
     "rerun": _rerun,
+    "play": _play,
 }
