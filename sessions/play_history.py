@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sessions.reader import SessionError, load
+from sessions.reader import SessionError, load_checked
 
 
 @dataclass(frozen=True)
@@ -33,7 +33,7 @@ def checked_plays(path: Path, plays: list[object]) -> np.ndarray:
 
 def play_history(path: Path) -> list[PlayChange]:
     """The play compensated at the session's first tick that recorded one, and at each change."""
-    rows = [(m["t"], m.get("play_mm")) for _, m in load(path, "/console/telemetry")]
+    rows = [(m["t"], m.get("play_mm")) for _, m in load_checked(path, "/console/telemetry")]
     rows = [(t, play) for t, play in rows if play is not None]
     if not rows:
         raise SessionError(

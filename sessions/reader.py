@@ -143,6 +143,25 @@ def load(path: str | Path, topic: str) -> list[tuple[int, dict[str, Any]]]:
     return [(ns, json.loads(data)) for _, ns, data in iter_messages(path, [topic])]
 
 
+def load_checked(path: str | Path, topic: str) -> list[tuple[int, dict[str, Any]]]:
+    """``load``, each message checked against its channel's schema first (what is computed
+    from it, a re-run or a device file, must not meet a field that is missing or wrong)."""
+    model = CHANNELS[topic][1]
+    out = []
+    for i, (_, ns, data) in enumerate(iter_messages(path, [topic])):
+        try:
+            out.append((ns, model.model_validate_json(data).model_dump(mode="json")))
+        except ValidationError as err:
+            raise SessionError(f"{Path(path).name}: {topic} message {i}: {_first(err)}") from None
+    return out
+
+
+def _first(err: ValidationError) -> str:
+    """A schema error's first problem, as ``field.path: what``."""
+    first = err.errors()[0]
+    return f"{'.'.join(str(x) for x in first['loc'])}: {first['msg']}"
+
+
 @dataclass
 class SessionInfo:
     path: Path
@@ -225,9 +244,7 @@ def verify(path: str | Path) -> list[str]:
         try:
             entry[1].model_validate_json(msg.data)
         except ValidationError as err:
-            first = err.errors()[0]
-            where = ".".join(str(x) for x in first["loc"])
-            problems.append(f"{channel.topic} seq {msg.sequence}: {where}: {first['msg']}")
+            problems.append(f"{channel.topic} seq {msg.sequence}: {_first(err)}")
         if msg.log_time < last.get(channel.topic, 0):
             problems.append(f"{channel.topic} seq {msg.sequence}: log time goes backwards")
         last[channel.topic] = msg.log_time

@@ -23,7 +23,7 @@ from servo.scenarios.schema import Scenario
 from sessions.bench_record import TrialRecorder
 from sessions.library import SessionLibrary
 from sessions.play_history import checked_plays
-from sessions.reader import SessionError, info, load
+from sessions.reader import SessionError, info, load_checked
 
 MPE_PX = 30.0
 
@@ -42,7 +42,7 @@ class Segment:
 
 
 def servo_segment(path: Path) -> Segment:
-    tel = [m for _, m in load(path, "/console/telemetry")]
+    tel = [m for _, m in load_checked(path, "/console/telemetry")]
     start = next(
         (i for i, m in enumerate(tel) if m["mode"] == "SERVO" and isinstance(m["target"], int)),
         None,

@@ -376,7 +376,7 @@ def test_a_session_with_a_damaged_play_is_not_rerun(
     tel = [m for _, m in load(path, "/console/telemetry")]
     servoing = next(i for i, m in enumerate(tel) if m["mode"] == "SERVO")
     tel[servoing + 3] = {**tel[servoing + 3], "play_mm": play_mm}
-    monkeypatch.setattr(rerun_module, "load", lambda *_: [(0, m) for m in tel])
+    monkeypatch.setattr(rerun_module, "load_checked", lambda *_: [(0, m) for m in tel])
     with pytest.raises(SessionError, match="play_mm is not two plays of 0-5 mm"):
         rerun_module.servo_segment(path)
 
@@ -397,7 +397,7 @@ def test_the_play_a_session_calibrated_goes_into_a_new_device_file(
     assert [(c.sheath_mm, c.endoscope_mm) for c in changes] == [(0.1, 0.1)]  # never calibrated
     later = len(tel) // 2  # a calibration found 0.3 mm there
     tel = tel[:later] + [{**m, "play_mm": [0.3, 0.1]} for m in tel[later:]]
-    monkeypatch.setattr(history_module, "load", lambda *_: [(0, m) for m in tel])
+    monkeypatch.setattr(history_module, "load_checked", lambda *_: [(0, m) for m in tel])
     out = tmp_path / "device.toml"
     assert cli(["sessions", "play", str(path), "--write-params", str(out)]) == 0
     printed = capsys.readouterr().out
@@ -410,3 +410,24 @@ def test_the_play_a_session_calibrated_goes_into_a_new_device_file(
     assert len(changed) == 1 and changed[0].startswith("play_compensation_mm = 0.1 ")
     assert cli(["sessions", "play", str(path), "--write-params", str(out)]) == 2
     assert "exists; not overwritten" in capsys.readouterr().err
+
+
+def test_what_a_rerun_or_a_device_file_is_computed_from_is_checked_first(tmp_path) -> None:
+    """A telemetry message that breaks its schema (a hostile or foreign file): ``sessions
+    play`` and ``rerun`` name the message and the field in one line, and compute nothing."""
+    from mcap.writer import Writer
+
+    from sessions.play_history import play_history
+    from sessions.rerun import servo_segment
+
+    bad = tmp_path / "bad.mcap"
+    with open(bad, "wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema("microneuro.Telemetry", "jsonschema", b"{}")
+        cid = w.register_channel("/console/telemetry", "json", sid)
+        w.add_message(cid, 1, b'{"mode": "SERVO", "play_mm": [0.3, 0.1]}', 1, 0)
+        w.finish()
+    for read in (play_history, servo_segment):
+        with pytest.raises(SessionError, match=r"/console/telemetry message 0: t: Field required"):
+            read(bad)
