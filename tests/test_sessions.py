@@ -128,22 +128,38 @@ def test_recording_holds_what_the_loop_produced(recorded) -> None:
     assert pad["buttons"] == [False, True] and pad["deadman"] is False
 
 
+def _raw_session(
+    path: Path, schema: str, topic: str, messages: list[bytes], times_ns: list[int]
+) -> Path:
+    """A file of ``messages`` on one channel, written through the plain mcap writer (no
+    schema checked: what a foreign or hostile file may hold)."""
+    from mcap.writer import Writer
+
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        cid = w.register_channel(topic, "json", w.register_schema(schema, "jsonschema", b"{}"))
+        for seq, (data, t_ns) in enumerate(zip(messages, times_ns, strict=True)):
+            w.add_message(cid, t_ns, data, t_ns, seq)
+        w.finish()
+    return path
+
+
 def test_every_message_matches_its_schema_and_verify_says_what_is_wrong(recorded, tmp_path) -> None:
     path, _ = recorded
     for topic, _, data in iter_messages(path):
         CHANNELS[topic][1].model_validate_json(data)
     # a message that breaks its schema, written through the plain mcap writer
-    from mcap.writer import Writer
-
-    bad = tmp_path / "bad.mcap"
-    with open(bad, "wb") as f:
-        w = Writer(f)
-        w.start()
-        sid = w.register_schema("microneuro.RobotState", "jsonschema", b"{}")
-        cid = w.register_channel("/robot/state", "json", sid)
-        w.add_message(cid, 2, b'{"t": 0, "q": "eight"}', 2, 0)
-        w.add_message(cid, 1, b'{"t": 0, "q": [], "setpoint": [], "phi": [], "tip_pose": []}', 1, 1)
-        w.finish()
+    bad = _raw_session(
+        tmp_path / "bad.mcap",
+        "microneuro.RobotState",
+        "/robot/state",
+        [
+            b'{"t": 0, "q": "eight"}',
+            b'{"t": 0, "q": [], "setpoint": [], "phi": [], "tip_pose": []}',
+        ],
+        times_ns=[2, 1],  # the second logged before the first
+    )
     problems = verify(bad)
     assert any("q: Input should be a valid" in p for p in problems), problems
     assert any("log time goes backwards" in p for p in problems), problems
@@ -415,19 +431,16 @@ def test_the_play_a_session_calibrated_goes_into_a_new_device_file(
 def test_what_a_rerun_or_a_device_file_is_computed_from_is_checked_first(tmp_path) -> None:
     """A telemetry message that breaks its schema (a hostile or foreign file): ``sessions
     play`` and ``rerun`` name the message and the field in one line, and compute nothing."""
-    from mcap.writer import Writer
-
     from sessions.play_history import play_history
     from sessions.rerun import servo_segment
 
-    bad = tmp_path / "bad.mcap"
-    with open(bad, "wb") as f:
-        w = Writer(f)
-        w.start()
-        sid = w.register_schema("microneuro.Telemetry", "jsonschema", b"{}")
-        cid = w.register_channel("/console/telemetry", "json", sid)
-        w.add_message(cid, 1, b'{"mode": "SERVO", "play_mm": [0.3, 0.1]}', 1, 0)
-        w.finish()
+    bad = _raw_session(
+        tmp_path / "bad.mcap",
+        "microneuro.Telemetry",
+        "/console/telemetry",
+        [b'{"mode": "SERVO", "play_mm": [0.3, 0.1]}'],
+        times_ns=[1],
+    )
     for read in (play_history, servo_segment):
         with pytest.raises(SessionError, match=r"/console/telemetry message 0: t: Field required"):
             read(bad)
