@@ -45,6 +45,8 @@ from robot.lag import LagIdentifier, LagObservingDriver
 from robot.params import RobotParams
 
 SHEATH_CABLES, INNER_CABLES = [1, 2, 3], [5, 6, 7]
+# each segment's cables, in the order its plays are told ([sheath, endoscope]: telemetry play_mm)
+SEGMENT_CABLES = {"sheath": SHEATH_CABLES, "endoscope": INNER_CABLES}
 # a setpoint step smaller than this does not reverse a cable. The inverse is exact: a cable
 # sent back by a micrometre flips its lead by the whole play. A hysteresis of a quarter of the
 # play instead (a cable reversing only once its setpoint came that far back) left the cables

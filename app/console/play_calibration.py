@@ -26,7 +26,7 @@ from app.console.state import DrawnPath
 from robot.driver import RobotState
 from robot.params import MM
 from robot.transmission import (
-    INNER_CABLES,
+    SEGMENT_CABLES,
     SHEATH_CABLES,
     PlayCompensatedDriver,
     play_compensation_of,
@@ -82,7 +82,7 @@ class PlayCalibration:
         if self.compensation is None:
             return None
         play = self.compensation.play_m() / MM
-        return [float(play[SHEATH_CABLES[0]]), float(play[INNER_CABLES[0]])]
+        return [float(play[cables[0]]) for cables in SEGMENT_CABLES.values()]
 
     def status(self, t: float) -> str:
         if self.record is not None:
@@ -100,8 +100,7 @@ class PlayCalibration:
         if self.compensation is None:
             return []
         cycling = self.compensation.cycling()
-        segments = {"sheath": SHEATH_CABLES, "endoscope": INNER_CABLES}
-        return [name for name, cables in segments.items() if cycling[cables].any()]
+        return [name for name, cables in SEGMENT_CABLES.items() if cycling[cables].any()]
 
     # ---- the command ------------------------------------------------------------------------
     def start(self, t: float) -> str | None:
@@ -160,12 +159,14 @@ class PlayCalibration:
     def _tell_cycling(self) -> None:
         """An alarm the first time a segment's lead is suspended (until a calibration): the
         play compensated there is likely more than its cables have."""
-        plays = self.play_mm()
-        for segment in self._cycling_segments():
-            if segment in self._cycling_told or plays is None:
-                continue
+        news = [name for name in self._cycling_segments() if name not in self._cycling_told]
+        plays = self.play_mm() if news else None  # None: no compensation, nothing cycles
+        if plays is None:
+            return
+        play_of = dict(zip(SEGMENT_CABLES, plays, strict=True))
+        for segment in news:
             self._cycling_told.add(segment)
-            play = plays[0 if segment == "sheath" else 1]
+            play = play_of[segment]
             self.loop.event(
                 "alarm",
                 f"the {segment}'s cables reverse on every command: the play compensation "

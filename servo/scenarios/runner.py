@@ -21,7 +21,7 @@ from robot import kinematics as K
 from robot.params import MM, RobotParams
 from robot.plant import EMTracker, ForcepsDisturbance, load_plant_config
 from robot.simulated_driver import SimulatedRobot
-from robot.transmission import INNER_CABLES, SHEATH_CABLES, compensated, play_compensation_of
+from robot.transmission import SEGMENT_CABLES, compensated, play_compensation_of
 from servo.camera.model import CameraModel, default_camera
 from servo.camera.sources import Frame, SimulatedCamera
 from servo.config import ServoConfig, default_servo_config
@@ -237,7 +237,7 @@ class Trial:
             if compensation is not None and play_fn is not None:  # as the session's console
                 play_m = np.asarray(play_fn(t), float) * MM
                 now = compensation.play_m()
-                for cables, value in zip((SHEATH_CABLES, INNER_CABLES), play_m, strict=True):
+                for cables, value in zip(SEGMENT_CABLES.values(), play_m, strict=True):
                     if now[cables[0]] != value:
                         compensation.set_play(cables, float(value))
             state = driver.read_state()
