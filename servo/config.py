@@ -37,6 +37,7 @@ class ServoWatchdogConfig(_C):
 class AnatomyConfig(_C):
     wall_slow_mm: Pos
     wall_margin_mm: Pos
+    sheath_press_mm: Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)]
     retract_clear_mm: Pos
     retract_speed: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)]
     trail_spacing_mm: Pos

@@ -9,6 +9,7 @@ changed, with reasons. A non-finite command is replaced by holding ``q_now``.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -34,41 +35,91 @@ class SafeCommand:
 
 @dataclass(frozen=True)
 class WallFixture:
-    """A virtual fixture at the ventricle walls for the inner endoscope's tip: a step that
-    brings the tip closer than ``slow_m`` is scaled down in proportion to what is left
-    above ``keep_m`` (the margin), and one that would cross ``keep_m`` is cut where it meets
-    it, so the tip stops the margin short of the wall. Steps
-    away from the wall are free, and so is a pure withdrawal (insertion and extension only
-    decreasing, no cable moving): the tip then retreats along the track the body came in by,
-    which may be narrower than the margin (the foramen of Monro leaves the endoscope ~1.4 mm),
-    so the operator can always back out."""
+    """A virtual fixture at the ventricle walls for the inner endoscope's tip and the sheath.
+
+    The tip: a step that brings it closer than ``slow_m`` is scaled down in proportion to
+    what is left above ``keep_m`` (the margin), and one that would cross ``keep_m`` is cut
+    where it meets it, so the tip stops the margin short of the wall.
+
+    The sheath: it lies on its access tract and passes the foramen's rim with tenths of a
+    millimetre by design, so it has no slowing band; a step that would take its bending
+    section's clearance below ``sheath_keep_m`` (negative: the press on a wall it may make,
+    0.1 mm shipped) is cut where it meets it. Bent as the biopsy starts, the sheath touches
+    the rim by up to 0.07 mm over 1 mm of insertion, a touch of the soft wall (the plant's
+    tip may press one 0.3 mm); but the servo, whose wall constraint is the tip's, bent it
+    0.4-0.56 mm into the rim for some desired points, which the tip's fixture alone let
+    through. Only a step that moves the sheath (insertion or its cables) is measured
+    against it. The stop guards the crossing: a sheath already past it is not held, since
+    only a start pose can put it there (the markerless scenario's starts it 0.73 mm into the
+    foramen's wall, a pose from before the phantom's third ventricle was widened), and a
+    stop there would refuse every step of its servo; the page shows it in tissue.
+
+    Steps away from the wall are free, and so is a pure withdrawal (insertion and extension
+    only decreasing, no cable moving): the robot then retreats along the track the body came
+    in by, which may be narrower than the margin (the foramen of Monro leaves the endoscope
+    ~1.4 mm), so the operator can always back out."""
 
     clearance: RobotClearance
     slow_m: float  # slowing starts here ...
     keep_m: float  # ... and no step toward the wall ends closer than this (the margin)
+    sheath_keep_m: float  # no step that moves the sheath takes it below this (< 0: a press)
 
     def scale(self, q_now: np.ndarray, q_next: np.ndarray) -> tuple[float, str | None]:
         """(the fraction of the step to take, the reason when it is less than all). A step
-        that would cross the stop is cut where it meets it (the clearance taken as linear
+        that would cross a stop is cut where it meets it (the clearance taken as linear
         along one step, then checked), or not taken if even that would cross it."""
         step = q_next - q_now
         axial, cables = step[[0, 4]], step[[1, 2, 3, 5, 6, 7]]
         if axial.max() <= 0.0 and axial.min() < 0.0 and np.abs(cables).max() <= 1e-12:
             return 1.0, None  # withdrawing along the track
-        now, nxt = self.clearance.tip(q_now).tip_m, self.clearance.tip(q_next).tip_m
+        tip, tip_why = self._tip_scale(q_now, step)
+        if np.abs(step[:4]).max() <= 1e-12:  # the sheath does not move
+            return tip, tip_why
+        if self._sheath_m(q_now) < self.sheath_keep_m:  # already past its stop (see above)
+            return tip, tip_why
+        sheath = _cut(self._sheath_m, self.sheath_keep_m, q_now, step, 1.0)
+        if sheath < tip:
+            return sheath, SHEATH_STOP
+        return tip, tip_why
+
+    def _tip_m(self, q: np.ndarray) -> float:
+        return self.clearance.tip(q).tip_m
+
+    def _sheath_m(self, q: np.ndarray) -> float:
+        return self.clearance.at(q).sheath_m
+
+    def _tip_scale(self, q_now: np.ndarray, step: np.ndarray) -> tuple[float, str | None]:
+        now, nxt = self._tip_m(q_now), self._tip_m(q_now + step)
         if nxt >= now or nxt >= self.slow_m:
             return 1.0, None
         slow = float(np.clip((now - self.keep_m) / (self.slow_m - self.keep_m), 0.0, 1.0))
         if nxt >= self.keep_m:
             return slow, WALL_SLOW
-        fraction = min(slow, max(0.0, (now - self.keep_m) / (now - nxt)))
-        if fraction > 0 and self.clearance.tip(q_now + fraction * step).tip_m < self.keep_m:
-            fraction = 0.0
-        return fraction, WALL_STOP
+        return _cut(self._tip_m, self.keep_m, q_now, step, slow), WALL_STOP
+
+
+def _cut(
+    clearance_m: Callable[[np.ndarray], float],
+    keep: float,
+    q_now: np.ndarray,
+    step: np.ndarray,
+    most: float,
+) -> float:
+    """At most ``most`` of the step, and no more of it than keeps ``clearance_m`` (the tip's
+    or the sheath's) from crossing ``keep``, when the step approaches the wall."""
+    now, nxt = clearance_m(q_now), clearance_m(q_now + step)
+    if nxt >= now or nxt >= keep:
+        return most
+    fraction = min(most, max(0.0, (now - keep) / (now - nxt)))
+    if fraction > 0 and clearance_m(q_now + fraction * step) < keep:
+        fraction = 0.0
+    return fraction
 
 
 WALL_STOP = "tip at the ventricle wall"
 WALL_SLOW = "slowed near the ventricle wall"
+SHEATH_STOP = "sheath at the wall of its passage"
+FIXTURE_REASONS = (WALL_STOP, WALL_SLOW, SHEATH_STOP)
 
 
 @dataclass

@@ -23,7 +23,7 @@ from robot.driver import RobotState
 from robot.meshes.clearance import RobotClearance
 from servo.camera.sources import Frame
 from servo.config import ServoConfig
-from servo.safety import WALL_STOP, CommandRecord
+from servo.safety import SHEATH_STOP, WALL_STOP, CommandRecord
 from servo.scenarios.world import robot_clearance, wall_fixture
 from servo.visual_servo import ServoStep, VisualServo
 from servo.watchdogs import ServoWatchdogs
@@ -89,9 +89,7 @@ class ServoTick:
             return ServoOutcome(step, pause=problem)  # nothing is sent
         send = CommandRecord("servo", step.requested, step.command, step.reasons)
         short = not step.error_px < self.servo.scenario.capture_px  # "done" tolerance
-        # held at the wall: by the fixture's cut, or by the controller's own wall constraint
-        held = WALL_STOP in step.reasons or "wall" in step.active
-        at_wall = wd.wall.update(held, short, t)
+        at_wall = wd.wall.update(_held_at_wall(step), short, t)
         pause = wd.limit.update(step.limit_clip_m, short, t) or at_wall
         if pause is not None:
             # a pause holds the drives in this same tick, so the step would never be carried
@@ -100,3 +98,13 @@ class ServoTick:
             # (a tip 2.05 mm from a wall read 1.78 mm, inside the 2 mm margin)
             return ServoOutcome(step, pause=pause)
         return ServoOutcome(step, send)
+
+
+def _held_at_wall(step: ServoStep) -> str | None:
+    """The part held at the wall this step, by the fixture's cut or (the tip) by the
+    controller's own wall constraint; None: neither."""
+    if SHEATH_STOP in step.reasons:
+        return "sheath"
+    if WALL_STOP in step.reasons or "wall" in step.active:
+        return "tip"
+    return None

@@ -138,12 +138,17 @@ class WallWatchdog:
     be reached from here without touching the wall; the operator must choose another way."""
 
     persistence: Persistence
+    held_by: str = "tip"  # the part the fixture last held: the tip or the sheath
 
-    def update(self, at_wall: bool, short_of_goal: bool, t: float) -> str | None:
-        if self.persistence.update(at_wall and short_of_goal, t):
+    def update(self, held_by: str | None, short_of_goal: bool, t: float) -> str | None:
+        """``held_by``: the part held at the wall this tick (None: nothing)."""
+        if held_by is not None:
+            self.held_by = held_by
+        if self.persistence.update(held_by is not None and short_of_goal, t):
             return (
-                f"tip held at the ventricle wall short of the target for more than "
-                f"{self.persistence.bound_s:.1f} s: it cannot be reached without touching it"
+                f"{self.held_by} held at the ventricle wall short of the target for more "
+                f"than {self.persistence.bound_s:.1f} s: it cannot be reached without "
+                "touching it"
             )
         return None
 

@@ -10,6 +10,7 @@ from robot.driver import AuxState
 from robot.meshes.clearance import ClearanceReading
 from robot.params import MM, RobotParams
 from servo.readouts import MM_PER_PX, detection_dicts, predicted_camera_path
+from servo.safety import FIXTURE_REASONS
 from servo.vision.apriltag import Detection
 from servo.visual_servo import ServoStep
 from sessions.schemas import TelemetryMsg
@@ -20,6 +21,12 @@ def wall_mm(clearance: ClearanceReading) -> list[float]:
     the sheath] (the first two in this order since sessions were first recorded)."""
     c = clearance
     return [c.tip_m / MM, c.body_m / MM, c.segment_m / MM, c.sheath_m / MM]
+
+
+def _servo_active(step: ServoStep) -> list[str]:
+    """A servo step's active constraints: the controller's, and the wall fixture's cut (the
+    controller's own wall constraint is the tip's; the fixture also guards the sheath)."""
+    return [*step.active, *(r for r in step.reasons if r in FIXTURE_REASONS)]
 
 
 def tick_telemetry(
@@ -45,7 +52,8 @@ def tick_telemetry(
 ) -> dict:
     """``detections``: this tick's, or the dicts of an earlier tick's message (the overlay
     runs at 5 Hz); ``limits``: what the safety layer changed in a teleoperation command
-    (shown among the active constraints); ``stale``: SERVO ran no step on a stale frame
+    (shown among the active constraints, as the wall fixture's reasons for a servo step
+    are); ``stale``: SERVO ran no step on a stale frame
     (status "stale"); ``play_mm``, ``play``: the play compensated and its source. Returns
     the message as a dict (validated against ``TelemetryMsg``)."""
     err = float("nan") if step is None else step.error_px
@@ -64,7 +72,7 @@ def tick_telemetry(
         predicted_tip=None if step is None else predicted_camera_path(step.predicted_q, params),
         solve_ms=None if step is None else step.solve_time_s * 1e3,
         status="stale" if stale else None if step is None else str(step.status),
-        active=[*([] if step is None else step.active), *limits],
+        active=[*([] if step is None else _servo_active(step)), *limits],
         loop_hz=loop_hz,
         missed=missed,
         image_age_ms=image_age_ms,

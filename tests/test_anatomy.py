@@ -13,7 +13,7 @@ from app.console.messages import parse_command
 from robot.meshes.clearance import _signed, ellipsoid_distance, union_distance
 from robot.meshes.phantom import Ellipsoid
 from robot.params import MM, RobotParams
-from servo.safety import WALL_STOP
+from servo.safety import SHEATH_STOP, WALL_STOP
 from servo.scenarios.schema import load_scenario
 from servo.scenarios.world import cavities_of
 
@@ -89,7 +89,9 @@ def test_holding_insertion_stops_the_tip_before_the_wall_and_backing_out_is_free
 ) -> None:
     """Ten seconds of full-speed insertion in TELEOP: the tip slows near the wall and stops
     the margin (2 mm) short of it, the page is told why, the inner image never goes dark;
-    withdrawing to where it started is free and gives the clearance back."""
+    the sheath, bent as the biopsy starts, touches the foramen's rim on the way (0.07 mm)
+    and never deeper than the fixture lets it; withdrawing to where it started is free and
+    gives the clearance back."""
     loop = build_console(params, load_scenario("biopsy"), clock=SimClock()).loop
     margin_m = loop.config.servo.anatomy.wall_margin_mm * MM
 
@@ -99,17 +101,20 @@ def test_holding_insertion_stops_the_tip_before_the_wall_and_backing_out_is_free
         loop.tick()
         return loop.snapshot().telemetry
 
+    press_m = loop.config.servo.anatomy.sheath_press_mm * MM
     q0 = loop.driver.read_state().q
     start = loop.clearance.at(q0).tip_m
-    lows, brightness, stopped = [], [], False
+    lows, brightness, stopped, sheaths = [], [], False, []
     for _ in range(round(10.0 / loop.dt)):
         tel = tick(insertion=1.0)
         lows.append(tel["wall_mm"][0] * MM)
+        sheaths.append(loop.clearance.at(loop.driver.read_state().setpoint).sheath_m)
         stopped |= WALL_STOP in tel["active"]
         image = cv2.imdecode(np.frombuffer(loop.snapshot().jpeg["inner"], np.uint8), 0)
         brightness.append(float(image.mean()))
     assert loop.mode == "TELEOP" and stopped
     assert min(lows) >= margin_m - 0.05 * MM, (start, min(lows))  # the model's tip
+    assert -press_m - 1e-9 <= min(sheaths) < 0.0, min(sheaths)
     assert _tip_in_cavities(loop) > 0  # the true tip too: still in the fluid
     assert min(brightness) > 0.5 * brightness[0], (brightness[0], min(brightness))
     assert loop.driver.read_state().q[0] > q0[0] + 1 * MM  # it did go in before it stopped
@@ -121,6 +126,58 @@ def test_holding_insertion_stops_the_tip_before_the_wall_and_backing_out_is_free
         tel = tick()
     assert WALL_STOP not in tel["active"]
     assert tel["wall_mm"][0] * MM >= start - 0.1 * MM, (start, tel["wall_mm"])
+
+
+def test_a_servo_that_would_press_the_sheath_into_the_rim_is_held_at_its_press(
+    params: RobotParams, tmp_path
+) -> None:
+    """The pineal marker servoed to (400, 200) px: the MPC's wall constraint is the tip's, and
+    it got there by bending the sheath 0.56 mm into the foramen's rim (the fixture's sheath
+    stop taken away: a 1 mm press allowed). With the shipped stop the sheath presses no
+    deeper than sheath_press_mm, the page is told why, and held short of the target SERVO
+    pauses with an alarm."""
+
+    def servo(loop) -> tuple[float, set[str]]:
+        _run(loop, 3)
+        loop.submit(parse_command({"type": "desired", "x": 400.0, "y": 200.0}))
+        loop.submit(parse_command({"type": "click", "x": 349.0, "y": 438.0}))  # the marker
+        deepest, active = np.inf, set()
+        for _ in range(round(5.0 / loop.dt)):
+            tel = _run(loop, 1)
+            setpoint = loop.driver.read_state().setpoint
+            deepest = min(deepest, loop.clearance.at(setpoint).sheath_m)
+            active.update(tel["active"])
+        return deepest, active
+
+    unguarded, _ = servo(_biopsy_loop(params, "[servo.anatomy]\nsheath_press_mm = 1.0\n", tmp_path))
+    assert unguarded < -0.3 * MM
+    loop = _biopsy_loop(params)
+    deepest, active = servo(loop)
+    press_m = loop.config.servo.anatomy.sheath_press_mm * MM
+    assert deepest >= -press_m - 1e-9 and SHEATH_STOP in active
+    assert loop.mode == "HOLD"
+    assert [e.text for e in loop.audit.entries() if e.kind == "alarm"]
+
+
+def test_the_fixture_leaves_a_step_that_does_not_move_the_sheath_to_the_tip(params) -> None:
+    """Insertion moves the sheath and is cut where it meets its stop (here: contact); the
+    endoscope's cables do not move it, so such a step is never cut for it (the sheath is
+    measured only when it would move); a sheath already past its stop is not held."""
+    from dataclasses import replace
+
+    loop = _biopsy_loop(params)
+    fixture = replace(loop.safety.wall, sheath_keep_m=0.0)  # a stop at contact
+    q = loop.driver.read_state().setpoint.copy()
+    sheath_only = q.copy()
+    sheath_only[0] += 1.0 * MM
+    fraction, why = fixture.scale(q, sheath_only)
+    assert why == SHEATH_STOP and 0 < fraction < 1
+    endoscope_only = q.copy()
+    endoscope_only[[5, 6, 7]] += np.array([0.05, -0.1, 0.05]) * MM
+    assert fixture.scale(q, endoscope_only) == (1.0, None)
+    # a sheath already past its stop (only a start pose puts it there) is not held by it
+    past = replace(fixture, sheath_keep_m=loop.clearance.at(q).sheath_m + 0.01 * MM)
+    assert past.scale(q, sheath_only)[1] != SHEATH_STOP
 
 
 @pytest.mark.parametrize("desired_px", [(560.0, 550.0), (640.0, 250.0)])
@@ -140,21 +197,24 @@ def test_servoing_to_a_point_behind_the_wall_stops_the_tip_and_pauses(
     reached. The marker is tracked for sure, so the test is about the wall.)
     At (640, 250) px the pause came in a tick whose step reversed a sheath cable; that step
     was sent before the hold, and the held tip's clearance read 1.78 mm (0.27 mm nearer than
-    it stood) until 2026-12-21: held, the reading must not move (servo/tick.py)."""
+    it stood) until 2026-12-21: held, the reading must not move (servo/tick.py). Since
+    2026-12-22 the fixture also stops the sheath at the foramen's rim: at (640, 250) px it is
+    the sheath the servo is held by, short of the tip's margin."""
     loop = build_console(params, load_scenario("biopsy"), clock=SimClock()).loop
     margin_m = loop.config.servo.anatomy.wall_margin_mm * MM
 
-    planned_at_the_wall = False
+    held_by: set[str] = set()  # the controller's wall constraint, the fixture's sheath stop
+    sheaths: list[float] = []
 
     def ticks(n: int) -> list[float]:
-        nonlocal planned_at_the_wall
         tips = []
         for _ in range(n):
             loop.clock.advance(loop.dt)
             loop.tick()
             tel = loop.snapshot().telemetry
             tips.append(tel["wall_mm"][0] * MM)
-            planned_at_the_wall |= "wall" in (tel.get("active") or [])
+            sheaths.append(loop.clearance.at(loop.driver.read_state().setpoint).sheath_m)
+            held_by.update({"wall", SHEATH_STOP} & set(tel.get("active") or []))
         return tips
 
     ticks(3)
@@ -165,7 +225,9 @@ def test_servoing_to_a_point_behind_the_wall_stops_the_tip_and_pauses(
         tips += ticks(1)
         modes.append(loop.mode)
     assert min(tips) >= margin_m - 0.05 * MM and _tip_in_cavities(loop) > 0
-    assert loop.mode == "HOLD" and planned_at_the_wall
+    press_m = loop.config.servo.anatomy.sheath_press_mm * MM
+    assert min(sheaths) >= -press_m - 1e-9, min(sheaths)
+    assert loop.mode == "HOLD" and held_by
     paused = modes.index("HOLD")
     assert max(tips[paused:]) - min(tips[paused:]) < 0.01 * MM  # held: the reading stays
     alarms = [e.text for e in loop.audit.entries() if e.kind == "alarm"]
@@ -181,22 +243,29 @@ def test_no_anatomy_no_fixture(params: RobotParams) -> None:
 def test_each_part_turns_yellow_where_it_is_slowed_and_red_at_the_margin() -> None:
     """The scene's proximity colours: the tip housing and the endoscope's exposed segment by
     their own clearances (yellow inside the slowing band, red within 0.05 mm of the margin),
-    the sheath red only in tissue (it lies on its tract by design); a session recorded
-    before the segments were measured ([tip, body]) colours the tip alone."""
+    the sheath (it lies on its tract by design) yellow touching a wall, red where the fixture
+    stops it (pressed 0.1 mm here) or past that; a session recorded before the segments were
+    measured ([tip, body]) colours the tip alone."""
     from app.console.proximity import AT_WALL, NEAR_WALL, ROBOT_COLOURS, robot_colours
 
     white, orange, blue = (ROBOT_COLOURS[b] for b in ("tip_housing", "endoscope", "sheath"))
     tips = [
-        robot_colours([d, 0.0, 9.0, 0.0], 2.0, 3.0)["tip_housing"] for d in (4, 3, 2.5, 2.04, 2, -1)
+        robot_colours([d, 0.0, 9.0, 0.0], 2.0, 3.0, 0.1)["tip_housing"]
+        for d in (4, 3, 2.5, 2.04, 2, -1)
     ]
     assert tips == [white, white, NEAR_WALL, AT_WALL, AT_WALL, AT_WALL]
-    shown = robot_colours([4.0, -0.3, 2.5, -0.3], 2.0, 3.0)
+    shown = robot_colours([4.0, -0.3, 2.5, -0.3], 2.0, 3.0, 0.1)
     assert shown == {"tip_housing": white, "endoscope": NEAR_WALL, "sheath": AT_WALL}
-    shown = robot_colours([4.0, 0.0, 1.0, -0.04], 2.0, 3.0)
-    assert shown == {"tip_housing": white, "endoscope": AT_WALL, "sheath": blue}
-    old = robot_colours([2.5, -3.0], 2.0, 3.0)
+    shown = robot_colours([4.0, 0.0, 1.0, -0.04], 2.0, 3.0, 0.1)
+    assert shown == {"tip_housing": white, "endoscope": AT_WALL, "sheath": NEAR_WALL}
+    sheaths = [
+        robot_colours([4.0, d, 9.0, d], 2.0, 3.0, 0.1, stop)["sheath"]
+        for d, stop in ((0.1, False), (-0.09, False), (-0.1, True), (-0.11, False))
+    ]
+    assert sheaths == [blue, NEAR_WALL, AT_WALL, AT_WALL]
+    old = robot_colours([2.5, -3.0], 2.0, 3.0, 0.1)
     assert old == {"tip_housing": NEAR_WALL, "endoscope": orange, "sheath": blue}
-    assert robot_colours(None, 2.0, 3.0) == {
+    assert robot_colours(None, 2.0, 3.0, 0.1) == {
         "tip_housing": white,
         "endoscope": orange,
         "sheath": blue,

@@ -128,28 +128,41 @@ function setIfChanged(el, prop, value) {
 
 // clearances to the ventricle walls [mm]: [tip, whole body, the endoscope's exposed segment,
 // the sheath] (a session recorded before the segments were measured: [tip, body])
-const IN_TISSUE_MM = 0.05;  // as the scene's (app/console/proximity.py)
-function wallText(wall) {
+const IN_TISSUE_MM = 0.05;  // a measured part this far past where the fixture stops it: in tissue
+// the wall fixture's reasons (servo/safety.py)
+const WALL_STOP = "tip at the ventricle wall";
+const SHEATH_STOP = "sheath at the wall of its passage";
+const WALL_SLOW = "slowed near the ventricle wall";
+// how deep the fixture lets the sheath touch a wall (servo.toml's sheath_press_mm, from the
+// controller); a session replayed without it: none
+const sheathPress = () => (state.cfg && state.cfg.sheath_press_mm) || 0;
+const sheathInTissue = (sheath) => sheath < -(sheathPress() + IN_TISSUE_MM);
+
+function wallText(wall, active = []) {
   if (!wall) return "- (no anatomy)";
   const [tip, body, segment, sheath] = wall;
   const tipText = tip < 0 ? `IN TISSUE (${(-tip).toFixed(1)} mm)` : `${tip.toFixed(1)} mm (tip)`;
   const depth = (v) => `${(-v).toFixed(1)} mm IN TISSUE`;
   if (sheath === undefined) return `${tipText}, body ${body < -IN_TISSUE_MM ? depth(body) : `${Math.max(body, 0).toFixed(1)} mm`}`;
   // the sheath's clearance is not a distance to watch: it lies on its access tract and passes
-  // the foramen's rim with tenths of a millimetre to spare by design (docs/console.md)
+  // the foramen's rim with tenths of a millimetre to spare by design, and may touch it as
+  // deep as the fixture lets it (docs/console.md)
   const segmentText = segment < 0 ? `segment ${depth(segment)}` : `segment ${segment.toFixed(1)} mm`;
-  const sheathText = sheath < -IN_TISSUE_MM ? `sheath ${depth(sheath)}` : "sheath in the fluid";
+  const press = `(${Math.max(-sheath, 0).toFixed(2)} mm)`;
+  const sheathText = sheathInTissue(sheath) ? `sheath ${depth(sheath)}`
+    : active.includes(SHEATH_STOP) ? `sheath stopped at the wall ${press}`
+    : sheath < 0 ? `sheath touching the wall ${press}` : "sheath in the fluid";
   return `${tipText}, ${segmentText}, ${sheathText}`;
 }
 
 // red at the wall (the fixture stops motion toward it) or any part in tissue, amber while
-// the fixture slows motion toward it
+// the fixture slows motion toward it or the sheath touches a wall
 function wallClass(t) {
   const active = t.active || [];
   const wall = t.wall_mm || [];
-  const inTissue = wall[0] < 0 || wall[2] < 0 || wall[3] < -IN_TISSUE_MM;
-  if (inTissue || active.includes("tip at the ventricle wall")) return "alarm";
-  return active.includes("slowed near the ventricle wall") ? "warn" : "";
+  const inTissue = wall[0] < 0 || wall[2] < 0 || sheathInTissue(wall[3]);
+  if (inTissue || active.includes(WALL_STOP) || active.includes(SHEATH_STOP)) return "alarm";
+  return active.includes(WALL_SLOW) || wall[3] < 0 ? "warn" : "";
 }
 
 // what keeps this page from knowing the robot's state: its own link to the console (the web
@@ -196,7 +209,7 @@ function renderStatus() {
     ["loop rate", `${fmt(t.loop_hz)} Hz (missed ${t.missed})`],
     ["solve time", `${fmt(t.solve_ms, 2)} ms (${t.status || "-"})`],
     ["image latency", `${fmt(t.image_age_ms)} ms${stale ? " (stale)" : ""}`, stale ? "alarm" : ""],
-    ["distance to wall", wallText(t.wall_mm), wallClass(t)],
+    ["distance to wall", wallText(t.wall_mm, t.active || []), wallClass(t)],
     ["active constraints", (t.active || []).join(", ") || "-"],
     ["cable play", playText(t), playClass(t.play || "")],
     ["illumination", fmt(t.aux.illumination, 2)],

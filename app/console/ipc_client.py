@@ -81,6 +81,7 @@ class RemoteLink:
                     i["mpe_px"],
                     i["rate_hz"],
                     i["scenario"],
+                    i["sheath_press_mm"],
                 )
         raise ControllerUnavailable(
             f"no controller answered at {self.endpoints.command} within {timeout_s:.0f} s"

@@ -33,6 +33,7 @@ class ControllerInfo:
     mpe_px: float  # the paper's maximum permitted error, drawn on the page
     rate_hz: float  # the control loop's rate
     scenario: str  # the world the controller runs (the 3-D scene builds the same)
+    sheath_press_mm: float  # the wall fixture lets the sheath touch a wall this deep
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -46,6 +47,7 @@ def controller_info(loop: ControlLoop, scenario: str) -> ControllerInfo:
         MPE_PX,
         loop.config.servo.tick.rate_hz,
         scenario,
+        loop.config.servo.anatomy.sheath_press_mm,
     )
 
 

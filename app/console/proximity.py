@@ -5,7 +5,9 @@ One palette for every part, as on a traffic light: a part keeps its own colour w
 turns yellow where the wall fixture slows motion toward the wall (inside ``slow``), red at
 the margin where it stops it (within 0.05 mm of it: a step is cut where it meets the margin,
 from just above). The sheath lies on its access tract and passes the foramen's rim with
-tenths of a millimetre by design, so it has no slowing band: it turns red only in tissue.
+tenths of a millimetre by design, so it has no slowing band: it turns yellow where it
+touches a wall, red where the fixture stops it (it would press deeper than
+``sheath_press_mm``) or it is past that.
 """
 
 from __future__ import annotations
@@ -25,7 +27,6 @@ ROBOT_COLOURS: dict[str, Colour] = {
 NEAR_WALL: Colour = (255, 235, 40)  # yellow: slowed toward the wall
 AT_WALL: Colour = (255, 30, 30)  # red: stopped at the margin, or in tissue
 AT_MARGIN_MM = 0.05  # a part this close above the margin is at it (a cut step's landing)
-IN_TISSUE_MM = 0.05  # below -this a part is in tissue (the page says so too)
 
 
 def proximity_colour(
@@ -38,12 +39,25 @@ def proximity_colour(
     return NEAR_WALL if clearance_mm > margin_mm + AT_MARGIN_MM else AT_WALL
 
 
+def sheath_colour(clear: Colour, clearance_mm: float, press_mm: float, stopped: bool) -> Colour:
+    """The sheath's colour by its clearance [mm]: its own in the fluid, yellow touching a
+    wall, red where the fixture stops it (``stopped``) or past its press."""
+    if clearance_mm >= 0.0 and not stopped:
+        return clear
+    return AT_WALL if stopped or clearance_mm < -press_mm else NEAR_WALL
+
+
 def robot_colours(
-    wall_mm: list[float] | None, margin_mm: float, slow_mm: float
+    wall_mm: list[float] | None,
+    margin_mm: float,
+    slow_mm: float,
+    sheath_press_mm: float,
+    sheath_stopped: bool = False,
 ) -> dict[str, Colour]:
     """The colours of the parts the walls concern (tip housing, endoscope, sheath) for one
-    telemetry's ``wall_mm`` (None, no anatomy: their own colours). A session recorded before
-    the segments were measured has [tip, body]: only the tip is coloured then."""
+    telemetry's ``wall_mm`` (None, no anatomy: their own colours; ``sheath_stopped``: the
+    fixture's sheath stop among its active constraints). A session recorded before the
+    segments were measured has [tip, body]: only the tip is coloured then."""
     own = {b: ROBOT_COLOURS[b] for b in ("tip_housing", "endoscope", "sheath")}
     if wall_mm is None:
         return own
@@ -54,5 +68,5 @@ def robot_colours(
     if len(wall_mm) >= 4:
         segment_mm, sheath_mm = wall_mm[2], wall_mm[3]
         shown["endoscope"] = proximity_colour(own["endoscope"], segment_mm, margin_mm, slow_mm)
-        shown["sheath"] = AT_WALL if sheath_mm < -IN_TISSUE_MM else own["sheath"]
+        shown["sheath"] = sheath_colour(own["sheath"], sheath_mm, sheath_press_mm, sheath_stopped)
     return shown

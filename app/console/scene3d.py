@@ -27,6 +27,7 @@ from app.console.viser_proxy import admit_only_the_proxy, make_scene_key
 from robot import kinematics as K
 from robot.meshes import RobotMesh, default_phantom
 from robot.params import RobotParams
+from servo.safety import SHEATH_STOP
 from servo.scenarios.world import World
 from sessions.replay import Replay
 
@@ -76,9 +77,10 @@ class Scene3D:
         self.replay_source: Callable[[], Replay | None] = lambda: None
         self.shown_q: np.ndarray | None = None  # the actuators the robot mesh shows
         self.images_on: Callable[[], bool] = lambda: True  # camera images on the frustums
-        # (margin, slowing) [mm] of the wall fixture: the proximity colours (None: none)
-        self.wall_bounds_mm: tuple[float, float] | None = None
-        self._shown_colours = robot_colours(None, 0.0, 0.0)
+        # the wall fixture's (margin, slowing, sheath press) [mm] for the proximity colours
+        # (None: no anatomy)
+        self.wall_bounds_mm: tuple[float, float, float] | None = None
+        self._shown_colours = robot_colours(None, 0.0, 0.0, 0.0)
         self._stop = threading.Event()
         self._sent: dict[str, np.ndarray] = {}  # per body: the bone poses last sent
         self._build()
@@ -200,7 +202,8 @@ class Scene3D:
                 for i in self._moved(body, quats, f[:, :3, 3]):  # a still robot costs nothing
                     handle.bones[i].wxyz = quats[i]
                     handle.bones[i].position = f[i, :3, 3]
-            self._show_proximity(snap.telemetry.get("wall_mm"))
+            tel = snap.telemetry
+            self._show_proximity(tel.get("wall_mm"), SHEATH_STOP in (tel.get("active") or ()))
             path = snap.telemetry.get("predicted_tip")
             if path and len(path) >= 2:
                 if self.predicted is None:
@@ -225,9 +228,11 @@ class Scene3D:
                     )  # decoded at 1/4 size
                     fr.image = img[..., ::-1]
 
-    def _show_proximity(self, wall_mm: list[float] | None) -> None:
+    def _show_proximity(self, wall_mm: list[float] | None, sheath_stopped: bool) -> None:
         bounds = self.wall_bounds_mm
-        colours = robot_colours(None if bounds is None else wall_mm, *(bounds or (0.0, 0.0)))
+        colours = robot_colours(
+            None if bounds is None else wall_mm, *(bounds or (0.0, 0.0, 0.0)), sheath_stopped
+        )
         for body, colour in colours.items():
             if colour != self._shown_colours[body]:  # sent only on a change
                 self.bones[body][0].color = colour

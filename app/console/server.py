@@ -191,6 +191,7 @@ def create_app(
             "mpe_px": i.mpe_px,
             "viser_url": None if scene is None else PREFIX + "/",  # the page adds its token
             "centre": list(i.centre),
+            "sheath_press_mm": i.sheath_press_mm,
         }
 
     @api.post(

@@ -55,7 +55,11 @@ def run_web(args: argparse.Namespace) -> int:
     )
     scene.replay_source = replays.active_replay
     anatomy = config.servo.anatomy
-    scene.wall_bounds_mm = (anatomy.wall_margin_mm, anatomy.wall_slow_mm)
+    scene.wall_bounds_mm = (
+        anatomy.wall_margin_mm,
+        anatomy.wall_slow_mm,
+        link.info.sheath_press_mm,  # the controller's, as the page's
+    )
     token = args.token or os.environ.get(TOKEN_ENV) or make_token(config.access.token_bytes)
     origins = default_origins(args.host, args.port) | set(args.allow_origin)
     app = create_app(

@@ -114,10 +114,15 @@ def robot_clearance(scenario: Scenario, params: RobotParams) -> RobotClearance |
 
 
 def wall_fixture(clearance: RobotClearance | None, anatomy: AnatomyConfig) -> WallFixture | None:
-    """The tip's virtual fixture at the walls ``clearance`` measures (None: no anatomy)."""
+    """The virtual fixture at the walls ``clearance`` measures (None: no anatomy)."""
     if clearance is None:
         return None
-    return WallFixture(clearance, anatomy.wall_slow_mm * MM, anatomy.wall_margin_mm * MM)
+    return WallFixture(
+        clearance,
+        anatomy.wall_slow_mm * MM,
+        anatomy.wall_margin_mm * MM,
+        -anatomy.sheath_press_mm * MM,
+    )
 
 
 @dataclass
