@@ -50,9 +50,9 @@ class WallFixture:
     0.4-0.56 mm into the rim for some desired points, which the tip's fixture alone let
     through. Only a step that moves the sheath (insertion or its cables) is measured
     against it. The stop guards the crossing: a sheath already past it is not held, since
-    only a start pose can put it there (the markerless scenario's starts it 0.73 mm into the
-    foramen's wall, a pose from before the phantom's third ventricle was widened), and a
-    stop there would refuse every step of its servo; the page shows it in tissue.
+    only a start pose can put it there (the markerless scenario's did, 0.73 mm into the
+    foramen's wall, until 2026-12-22), and a stop there would refuse every step of the servo
+    that starts there; the page shows it in tissue.
 
     Steps away from the wall are free, and so is a pure withdrawal (insertion and extension
     only decreasing, no cable moving): the robot then retreats along the track the body came

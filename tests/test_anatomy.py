@@ -442,11 +442,16 @@ def test_without_the_fixture_the_plant_keeps_the_tip_out_and_the_drives_stall(pa
     assert alarms and alarms[0].startswith("tracking error")
 
 
-def test_the_biopsy_starts_with_the_body_out_of_the_tissue(params: RobotParams) -> None:
+@pytest.mark.parametrize("name", ["biopsy", "markerless"])
+def test_each_scenario_in_the_phantom_starts_with_the_body_out_of_the_tissue(
+    params: RobotParams, name: str
+) -> None:
     """The foramen of Monro opens into the third ventricle: along the line from it to the
     floor the fluid is never a neck (one ellipsoid for the ventricle left 0.45 mm around the
-    line 8 mm below the foramen), and at the biopsy's start the whole body is in the fluid or
-    on the access tract's wall (the tract is the sheath's own width), the tip clear."""
+    line 8 mm below the foramen), and at the start of every shipped scenario in the phantom
+    the whole body is in the fluid or on the access tract's wall (the tract is the sheath's
+    own width), the tip clear. (The markerless scenario's start put the sheath 0.73 mm into
+    the foramen's wall until 2026-12-22.)"""
     from robot.meshes.phantom import default_phantom
     from servo.scenarios.runner import start_q
     from servo.scenarios.world import robot_clearance
@@ -456,6 +461,6 @@ def test_the_biopsy_starts_with_the_body_out_of_the_tissue(params: RobotParams) 
     length = 2.0 * phantom.anterior_third_ventricle.semi_axes[2]  # the foramen to the floor
     line = fm + np.linspace(0.0, 0.8, 30)[:, None] * np.array([0.0, 0.0, length])
     assert union_distance(phantom.cavities("base"), line).min() > 2.0 * MM
-    scenario = load_scenario("biopsy")
+    scenario = load_scenario(name)
     reading = robot_clearance(scenario, params).at(start_q(scenario, params))
     assert reading.body_m > -0.02 * MM and reading.tip_m > 1.0 * MM

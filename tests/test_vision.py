@@ -225,10 +225,11 @@ def test_a_markerless_point_the_features_carry_off_is_lost_not_held(
 def test_a_markerless_point_brought_to_the_centre_does_not_drift_silently(
     params: RobotParams, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """A click at (300, 525) px on seed 700 (a seed the bench never runs), brought ~200 px to
-    the centre through re-keyed frames: the tracker's features alone held it "on target"
-    while the true point was 12 px away, with no alarm. Corrected against the click's own
-    template, the tracked point stays within 3 px of the true one over the last 0.5 s."""
+    """A click at (300, 450) px on seed 701 (a seed the bench never runs), brought to the
+    centre through re-keyed frames: the tracker's features alone hold it "on target" while
+    the true point is 10 px away, with no alarm. Corrected against the click's own template,
+    the tracked point stays within 3 px of the true one over the last 0.5 s. (Until
+    2026-12-22, from the scenario's earlier start pose: (300, 525) px on seed 700, 12 px.)"""
     import functools
 
     import servo.visual_servo as visual_servo
@@ -236,8 +237,8 @@ def test_a_markerless_point_brought_to_the_centre_does_not_drift_silently(
     def gap(anchor: AnchorSettings | None) -> float:
         tracker = functools.partial(PatchTracker, anchor=anchor)
         monkeypatch.setattr(visual_servo, "PatchTracker", tracker)
-        trial = Trial(load_scenario("markerless"), params, None, seed=700)
-        trial.patch_px = (300.0, 525.0)
+        trial = Trial(load_scenario("markerless"), params, None, seed=701)
+        trial.patch_px = (300.0, 450.0)
         trace = trial.run(duration_s=1.5)
         assert not trace.alarms
         last = slice(-round(0.5 / trace.period_s), None)
