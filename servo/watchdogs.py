@@ -138,15 +138,13 @@ class WallWatchdog:
     be reached from here without touching the wall; the operator must choose another way."""
 
     persistence: Persistence
-    held_by: str = "tip"  # the part the fixture last held: the tip or the sheath
 
     def update(self, held_by: str | None, short_of_goal: bool, t: float) -> str | None:
-        """``held_by``: the part held at the wall this tick (None: nothing)."""
-        if held_by is not None:
-            self.held_by = held_by
+        """``held_by``: the part held at the wall this tick, the tip or the sheath (None:
+        nothing)."""
         if self.persistence.update(held_by is not None and short_of_goal, t):
             return (
-                f"{self.held_by} held at the ventricle wall short of the target for more "
+                f"{held_by} held at the ventricle wall short of the target for more "
                 f"than {self.persistence.bound_s:.1f} s: it cannot be reached without "
                 "touching it"
             )

@@ -204,7 +204,7 @@ class Scene3D:
                     handle.bones[i].position = f[i, :3, 3]
             tel = snap.telemetry
             self._show_proximity(tel.get("wall_mm"), SHEATH_STOP in (tel.get("active") or ()))
-            path = snap.telemetry.get("predicted_tip")
+            path = tel.get("predicted_tip")
             if path and len(path) >= 2:
                 if self.predicted is None:
                     self.predicted = self.server.scene.add_spline_catmull_rom(
