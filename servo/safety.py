@@ -77,9 +77,13 @@ class WallFixture:
             return tip, tip_why
         if self._sheath_m(q_now) < self.sheath_keep_m:  # already past its stop (see above)
             return tip, tip_why
-        sheath = _cut(self._sheath_m, self.sheath_keep_m, q_now, step, 1.0)
-        if sheath < tip:
-            return sheath, SHEATH_STOP
+        # the sheath on the step the tip allows: measured on the whole step instead, a step
+        # the tip's band slowed could end past the stop where the whole one did not (a ring
+        # whose clearance dips and recovers along it), and from there, past it, go on
+        # unheld (0.127 mm, 2026-12-23)
+        sheath = _cut(self._sheath_m, self.sheath_keep_m, q_now, tip * step, 1.0)
+        if sheath < 1.0:
+            return tip * sheath, SHEATH_STOP
         return tip, tip_why
 
     def _tip_m(self, q: np.ndarray) -> float:

@@ -180,6 +180,31 @@ def test_the_fixture_leaves_a_step_that_does_not_move_the_sheath_to_the_tip(para
     assert past.scale(q, sheath_only)[1] != SHEATH_STOP
 
 
+def test_the_sheath_is_measured_on_the_step_the_tip_s_band_allows() -> None:
+    """A step the tip's slowing band halves, along which a ring of the sheath dips past its
+    stop and comes back (clearances made up, as simple functions of q[0]): measured on the
+    whole step, whose end is clear, the sheath's stop let the halved step end 0.2 mm into
+    the wall (a servo crept 0.127 mm past it this way, 2026-12-23). On the halved step it
+    is cut: nowhere along what is taken is the sheath past its stop."""
+    from types import SimpleNamespace
+
+    from servo.safety import WallFixture
+
+    def x(q: np.ndarray) -> float:
+        return float(q[0] / MM)  # 0 .. 1 along the step
+
+    fake = SimpleNamespace(
+        tip=lambda q: SimpleNamespace(tip_m=2.5 * MM - 0.1 * MM * x(q)),  # into the band
+        at=lambda q: SimpleNamespace(sheath_m=-0.8 * MM * x(q) * (1 - x(q))),  # dips, recovers
+    )
+    fixture = WallFixture(fake, 3.0 * MM, 2.0 * MM, -0.1 * MM)  # type: ignore[arg-type]
+    q_now, q_next = np.zeros(8), np.r_[1.0 * MM, np.zeros(7)]
+    fraction, why = fixture.scale(q_now, q_next)
+    assert why == SHEATH_STOP and fraction < 0.5  # the tip's band alone: 0.5
+    for along in np.linspace(0.0, fraction, 9):
+        assert fake.at(along * q_next).sheath_m >= -0.1 * MM - 1e-12
+
+
 @pytest.mark.parametrize("desired_px", [(560.0, 550.0), (640.0, 250.0)])
 def test_servoing_to_a_point_behind_the_wall_stops_the_tip_and_pauses(
     params: RobotParams, desired_px: tuple[float, float]
