@@ -207,19 +207,25 @@ def test_a_markerless_point_the_features_carry_off_is_lost_not_held(
         {**load_scenario("static").model_dump(), "targets": [], "patches_px": [[280.0, 200.0]]}
     )
 
-    def run(settings: AnchorSettings) -> tuple[list[str], float]:
+    def run(settings: AnchorSettings) -> tuple[list[tuple[float, str]], np.ndarray, np.ndarray]:
         tracker = functools.partial(PatchTracker, anchor=settings)
         monkeypatch.setattr(visual_servo, "PatchTracker", tracker)
         trial = Trial(sc, params, None, seed=700)
         trial.patch_px = (280.0, 200.0)
         trace = trial.run(duration_s=2.0)
         off = np.asarray(trace.true_feature) - np.asarray(trace.feature)
-        return [text for _, text in trace.alarms], float(np.nanmax(np.linalg.norm(off, axis=1)))
+        return trace.alarms, np.asarray(trace.t), np.linalg.norm(off, axis=1)
 
-    alarms, _ = run(AnchorSettings())
-    assert len(alarms) == 1 and "target lost" in alarms[0]
-    alarms, drift = run(dataclasses.replace(AnchorSettings(), max_rejected_frames=10**6))
-    assert not alarms and drift > 30.0  # the rule off: held, far from the true point
+    alarms, _, _ = run(AnchorSettings())
+    assert len(alarms) == 1 and "target lost" in alarms[0][1]
+    lost_s = alarms[0][0]
+    # the rule off: held on, far from the true point, well past that. (Later, the features
+    # themselves may fail: on one machine held 2 s, on another (another CPU, so other
+    # rounding in OpenCV's optical flow) lost after 1.7 s, 2026-12-23.)
+    alarms, t, off_px = run(dataclasses.replace(AnchorSettings(), max_rejected_frames=10**6))
+    held_s = alarms[0][0] if alarms else np.inf
+    assert held_s > lost_s + 0.3
+    assert np.nanmax(off_px[t < lost_s]) > 30.0
 
 
 def test_a_markerless_point_brought_to_the_centre_does_not_drift_silently(
