@@ -38,6 +38,7 @@ class AnatomyConfig(_C):
     wall_slow_mm: Pos
     wall_margin_mm: Pos
     sheath_press_mm: Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)]
+    sheath_plan_mm: Annotated[float, Field(ge=-1, le=1, allow_inf_nan=False)]
     retract_clear_mm: Pos
     retract_speed: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)]
     trail_spacing_mm: Pos
@@ -47,6 +48,8 @@ class AnatomyConfig(_C):
     def _margin_inside_slowing(self) -> AnatomyConfig:
         if self.wall_margin_mm >= self.wall_slow_mm:
             raise ValueError("wall_margin_mm must be below wall_slow_mm")
+        if self.sheath_plan_mm <= -self.sheath_press_mm:
+            raise ValueError("sheath_plan_mm must be above -sheath_press_mm (the sheath's stop)")
         if self.retract_clear_mm <= self.wall_margin_mm:
             raise ValueError("retract_clear_mm must be above wall_margin_mm")
         return self

@@ -46,9 +46,12 @@ class WallFixture:
     section's clearance below ``sheath_keep_m`` (negative: the press on a wall it may make,
     0.1 mm shipped) is cut where it meets it. Bent as the biopsy starts, the sheath touches
     the rim by up to 0.07 mm over 1 mm of insertion, a touch of the soft wall (the plant's
-    tip may press one 0.3 mm); but the servo, whose wall constraint is the tip's, bent it
-    0.4-0.56 mm into the rim for some desired points, which the tip's fixture alone let
-    through. Only a step that moves the sheath (insertion or its cables) is measured
+    tip may press one 0.3 mm); but the servo, whose wall constraint was the tip's alone,
+    bent it 0.4-0.56 mm into the rim for some desired points, which the tip's fixture alone
+    let through. The MPC now plans each sheath ring's clearance too, kept at
+    ``sheath_plan_m`` (touching), and this stop is the guard behind that plan (a teleop
+    insertion, a linearisation the plan got wrong, a controller without wall rows such as
+    IBVS). Only a step that moves the sheath (insertion or its cables) is measured
     against it. The stop guards the crossing: a sheath already past it is not held, since
     only a start pose can put it there (the markerless scenario's did, 0.73 mm into the
     foramen's wall, until 2026-12-22), and a stop there would refuse every step of the servo
@@ -63,6 +66,7 @@ class WallFixture:
     slow_m: float  # slowing starts here ...
     keep_m: float  # ... and no step toward the wall ends closer than this (the margin)
     sheath_keep_m: float  # no step that moves the sheath takes it below this (< 0: a press)
+    sheath_plan_m: float = 0.0  # the servo's plan keeps the sheath this far (above the stop)
 
     def scale(self, q_now: np.ndarray, q_next: np.ndarray) -> tuple[float, str | None]:
         """(the fraction of the step to take, the reason when it is less than all). A step

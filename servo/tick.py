@@ -101,9 +101,9 @@ class ServoTick:
 
 
 def _held_at_wall(step: ServoStep) -> str | None:
-    """The part held at the wall this step, by the fixture's cut or (the tip) by the
-    controller's own wall constraint; None: neither."""
-    if SHEATH_STOP in step.reasons:
+    """The part held at the wall this step, by the fixture's cut or by the controller's own
+    wall constraints; None: neither."""
+    if SHEATH_STOP in step.reasons or "sheath wall" in step.active:
         return "sheath"
     if WALL_STOP in step.reasons or "wall" in step.active:
         return "tip"

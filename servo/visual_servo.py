@@ -11,7 +11,6 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 
@@ -21,7 +20,7 @@ from robot.params import (
 )
 from servo.camera.model import CameraModel
 from servo.config import default_servo_config
-from servo.controllers.base import ServoController, ServoInput, SolveStatus
+from servo.controllers.base import ServoController, ServoInput, SolveStatus, WallRow
 from servo.controllers.ibvs import AdaptiveGain, IBVSController
 from servo.controllers.mpc import MPCSettings, VisualMPC
 from servo.controllers.trend import TrendSettings
@@ -211,7 +210,7 @@ class VisualServo:
             self._started = True
         lo, hi = self.safety.limits_at(hold)
         motion = self.estimator.motion
-        wall = self._wall_at(hold)
+        wall = self._walls_at(hold, motion.position_jacobian)
         ahead = None
         if goal_ahead_px is not None:  # the features' goals move with the centre's
             centre_goal = np.tile(np.asarray(goal_px, float), len(goal_s) // 2)
@@ -263,18 +262,23 @@ class VisualServo:
         path for ``step``'s ``goal_ahead_px``."""
         return t + dt * np.arange(1, self.scenario.controller.horizon + 1)
 
-    def _wall_at(self, q: np.ndarray) -> dict[str, Any]:
-        """The nearest wall for the controller's constraint (ServoInput's wall fields): the
-        tip's clearance and the wall's normal there, and the margin the fixture keeps."""
+    def _walls_at(self, q: np.ndarray, camera_jacobian: np.ndarray) -> dict[str, object]:
+        """The walls for the controller's constraints (ServoInput's wall fields), linearised
+        at q: the tip's clearance, its gradient the wall's normal there through the camera's
+        position Jacobian (standing for the tip's), kept at the fixture's margin; and each of
+        the sheath's rings', kept at ``sheath_plan_m``."""
         fixture = self.safety.wall
         if fixture is None:
             return {}
-        reading = fixture.clearance.tip(q)
-        normal = fixture.clearance.walls.normal(reading.tip_point)
+        tip = fixture.clearance.tip(q)
+        normal = fixture.clearance.walls.normal(tip.tip_point)
+        sheath = fixture.clearance.sheath(q)
         return {
-            "wall_clearance_m": reading.tip_m,
-            "wall_normal": normal,
-            "wall_keep_m": fixture.keep_m,
+            "tip_wall": WallRow(tip.tip_m, normal @ camera_jacobian, fixture.keep_m),
+            "sheath_walls": tuple(
+                WallRow(float(d), g, fixture.sheath_plan_m)
+                for d, g in zip(sheath.clearance_m, sheath.gradient, strict=True)
+            ),
         }
 
     def in_output_box(self, image_points: np.ndarray) -> bool:

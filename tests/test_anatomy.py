@@ -128,31 +128,63 @@ def test_holding_insertion_stops_the_tip_before_the_wall_and_backing_out_is_free
     assert tel["wall_mm"][0] * MM >= start - 0.1 * MM, (start, tel["wall_mm"])
 
 
-def test_a_servo_that_would_press_the_sheath_into_the_rim_is_held_at_its_press(
-    params: RobotParams, tmp_path
+def _servo_the_marker_to(
+    loop, desired_px: tuple[float, float], seconds: float = 5.0
+) -> tuple[float, set[str]]:
+    """The pineal marker servoed to ``desired_px`` for ``seconds``: the sheath's smallest
+    clearance at the setpoints [m], and the constraints and fixture reasons shown."""
+    _run(loop, 3)
+    loop.submit(parse_command({"type": "desired", "x": desired_px[0], "y": desired_px[1]}))
+    loop.submit(parse_command({"type": "click", "x": 349.0, "y": 438.0}))  # the marker
+    deepest, active = np.inf, set()
+    for _ in range(round(seconds / loop.dt)):
+        tel = _run(loop, 1)
+        setpoint = loop.driver.read_state().setpoint
+        deepest = min(deepest, loop.clearance.at(setpoint).sheath_m)
+        active.update(tel["active"])
+    return deepest, active
+
+
+def test_the_mpc_plans_the_sheath_clear_of_the_rim_and_reaches_what_pressing_did(
+    params: RobotParams,
 ) -> None:
-    """The pineal marker servoed to (400, 200) px: the MPC's wall constraint is the tip's, and
-    it got there by bending the sheath 0.56 mm into the foramen's rim (the fixture's sheath
-    stop taken away: a 1 mm press allowed). With the shipped stop the sheath presses no
-    deeper than sheath_press_mm, the page is told why, and held short of the target SERVO
-    pauses with an alarm."""
+    """The pineal marker servoed to (400, 200) px. With the tip's wall row alone, the MPC got
+    there by bending the sheath 0.56 mm into the foramen's rim, and with the fixture's stop
+    it was held at the press and SERVO paused. With a row for each of the sheath's rings
+    (kept at sheath_plan_mm, touching), it gets there without pressing: the sheath stays
+    short of the fixture's stop, which never cuts a step, and the marker converges (within
+    4 s: the scenario's forceps push it 5 s after the click)."""
+    loop = _biopsy_loop(params)
+    deepest, active = _servo_the_marker_to(loop, (400.0, 200.0), seconds=4.0)
+    plan_m = loop.config.servo.anatomy.sheath_plan_mm * MM
+    press_m = loop.config.servo.anatomy.sheath_press_mm * MM
+    assert deepest >= plan_m - 0.02 * MM > -press_m, deepest
+    assert SHEATH_STOP not in active and "sheath wall" in active  # the plan's, not the stop
+    tel = loop.snapshot().telemetry
+    assert loop.mode == "SERVO" and tel["error_px"] < 1.0
+    assert not [e.text for e in loop.audit.entries() if e.kind == "alarm"]
 
-    def servo(loop) -> tuple[float, set[str]]:
-        _run(loop, 3)
-        loop.submit(parse_command({"type": "desired", "x": 400.0, "y": 200.0}))
-        loop.submit(parse_command({"type": "click", "x": 349.0, "y": 438.0}))  # the marker
-        deepest, active = np.inf, set()
-        for _ in range(round(5.0 / loop.dt)):
-            tel = _run(loop, 1)
-            setpoint = loop.driver.read_state().setpoint
-            deepest = min(deepest, loop.clearance.at(setpoint).sheath_m)
-            active.update(tel["active"])
-        return deepest, active
 
-    unguarded, _ = servo(_biopsy_loop(params, "[servo.anatomy]\nsheath_press_mm = 1.0\n", tmp_path))
+def test_behind_the_plan_the_fixture_holds_a_sheath_pressed_into_the_rim(
+    params: RobotParams, tmp_path, monkeypatch
+) -> None:
+    """The fixture is the guard behind the plan: with the plan's sheath rows taken away (the
+    MPC before 2026-12-23), servoing to (400, 200) px bent the sheath more than 0.3 mm into
+    the rim (the fixture's stop taken away too: a 1 mm press allowed). With the shipped stop
+    the sheath presses no deeper than sheath_press_mm, the page is told why, and held short
+    of the target SERVO pauses with an alarm."""
+    from servo.visual_servo import VisualServo
+
+    walls_at = VisualServo._walls_at
+    monkeypatch.setattr(
+        VisualServo, "_walls_at", lambda self, q, jp: {**walls_at(self, q, jp), "sheath_walls": ()}
+    )
+    unguarded, _ = _servo_the_marker_to(
+        _biopsy_loop(params, "[servo.anatomy]\nsheath_press_mm = 1.0\n", tmp_path), (400.0, 200.0)
+    )
     assert unguarded < -0.3 * MM
     loop = _biopsy_loop(params)
-    deepest, active = servo(loop)
+    deepest, active = _servo_the_marker_to(loop, (400.0, 200.0))
     press_m = loop.config.servo.anatomy.sheath_press_mm * MM
     assert deepest >= -press_m - 1e-9 and SHEATH_STOP in active
     assert loop.mode == "HOLD"
@@ -338,6 +370,35 @@ def test_the_tip_alone_reads_what_the_whole_body_reading_says(params: RobotParam
         full = robot_clearance(scenario, params).at(q)
         assert abs(tip.tip_m - full.tip_m) < 1e-12
         np.testing.assert_allclose(tip.tip_point, full.tip_point, rtol=0, atol=1e-12)
+
+
+def test_the_sheath_s_rows_are_its_rings_clearances_and_their_gradients(
+    params: RobotParams,
+) -> None:
+    """``RobotClearance.sheath`` (the MPC's sheath rows): one clearance per ring, the body
+    reading's (its smallest is ``sheath_m``), and analytic gradients that predict the
+    clearance after small steps of insertion and of the sheath's cables as central
+    differences do (to 2 %), and that do not see the endoscope's actuators."""
+    from servo.scenarios.runner import start_q
+    from servo.scenarios.world import robot_clearance
+
+    scenario = load_scenario("biopsy")
+    clearance = robot_clearance(scenario, params)
+    q0 = start_q(scenario, params)
+    rng = np.random.default_rng(5)
+    h = 1e-6  # [m] of actuator
+    for _ in range(4):
+        q = q0 + np.r_[rng.uniform(-1e-3, 1e-3), rng.uniform(-0.3e-3, 0.3e-3, 3), np.zeros(4)]
+        rows = clearance.sheath(q)
+        assert rows.clearance_m.min() == clearance.at(q).sheath_m
+        assert np.all(rows.gradient[:, 4:] == 0.0)
+        for j in range(4):
+            step = h * np.eye(8)[j]
+            central = (
+                clearance.at(q + step).sheath_rings_m - clearance.at(q - step).sheath_rings_m
+            ) / (2 * h)
+            scale = np.abs(central).max()
+            np.testing.assert_allclose(rows.gradient[:, j], central, atol=0.02 * scale)
 
 
 def _biopsy_loop(params: RobotParams, overrides: str | None = None, tmp_path=None):

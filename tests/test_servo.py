@@ -12,7 +12,7 @@ from app.cli import main
 from app.perf.servo_sections import _example_input, naive_opti_step
 from robot import kinematics as K
 from robot.params import RobotParams
-from servo.controllers.base import ComputeBudget, ServoInput
+from servo.controllers.base import ComputeBudget, ServoInput, WallRow
 from servo.controllers.ibvs import AdaptiveGain, IBVSController
 from servo.controllers.mpc import MPCSettings, VisualMPC
 from servo.safety import SafetyLayer
@@ -78,8 +78,11 @@ def test_the_numpy_qp_is_the_casadi_one_and_its_solution_the_conic_one(params, c
         rate = inp.qdot_max * (np.arange(8) != 2) if "no speed" in case else inp.qdot_max
         inp = ServoInput(**{**inp.__dict__, "q": q, "q_lo": lo, "q_hi": hi, "qdot_max": rate})
         ahead = inp.goal + np.outer(np.arange(1, 11), [3.0, -2.0])
-        wall = {"wall_normal": np.array([0.0, 0.6, 0.8]), "wall_clearance_m": 0.8e-3}
-        inp = ServoInput(**{**inp.__dict__, **wall, "wall_keep_m": 0.5e-3, "goal_ahead": ahead})
+        tip = WallRow(0.8e-3, np.array([0.0, 0.6, 0.8]) @ inp.camera_jacobian, 0.5e-3)
+        sheath = [(0.03e-3, [-0.08, -0.015, 0.033, -0.018]), (0.2e-3, [0.1, 0.01, 0.0, -0.01])]
+        rings = tuple(WallRow(d, np.r_[g, np.zeros(4)], 0.0) for d, g in sheath)
+        walls = {"tip_wall": tip, "sheath_walls": rings}
+        inp = ServoInput(**{**inp.__dict__, **walls, "goal_ahead": ahead})
     settings = None
     if case == "the lag and motion pending":
         settings = MPCSettings(lag_time_constant_s=0.03)
@@ -315,8 +318,8 @@ def test_the_mpc_plans_short_of_the_wall(params: RobotParams) -> None:
         walled.budget = walled.budget.simulated()
         walled.reset(inp.features)
         keep = 0.5e-3
-        w = {"wall_clearance_m": keep + clearance, "wall_normal": normal, "wall_keep_m": keep}
-        got = walled.step(ServoInput(**{**inp.__dict__, **w}))
+        w = WallRow(keep + clearance, normal @ jp, keep)
+        got = walled.step(ServoInput(**{**inp.__dict__, "tip_wall": w}))
         assert got.status == "ok"
         ahead = keep + clearance + (jp @ got.predicted_dq.T).T @ normal  # each step's clearance
         assert ahead.min() >= keep - 1e-7

@@ -54,6 +54,8 @@ def test_the_bench_follows_the_same_setting(params: RobotParams) -> None:
         ("[loop]\nrate_hz = 30\n", "loop.rate_hz"),  # it moved: no second home
         ("[servo.play_identification]\nkeep_prior_within = 0.5\n", "keep_prior_within"),
         ("[servo.play_identification]\ncandidates_step_mm = 1e-5\n", "play_identification"),
+        ("[servo.anatomy]\nsheath_plan_mm = 'near'\n", "servo.anatomy.sheath_plan_mm"),
+        ("[servo.anatomy]\nsheath_plan_mm = -0.2\n", "sheath_plan_mm must be above"),
     ],
 )
 def test_a_bad_override_names_its_key(tmp_path: Path, text: str, named: str) -> None:

@@ -30,6 +30,7 @@ from typing import TypeVar
 import numpy as np
 
 from robot import kinematics as K
+from robot.kinematics.arc import arc_derivatives
 from robot.meshes.phantom import Cylinder, Ellipsoid
 from robot.meshes.robot_mesh import RobotMesh
 from robot.params import RobotParams
@@ -131,12 +132,18 @@ class Walls:
 
     def normal(self, point: np.ndarray) -> np.ndarray:
         """The unit direction (3,) in which the distance grows fastest at ``point``: out of
-        the tissue, into the free space (forward differences, one evaluation for all four)."""
-        p = np.asarray(point, float)
-        d = self.distance(np.vstack([p, p + NORMAL_STEP_M * np.eye(3)]))
-        grad = d[1:] - d[0]
-        norm = float(np.linalg.norm(grad))
-        return grad / norm if norm > 0 else np.zeros(3)
+        the tissue, into the free space."""
+        return self.normals(np.asarray(point, float)[None])[0]
+
+    def normals(self, points: np.ndarray) -> np.ndarray:
+        """``normal`` at each of points (N, 3), (N, 3): forward differences, one evaluation
+        for all 4 N; zero where the distance does not change."""
+        p = np.asarray(points, float)
+        shifted = p[:, None, :] + NORMAL_STEP_M * np.eye(3)[None]  # (N, 3, 3)
+        d = self.distance(np.concatenate([p, shifted.reshape(-1, 3)]))
+        grad = d[len(p) :].reshape(-1, 3) - d[: len(p), None]
+        norm = np.linalg.norm(grad, axis=-1, keepdims=True)
+        return np.divide(grad, norm, out=np.zeros_like(grad), where=norm > 0)
 
 
 @dataclass(frozen=True)
@@ -151,6 +158,8 @@ class ClearanceReading:
     # the sheath's bending section, the smallest: near zero by design, as it lies on its
     # access tract and passes the foramen's rim with tenths of a millimetre to spare
     sheath_m: float
+    sheath_rings_m: np.ndarray  # (R,) each of its rings', base to tip
+    sheath_points: np.ndarray  # (R, 3) those rings' centres, base frame [m]
 
     @property
     def body_m(self) -> float:  # every ring of the bending segments and the tip
@@ -159,6 +168,15 @@ class ClearanceReading:
     @property
     def smallest_m(self) -> float:
         return min(self.tip_m, self.body_m)
+
+
+@dataclass(frozen=True)
+class LinearClearance:
+    """Clearances of a part's rings at q (R,) [m] and their gradients d clearance / d q
+    (R, 8) [m per m]: near q they are clearance_m + gradient @ (q' - q)."""
+
+    clearance_m: np.ndarray
+    gradient: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -217,7 +235,29 @@ class RobotClearance:
             tip_point=points[-1].copy(),
             segment_m=float(d[n_sheath:].min()),
             sheath_m=float(d[:n_sheath].min()),
+            sheath_rings_m=d[:n_sheath].copy(),
+            sheath_points=points[:n_sheath].copy(),
         )
+
+    def sheath(self, q: np.ndarray) -> LinearClearance:
+        """Each of the sheath's rings' clearance at q and its gradient, for the servo's plan
+        (one row per ring: a withdrawal of the bent sheath brought a ring 0.34 mm into the
+        foramen's rim in one step while the ring nearest the wall stayed clear). The ring a
+        fraction s along the bending section is centred at p = tau_z(z_b) arc(s u, s v,
+        s z_s): d p / d z_b = e_z and d p / d(u, v) = s dp_d(u, v) of the arc
+        (arc_derivatives); a clearance's gradient is the wall's normal there through them,
+        and d xi / d q to the actuators. Only insertion and the sheath's cables move it."""
+        q = np.asarray(q, float)
+        reading = self.at(q)
+        p = self.params
+        s = np.linspace(0.0, 1.0, len(reading.sheath_rings_m))
+        xi = K.xi_from_q(q, p)
+        dp_du, dp_dv, *_ = arc_derivatives(s * xi[1], s * xi[2], s * p.sheath_length)
+        normals = self.walls.normals(reading.sheath_points)  # (R, 3)
+        d_xi = np.stack(  # (R, 3): by z_b, u_s, v_s
+            [normals[:, 2], s * (normals * dp_du).sum(-1), s * (normals * dp_dv).sum(-1)], -1
+        )
+        return LinearClearance(reading.sheath_rings_m, d_xi @ K.dxi_dq(p)[:3])
 
 
 def _remembered(recent: dict[bytes, R], key: bytes, measure: Callable[[], R]) -> R:

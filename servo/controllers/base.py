@@ -35,6 +35,16 @@ class ComputeBudget:
 
 
 @dataclass(frozen=True)
+class WallRow:
+    """A part's clearance from the ventricle walls linearised at q, and the clearance the
+    plan keeps: clearance_m + gradient @ (sum of the steps) >= keep_m."""
+
+    clearance_m: float  # [m], negative in tissue
+    gradient: np.ndarray  # (8,) d clearance / d q [m per m]
+    keep_m: float
+
+
+@dataclass(frozen=True)
 class ServoInput:
     """One control step. Features are stacked (u1, v1, u2, v2, ...) in pixels."""
 
@@ -52,12 +62,12 @@ class ServoInput:
     camera_jacobian: np.ndarray | None = None  # (3, 8) d p_cam / d q
     camera_lo: np.ndarray | None = None  # (3,) camera box (eq. cameraconstraint)
     camera_hi: np.ndarray | None = None
-    # the ventricle wall nearest the tip (scenarios with an anatomy), linearised at q like the
-    # camera box: the tip's clearance [m], the wall's unit normal (3,) out of the tissue, and
-    # the clearance to keep [m]; the camera's position Jacobian stands for the tip's
-    wall_clearance_m: float | None = None
-    wall_normal: np.ndarray | None = None
-    wall_keep_m: float | None = None
+    # the ventricle walls (scenarios with an anatomy), linearised at q like the camera box:
+    # the inner tip's clearance (the wall's normal through the camera's position Jacobian)
+    # and each of the sheath's bending section's rings' (RobotClearance.sheath); no wall:
+    # None and ()
+    tip_wall: WallRow | None = None
+    sheath_walls: tuple[WallRow, ...] = ()
     # the goal at each step of the horizon, s_G(k+1..k+Np) (Np, 2N), when the path ahead is
     # known (a trajectory); None: the goal holds where it is
     goal_ahead: np.ndarray | None = None

@@ -32,10 +32,15 @@ weight R and a rate weight S on the change of u between steps:
 subject to eq. (actuatorconstraint) q_lo <= q + sum u <= q_hi, the actuator rate limits on
 each u, eq. (outputconstrain) on the predicted feature y + e, and eq. (cameraconstraint)
 linearised through the camera Jacobian: p_lo <= p + J_p sum u <= p_hi. Beyond the paper,
-the ventricle wall (scenarios with an anatomy), linearised the same way at the tip's nearest
-wall point, with n its normal out of the tissue and d the tip's clearance:
-d + n^T J_p sum u >= d_keep at every step of the horizon (the safety layer's fixture stays
-behind it as the guard; the plan itself no longer aims into the wall).
+the ventricle walls (scenarios with an anatomy), linearised the same way: the tip's at its
+nearest wall point, with n its normal out of the tissue and d the tip's clearance,
+d + n^T J_p sum u >= d_keep; and the sheath's, one row per ring of its bending section among
+the SHEATH_ROWS nearest a wall (mpc_qp.py), d_r + g_r^T sum u >= the plan's keep, g_r the
+ring's clearance gradient (RobotClearance.sheath); at every step of the horizon. The safety
+layer's fixture stays behind both as the guard; the plan itself no longer aims into a wall.
+With the tip's row alone, servoing the pineal marker to (400, 200) px bent the sheath
+0.56 mm into the foramen's rim, which the fixture then held (SERVO paused); with the
+sheath's rows it gets there touching (0.015 mm clear, tests/test_anatomy.py).
 
 The QP is condensed (U = u(0..Np-1) with Nc = Np), built in numpy by its structure
 (servo/controllers/mpc_qp.py: one Kronecker product per step where a dense build multiplied
@@ -59,10 +64,12 @@ import daqp
 import numpy as np
 
 from servo.config import default_servo_config
-from servo.controllers.base import BUDGET_S, ComputeBudget, ServoInput, ServoOutput
+from servo.controllers.base import BUDGET_S, ComputeBudget, ServoInput, ServoOutput, WallRow
 from servo.controllers.mpc_qp import (
+    N_WALLS,
     OPEN,
     QP,
+    SHEATH_ROWS,
     CondensedQP,
     QPArgs,
     Weights,
@@ -117,20 +124,22 @@ class VisualMPC:
         self.nu = nu
         self.nv = n * nu
         # constraint rows: cumulative actuators (8n), outputs (nf n), camera box (3n), the
-        # wall (n; inactive, -inf, where there is none)
+        # walls (N_WALLS n: by stage, the tip's and the sheath's nearest rings'; inactive,
+        # -inf, where there is none)
         self.rows_q = nu * n
         self.rows_y = n_features * n
         self.rows_p = 3 * n if camera_box else 0
-        self.rows_w = n
+        self.rows_w = N_WALLS * n
         self.na = self.rows_q + self.rows_y + self.rows_p + self.rows_w
         wall = self.na - self.rows_w
         self._groups = [  # the constraint groups ``active`` reports, by their rows
             ("actuator", slice(0, self.rows_q)),
             ("image", slice(self.rows_q, self.rows_q + self.rows_y)),
             ("camera box", slice(self.rows_q + self.rows_y, wall)),
-            # the wall: only when the step about to be taken meets it (a plan that reaches it
+            # a wall: only when the step about to be taken meets it (a plan that reaches it
             # at the horizon's end is still on its way, not held there)
             ("wall", slice(wall, wall + 1)),
+            ("sheath wall", slice(wall + 1, wall + N_WALLS)),
         ]
         r_w = np.full(nu, float(self.s.r_weight))
         r_w[[0, 4]] += self.s.insertion_weight
@@ -150,6 +159,7 @@ class VisualMPC:
         # the bounds that cannot bind, where a step's input has none (read only)
         self._open3, self._open_y = np.full(3, OPEN), np.full(n_features, OPEN)
         self._no_jp = np.zeros((3, nu))
+        self._no_wall = np.zeros(nu), -OPEN  # a wall row that cannot bind
         self._free: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}  # by pinned pattern
         self._group_rows = np.zeros((len(self._groups), self.na), bool)  # membership
         for i, (_, rows) in enumerate(self._groups):
@@ -198,7 +208,9 @@ class VisualMPC:
         """The step's numbers; ``drift``: the predictive error's trend (the current one's when
         None, without observing this step's)."""
         nf, big = self.nf, self._open3
-        wall_n, wall_lo = self._wall_args(inp)
+        nearest = sorted(inp.sheath_walls, key=lambda r: r.clearance_m)[:SHEATH_ROWS]
+        rows = [self._wall_row(inp.tip_wall), *map(self._wall_row, nearest)]
+        rows += [self._no_wall] * (N_WALLS - len(rows))
         return QPArgs(
             b=np.asarray(inp.jacobian, float) / MM_PER_M,
             model=self.model,
@@ -216,8 +228,8 @@ class VisualMPC:
             jp=self._no_jp if inp.camera_jacobian is None else inp.camera_jacobian / MM_PER_M,
             p_lo=-big if inp.camera_lo is None else inp.camera_lo,
             p_hi=big if inp.camera_hi is None else inp.camera_hi,
-            wall_n=wall_n,
-            wall_lo=wall_lo,
+            wall_g=np.stack([g for g, _ in rows]),
+            wall_lo=np.array([lo for _, lo in rows]),
             pending=self._gap * MM_PER_M,
             drift=(self.trend.predicted() if drift is None else drift).ravel(),
         )
@@ -233,12 +245,12 @@ class VisualMPC:
             raise ValueError(f"goal_ahead {ahead.shape}: expected ({self.s.horizon}, {self.nf})")
         return ahead.ravel()
 
-    @staticmethod
-    def _wall_args(inp: ServoInput) -> tuple[np.ndarray, float]:
-        """(the wall's normal, keep - clearance [m]); no wall: a row that cannot bind."""
-        if inp.wall_normal is None or inp.wall_clearance_m is None or inp.wall_keep_m is None:
-            return np.zeros(3), -OPEN
-        return np.asarray(inp.wall_normal, float), inp.wall_keep_m - inp.wall_clearance_m
+    def _wall_row(self, row: WallRow | None) -> tuple[np.ndarray, float]:
+        """(the clearance's gradient [m / mm], keep - clearance [m]); no wall: a row that
+        cannot bind."""
+        if row is None:
+            return self._no_wall
+        return np.asarray(row.gradient, float) / MM_PER_M, row.keep_m - row.clearance_m
 
     def qp(self, inp: ServoInput) -> dict[str, np.ndarray]:
         """The condensed QP's numbers for this step (tests, the naive solve)."""

@@ -16,9 +16,10 @@ predicted features are y = x0 + f + Gamma U with Gamma = L (x) B and f(i) = (1 -
 so each step forms one (nu, nu) product and one Kronecker product instead of an (80, 80)
 matrix product; every other block is constant and built once. The rows: the cumulative
 setpoint box (T (x) I: the setpoints are what is limited), the outputs (L (x) B), the camera
-box (L (x) J_p) and the wall (L (x) n^T J_p), the last three shifted by their part of the
-pending motion. Built this way in numpy the QP is the CasADi function's to 1e-12
-(``tests/test_servo.py``), at a fraction of its cost (``microneuro perf``).
+box (L (x) J_p) and the walls (L (x) G, G's rows the tip's clearance gradient n^T J_p and
+the sheath's), the last three shifted by their part of the pending motion. Built this way
+in numpy the QP is the CasADi function's to 1e-12 (``tests/test_servo.py``), at a fraction
+of its cost (``microneuro perf``).
 """
 
 from __future__ import annotations
@@ -29,7 +30,12 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-OPEN = 1e9  # a bound that cannot bind (the wall's upper side, a box without limits)
+OPEN = 1e9  # a bound that cannot bind (the walls' upper side, a box without limits)
+# wall rows per stage: the inner tip's clearance, then the sheath's rings nearest a wall (a
+# ring further than the fourth nearest, in the phantom 1.8 mm or more, cannot reach a wall
+# within a step; the plan is made again each step)
+SHEATH_ROWS = 4
+N_WALLS = 1 + SHEATH_ROWS
 
 
 @dataclass(frozen=True)
@@ -53,8 +59,8 @@ class QPArgs:
     jp: np.ndarray  # (3, nu) its Jacobian [m / mm]
     p_lo: np.ndarray
     p_hi: np.ndarray
-    wall_n: np.ndarray  # (3,) the wall's normal, out of the tissue
-    wall_lo: float  # keep - clearance [m]: n^T J_p sum u >= wall_lo
+    wall_g: np.ndarray  # (N_WALLS, nu) the tip's and the sheath's clearance gradients [m / mm]
+    wall_lo: np.ndarray  # (N_WALLS,) keep - clearance [m]: wall_g sum u >= wall_lo
     pending: np.ndarray  # (nu,) the motion the lag still owes, the internal model's [mm]
     drift: np.ndarray  # (Np nf,) the predictive error's change ahead, stacked [px] (trend.py)
 
@@ -112,7 +118,8 @@ class CondensedQP:
         rate_d = np.eye(n * nu) - np.eye(n * nu, k=-nu)  # u(i) - u(i-1)
         self.h_const = 2 * (np.diag(np.tile(w.r_weight, n)) + w.rate_weight * rate_d.T @ rate_d)
         self.rate_u0 = 2 * w.rate_weight * rate_d.T[:, :nu]  # times u_prev: the D^T u0 term
-        self.rows = [nu * n, nf * n, 3 * n if w.camera_box else 0, n]  # actuators .. wall
+        # actuators, outputs, camera box, walls (the tip's and the sheath's at each stage)
+        self.rows = [nu * n, nf * n, 3 * n if w.camera_box else 0, N_WALLS * n]
         self._h = np.empty((n * nu, n * nu))
         self._a = np.zeros((sum(self.rows), n * nu))
         self._a[: nu * n] = np.kron(self.tril, np.eye(nu))  # the cumulative sum: constant
@@ -124,7 +131,7 @@ class CondensedQP:
         self._lba, self._uba = np.empty(len(self._a)), np.empty(len(self._a))
         self._lo = [self._lba[a:b].reshape(n, -1) for a, b in itertools.pairwise(edges)]
         self._hi = [self._uba[a:b].reshape(n, -1) for a, b in itertools.pairwise(edges)]
-        self._uba[edges[-2] :] = OPEN  # the wall's upper side
+        self._uba[edges[-2] :] = OPEN  # the walls' upper side
         self._ubx = np.empty(n * nu)
 
     def build(self, x: QPArgs) -> QP:
@@ -150,13 +157,13 @@ class CondensedQP:
         np.subtract(x.q_hi, x.q, out=hi[0])
         np.subtract(np.fmin(x.y_lo, x.feat) - x.feat, free_y, out=lo[1])
         np.subtract(np.fmax(x.y_hi, x.feat) - x.feat, free_y, out=hi[1])
-        free_p = pend @ x.jp.T  # (n, 3)
         if w.camera_box:
+            free_p = pend @ x.jp.T  # (n, 3)
             np.multiply(self._resp4, x.jp[None, :, None, :], out=rest[0])
             np.subtract(np.fmin(x.p_lo, x.p) - x.p, free_p, out=lo[2])
             np.subtract(np.fmax(x.p_hi, x.p) - x.p, free_p, out=hi[2])
-        np.multiply(self._resp4, (x.wall_n @ x.jp)[None, None, None, :], out=rest[-1])
-        lo[-1][:, 0] = x.wall_lo - free_p @ x.wall_n
+        np.multiply(self._resp4, x.wall_g[None, :, None, :], out=rest[-1])
+        np.subtract(x.wall_lo, pend @ x.wall_g.T, out=lo[-1])
         np.fmin(self._lba, 0.0, out=self._lba)  # u = 0 is feasible
         np.fmax(self._uba, 0.0, out=self._uba)
         self._ubx.reshape(n, self.nu)[:] = x.rate
@@ -169,10 +176,10 @@ def casadi_qp_function(w: Weights, nu: int = 8) -> ca.Function:
     n, nf = w.horizon, w.n_features
     sym = ca.MX.sym
     names = list(QPArgs.__dataclass_fields__)
-    shapes = {"b": (nf, nu), "jp": (3, nu), "goals": (nf * n, 1), "wall_lo": (1, 1)}
+    shapes = {"b": (nf, nu), "jp": (3, nu), "goals": (nf * n, 1), "wall_g": (N_WALLS, nu)}
     shapes["drift"] = (nf * n, 1)
     sizes = {"model": nf, "feat": nf, "goal": nf, "y_lo": nf, "y_hi": nf, "p": 3, "p_lo": 3}
-    sizes |= {"p_hi": 3, "wall_n": 3}
+    sizes |= {"p_hi": 3, "wall_lo": N_WALLS}
     ins = {k: sym(k, *shapes.get(k, (sizes.get(k, nu), 1))) for k in names}
     x = ins
     resp_np, pend_np = w.response()
@@ -206,10 +213,10 @@ def casadi_qp_function(w: Weights, nu: int = 8) -> ca.Function:
         rows.append(ca.kron(resp, x["jp"]))
         lba.append(ca.kron(ones, ca.fmin(x["p_lo"], x["p"]) - x["p"]) - free_p)
         uba.append(ca.kron(ones, ca.fmax(x["p_hi"], x["p"]) - x["p"]) - free_p)
-    rows.append(ca.kron(resp, x["wall_n"].T @ x["jp"]))
-    free_w = ca.kron(pend_r, x["wall_n"].T @ x["jp"] @ x["pending"])
+    rows.append(ca.kron(resp, x["wall_g"]))
+    free_w = ca.kron(pend_r, x["wall_g"] @ x["pending"])
     lba.append(ca.kron(ones, x["wall_lo"]) - free_w)
-    uba.append(ca.DM.ones(n, 1) * OPEN)
+    uba.append(ca.DM.ones(N_WALLS * n, 1) * OPEN)
     outs = [
         h,
         g,

@@ -122,6 +122,7 @@ def wall_fixture(clearance: RobotClearance | None, anatomy: AnatomyConfig) -> Wa
         anatomy.wall_slow_mm * MM,
         anatomy.wall_margin_mm * MM,
         -anatomy.sheath_press_mm * MM,
+        anatomy.sheath_plan_mm * MM,
     )
 
 
