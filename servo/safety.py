@@ -57,10 +57,17 @@ class WallFixture:
     foramen's wall, until 2026-12-22), and a stop there would refuse every step of the servo
     that starts there; the page shows it in tissue.
 
-    Steps away from the wall are free, and so is a pure withdrawal (insertion and extension
-    only decreasing, no cable moving): the robot then retreats along the track the body came
-    in by, which may be narrower than the margin (the foramen of Monro leaves the endoscope
-    ~1.4 mm), so the operator can always back out."""
+    Steps away from the wall are free. A pure withdrawal (insertion and extension only
+    decreasing, no cable moving) is free of the tip's margin, since the track the body came
+    in by may be narrower than it (the foramen of Monro leaves the endoscope ~1.4 mm), but
+    not of the wall itself, nor of the sheath's stop: a withdrawal retraces the track only
+    for a body that came in as it is bent. Until 2026-12-23 it was free of both, and from
+    the biopsy's start (the sheath bent 70 deg through the foramen) a full-speed teleop
+    withdrawal swept the sheath's bending section 3.3 mm into the fornix and then the tip
+    into the wall, unheld, until the tracking check E-STOPped 1.2 s later. There a bent
+    sheath cannot be withdrawn, nor straightened where it is: it is stopped at its press,
+    and the page says why (backing out means unbending it as it comes back, the way it
+    went in; "Retract to safe" retraces the robot's own setpoints)."""
 
     clearance: RobotClearance
     slow_m: float  # slowing starts here ...
@@ -75,8 +82,12 @@ class WallFixture:
         step = q_next - q_now
         axial, cables = step[[0, 4]], step[[1, 2, 3, 5, 6, 7]]
         if axial.max() <= 0.0 and axial.min() < 0.0 and np.abs(cables).max() <= 1e-12:
-            return 1.0, None  # withdrawing along the track
-        tip, tip_why = self._tip_scale(q_now, step)
+            # withdrawing: the tip may pass closer than the margin (the track may be
+            # narrower), never into the wall
+            tip = _cut(self._tip_m, 0.0, q_now, step, 1.0)
+            tip_why = WALL_STOP if tip < 1.0 else None
+        else:
+            tip, tip_why = self._tip_scale(q_now, step)
         if np.abs(step[:4]).max() <= 1e-12:  # the sheath does not move
             return tip, tip_why
         if self._sheath_m(q_now) < self.sheath_keep_m:  # already past its stop (see above)

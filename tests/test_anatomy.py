@@ -212,6 +212,29 @@ def test_the_fixture_leaves_a_step_that_does_not_move_the_sheath_to_the_tip(para
     assert past.scale(q, sheath_only)[1] != SHEATH_STOP
 
 
+def test_withdrawing_the_bent_sheath_from_the_biopsy_start_is_stopped_at_its_press(
+    params: RobotParams,
+) -> None:
+    """From the biopsy's start the sheath is bent 70 deg through the foramen: withdrawn as it
+    is, its bending section sweeps back into the rim. A pure withdrawal was free of the
+    fixture until 2026-12-23: 1.5 s of full-speed teleop withdrawal took the sheath 3.3 mm
+    into the fornix and the tip into the wall (the tracking check E-STOPped). Now the sheath
+    stops at its press, the page is told why, the tip stays in the fluid, no E-STOP."""
+    loop = _biopsy_loop(params)
+    press_m = loop.config.servo.anatomy.sheath_press_mm * MM
+    _run(loop, 3)
+    z0 = loop.driver.read_state().setpoint[0]
+    deepest, tip, active = np.inf, np.inf, set()
+    for _ in range(45):
+        tel = _run(loop, 1, insertion=-1.0)
+        reading = loop.clearance.at(loop.driver.read_state().setpoint)
+        deepest, tip = min(deepest, reading.sheath_m), min(tip, reading.tip_m)
+        active.update(tel["active"])
+    assert loop.mode == "TELEOP" and SHEATH_STOP in active
+    assert deepest >= -press_m - 1e-9 and tip > 0.0 and _tip_in_cavities(loop) > 0
+    assert z0 - loop.driver.read_state().setpoint[0] < 2.0 * MM  # stopped on the way out
+
+
 def test_the_sheath_is_measured_on_the_step_the_tip_s_band_allows() -> None:
     """A step the tip's slowing band halves, along which a ring of the sheath dips past its
     stop and comes back (clearances made up, as simple functions of q[0]): measured on the
