@@ -73,7 +73,7 @@ class WallFixture:
     slow_m: float  # slowing starts here ...
     keep_m: float  # ... and no step toward the wall ends closer than this (the margin)
     sheath_keep_m: float  # no step that moves the sheath takes it below this (< 0: a press)
-    sheath_plan_m: float = 0.0  # the servo's plan keeps the sheath this far (above the stop)
+    sheath_plan_m: float  # the servo's plan keeps the sheath this far (above the stop)
 
     def scale(self, q_now: np.ndarray, q_next: np.ndarray) -> tuple[float, str | None]:
         """(the fraction of the step to take, the reason when it is less than all). A step

@@ -252,7 +252,7 @@ def test_the_sheath_is_measured_on_the_step_the_tip_s_band_allows() -> None:
         tip=lambda q: SimpleNamespace(tip_m=2.5 * MM - 0.1 * MM * x(q)),  # into the band
         at=lambda q: SimpleNamespace(sheath_m=-0.8 * MM * x(q) * (1 - x(q))),  # dips, recovers
     )
-    fixture = WallFixture(fake, 3.0 * MM, 2.0 * MM, -0.1 * MM)  # type: ignore[arg-type]
+    fixture = WallFixture(fake, 3.0 * MM, 2.0 * MM, -0.1 * MM, 0.0)  # type: ignore[arg-type]
     q_now, q_next = np.zeros(8), np.r_[1.0 * MM, np.zeros(7)]
     fraction, why = fixture.scale(q_now, q_next)
     assert why == SHEATH_STOP and fraction < 0.5  # the tip's band alone: 0.5

@@ -155,11 +155,16 @@ class ClearanceReading:
     # the inner endoscope's exposed segment (from the sheath's tip) and its tip housing, the
     # smallest: the part that moves freely in the fluid
     segment_m: float
-    # the sheath's bending section, the smallest: near zero by design, as it lies on its
-    # access tract and passes the foramen's rim with tenths of a millimetre to spare
-    sheath_m: float
-    sheath_rings_m: np.ndarray  # (R,) each of its rings', base to tip
-    sheath_points: np.ndarray  # (R, 3) those rings' centres, base frame [m]
+    # the sheath's bending section's, each of its rings' (R,), base to tip, and those rings'
+    # centres (R, 3), base frame [m]
+    sheath_rings_m: np.ndarray
+    sheath_points: np.ndarray
+
+    @property
+    def sheath_m(self) -> float:
+        """The sheath's smallest: near zero by design, as it lies on its access tract and
+        passes the foramen's rim with tenths of a millimetre to spare."""
+        return float(self.sheath_rings_m.min())
 
     @property
     def body_m(self) -> float:  # every ring of the bending segments and the tip
@@ -234,7 +239,6 @@ class RobotClearance:
             tip_m=float(d[-1]),
             tip_point=points[-1].copy(),
             segment_m=float(d[n_sheath:].min()),
-            sheath_m=float(d[:n_sheath].min()),
             sheath_rings_m=d[:n_sheath].copy(),
             sheath_points=points[:n_sheath].copy(),
         )
