@@ -90,6 +90,13 @@ class ServoWatch:
     def servoed(self, within_px: float) -> bool:
         return self.loop.mode == "SERVO" and (self.error_px() or 1e9) < within_px
 
+    def servoed_or_left(self, within_px: float) -> bool:
+        """Converged, or SERVO entered and left (a watchdog paused it): either ends a wait,
+        so that a pause fails at once with its trace rather than at the wait's end."""
+        converged = self.servoed(within_px)
+        left = any(m == "SERVO" for _, m, _, _ in self.trace) and self.loop.mode != "SERVO"
+        return converged or left
+
     def __str__(self) -> str:
         loop = self.loop
         since = time.monotonic() - loop.tick_started_at
@@ -150,7 +157,7 @@ def _click_until_servoed(loop, page, x: float, y: float, clicks: int = 5) -> Non
     for _ in range(clicks):
         before = set(events())
         page.mouse.click(x, y)
-        assert wait_for(lambda b=before: servoed() or late_frame_since(b), PAGE_WAIT_S), watch
+        assert wait_for(lambda b=before: servoed() or late_frame_since(b), PAGE_WAIT_S), str(watch)
         if servoed():
             return
     raise AssertionError(f"{clicks} clicks, each paused for a late camera frame: {watch}")
@@ -258,7 +265,8 @@ def test_replay_seek_changes_the_image_and_the_3d_pose(page, tmp_path) -> None:
             # wait for that, not a sleep: a first solve in a fresh process takes seconds)
             watch = ServoWatch(loop)
             capture_px = loop.servo.scenario.capture_px
-            assert wait_for(lambda: watch.servoed(capture_px), PAGE_WAIT_S), watch
+            wait_for(lambda: watch.servoed_or_left(capture_px), PAGE_WAIT_S)
+            assert watch.servoed(capture_px), str(watch)
             recording.stop()
             loop.submit(parse_command({"type": "hold"}))
             assert wait_for(lambda: loop.mode == "HOLD", PAGE_WAIT_S)

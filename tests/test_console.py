@@ -396,12 +396,16 @@ def test_a_late_tick_misses_one_deadline_per_period_and_is_named_with_its_parts(
     d.ended(4, -0.02, woke_s=0.0, ran_s=0.01)  # in time: nothing missed
     d.ended(5, 0.05, woke_s=0.04, ran_s=0.02)  # within one period late: one deadline
     d.ended(9, 0.25, woke_s=0.0, ran_s=0.3)  # two and a half periods: three
-    d.ended(12, 0.01, woke_s=0.0, ran_s=0.11)
+    d.ended(12, 0.01, woke_s=0.0, ran_s=0.11, cpu_s=0.004, simulator_s=0.002)
     assert d.missed == 5 and d.late_max_s == 0.25
     assert [t["tick"] for t in d.recent()] == [9, 12]  # the newest two kept
     late = d.recent()[0]
     assert (late["late_ms"], late["woke_ms"], late["ran_ms"]) == (250.0, 0.0, 300.0)
     assert late["stolen_ms"] >= 0.0
+    assert late["cpu_ms"] is None  # not told: not made up
+    # of its 110 ms the loop thread computed 4, the simulator took 2: it waited the rest
+    newest = d.recent()[1]
+    assert (newest["cpu_ms"], newest["simulator_ms"]) == pytest.approx((4.0, 2.0))
 
 
 def test_a_miss_the_host_s_steal_explains_is_told_apart(monkeypatch) -> None:

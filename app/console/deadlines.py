@@ -25,6 +25,10 @@ class LateTick:
     woke_ms: float  # how late the thread woke for it
     ran_ms: float  # how long the tick's own work ran
     stolen_ms: float  # the machine's CPU time its host took since the tick before, all cores
+    # of ran_ms: the loop thread's own CPU time (the rest it waited: for the GIL, a lock,
+    # the scheduler) and the simulator's part (the plant's step, the wait for simulated frames)
+    cpu_ms: float | None = None
+    simulator_ms: float | None = None
 
 
 @dataclass
@@ -46,9 +50,19 @@ class Deadlines:
         cpu = host_cpu()
         self._steal_s = 0.0 if cpu is None else cpu.steal_s
 
-    def ended(self, tick: int, late_s: float, woke_s: float, ran_s: float) -> None:
+    def ended(
+        self,
+        tick: int,
+        late_s: float,
+        woke_s: float,
+        ran_s: float,
+        cpu_s: float | None = None,
+        simulator_s: float | None = None,
+    ) -> None:
         """A tick ended, ``late_s`` past its deadline (<= 0: in time). Reads /proc/stat (a
-        few microseconds, no disk): a late tick says what the host took meanwhile."""
+        few microseconds, no disk): a late tick says what the host took meanwhile; what the
+        loop thread computed itself (``cpu_s``) and the simulator's part (``simulator_s``),
+        where known, say whether it worked or waited."""
         cpu = host_cpu()
         steal_s = self._steal_s if cpu is None else cpu.steal_s
         stolen_s, self._steal_s = steal_s - self._steal_s, steal_s
@@ -61,7 +75,8 @@ class Deadlines:
                 self.missed_host += missed
             self.late_max_s = max(self.late_max_s, late_s)
             ms = [v * 1e3 for v in (late_s, woke_s, ran_s, stolen_s)]
-            self._recent.append(LateTick(tick, *ms))
+            parts = [None if v is None else v * 1e3 for v in (cpu_s, simulator_s)]
+            self._recent.append(LateTick(tick, *ms, *parts))
 
     def recent(self) -> list[dict]:
         with self._lock:

@@ -208,7 +208,7 @@ class ControlLoop:
         self.event("info", f"control loop scheduling: {self.scheduling}")
         next_t = last = time.monotonic()
         while not self._stop.is_set():
-            now = time.monotonic()
+            now, cpu0 = time.monotonic(), time.thread_time()
             woke_late = max(0.0, now - next_t)
             self._rate = 0.9 * self._rate + 0.1 / max(now - last, 1e-6)
             last = now
@@ -222,7 +222,9 @@ class ControlLoop:
                 self.driver.stop()
             next_t += self.dt
             delay = next_t - time.monotonic()
-            self.deadlines.ended(self._ticks, -delay, woke_late, time.monotonic() - now)
+            ran_s, cpu_s = time.monotonic() - now, time.thread_time() - cpu0
+            sim_s = self._tick_simulator_s
+            self.deadlines.ended(self._ticks, -delay, woke_late, ran_s, cpu_s, sim_s)
             if delay < 0:
                 next_t = time.monotonic() + cfg.overrun_sleep_s
                 time.sleep(cfg.overrun_sleep_s)  # never a busy loop at real-time priority
