@@ -155,9 +155,18 @@ class VisualServo:
             else (*(self._last - ROI_HALF_PX), *(self._last + ROI_HALF_PX))
         )
         found = self.detector.detect(image, roi)
-        if roi is not None and not any(d.tag_id == self.target for d in found):
-            found = self.detector.detect(image)
-        return found
+        if roi is None or self._has_target(found):
+            return found
+        found = self.detector.detect(image)
+        if self._has_target(found):
+            return found
+        # near the field's edge the lens bends the tag's sides past the quad fit: look
+        # again, straightened, where it was (only when both searches above missed it)
+        straightened = self.detector.detect_undistorted(image, self._last, ROI_HALF_PX)
+        return straightened if self._has_target(straightened) else found
+
+    def _has_target(self, found: list[Detection]) -> bool:
+        return any(d.tag_id == self.target for d in found)
 
     def step(
         self,

@@ -165,6 +165,19 @@ def test_the_mpc_plans_the_sheath_clear_of_the_rim_and_reaches_what_pressing_did
     assert not [e.text for e in loop.audit.entries() if e.kind == "alarm"]
 
 
+def test_the_marker_servoed_near_the_field_s_edge_is_held_not_lost(params: RobotParams) -> None:
+    """At (480, 200) px the pineal marker is seen obliquely near the field's edge, where the
+    lens bends its sides past the detector's quad fit: before the straightened search
+    (``TagDetector.detect_undistorted``) it was lost 3-5 px from the goal from one frame to
+    the next, in plain view, and SERVO paused ("target lost"). Now it converges."""
+    loop = _biopsy_loop(params)
+    _servo_the_marker_to(loop, (480.0, 200.0), seconds=4.0)
+    tel = loop.snapshot().telemetry
+    lost = [e.text for e in loop.audit.entries() if "lost" in e.text]
+    assert loop.mode == "SERVO" and not lost, lost
+    assert tel["error_px"] < 1.0
+
+
 def test_behind_the_plan_the_fixture_holds_a_sheath_pressed_into_the_rim(
     params: RobotParams, tmp_path, monkeypatch
 ) -> None:

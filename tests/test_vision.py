@@ -325,3 +325,34 @@ def test_calibration_errors(tmp_path: Path) -> None:
 
     with pytest.raises(CalibrationError, match="at least 4"):
         calibrate(sorted(tmp_path.glob("*.png")), BoardSpec.parse("checkerboard:9x6:2.0mm"))
+
+
+def test_a_tag_found_straightened_is_where_the_plain_search_finds_it(
+    params: RobotParams,
+) -> None:
+    """``detect_undistorted`` (the servo's last look for a tag the lens bends past the quad
+    fit) returns the image's pixels, as ``detect`` does: the same tags, centres within half a
+    pixel of the truth across the field, depths within 5 %."""
+    cam = default_camera()
+    board = static_circle_board(params)
+    scene = Scene(planes=[board_texture(board)])
+    renderer = EndoscopeRenderer(cam, RenderSettings(seed=4))
+    det = TagDetector(cam)
+    straight = K.camera_pose(np.zeros(6), params)
+    errors = []
+    for dx, dy, tilt in [(0, 0, 0), (5e-3, -3e-3, 0.15), (-6e-3, 4e-3, -0.2)]:
+        pose = straight @ _look([tilt, -tilt / 2, 0.3 * tilt], [dx, dy, 0.0])
+        inv = np.linalg.inv(pose)
+        image = renderer.render(pose, scene)
+        plain = det.detect(image)
+        assert len(plain) >= 5
+        for d in plain:
+            again = [
+                s for s in det.detect_undistorted(image, d.centre_px, 90) if s.tag_id == d.tag_id
+            ]
+            assert len(again) == 1, f"tag {d.tag_id} at {d.centre_px} not found straightened"
+            marker = next(m for m in board.markers if m.tag_id == d.tag_id)
+            centre = inv[:3, :3] @ board.to_base(marker.centre[None])[0] + inv[:3, 3]
+            errors.append(np.linalg.norm(again[0].centre_px - cam.project(centre[None])[0]))
+            assert again[0].depth == pytest.approx(centre[2], rel=0.05)
+    assert np.median(errors) <= 0.5 and max(errors) <= 1.0, errors

@@ -113,36 +113,72 @@ class TagDetector:
             if x1 - x0 < 16 or y1 - y0 < 16:
                 return []
             grey = np.ascontiguousarray(grey[y0:y1, x0:x1])
+        # pupil-apriltags puts pixel centres at +0.5 (the image's corner is 0, 0); ours are
+        # at integers, as in OpenCV
+        found = self._det.detect(grey)
+        return [self._detection(d, np.asarray(d.corners, float) - 0.5 + [x0, y0]) for d in found]
+
+    def detect_undistorted(
+        self, image: np.ndarray, centre_px: np.ndarray, half_px: int
+    ) -> list[Detection]:
+        """Tags in a window of the undistorted (pinhole) image around ``centre_px``: for a
+        tag near the field's edge, whose sides the lens bends so that the detector's quad fit
+        fails (seen here: the pineal marker servoed to (480, 200) px was lost from one frame
+        to the next, in plain view). Only the window is resampled (``cv2.remap`` through
+        ``cv2.initUndistortRectifyMap`` with the window's own principal point), and the
+        corners found in it are distorted back, so what it returns is in the image's pixels,
+        as ``detect``'s is."""
+        grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        cam, size = self.camera, 2 * int(half_px)
+        # the window sees what the image's (2 half_px)^2 box around the centre sees: the
+        # box's outline in ideal (normalised) coordinates, at one scale in x and y. With the
+        # image's own focal length, the barrel's magnification at the edge (2x at the rim)
+        # would leave the tag's quiet zone outside the window
+        u = np.linspace(-1.0, 1.0, 9) * half_px
+        outline = np.concatenate(
+            [np.column_stack([u, np.full(9, v)]) for v in (-half_px, half_px)]
+            + [np.column_stack([np.full(9, v), u]) for v in (-half_px, half_px)]
+        )
+        xy = cam.normalise(np.asarray(centre_px, float) + outline)
+        lo, hi = xy.min(axis=0), xy.max(axis=0)
+        f = size / float(np.max(hi - lo))
+        K_window = np.array([[f, 0.0, -lo[0] * f], [0.0, f, -lo[1] * f], [0.0, 0.0, 1.0]])
+        maps = cv2.initUndistortRectifyMap(
+            cam.K, cam.dist, None, K_window, (size, size), cv2.CV_32FC1
+        )
+        window = cv2.remap(grey, *maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         out = []
-        cam = self.camera
-        for d in self._det.detect(grey):
-            # pupil-apriltags puts pixel centres at +0.5 (the image's corner is 0, 0); ours are
-            # at integers, as in OpenCV
-            corners = np.asarray(d.corners, float) - 0.5 + np.array([x0, y0])
-            xy = cam.normalise(corners)
-            centre = cam.project(np.append(_diagonal_centre(xy), 1.0)[None])[0]
-            pose, depth = None, None
-            if self.tag_size:
-                # pupil-apriltags gives, for an upright print, top-right, top-left,
-                # bottom-left, bottom-right (tests/test_vision.py checks the resulting pose)
-                img_pts = corners[[2, 3, 0, 1]]
-                ok, rvec, tvec = cv2.solvePnP(
-                    self._object, img_pts, cam.K, cam.dist, flags=cv2.SOLVEPNP_IPPE_SQUARE
-                )
-                if ok:
-                    pose = np.eye(4)
-                    pose[:3, :3] = cv2.Rodrigues(rvec)[0]
-                    pose[:3, 3] = tvec.ravel()
-                    depth = float(tvec[2, 0])
-            out.append(
-                Detection(
-                    tag_id=int(d.tag_id),
-                    centre_px=centre,
-                    corners_px=corners,
-                    decision_margin=float(d.decision_margin),
-                    hamming=int(d.hamming),
-                    pose=pose,
-                    depth=depth,
-                )
-            )
+        for d in self._det.detect(window):
+            window_px = np.asarray(d.corners, float) - 0.5
+            rays = np.linalg.solve(K_window, np.column_stack([window_px, np.ones(4)]).T).T
+            out.append(self._detection(d, cam.project(rays)))  # distorted back
         return out
+
+    def _detection(self, d: pupil_apriltags.Detection, corners: np.ndarray) -> Detection:
+        """``d`` with its corners in the image's pixels (4, 2): the centre through the ideal
+        image's diagonals, and the pose."""
+        cam = self.camera
+        xy = cam.normalise(corners)
+        centre = cam.project(np.append(_diagonal_centre(xy), 1.0)[None])[0]
+        pose, depth = None, None
+        if self.tag_size:
+            # pupil-apriltags gives, for an upright print, top-right, top-left,
+            # bottom-left, bottom-right (tests/test_vision.py checks the resulting pose)
+            img_pts = corners[[2, 3, 0, 1]]
+            ok, rvec, tvec = cv2.solvePnP(
+                self._object, img_pts, cam.K, cam.dist, flags=cv2.SOLVEPNP_IPPE_SQUARE
+            )
+            if ok:
+                pose = np.eye(4)
+                pose[:3, :3] = cv2.Rodrigues(rvec)[0]
+                pose[:3, 3] = tvec.ravel()
+                depth = float(tvec[2, 0])
+        return Detection(
+            tag_id=int(d.tag_id),
+            centre_px=centre,
+            corners_px=corners,
+            decision_margin=float(d.decision_margin),
+            hamming=int(d.hamming),
+            pose=pose,
+            depth=depth,
+        )
