@@ -37,29 +37,42 @@ def _look(rot_vec: np.ndarray, pos: np.ndarray) -> np.ndarray:
     return t
 
 
-def test_tag_centres_within_half_a_pixel_across_the_field(params: RobotParams) -> None:
+def _board_views(params: RobotParams, seed: int, views: list[tuple[float, float, float]]):
+    """The static board rendered from each view (dx, dy [m], tilt [rad]) off the straight
+    robot's camera: (image, tag id -> its true centre in the camera frame [m])."""
     cam = default_camera()
     board = static_circle_board(params)
     scene = Scene(planes=[board_texture(board)])
-    renderer = EndoscopeRenderer(cam, RenderSettings(seed=3))
-    det = TagDetector(cam)
+    renderer = EndoscopeRenderer(cam, RenderSettings(seed=seed))
     straight = K.camera_pose(np.zeros(6), params)
+    for dx, dy, tilt in views:
+        pose = straight @ _look([tilt, -tilt / 2, 0.3 * tilt], [dx, dy, 0.0])
+        inv = np.linalg.inv(pose)
+
+        def centre(tag_id: int, inv: np.ndarray = inv) -> np.ndarray:
+            marker = next(m for m in board.markers if m.tag_id == tag_id)
+            return inv[:3, :3] @ board.to_base(marker.centre[None])[0] + inv[:3, 3]
+
+        yield renderer.render(pose, scene), centre
+
+
+def test_tag_centres_within_half_a_pixel_across_the_field(params: RobotParams) -> None:
+    cam = default_camera()
+    det = TagDetector(cam)
     errors, depths = [], []
-    for dx, dy, tilt in [
+    views = [
         (0, 0, 0),
         (4e-3, 0, 0.1),
         (-5e-3, 3e-3, -0.15),
         (2e-3, -6e-3, 0.2),
         (-3e-3, -3e-3, 0.0),
         (6e-3, 5e-3, -0.1),
-    ]:
-        pose = straight @ _look([tilt, -tilt / 2, 0.3 * tilt], [dx, dy, 0.0])
-        inv = np.linalg.inv(pose)
-        found = det.detect(renderer.render(pose, scene))
+    ]
+    for image, true_centre in _board_views(params, 3, views):
+        found = det.detect(image)
         assert len(found) >= 5
         for d in found:
-            marker = next(m for m in board.markers if m.tag_id == d.tag_id)
-            centre = inv[:3, :3] @ board.to_base(marker.centre[None])[0] + inv[:3, 3]
+            centre = true_centre(d.tag_id)
             errors.append(np.linalg.norm(d.centre_px - cam.project(centre[None])[0]))
             depths.append((d.depth, centre[2]))
             # the pose: tag z points away from the camera, into the print (a 3 mm tag seen
@@ -334,16 +347,10 @@ def test_a_tag_found_straightened_is_where_the_plain_search_finds_it(
     fit) returns the image's pixels, as ``detect`` does: the same tags, centres within half a
     pixel of the truth across the field, depths within 5 %."""
     cam = default_camera()
-    board = static_circle_board(params)
-    scene = Scene(planes=[board_texture(board)])
-    renderer = EndoscopeRenderer(cam, RenderSettings(seed=4))
     det = TagDetector(cam)
-    straight = K.camera_pose(np.zeros(6), params)
     errors = []
-    for dx, dy, tilt in [(0, 0, 0), (5e-3, -3e-3, 0.15), (-6e-3, 4e-3, -0.2)]:
-        pose = straight @ _look([tilt, -tilt / 2, 0.3 * tilt], [dx, dy, 0.0])
-        inv = np.linalg.inv(pose)
-        image = renderer.render(pose, scene)
+    views = [(0, 0, 0), (5e-3, -3e-3, 0.15), (-6e-3, 4e-3, -0.2)]
+    for image, true_centre in _board_views(params, 4, views):
         plain = det.detect(image)
         assert len(plain) >= 5
         for d in plain:
@@ -351,8 +358,7 @@ def test_a_tag_found_straightened_is_where_the_plain_search_finds_it(
                 s for s in det.detect_undistorted(image, d.centre_px, 90) if s.tag_id == d.tag_id
             ]
             assert len(again) == 1, f"tag {d.tag_id} at {d.centre_px} not found straightened"
-            marker = next(m for m in board.markers if m.tag_id == d.tag_id)
-            centre = inv[:3, :3] @ board.to_base(marker.centre[None])[0] + inv[:3, 3]
+            centre = true_centre(d.tag_id)
             errors.append(np.linalg.norm(again[0].centre_px - cam.project(centre[None])[0]))
             assert again[0].depth == pytest.approx(centre[2], rel=0.05)
     assert np.median(errors) <= 0.5 and max(errors) <= 1.0, errors
