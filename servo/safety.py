@@ -131,8 +131,19 @@ def _cut(
         return most
     fraction = min(most, max(0.0, (now - keep) / (now - nxt)))
     if fraction > 0 and clearance_m(q_now + fraction * step) < keep:
-        fraction = 0.0
+        # the clearance is curved along the step (a bent body sweeping past a rim), so the
+        # linear cut overshoots it: the largest part of it that keeps ``keep``, bisected.
+        # Until 2026-12-23 such a step was not taken at all, and the bent sheath withdrawn
+        # from the biopsy's start stopped 0.03 mm clear, short of its 0.1 mm press
+        safe, unsafe = 0.0, fraction
+        for _ in range(CUT_BISECTIONS):
+            mid = 0.5 * (safe + unsafe)
+            safe, unsafe = (mid, unsafe) if clearance_m(q_now + mid * step) >= keep else (safe, mid)
+        fraction = safe
     return fraction
+
+
+CUT_BISECTIONS = 6  # the cut found to 1/64 of the linear one (each: one clearance reading)
 
 
 WALL_STOP = "tip at the ventricle wall"

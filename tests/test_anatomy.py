@@ -245,6 +245,9 @@ def test_withdrawing_the_bent_sheath_from_the_biopsy_start_is_stopped_at_its_pre
         active.update(tel["active"])
     assert loop.mode == "TELEOP" and SHEATH_STOP in active
     assert deepest >= -press_m - 1e-9 and tip > 0.0 and _tip_in_cavities(loop) > 0
+    # at the press, not short of it: the linear cut overshot the curved sweep and the step
+    # was refused whole, 0.03 mm clear (bisected since)
+    assert deepest <= -press_m + 0.01 * MM, deepest
     assert z0 - loop.driver.read_state().setpoint[0] < 2.0 * MM  # stopped on the way out
 
 
