@@ -32,6 +32,13 @@ from servo.vision.apriltag import Detection, TagDetector
 from servo.vision.patch_tracker import PatchTracker
 
 ROI_HALF_PX = 90
+# the straightened search (``TagDetector.detect_undistorted``) is for the lens's bending of a
+# tag's sides, which matters in the field's outer half only: nearer the centre a tag lost
+# by the plain searches (the LED's glare, blur) is not helped by straightening, and there a
+# second look at another scale found one now and then, which changed a settled servo's path
+# by micrometres and met the play's leak (docs/cameras.md: a farther board's tag 3 then
+# took 3.8 s, not 0.63 s, to stay within capture)
+STRAIGHTEN_BEYOND_FIELD_FRACTION = 0.5
 
 
 def _ibvs(scenario: Scenario, period_s: float) -> ServoController:
@@ -162,6 +169,11 @@ class VisualServo:
             return found
         # near the field's edge the lens bends the tag's sides past the quad fit: look
         # again, straightened, where it was (only when both searches above missed it)
+        cam = self.camera_model
+        field_px = cam.field_radius_px or min(cam.width, cam.height) / 2
+        off_centre_px = float(np.hypot(*(self._last - cam.centre)))
+        if off_centre_px < STRAIGHTEN_BEYOND_FIELD_FRACTION * field_px:
+            return found
         straightened = self.detector.detect_undistorted(image, self._last, ROI_HALF_PX)
         return straightened if self._has_target(straightened) else found
 
