@@ -120,11 +120,13 @@ class VisualServo:
         self.detector = TagDetector(cm)
         self.safety = SafetyLayer(self.params)
         self.controller = make_controller(sc, self.period_s, self.controller_kind)
-        reach = (cm.field_radius_px or cm.width / 2) - sc.controller.output_margin_px
+        field_px = cm.field_radius_px or cm.width / 2
+        reach = field_px - sc.controller.output_margin_px
         self.image_lo = cm.centre - reach / np.sqrt(2)
         self.image_hi = cm.centre + reach / np.sqrt(2)
         box = None if sc.camera_box_mm is None else np.asarray(sc.camera_box_mm) * MM
         self.box = box
+        self._straighten_from_px = STRAIGHTEN_BEYOND_FIELD_FRACTION * field_px
         self.reset()
 
     def reset(self, target: int | None = None) -> None:
@@ -169,10 +171,7 @@ class VisualServo:
             return found
         # near the field's edge the lens bends the tag's sides past the quad fit: look
         # again, straightened, where it was (only when both searches above missed it)
-        cam = self.camera_model
-        field_px = cam.field_radius_px or min(cam.width, cam.height) / 2
-        off_centre_px = float(np.hypot(*(self._last - cam.centre)))
-        if off_centre_px < STRAIGHTEN_BEYOND_FIELD_FRACTION * field_px:
+        if np.hypot(*(self._last - self.camera_model.centre)) < self._straighten_from_px:
             return found
         straightened = self.detector.detect_undistorted(image, self._last, ROI_HALF_PX)
         return straightened if self._has_target(straightened) else found

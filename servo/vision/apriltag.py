@@ -77,6 +77,14 @@ def _diagonal_centre(c: np.ndarray) -> np.ndarray:
     return p[:2] / p[2]
 
 
+def _grey(image: np.ndarray) -> np.ndarray:
+    """The 8-bit grey image the detector reads, from a BGR or grey frame."""
+    grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    if grey.dtype != np.uint8:
+        raise ValueError(f"expected an 8-bit image, got {grey.dtype}")
+    return grey
+
+
 class TagDetector:
     """Detects tags in BGR or grey frames of one camera."""
 
@@ -102,9 +110,7 @@ class TagDetector:
     ) -> list[Detection]:
         """Tags in ``image``; ``roi = (x0, y0, x1, y1)`` searches only that window (a tracked
         tag's neighbourhood: a fraction of the full frame's cost)."""
-        grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-        if grey.dtype != np.uint8:
-            raise ValueError(f"expected an 8-bit image, got {grey.dtype}")
+        grey = _grey(image)
         x0 = y0 = 0
         if roi is not None:
             h, w = grey.shape
@@ -128,7 +134,7 @@ class TagDetector:
         ``cv2.initUndistortRectifyMap`` with the window's own principal point), and the
         corners found in it are distorted back, so what it returns is in the image's pixels,
         as ``detect``'s is."""
-        grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        grey = _grey(image)
         cam, size = self.camera, 2 * int(half_px)
         # the window sees what the image's (2 half_px)^2 box around the centre sees: the
         # box's outline in ideal (normalised) coordinates, at one scale in x and y. With the
