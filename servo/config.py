@@ -79,9 +79,23 @@ class PlayIdentificationConfig(_C):
         return max(2, round(self.window_s / period_s))
 
 
+class SettleConfig(_C):
+    enter_px: Pos
+    leave_px: Pos
+    frames: Annotated[int, Field(ge=1, le=300)]
+    still_mm: Pos
+
+    @model_validator(mode="after")
+    def _hysteresis(self) -> SettleConfig:
+        if self.leave_px < self.enter_px:
+            raise ValueError("leave_px must be at least enter_px")
+        return self
+
+
 class ServoConfig(_C):
     tick: TickConfig
     watchdogs: ServoWatchdogConfig
+    settle: SettleConfig
     anatomy: AnatomyConfig
     play_identification: PlayIdentificationConfig
 

@@ -25,6 +25,7 @@ from servo.camera.sources import Frame
 from servo.config import ServoConfig
 from servo.safety import SHEATH_STOP, WALL_STOP, CommandRecord
 from servo.scenarios.world import robot_clearance, wall_fixture
+from servo.settle import SettleLatch
 from servo.visual_servo import ServoStep, VisualServo
 from servo.watchdogs import ServoWatchdogs
 
@@ -50,11 +51,15 @@ class ServoTick:
         if clearance is None:
             clearance = robot_clearance(servo.scenario, servo.params)
         servo.safety.wall = wall_fixture(clearance, config.anatomy)
+        # and a servo that has arrived holds still, in the console and on the bench alike
+        servo.settle = SettleLatch.from_config(config.settle)
         self.watchdogs = ServoWatchdogs.from_config(config.watchdogs, self.period_s)
 
     def start(self) -> None:
         """A new SERVO run (the target is chosen on ``servo``): clean watchdog counters."""
         self.watchdogs.reset()
+        if self.servo.settle is not None:
+            self.servo.settle.reset()
 
     def run(
         self,

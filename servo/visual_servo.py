@@ -28,6 +28,7 @@ from servo.estimator import JacobianEstimator
 from servo.features import feature_vector, goal_vector
 from servo.safety import SafetyLayer
 from servo.scenarios.schema import Scenario
+from servo.settle import SettleLatch
 from servo.vision.apriltag import Detection, TagDetector
 from servo.vision.patch_tracker import PatchTracker
 
@@ -99,6 +100,7 @@ class ServoStep:
     requested: np.ndarray | None = None  # (8,) the controller's setpoint before the safety layer
     jacobian_weight: float | None = None  # w of eq. (jhat) when blending, else None
     limit_clip_m: float = 0.0  # how far the position and bend limits pulled it back [m]
+    settled: bool = False  # the servo had arrived: the setpoint held (servo/settle.py)
 
 
 @dataclass
@@ -114,6 +116,9 @@ class VisualServo:
     # the tracker's J_hat(0) of the inner tip (eq. jhat0), measured where every run starts
     # (the bench's trials): each run's first Jacobian estimate takes its translation
     initial_tip_jacobian: np.ndarray | None = None
+    # holds the setpoint once the servo has settled (servo/settle.py); ServoTick installs
+    # servo.toml's; None: never
+    settle: SettleLatch | None = None
 
     def __post_init__(self) -> None:
         sc, cm = self.scenario, self.camera_model
@@ -145,6 +150,8 @@ class VisualServo:
         self._last: np.ndarray | None = None
         self._prev: tuple[np.ndarray, np.ndarray] | None = None
         self._started = False
+        if self.settle is not None:
+            self.settle.reset()
 
     def start_patch(self, image: np.ndarray, point_px: np.ndarray) -> bool:
         """Servo a markerless point: track the textured patch under it (Lucas-Kanade)."""
@@ -255,7 +262,12 @@ class VisualServo:
                 **wall,
             )
         )
-        safe = self.safety.filter(hold, hold + out.dq, dt)
+        error_px = float(np.linalg.norm(centre - np.asarray(goal_px, float)))
+        moving = goal_ahead_px is not None and bool(np.any(goal_ahead_px != goal_px))
+        settled = self.settle is not None and self.settle.hold(error_px, hold, goal_px, moving)
+        # settled, the controller still ran (its trend and internal model see every frame)
+        # and is told that nothing was applied
+        safe = self.safety.filter(hold, hold if settled else hold + out.dq, dt)
         self.controller.applied(safe.q - hold, jac)
         predicted = None
         if out.predicted is not None:
@@ -266,7 +278,7 @@ class VisualServo:
             detections,
             centre,
             s,
-            float(np.linalg.norm(centre - np.asarray(goal_px, float))),
+            error_px,
             out.solve_time_s,
             out.active,
             predicted,
@@ -275,6 +287,7 @@ class VisualServo:
             hold + out.dq,
             self.estimator.weight if self.estimator.mode == "blend" else None,
             safe.limit_clip_m,
+            settled,
         )
 
     def ahead_times(self, t: float, dt: float) -> np.ndarray:

@@ -195,7 +195,9 @@ class TelemetryMsg(_Model):
     predicted: list[Vec] | None  # the MPC's predicted centre path [px]
     predicted_tip: list[Vec] | None  # the MPC's planned inner-camera path, base frame [m]
     solve_ms: float | None
-    status: str | None  # the controller's, or "lost" / "idle" / "stale" (a frame not servoed on)
+    # the controller's, or "lost" / "idle" / "stale" (a frame not servoed on) / "settled" (the
+    # servo has arrived and holds its setpoint: servo/settle.py)
+    status: str | None
     active: list[str]  # active constraint groups
     loop_hz: float | None  # the measured loop rate (None: simulated time, the bench)
     missed: int  # deadlines missed so far (by lateness)

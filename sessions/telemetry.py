@@ -29,6 +29,14 @@ def _servo_active(step: ServoStep) -> list[str]:
     return [*step.active, *(r for r in step.reasons if r in FIXTURE_REASONS)]
 
 
+def _status(step: ServoStep | None, stale: bool) -> str | None:
+    if stale:
+        return "stale"
+    if step is None:
+        return None
+    return "settled" if step.settled else str(step.status)
+
+
 def tick_telemetry(
     *,
     t: float,
@@ -71,7 +79,7 @@ def tick_telemetry(
         predicted=None if step is None or step.predicted_px is None else step.predicted_px.tolist(),
         predicted_tip=None if step is None else predicted_camera_path(step.predicted_q, params),
         solve_ms=None if step is None else step.solve_time_s * 1e3,
-        status="stale" if stale else None if step is None else str(step.status),
+        status=_status(step, stale),
         active=[*([] if step is None else _servo_active(step)), *limits],
         loop_hz=loop_hz,
         missed=missed,

@@ -56,6 +56,8 @@ def test_the_bench_follows_the_same_setting(params: RobotParams) -> None:
         ("[servo.play_identification]\ncandidates_step_mm = 1e-5\n", "play_identification"),
         ("[servo.anatomy]\nsheath_plan_mm = 'near'\n", "servo.anatomy.sheath_plan_mm"),
         ("[servo.anatomy]\nsheath_plan_mm = -0.2\n", "sheath_plan_mm must be above"),
+        ("[servo.settle]\nleave_px = 0.1\n", "leave_px must be at least enter_px"),
+        ("[servo.settle]\nframes = 0\n", "servo.settle.frames"),
     ],
 )
 def test_a_bad_override_names_its_key(tmp_path: Path, text: str, named: str) -> None:
