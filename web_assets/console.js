@@ -207,7 +207,7 @@ function renderStatus() {
   const fmt = (v, d = 1) => (v === null || v === undefined ? "-" : Number(v).toFixed(d));
   const rows = [
     // settled: the servo has arrived and holds still (servo/settle.py) until the error grows
-    ["tracking error", `${fmt(t.error_px)} px / ${fmt(t.error_mm, 2)} mm${settled ? ", on target: holding" : ""}`, settled ? "ok" : ""],
+    ["tracking error", `${fmt(t.error_px)} px / ${fmt(t.error_mm, 2)} mm${settled ? ", holding" : ""}`, settled ? "ok" : ""],
     ["loop rate", `${fmt(t.loop_hz)} Hz (missed ${t.missed})`],
     ["solve time", `${fmt(t.solve_ms, 2)} ms (${t.status || "-"})`],
     ["image latency", `${fmt(t.image_age_ms)} ms${stale ? " (stale)" : ""}`, stale ? "alarm" : ""],
