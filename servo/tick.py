@@ -37,6 +37,8 @@ class ServoOutcome:
     stop: bool = False  # hold where it is (the target is out of sight)
     pause: str | None = None  # a watchdog's reason to leave SERVO
     stale: str | None = None  # why the frame was not servoed on (no step ran, nothing sent)
+    # the frame was stepped on already (no step ran, nothing sent): the step that ran on it
+    repeat: ServoStep | None = None
 
 
 class ServoTick:
@@ -54,12 +56,12 @@ class ServoTick:
         # and a servo that has arrived holds still, in the console and on the bench alike
         servo.settle = SettleLatch.from_config(config.settle)
         self.watchdogs = ServoWatchdogs.from_config(config.watchdogs, self.period_s)
+        self._servoed: tuple[int, ServoStep] | None = None  # the last step, and its frame
 
     def start(self) -> None:
         """A new SERVO run (the target is chosen on ``servo``): clean watchdog counters."""
         self.watchdogs.reset()
-        if self.servo.settle is not None:
-            self.servo.settle.reset()
+        self._servoed = None
 
     def run(
         self,
@@ -76,6 +78,11 @@ class ServoTick:
             # (as on a bad solve: the drives finish the last step, planned on a fresh frame)
             return ServoOutcome(None, pause=wd.camera.update(stale), stale=stale)
         wd.camera.update(None)
+        if self._servoed is not None and frame.seq == self._servoed[0]:
+            # stepped on already (a lost or a late frame): the image has not changed, so a
+            # step would plan again from what it planned on, and the Jacobian's update would
+            # read the motion since as no motion in the image
+            return ServoOutcome(None, repeat=self._servoed[1])
         step = self.servo.step(
             frame.image,
             state.q,
@@ -85,6 +92,7 @@ class ServoTick:
             goal_ahead_px,
             state.drive_lag_s,
         )
+        self._servoed = (frame.seq, step)
         if step.centre_px is None:  # hold while the target is out of sight
             return ServoOutcome(step, stop=True, pause=wd.target_lost.update(False))
         wd.target_lost.update(True)

@@ -3,9 +3,11 @@
 The control loop calls ``tap`` (a non-blocking put) and ``event``; it never waits on the disk.
 If the writer falls behind, what the queue cannot take is counted per kind and written into
 the file (``/recorder/stats``), never dropped silently. Chunks are zstd-compressed, about
-1 MiB, and flushed at least once a second; mode changes, alarms and other events are flushed
+1 MiB, and flushed at least twice a second; mode changes, alarms and other events are flushed
 as soon as they are written, so a ``kill -9`` loses at most the last second of stream data and
-no event. ``close`` writes the summary and footer.
+no event. (Flushed once a second, with the writer waking every 0.1 s, the flush came 1.0-1.1 s
+apart, and a kill just before one lost more than a second: 1.02 s once on a slow machine.)
+``close`` writes the summary and footer.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ from sessions.schemas import CHANNELS, json_schema, stamp
 from sessions.tap import Message, TickRecord, audit_messages, event_message, tick_messages
 
 PROFILE = ""  # plain JSON channels (no ROS profile)
-FLUSH_PERIOD_S = 1.0
+FLUSH_PERIOD_S = 0.5  # so that a flush, a wake late, stays well within the promised second
 CHUNK_BYTES = 1024 * 1024
 
 

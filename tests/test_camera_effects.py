@@ -140,3 +140,31 @@ def test_the_simulated_console_shows_the_scenario_s_effects(params: RobotParams)
         assert isinstance(cam, SimulatedCamera)
         assert (cam.latency_frames, cam.dropped_fraction) == (2, 0.2)
         assert cam.renderer.settings.gain == 0.5 and cam.renderer.settings.noise_sigma == 5.0
+
+
+def test_a_frame_is_stepped_on_once(params: RobotParams, monkeypatch) -> None:
+    """A loss leaves the last frame in place: within the age bound it is not stepped on again
+    (the image has not changed: the step would plan again from what it planned on, and the
+    Jacobian's update would read the motion since as no motion in the image). Nothing is sent
+    on it, the trace says ``repeat``, and the outcome carries the step that ran on it (the
+    console's telemetry shows that one)."""
+    from servo.tick import ServoTick
+
+    seen: list[tuple[int, object]] = []
+    run = ServoTick.run
+
+    def recorded(self, t, frame, *args, **kwargs):
+        out = run(self, t, frame, *args, **kwargs)
+        seen.append((frame.seq, out))
+        return out
+
+    monkeypatch.setattr(ServoTick, "run", recorded)
+    sc = scenario_from_dict(_static(dropped_fraction=0.3))
+    trace = Trial(sc, params, target=0).run(duration_s=3.0)
+    stepped = [seq for seq, out in seen if out.step is not None]
+    assert len(stepped) == len(set(stepped))  # no frame stepped on twice
+    repeats = [(seq, out) for seq, out in seen if out.repeat is not None]
+    assert repeats and trace.status.count("repeat") == len(repeats)  # the losses did repeat
+    steps = {seq: out.step for seq, out in seen if out.step is not None}
+    assert all(out.send is None and out.repeat is steps[seq] for seq, out in repeats)
+    assert not trace.alarms and np.nanmin(trace.error_px[-10:]) < sc.capture_px

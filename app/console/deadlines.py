@@ -26,7 +26,7 @@ class LateTick:
     ran_ms: float  # how long the tick's own work ran
     stolen_ms: float  # the machine's CPU time its host took since the tick before, all cores
     # of ran_ms: the loop thread's own CPU time (the rest it waited: for the GIL, a lock,
-    # the scheduler) and the simulator's part (the plant's step, the wait for simulated frames)
+    # the scheduler) and the simulator's part (the plant's step, a simulated frame rendered inline)
     cpu_ms: float | None = None
     simulator_ms: float | None = None
 
@@ -85,7 +85,7 @@ class Deadlines:
 
 class TickTimes:
     """The last ticks' compute times (a ring of ``TICK_WINDOW``; the sleep excluded), and of
-    each the simulator's part: the plant's step and the wait for simulated frames, what a
+    each the simulator's part: the plant's step and a simulated frame rendered inline, what a
     real robot and camera do on their own hardware."""
 
     def __init__(self, window: int = TICK_WINDOW) -> None:

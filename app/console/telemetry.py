@@ -58,7 +58,7 @@ def build_telemetry(
         desired_px=loop.state.desired_px,
         path_px=None if loop.state.path is None else loop.state.path.points_px,
         target=loop.servo.target if loop.mode == "SERVO" else None,
-        step=None if servoed is None else servoed.step,
+        step=None if servoed is None else servoed.step or servoed.repeat,  # a repeat: as before
         stale=servoed is not None and servoed.stale is not None,
         detections=previous.get("detections", []) if detections is None else detections,
         aux=loop.state.aux,

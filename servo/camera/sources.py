@@ -77,11 +77,12 @@ class SimulatedCamera:
         self._last_pose: np.ndarray | None = None
         self._state: SourceState = "ok"
 
-    def grab(self, at: float | None = None) -> Frame:
+    def grab(self, at: float | None = None, pose: np.ndarray | None = None) -> Frame:
         """Render a new frame of the scene as it is now (the simulated shutter), stamped
         ``at`` (the simulated time it shows; default: the clock's now), and return the newest
-        that has arrived."""
-        pose = np.asarray(self.pose_fn(), float)
+        that has arrived. ``pose``: the camera's pose when the shutter opened (base <- camera),
+        taken by a caller that renders later on another thread; default ``pose_fn()`` now."""
+        pose = np.asarray(self.pose_fn() if pose is None else pose, float)
         motion = self._image_motion(pose)
         self._last_pose = pose  # the shutter opened, whether or not the frame arrives
         self._seq += 1

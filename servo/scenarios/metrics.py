@@ -177,14 +177,16 @@ def biopsy_metrics(trace: Trace, disturbances: list | None = None) -> dict[str, 
 
 
 def safety_metrics(trace: Trace) -> dict[str, float]:
-    # the solves that ran: not a lost target's, a stale frame's nor a paused trial's ticks
+    # the solves that ran: not a lost target's, a stale or repeated frame's, nor a paused
+    # trial's ticks
     status = np.asarray(trace.status)
-    solve = np.asarray(trace.solve_s)[~np.isin(status, ("lost", "stale", "paused"))]
+    solve = np.asarray(trace.solve_s)[~np.isin(status, ("lost", "stale", "repeat", "paused"))]
     return {
         "limit_violation_mm": trace.limit_violation_m * 1e3,
         "out_of_bounds_frames": float(trace.out_of_bounds),
         "lost_frames": float(trace.status.count("lost")),
         "stale_frames": float(trace.status.count("stale")),  # not servoed on: nothing sent
+        "repeated_frames": float(trace.status.count("repeat")),  # stepped on already: the same
         "solve_median_ms": float(np.median(solve) * 1e3) if len(solve) else float("nan"),
         "alarms": float(len(trace.alarms)),  # watchdogs that paused SERVO (as in the console)
         "realtime_factor": len(trace.t) * trace.period_s / max(trace.wall_s, 1e-9),

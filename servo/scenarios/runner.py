@@ -29,7 +29,7 @@ from servo.jacobian import initialise_jacobian
 from servo.render.renderer import EndoscopeRenderer, RenderSettings, Scene, surface_point
 from servo.scenarios.schema import Scenario
 from servo.scenarios.world import World, walls_of
-from servo.tick import ServoTick
+from servo.tick import ServoOutcome, ServoTick
 from servo.visual_servo import VisualServo
 
 FRAME_S = default_servo_config().period_s  # one simulated frame: one tick (servo.toml)
@@ -281,10 +281,7 @@ class Trial:
             trace.feature.append(step.centre_px if seen else np.full(2, np.nan))
             trace.goal.append(goal)
             trace.q.append(motor.copy())
-            stale = out is not None and out.stale is not None  # a frame not servoed on
-            trace.status.append(
-                str(step.status) if step is not None else "stale" if stale else "paused"
-            )
+            trace.status.append(_status(out))
             trace.solve_s.append(step.solve_time_s if step is not None else 0.0)
             trace.active.append(step.active if step is not None else ())
             trace.following.append(world.following(t))
@@ -297,3 +294,14 @@ class Trial:
             trace.frame_s.append(time.perf_counter() - tf)
         trace.wall_s = time.perf_counter() - wall0
         return trace
+
+
+def _status(out: ServoOutcome | None) -> str:
+    """A frame's status in the trace: its step's, else why no step ran on it."""
+    if out is None:
+        return "paused"
+    if out.step is not None:
+        return str(out.step.status)
+    if out.repeat is not None:
+        return "repeat"  # the frame was stepped on already (lost on its way): nothing sent
+    return "stale" if out.stale is not None else "paused"
