@@ -126,9 +126,7 @@ class VisualServo:
         self.safety = SafetyLayer(self.params)
         self.controller = make_controller(sc, self.period_s, self.controller_kind)
         field_px = cm.field_radius_px or cm.width / 2
-        reach = field_px - sc.controller.output_margin_px
-        self.image_lo = cm.centre - reach / np.sqrt(2)
-        self.image_hi = cm.centre + reach / np.sqrt(2)
+        self.image_lo, self.image_hi = cm.output_box(sc.controller.output_margin_px)
         box = None if sc.camera_box_mm is None else np.asarray(sc.camera_box_mm) * MM
         self.box = box
         self._straighten_from_px = STRAIGHTEN_BEYOND_FIELD_FRACTION * field_px
@@ -313,6 +311,10 @@ class VisualServo:
                 for d, g in zip(sheath.clearance_m, sheath.gradient, strict=True)
             ),
         }
+
+    def unreachable(self, goals_px: np.ndarray) -> str | None:
+        """Why the servo may not take its target to these goals (N, 2) [px]; None: it may."""
+        return self.camera_model.unreachable(goals_px, self.scenario.controller.output_margin_px)
 
     def in_output_box(self, image_points: np.ndarray) -> bool:
         pts = np.asarray(image_points, float).reshape(-1, 2)

@@ -276,11 +276,11 @@ def test_the_sheath_is_measured_on_the_step_the_tip_s_band_allows() -> None:
         assert fake.at(along * q_next).sheath_m >= -0.1 * MM - 1e-12
 
 
-@pytest.mark.parametrize("desired_px", [(560.0, 550.0), (640.0, 250.0)])
+@pytest.mark.parametrize("desired_px", [(550.0, 550.0), (555.0, 300.0)])
 def test_servoing_to_a_point_behind_the_wall_stops_the_tip_and_pauses(
     params: RobotParams, desired_px: tuple[float, float]
 ) -> None:
-    """The pineal marker clicked with the desired point moved to (560, 550) px: the marker can
+    """The pineal marker clicked with the desired point moved to (550, 550) px: the marker can
     only be brought there by swinging the tip into the third ventricle's wall. The MPC's own
     wall constraint holds its plan at the margin (the fixture behind it), it slides along
     the wall as far as it can, and held there short of the target for limit_hold_s, SERVO
@@ -295,7 +295,9 @@ def test_servoing_to_a_point_behind_the_wall_stops_the_tip_and_pauses(
     was sent before the hold, and the held tip's clearance read 1.78 mm (0.27 mm nearer than
     it stood) until 2026-12-21: held, the reading must not move (servo/tick.py). Since
     2026-12-22 the fixture also stops the sheath at the foramen's rim: at (640, 250) px it is
-    the sheath the servo is held by, short of the tip's margin."""
+    the sheath the servo is held by, short of the tip's margin. Since 2026-12-23 a desired
+    point outside the servo's output box is refused (docs/servoing.md, "Reach"): the points
+    moved in from (560, 550) and (640, 250) px to the box's edge."""
     loop = build_console(params, load_scenario("biopsy"), clock=SimClock()).loop
     margin_m = loop.config.servo.anatomy.wall_margin_mm * MM
 

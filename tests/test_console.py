@@ -172,6 +172,8 @@ def test_serve_prints_the_url_and_stops_on_ctrl_c() -> None:
         with urllib.request.urlopen(api_url(url, "config"), timeout=5) as r:
             cfg = json.loads(r.read())
         assert cfg["image_size"] == [710, 710] and cfg["viser_url"] == "/viser/"
+        # the servo's reach across the IPC to the page (drawn there as a dashed square)
+        assert cfg["reach_px"] == pytest.approx([153.43, 153.43, 555.57, 555.57], abs=0.01)
         proc.send_signal(signal.SIGINT)
         # serve's bound: each child gets its time to stop, then is killed (a killed controller
         # makes the exit code 1); 10 s more for serve's own kills and exit on a busy machine
@@ -431,3 +433,27 @@ def test_the_hosts_steal_is_read_from_proc_stat(tmp_path) -> None:
     assert cpu is not None and cpu.total_s == 10.0 and cpu.steal_s == 0.35
     stat.write_text("cpu  100 0 50\n")  # too few fields: unknown, not a wrong figure
     assert host_cpu(str(stat)) is None and host_cpu(str(tmp_path / "none")) is None
+
+
+def test_a_goal_outside_the_servo_s_reach_is_refused(console) -> None:
+    """The output box (eq. outputconstrain) keeps a feature 60 px off the field's rim: a
+    desired point or a path past it is refused with a line that says where the reach ends,
+    and the goal stays as it was (a goal there would hold the target at the box's edge, or
+    lose the tag at the rim)."""
+    loop = console.loop
+    _tick(loop)
+    before = loop.state.desired_px.copy()
+    loop.submit(parse_command({"type": "desired", "x": 600.0, "y": 300.0}))
+    loop.submit(parse_command({"type": "path", "points": [[300, 300], [400, 300], [300, 650]]}))
+    _tick(loop)
+    refused = [e.text for e in loop.audit.entries() if e.kind == "refused"]
+    assert refused[-2:] == [
+        "desired point (600, 300) px is outside the servo's reach: x and y within 154-555 px "
+        "(60 px in from the field's rim)",
+        "path: (300, 650) px is outside the servo's reach: x and y within 154-555 px "
+        "(60 px in from the field's rim)",
+    ]
+    assert np.array_equal(loop.state.desired_px, before) and loop.state.path is None
+    loop.submit(parse_command({"type": "desired", "x": 555.0, "y": 154.0}))  # the box's corner
+    _tick(loop)
+    assert np.array_equal(loop.state.desired_px, [555.0, 154.0])

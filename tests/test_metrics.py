@@ -93,6 +93,27 @@ def test_targets_not_on_the_board_are_refused(params: RobotParams) -> None:
         run_scenario(scenario, params, "mpc", duration_s=0.1)
 
 
+@pytest.mark.parametrize(
+    "scenario, update, named",
+    [
+        ("static", {"desired_px": [560.0, 200.0]}, r"desired_px reaches \(560, 200\) px"),
+        ("cair", {"desired_px": [500.0, 355.0]}, r"trajectory path 'R' reaches \(591, 397\) px"),
+    ],
+)
+def test_goals_outside_the_servo_s_reach_are_refused(
+    params: RobotParams, scenario: str, update: dict, named: str
+) -> None:
+    """The output box (eq. outputconstrain) is 154-555 px: a goal past it is an error that
+    names it, not a trial whose target is held at the box's edge (or lost at the rim)."""
+    sc = load_scenario(scenario).model_copy(update=update)
+    with pytest.raises(
+        ValueError, match=named + r".*outside the servo's reach: x and y within 154-555"
+    ):
+        run_scenario(sc, params, "mpc", duration_s=0.1)
+    inside = load_scenario("static").model_copy(update={"desired_px": [550.0, 200.0]})
+    run_scenario(inside, params, "mpc", duration_s=0.1, max_trials=1)  # within reach: runs
+
+
 def test_the_worst_seed_is_named_and_a_never_captured_seed_is_the_worst() -> None:
     from servo.scenarios.bench import ScenarioResult, over_seeds
 

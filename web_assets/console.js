@@ -101,6 +101,11 @@ function drawOverlay() {
     ctx.closePath(); ctx.stroke();
     ctx.fillStyle = ctx.strokeStyle; ctx.fillText(`#${d.id}`, d.centre[0] + 8, d.centre[1] - 8);
   }
+  const reach = state.cfg && state.cfg.reach_px;  // the servo's reach: a goal must lie inside
+  if (reach) {
+    ctx.save(); ctx.setLineDash([6, 6]); ctx.lineWidth = 1; ctx.strokeStyle = "rgba(255,255,255,0.35)";
+    ctx.strokeRect(reach[0], reach[1], reach[2] - reach[0], reach[3] - reach[1]); ctx.restore();
+  }
   const [gx, gy] = tel.desired;
   ctx.strokeStyle = "#f0f";
   ctx.beginPath(); ctx.arc(gx, gy, (state.cfg && state.cfg.mpe_px) || 30, 0, 2 * Math.PI); ctx.stroke();

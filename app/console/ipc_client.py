@@ -82,6 +82,7 @@ class RemoteLink:
                     i["rate_hz"],
                     i["scenario"],
                     i["sheath_press_mm"],
+                    tuple(i["reach_px"]),
                 )
         raise ControllerUnavailable(
             f"no controller answered at {self.endpoints.command} within {timeout_s:.0f} s"

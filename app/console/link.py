@@ -34,6 +34,8 @@ class ControllerInfo:
     rate_hz: float  # the control loop's rate
     scenario: str  # the world the controller runs (the 3-D scene builds the same)
     sheath_press_mm: float  # the wall fixture lets the sheath touch a wall this deep
+    # the servo's reach, eq. (outputconstrain)'s box: (x_lo, y_lo, x_hi, y_hi) [px]
+    reach_px: tuple[float, float, float, float]
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -48,6 +50,7 @@ def controller_info(loop: ControlLoop, scenario: str) -> ControllerInfo:
         loop.config.servo.tick.rate_hz,
         scenario,
         loop.config.servo.anatomy.sheath_press_mm,
+        (*loop.servo.image_lo.tolist(), *loop.servo.image_hi.tolist()),
     )
 
 

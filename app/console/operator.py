@@ -56,6 +56,9 @@ class CommandHandler:
             lp.driver.set_aux(lp.state.aux)
             return
         if isinstance(c, Desired):
+            if (problem := lp.servo.unreachable(np.array([c.x, c.y]))) is not None:
+                lp.event("refused", f"desired point {problem}")  # (where it was, it stays)
+                return
             lp.state.desired_px = np.array([c.x, c.y])
             lp.state.path = None
             return
@@ -74,6 +77,9 @@ class CommandHandler:
             if refused is not None:
                 lp.event("refused", f"play calibration: {refused}")
         elif isinstance(c, Path):
+            if (problem := lp.servo.unreachable(np.asarray(c.points, float))) is not None:
+                lp.event("refused", f"path: {problem}")
+                return
             lp.state.path = DrawnPath(np.asarray(c.points, float), c.speed_px_s, t)
             if lp.mode != "SERVO":
                 lp.event("info", "path set: click a target to follow it")

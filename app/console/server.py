@@ -192,6 +192,7 @@ def create_app(
             "viser_url": None if scene is None else PREFIX + "/",  # the page adds its token
             "centre": list(i.centre),
             "sheath_press_mm": i.sheath_press_mm,
+            "reach_px": list(i.reach_px),
         }
 
     @api.post(

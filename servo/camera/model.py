@@ -85,6 +85,28 @@ class CameraModel:
         z = np.broadcast_to(np.asarray(depth, float), (xy.shape[0],))
         return np.column_stack([xy * z[:, None], z])
 
+    def output_box(self, margin_px: float) -> tuple[np.ndarray, np.ndarray]:
+        """The servo's bounds on a feature, eq. (outputconstrain): the square inscribed in
+        the field's circle (the image's, without one) drawn ``margin_px`` in from its rim,
+        as (lo, hi) [px]."""
+        reach = (self.field_radius_px or self.width / 2) - margin_px
+        return self.centre - reach / np.sqrt(2), self.centre + reach / np.sqrt(2)
+
+    def unreachable(self, points_px: np.ndarray, margin_px: float) -> str | None:
+        """What is wrong with goals (N, 2) [px] the servo may not take a feature to (outside
+        ``output_box``), naming the first; None: all within reach."""
+        lo, hi = self.output_box(margin_px)
+        pts = np.asarray(points_px, float).reshape(-1, 2)
+        outside = pts[np.any((pts < lo) | (pts > hi), axis=1)]
+        if not len(outside):
+            return None
+        x, y = outside[0]
+        return (
+            f"({x:.0f}, {y:.0f}) px is outside the servo's reach: x and y within "
+            f"{np.ceil(lo[0]):.0f}-{np.floor(hi[0]):.0f} px ({margin_px:g} px in from the "
+            "field's rim)"
+        )
+
     def in_field(self, pixels: np.ndarray, margin_px: float = 0.0) -> np.ndarray:
         """True where pixels are inside the image (and its circular field, if any)."""
         p = np.asarray(pixels, float).reshape(-1, 2)

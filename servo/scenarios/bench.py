@@ -9,12 +9,13 @@ from typing import Protocol
 import numpy as np
 
 from robot.params import RobotParams
+from servo.camera.model import default_camera
 from servo.config import ServoConfig
 from servo.scenarios import metrics as M
 from servo.scenarios.calibration import identify_sheath_play
 from servo.scenarios.runner import Trace, Trial
 from servo.scenarios.schema import Scenario
-from servo.scenarios.world import check_targets
+from servo.scenarios.world import check_goals, check_targets
 
 
 class TrialObserver(Protocol):
@@ -68,6 +69,7 @@ def run_scenario(
     its plant (servo/scenarios/calibration.py), compensates the sheath's play found there and
     reports it (``identified_sheath_play_mm``)."""
     check_targets(scenario, params)
+    check_goals(scenario, default_camera())
     ctrl = controller or scenario.controller.kind
     upd = jacobian or scenario.jacobian.update
     trials: list[tuple[str, int | None, str | None, tuple[float, float] | None]] = []

@@ -20,6 +20,7 @@ from robot.params import (
     MM,  # metres per millimetre
     RobotParams,
 )
+from servo.camera.model import CameraModel
 from servo.config import AnatomyConfig
 from servo.render.renderer import Scene
 from servo.render.textures import TexturedPlane, board_texture
@@ -37,6 +38,24 @@ def check_targets(scenario: Scenario, params: RobotParams) -> None:
             f"scenario {scenario.name!r}: targets {missing} are not on its {scenario.board!r} "
             f"board (its tags: {ids})"
         )
+
+
+def check_goals(scenario: Scenario, camera_model: CameraModel) -> None:
+    """A goal outside the servo's reach is an error: the output box of eq. (outputconstrain)
+    keeps every feature ``controller.output_margin_px`` off the field's rim, so the MPC would
+    hold the target at the box's edge (and the bench report the gap as its error), and the
+    tag, near the rim, is seen obliquely, curved by the lens, and lost (the static board's
+    marker 0 servoed to (560, 200) px: lost 14.6 px short, where the box ends at 556 px)."""
+    margin_px = scenario.controller.output_margin_px
+    goals = {"desired_px": np.asarray(scenario.desired_px, float)[None]}
+    if scenario.trajectory is not None:
+        for name in scenario.trajectory.paths:
+            goals[f"trajectory path {name!r}"] = letter_path(scenario, name)
+    for key, points in goals.items():
+        if (problem := camera_model.unreachable(points, margin_px)) is not None:
+            raise ValueError(
+                f"scenario {scenario.name!r}: {key} reaches {problem} (controller.output_margin_px)"
+            )
 
 
 def make_board(scenario: Scenario, params: RobotParams) -> Board:
