@@ -173,7 +173,10 @@ def test_damaged_files_get_clear_errors_and_harm_nothing_else(recorded, tmp_path
     data = path.read_bytes()
     (tmp_path / "truncated.mcap").write_bytes(data[: len(data) // 2])
     flipped = bytearray(data)
-    mid = len(data) // 3
+    with open(path, "rb") as f:  # the largest chunk, found by the file's own chunk index
+        chunk = max(make_reader(f).get_summary().chunk_indexes, key=lambda c: c.chunk_length)
+    mid = chunk.chunk_start_offset + chunk.chunk_length // 2  # (a third into the file, as
+    # before, could land between chunks: the recorder flushes a chunk twice a second)
     flipped[mid : mid + 64] = bytes(64)  # zeros inside a chunk: its CRC no longer matches
     (tmp_path / "corrupt.mcap").write_bytes(bytes(flipped))
     (tmp_path / "foreign.mcap").write_text("just some text, not MCAP\n")
