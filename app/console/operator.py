@@ -56,10 +56,11 @@ class CommandHandler:
             lp.driver.set_aux(lp.state.aux)
             return
         if isinstance(c, Desired):
-            if (problem := lp.servo.unreachable(np.array([c.x, c.y]))) is not None:
+            desired = np.array([c.x, c.y])
+            if (problem := lp.servo.unreachable(desired)) is not None:
                 lp.event("refused", f"desired point {problem}")  # (where it was, it stays)
                 return
-            lp.state.desired_px = np.array([c.x, c.y])
+            lp.state.desired_px = desired
             lp.state.path = None
             return
         if lp.mode == "ESTOP":
@@ -77,10 +78,11 @@ class CommandHandler:
             if refused is not None:
                 lp.event("refused", f"play calibration: {refused}")
         elif isinstance(c, Path):
-            if (problem := lp.servo.unreachable(np.asarray(c.points, float))) is not None:
+            points = np.asarray(c.points, float)
+            if (problem := lp.servo.unreachable(points)) is not None:
                 lp.event("refused", f"path: {problem}")
                 return
-            lp.state.path = DrawnPath(np.asarray(c.points, float), c.speed_px_s, t)
+            lp.state.path = DrawnPath(points, c.speed_px_s, t)
             if lp.mode != "SERVO":
                 lp.event("info", "path set: click a target to follow it")
         elif isinstance(c, Teleop):

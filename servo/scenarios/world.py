@@ -45,7 +45,7 @@ def check_goals(scenario: Scenario, camera_model: CameraModel) -> None:
     keeps every feature ``controller.output_margin_px`` off the field's rim, so the MPC would
     hold the target at the box's edge (and the bench report the gap as its error), and the
     tag, near the rim, is seen obliquely, curved by the lens, and lost (the static board's
-    marker 0 servoed to (560, 200) px: lost 14.6 px short, where the box ends at 556 px)."""
+    marker 0 servoed to (560, 200) px: lost 14.6 px short, where the box ends at 555.6 px)."""
     margin_px = scenario.controller.output_margin_px
     goals = {"desired_px": np.asarray(scenario.desired_px, float)[None]}
     if scenario.trajectory is not None:
