@@ -173,3 +173,27 @@ def test_wall_tissue_is_drawn_where_the_geometry_puts_it(params: RobotParams) ->
         np.median(err_px),
         np.percentile(err_px, 90),
     )
+
+
+def test_sensor_noise_is_added_with_saturation(params: RobotParams) -> None:
+    """The noise bank's frames, kept as the levels each raises and those it lowers, add to
+    the noiseless frame as the signed noise would, clipped to 0..255: a frame rendered with
+    noise is the noiseless one plus one of the bank's frames, circularly shifted by rows."""
+    cam = default_camera()
+    scene = Scene(planes=[board_texture(static_circle_board(params))])
+    pose = K.camera_pose(np.zeros(6), params)
+    noisy = EndoscopeRenderer(cam, RenderSettings(noise_sigma=6.0, seed=5, grey=True))
+    clean = EndoscopeRenderer(cam, RenderSettings(noise_sigma=0.0, seed=5, grey=True))
+    clean.output = noisy.output = noisy.sensor  # compare on the sensor, before the resize
+    base = clean.render(pose, scene).astype(int)
+    got = noisy.render(pose, scene).astype(int)
+    assert base.min() == 0 and base.max() > 200  # dark rim: the saturation is exercised
+    signed = [up.astype(int) - down.astype(int) for up, down in noisy._noise_bank]
+    assert max(np.abs(s).max() for s in signed) > 10
+    assert all((np.minimum(up, down) == 0).all() for up, down in noisy._noise_bank)
+    matches = [
+        np.array_equal(got, np.clip(base + np.roll(s, shift, axis=0), 0, 255))
+        for s in signed
+        for shift in range(1, s.shape[0])
+    ]
+    assert sum(matches) == 1

@@ -192,6 +192,11 @@ def _wrapped(maps: np.ndarray, period: float) -> np.ndarray:
     return w
 
 
+def _raise_and_lower(noise: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Signed noise (grey levels, within +-127) as the levels it raises and those it lowers."""
+    return np.maximum(noise, 0).astype(np.uint8), np.maximum(-noise, 0).astype(np.uint8)
+
+
 def _line_kernel(streak: np.ndarray) -> np.ndarray:
     """Normalised line kernel along ``streak`` (dx, dy) pixels, at most 31 px long."""
     length = min(float(np.hypot(*streak)), 31.0)
@@ -231,14 +236,18 @@ class EndoscopeRenderer:
         self._channels = 1 if self.settings.grey else 3
         self._tissue = _tissue(512, self.settings.seed, self.settings.grey)
         self._rng = np.random.default_rng(self.settings.seed)
-        # sensor noise: a bank of pre-drawn frames, picked, flipped and shifted per frame
-        # (drawing 480k normals per frame would cost more than the whole render)
+        # sensor noise: a bank of pre-drawn frames, picked and shifted per frame (drawing 480k
+        # normals per frame would cost more than the whole render). Each is kept as the
+        # grey levels it raises and those it lowers, two uint8 frames: a saturating add and
+        # subtract of those is the saturating sum with the signed noise, exactly (a pixel is
+        # raised or lowered, never both), and takes 0.2 ms a colour frame where cv2.add of
+        # uint8 and int16 took 2 ms
         self._noise_bank = [
-            np.round(
-                self._rng.normal(0.0, self.settings.noise_sigma, self._shape(s.height, s.width))
+            _raise_and_lower(
+                np.round(
+                    self._rng.normal(0.0, self.settings.noise_sigma, self._shape(s.height, s.width))
+                ).clip(-127, 127)
             )
-            .clip(-127, 127)
-            .astype(np.int16)
             for _ in range(4)
         ]
 
@@ -392,14 +401,17 @@ class EndoscopeRenderer:
             if length >= 1.5:
                 out = cv2.filter2D(out, -1, _line_kernel(streak))
         if st.noise_sigma > 0:
-            noise = self._noise_bank[int(self._rng.integers(len(self._noise_bank)))]
-            shift = int(self._rng.integers(1, noise.shape[0]))
+            up, down = self._noise_bank[int(self._rng.integers(len(self._noise_bank)))]
+            shift = int(self._rng.integers(1, up.shape[0]))
+            rest = up.shape[0] - shift
             noisy = np.empty_like(out)
             # a circular shift of the bank frame, added with saturation to 0..255
-            cv2.add(out[:shift], noise[-shift:], dst=noisy[:shift], dtype=cv2.CV_8U)
-            cv2.add(
-                out[shift:], noise[: noise.shape[0] - shift], dst=noisy[shift:], dtype=cv2.CV_8U
-            )
+            for dst, src, bank in (
+                (noisy[:shift], out[:shift], slice(-shift, None)),
+                (noisy[shift:], out[shift:], slice(0, rest)),
+            ):
+                cv2.add(src, up[bank], dst=dst)
+                cv2.subtract(dst, down[bank], dst=dst)
             out = noisy
         sensor = out
         o = self.output
