@@ -240,8 +240,8 @@ class EndoscopeRenderer:
         # normals per frame would cost more than the whole render). Each is kept as the
         # grey levels it raises and those it lowers, two uint8 frames: a saturating add and
         # subtract of those is the saturating sum with the signed noise, exactly (a pixel is
-        # raised or lowered, never both), and takes 0.2 ms a colour frame where cv2.add of
-        # uint8 and int16 took 2 ms
+        # raised or lowered, never both), and takes 0.08 ms a colour frame where cv2.add of
+        # uint8 and int16 took 0.9 ms (idle; 0.03 and 0.6 ms grey)
         self._noise_bank = [
             _raise_and_lower(
                 np.round(
