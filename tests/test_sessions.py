@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import os
 import signal
@@ -173,8 +174,9 @@ def test_damaged_files_get_clear_errors_and_harm_nothing_else(recorded, tmp_path
     data = path.read_bytes()
     (tmp_path / "truncated.mcap").write_bytes(data[: len(data) // 2])
     flipped = bytearray(data)
-    with open(path, "rb") as f:  # the largest chunk, found by the file's own chunk index
-        chunk = max(make_reader(f).get_summary().chunk_indexes, key=lambda c: c.chunk_length)
+    summary = make_reader(io.BytesIO(data)).get_summary()  # the bytes read above, once
+    # the largest chunk, found by the file's own chunk index
+    chunk = max(summary.chunk_indexes, key=lambda c: c.chunk_length)
     mid = chunk.chunk_start_offset + chunk.chunk_length // 2  # (a third into the file, as
     # before, could land between chunks: the recorder flushes a chunk twice a second)
     flipped[mid : mid + 64] = bytes(64)  # zeros inside a chunk: its CRC no longer matches
