@@ -201,6 +201,22 @@ def test_every_controller_thread_is_real_time_and_none_above_the_loop(rig) -> No
     assert sum(priority == loop_priority for _, priority in policies.values()) == 1
 
 
+def test_the_controller_s_pages_stay_in_ram(rig) -> None:
+    """mlockall (realtime.py): a tick never waits on the disk for a page the kernel evicted.
+    Every mapping is locked, those made after the start included (MCL_FUTURE)."""
+    import resource
+
+    if os.geteuid() != 0 and resource.getrlimit(resource.RLIMIT_MEMLOCK)[0] != -1:
+        pytest.skip("locking memory needs root or an unlimited RLIMIT_MEMLOCK here")
+    status = Path(f"/proc/{rig['controller'].pid}/status").read_text()
+    kb = {
+        k: int(v.split()[0])
+        for k, v in (ln.split(":") for ln in status.splitlines())
+        if k in ("VmSize", "VmLck")
+    }
+    assert kb["VmLck"] > 0.9 * kb["VmSize"], kb
+
+
 @pytest.mark.parametrize("mode", ["TELEOP", "SERVO"])
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGSTOP], ids=["kill-9", "SIGSTOP"])
 def test_a_dead_or_frozen_web_process_holds_the_robot_within_3_cycles(rig, mode, sig) -> None:

@@ -37,6 +37,7 @@ def run(args: argparse.Namespace) -> int:
     if not 0 <= args.realtime_priority <= 99:
         raise ValueError(f"--realtime-priority must be 0..99, not {args.realtime_priority}")
     from app.console.realtime import (
+        lock_this_process_in_memory,
         prioritise_every_thread,
         shorten_gil_switch,
         single_threaded_native_libraries,
@@ -57,6 +58,7 @@ def run(args: argparse.Namespace) -> int:
     shorten_gil_switch()
     single_threaded_native_libraries()
     scheduling = prioritise_every_thread(args.realtime_priority)
+    scheduling += ", " + lock_this_process_in_memory()  # its state is never late on the disk
     vr = VirtualRobot(params, plant, args.host, args.port, args.rate, q0=q0, walls=walls).start()
     print(
         f"virtual robot on tcp://{args.host}:{vr.port}, {scheduling} (Ctrl-C stops it)",

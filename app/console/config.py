@@ -28,6 +28,7 @@ class LoopConfig(_C):
     process_nice: Annotated[int, Field(ge=-20, le=19)]
     background_priority: Annotated[int, Field(ge=0, le=99)]
     overrun_sleep_s: Annotated[float, Field(ge=0, le=0.1)]
+    lock_memory: bool
 
 
 class SceneConfig(_C):

@@ -18,6 +18,7 @@ from app.console.ipc_server import ControllerServer
 from app.console.link import controller_info
 from app.console.realtime import (
     freeze_startup_heap,
+    lock_this_process_in_memory,
     prioritise_every_thread,
     report_if_stopping_takes,
 )
@@ -66,6 +67,12 @@ def run_controller(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     freeze_startup_heap()  # before the loop's first tick
+    # after the build, whose pages it locks (the libraries, meshes, solvers), and before the
+    # loop; refused (not root, no CAP_IPC_LOCK), the controller runs and the trail says so
+    memory = "memory not locked (console.toml [loop] lock_memory)"
+    if config.loop.lock_memory:
+        memory = lock_this_process_in_memory()
+    loop.event("info", f"controller: {memory}")
     # after the build (its seconds of start-up work stay at normal priority), before the
     # loop's and the link's threads, which inherit it and raise their own
     background = prioritise_every_thread(config.loop.background_priority)
@@ -73,7 +80,7 @@ def run_controller(args: argparse.Namespace) -> int:
     server.start()
     if args.record:
         print(f"recording to {recording.start()}", flush=True)
-    print(f"{READY} ({args.ipc}; {loop.scheduling}; {background})", flush=True)
+    print(f"{READY} ({args.ipc}; {loop.scheduling}; {background}; {memory})", flush=True)
     try:
         while not stop.wait(0.5):
             pass

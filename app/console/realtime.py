@@ -10,6 +10,7 @@ sleep after an overrun keep a runaway loop from starving the machine.
 
 from __future__ import annotations
 
+import ctypes
 import faulthandler
 import gc
 import os
@@ -53,6 +54,28 @@ def freeze_startup_heap() -> None:
     Objects made later are collected as ever."""
     gc.collect()
     gc.freeze()
+
+
+# <sys/mman.h>: the pages mapped now, and those mapped later
+MCL_CURRENT, MCL_FUTURE = 1, 2
+
+
+def lock_this_process_in_memory() -> str:
+    """Keep every page of this process in RAM (``mlockall``), as the ROS 2 real-time examples
+    (``minimal_memory_lock``) and the Linux real-time guides do for a control process. Why: a
+    priority does not help a thread that waits on the disk. This machine's kernel evicts file
+    pages (the libraries' code) with 22 GB free, and a tick that touched an evicted page
+    waited for it: the loop woke 50 ms late on an idle machine, and the robot bridge's state,
+    waiting unread meanwhile, aged past its 100 ms bound (an E-STOP with no fault). Locking
+    costs the pages the process maps, ~0.5-1 GB here, shared libraries counted once for all
+    processes. Best effort: it needs root, CAP_IPC_LOCK or a large enough RLIMIT_MEMLOCK;
+    returns what was applied, in words. Not inherited by child processes."""
+    if not sys.platform.startswith("linux"):
+        return "memory not locked (Linux only)"
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.mlockall(MCL_CURRENT | MCL_FUTURE) != 0:
+        return f"memory not locked ({os.strerror(ctypes.get_errno())})"
+    return "memory locked"
 
 
 def prioritise_this_thread(fifo_priority: int, nice: int) -> str:
