@@ -13,13 +13,15 @@ console -> robot
     {"type": "aux", "illumination": f, "irrigation": b, "suction": b}
 
 The robot holds when it hears nothing from the console for 200 ms; the console treats a robot
-that sends no state for 100 ms, sends something that does not parse, reports a state outside
-its own limits (checked on arrival), or floods the link (more than 4x its rate for 1 s; the
-excess is read late, never faster) as a fault (ESTOP).
+that sends no state for 100 ms (200 ms if its bytes wait unread: the console was late), sends
+something that does not parse, reports a state outside its own limits (checked on arrival), or
+floods the link (more than 4x its rate for 1 s; the excess is read late, never faster) as a
+fault (ESTOP).
 """
 
 from __future__ import annotations
 
+import select
 import socket
 import threading
 import time
@@ -274,9 +276,19 @@ class TcpRobotDriver:
             fault = self._fault
         if fault:
             return DriverHealth(False, fault, age)
-        if age > self.state_timeout_s:
+        if age > self.state_timeout_s and not (age < 2 * self.state_timeout_s and self._unread()):
             return DriverHealth(False, f"bridge silent for {age * 1e3:.0f} ms", age)
         return DriverHealth(True, "", age)
+
+    def _unread(self) -> bool:
+        """Bytes wait on the socket that the reader has not read yet: the robot spoke, and it
+        is this process that is late (stalled: a tick woke 50 ms late on an idle machine, the
+        reader behind it), not the robot that is silent. This excuses a state up to twice the
+        bound old, no longer: a reader that never catches up is a fault all the same."""
+        try:
+            return bool(select.select([self._sock], [], [], 0)[0])
+        except (OSError, ValueError):  # closed meanwhile: the reader reports why
+            return False
 
     def close(self) -> None:
         self._stop_flag.set()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import socket
+import threading
 
 import numpy as np
 import pytest
@@ -10,7 +11,7 @@ from helpers import wait_for
 
 from app.console.factory import build_console
 from robot import kinematics as K
-from robot.bridge import BridgeError, TcpRobotDriver, decode
+from robot.bridge import BridgeError, Hello, State, TcpRobotDriver, decode, encode
 from robot.params import RobotParams
 from robot.plant import PlantConfig
 from robot.virtual_robot import VirtualRobot
@@ -58,6 +59,51 @@ def test_silent_bridge_is_a_fault(virtual: VirtualRobot) -> None:
         assert "silent" in drv.health().reason
     finally:
         drv.close()
+
+
+def test_a_state_waiting_unread_is_the_console_late_not_the_robot_silent(
+    params: RobotParams,
+) -> None:
+    """A controller stalled (an evicted page, a late wake) finds the robot's states waiting on
+    the socket, unread: that is not a silent robot, up to twice the bound. Beyond it, or with
+    nothing waiting, it is. The reader is stopped so that what is sent stays unread."""
+    q = np.clip(np.zeros(8), params.q_min, params.q_max).tolist()
+    hello = Hello(
+        type="hello",
+        version=1,
+        q_min=params.q_min.tolist(),
+        q_max=params.q_max.tolist(),
+        qdot_max=params.qdot_max.tolist(),
+        rate_hz=100.0,
+    )
+    accepted: list[socket.socket] = []
+
+    def robot_side(server: socket.socket) -> None:  # the driver waits for the hello
+        accepted.append(server.accept()[0])
+        accepted[0].sendall(encode(hello))
+
+    with socket.create_server(("127.0.0.1", 0)) as server:
+        hello_sender = threading.Thread(target=robot_side, args=(server,))
+        hello_sender.start()
+        drv = TcpRobotDriver("127.0.0.1", server.getsockname()[1])
+        hello_sender.join()
+        robot = accepted[0]
+        try:
+            drv._stop_flag.set()  # the reader ends after the next line it reads
+            robot.sendall(encode(State(type="state", t=0.0, q=q, setpoint=q)))
+            drv._reader.join(5.0)
+            assert not drv._reader.is_alive()
+            bound = drv.state_timeout_s
+            drv._last_rx -= 1.5 * bound
+            assert not drv.health().ok  # nothing waits: silent
+            robot.sendall(encode(State(type="state", t=0.01, q=q, setpoint=q)))
+            assert wait_for(drv._unread)
+            assert drv.health().ok  # 1.5 bounds old, a state waiting
+            drv._last_rx -= 0.6 * bound
+            assert "bridge silent" in drv.health().reason  # 2.1 bounds: silent all the same
+        finally:
+            robot.close()
+            drv.close()
 
 
 def test_nonsense_from_the_bridge_estops_the_console(virtual, params: RobotParams) -> None:
