@@ -122,27 +122,48 @@ def test_patch_tracker_follows_a_50px_motion_then_loses_it() -> None:
     assert tracker.update(renderer.render(np.eye(4), scene)).state == "lost"
 
 
-def test_a_patch_on_an_edge_is_lost_not_followed_along_it(params: RobotParams) -> None:
-    """A click on the static board's rim against the dark (480, 300) px: its features lie
-    along the edge, where Lucas-Kanade cannot see motion. Without the check the servo held a
-    point that had slid 192 px from the true one, with no alarm; now the patch is lost and
-    SERVO pauses with an alarm. Features strung on a line have a small aspect, a round patch
-    of texture a large one (the check: min_aspect; 0 switches it off, and this fails)."""
+def test_features_strung_on_a_line_have_a_small_aspect() -> None:
+    """The edge check (min_aspect): features on a line, which Lucas-Kanade cannot follow along
+    it, have a small aspect, a round patch of texture a large one."""
     from servo.vision.patch_tracker import _aspect
 
     line = np.column_stack([np.linspace(0, 40, 20), 0.5 * np.sin(np.arange(20))])
     disc = np.random.default_rng(0).uniform(-20, 20, (40, 2))
     assert _aspect(line) < 0.05 and _aspect(disc) > 0.6
+
+
+@pytest.mark.parametrize("texture_check", [True, False], ids=["refused", "check-off"])
+def test_a_click_on_blank_paper_is_refused_not_followed_along_the_light(
+    params: RobotParams, texture_check: bool
+) -> None:
+    """A click on the static board's blank paper, 30 px inside its rim (480, 300) px: the
+    square window's SD is 17 grey levels (the rim in its corners, the light's gradient), but
+    the disc's texture is sensor noise (texture-to-noise 0.51). Its features, noise, follow
+    the light, which moves with the camera: with the check off the servo holds a point that
+    slides 160 px from the true one, with no alarm. With it the click is refused at once."""
+    import servo.vision.patch_tracker as patch_tracker
+
     sc = scenario_from_dict(
         {**load_scenario("static").model_dump(), "targets": [], "patches_px": [[480.0, 300.0]]}
     )
     trial = Trial(sc, params, None, seed=300)
     trial.patch_px = (480.0, 300.0)
+    if not texture_check:
+        original = patch_tracker.PatchTracker.__init__
+
+        def without(self, camera, **kw) -> None:
+            original(self, camera, **{**kw, "min_texture_to_noise": 0.0})
+
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(patch_tracker.PatchTracker, "__init__", without)
+            trace = trial.run(duration_s=1.0)
+        seen = np.asarray(trace.true_error_px)[np.asarray(trace.status) == "ok"]
+        tracked = np.asarray(trace.error_px)[np.asarray(trace.status) == "ok"]
+        assert not trace.alarms and np.max(np.abs(seen - tracked)) > 100.0  # what it prevents
+        return
     trace = trial.run(duration_s=1.0)
-    assert len(trace.alarms) == 1 and "target lost" in trace.alarms[0][1]
-    seen = np.asarray(trace.true_error_px)[np.asarray(trace.status) == "ok"]
-    tracked = np.asarray(trace.error_px)[np.asarray(trace.status) == "ok"]
-    assert np.max(np.abs(seen - tracked)) < 40.0  # lost before it had slid far
+    assert trace.alarms and "nothing to track" in trace.alarms[0][1]
+    assert not np.any(np.asarray(trace.status) == "ok")
 
 
 def _tissue_frame(size: int) -> np.ndarray:

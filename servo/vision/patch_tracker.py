@@ -98,6 +98,34 @@ def _aspect(points: np.ndarray) -> float:
     return float(spread[1] / max(spread[0], 1e-9))
 
 
+# the two bands' edges: the finest detail, where a sensor's noise is, and the texture's scale
+_FINE_SIGMA_PX, _TEXTURE_SIGMA_PX = 1.5, 6.0
+
+
+def _texture_to_noise(grey: np.ndarray, point: np.ndarray, radius: float) -> float:
+    """Over the patch's disc: the SD of its detail at 1.5-6 px (difference of Gaussian blurs)
+    over the SD of its detail finer than 1.5 px. Noise alone gives a ratio that its level
+    does not change, only its spectrum: 0.55 for the simulated sensor's (white at 400 px,
+    resized to the output: correlated over ~2 px), 0.18 for white noise; textured tissue gives
+    more (0.9-3.8 on 80 random clicks of the markerless view at twice the default noise, the
+    lowest 0.71). Why not the square window's SD (``min_contrast``): on the static board a
+    click 30 px inside its rim (480, 300) px measured 17 there, from the rim in the window's
+    corners and the light's gradient, yet its disc is blank paper (0.51), and its features,
+    sensor noise, followed the light that moves with the camera: the point slid 161 px with
+    no alarm. The fine band cannot vanish: quantisation alone keeps it above 0.3 grey levels
+    on a lit surface; a dark one is refused by ``min_contrast`` first."""
+    reach = round(radius + 4 * _TEXTURE_SIGMA_PX)  # the disc and its blurs' support
+    x, y = round(point[0]), round(point[1])
+    x0, y0 = max(0, x - reach), max(0, y - reach)
+    g = grey[y0 : y + reach + 1, x0 : x + reach + 1].astype(np.float32)
+    fine = cv2.GaussianBlur(g, (0, 0), _FINE_SIGMA_PX)
+    texture = fine - cv2.GaussianBlur(g, (0, 0), _TEXTURE_SIGMA_PX)
+    mask = np.zeros(g.shape, np.uint8)
+    cv2.circle(mask, (x - x0, y - y0), round(radius), 255, -1)
+    inside = mask > 0
+    return float(texture[inside].std() / max(float((g - fine)[inside].std()), 1e-6))
+
+
 @dataclass(frozen=True)
 class TrackResult:
     state: TrackState
@@ -115,6 +143,9 @@ class PatchTracker:
         max_fb_error_px: float = 2.0,
         field_margin_px: float = 10.0,
         min_contrast: float = 6.0,  # grey-level SD a patch needs to be trackable
+        # the patch's texture (1.5-6 px scale) over its finest detail (< 1.5 px): sensor noise
+        # alone measures 0.51-0.57 (see _texture_to_noise), tissue 0.9-3.8
+        min_texture_to_noise: float = 0.75,
         min_aspect: float = 0.15,  # the inliers' spread across their main axis / along it
         # the drift's correction against the click's template (patch_anchor.py); None: off
         anchor: AnchorSettings | None = AnchorSettings(),  # noqa: B008 (frozen)
@@ -125,6 +156,7 @@ class PatchTracker:
         self.max_fb = max_fb_error_px
         self.margin = field_margin_px
         self.min_contrast = min_contrast
+        self.min_texture_to_noise = min_texture_to_noise
         self.min_aspect = min_aspect
         self.anchor_settings = anchor
         self._anchor: PatchAnchor | None = None
@@ -151,8 +183,11 @@ class PatchTracker:
         r = round(self.radius)
         x, y = round(point[0]), round(point[1])
         window = grey[max(0, y - r) : y + r, max(0, x - r) : x + r]
-        if window.size == 0 or float(window.std()) < self.min_contrast:
-            # blank paper or a dark rim: the features would be sensor noise
+        if (
+            window.size == 0
+            or float(window.std()) < self.min_contrast
+            or _texture_to_noise(grey, point, self.radius) < self.min_texture_to_noise
+        ):  # blank paper or a dark rim: the features would be sensor noise
             self._state = "lost"
             return TrackResult("lost", None, 0.0, 0)
         pts = self._features(grey, point)
