@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -73,7 +74,32 @@ def test_camera_file_round_trip(tmp_path: Path) -> None:
     assert back.name == "sheath" and back.width == 710
     np.testing.assert_allclose(back.K, cam.K)
     np.testing.assert_allclose(back.dist, cam.dist)
-    assert yaml.safe_load((tmp_path / "cam.yaml").read_text())["distortion_model"] == "plumb_bob"
+    written = yaml.safe_load((tmp_path / "cam.yaml").read_text())
+    assert written["distortion_model"] == "rational_polynomial"  # the simulated lens's 8
+    five = replace(cam, dist=np.array([-0.2, 0.04, 0.0, 0.0, 0.0]))  # a calibration's 5
+    save_camera(five, tmp_path / "five.yaml")
+    assert yaml.safe_load((tmp_path / "five.yaml").read_text())["distortion_model"] == "plumb_bob"
+    np.testing.assert_allclose(load_camera(tmp_path / "five.yaml").dist, five.dist)
+
+
+def test_the_simulated_lens_is_a_barrel_out_to_the_field_s_rim() -> None:
+    """The radial magnification d r_d / d r falls monotonically from the centre to the rim
+    of the circular field, which is 70 deg off the axis. (The polynomial k1 = -0.25,
+    k2 = 0.05 simulated before fell to 0.44 at 50 deg and rose to 1.7 at the rim: its outer
+    ring stretched 4x, and a tag servoed there reached past the rim.) Within 45 deg it is
+    that polynomial still, to 0.05 px."""
+    cam = default_camera()
+    angle = np.radians(np.linspace(0.0, 75.0, 1501))
+    rays = np.column_stack([np.tan(angle), np.zeros_like(angle), np.ones_like(angle)])
+    radius_px = cam.project(rays)[:, 0] - cam.cx
+    inside = radius_px <= cam.field_radius_px
+    magnification = np.gradient(radius_px, rays[:, 0])[inside] / cam.fx
+    assert np.all(np.diff(magnification) < 0) and magnification.min() > 0.3
+    assert 69.0 <= np.degrees(angle[inside][-1]) <= 71.0
+    before = replace(cam, dist=np.array([-0.25, 0.05, 0.0, 0.0, 0.0]))
+    central = angle <= np.radians(45.0)
+    drift_px = np.abs(before.project(rays[central])[:, 0] - cam.cx - radius_px[central])
+    assert drift_px.max() < 0.05
 
 
 @pytest.mark.parametrize(

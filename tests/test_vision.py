@@ -383,3 +383,21 @@ def test_a_tag_found_straightened_is_where_the_plain_search_finds_it(
             errors.append(np.linalg.norm(again[0].centre_px - cam.project(centre[None])[0]))
             assert again[0].depth == pytest.approx(centre[2], rel=0.05)
     assert np.median(errors) <= 0.5 and max(errors) <= 1.0, errors
+
+
+@pytest.mark.parametrize("desired_px", [(510.0, 170.0), (540.0, 220.0)])
+def test_the_pineal_marker_servoed_near_the_field_s_rim_stays_in_view(
+    params: RobotParams, desired_px: tuple[float, float]
+) -> None:
+    """The biopsy's marker servoed into the field's outer ring (58-60 deg off the axis),
+    inside the servo's reach, with no forceps. The lens simulated before stretched that
+    ring (its magnification rose again past 50 deg, to 1.7 at the rim), the tag reached
+    past the rim, and both goals lost it for 6 frames on the way; with a barrel's
+    magnification (falling out to the rim) it is seen in every frame and brought within
+    10 px (the second goal then closes slowly, 4 px after 5 s: not looked into)."""
+    base = load_scenario("biopsy").model_dump()
+    sc = scenario_from_dict({**base, "disturbances": [], "desired_px": list(desired_px)})
+    trace = Trial(sc, params, target=30).run(duration_s=1.5)
+    assert not trace.alarms
+    assert set(trace.status) <= {"ok", "settled"}, sorted(set(trace.status))
+    assert trace.error_px[-1] < 10.0

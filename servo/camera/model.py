@@ -6,10 +6,10 @@ the image centre (where distortion vanishes)
 
     f_710 = 30 px * 20 mm / 2.6 mm = 230.77 px,   f_400 = f_710 * 400 / 710 = 130.01 px,
 
-a 113 deg diagonal-free field across the 400 px width (2 atan(200 / 130)), matching the
-OV6946's 120 deg. Barrel distortion k1 = -0.25, k2 = 0.05 keeps the radial map monotonic over
-the whole circular field (d r_d / d r > 0.4). Projection uses ``cv2.projectPoints``; the inverse
-``cv2.undistortPoints``.
+113 deg across the 400 px width for a pinhole (2 atan(200 / 130)). The lens is a barrel
+(``LENS_DISTORTION``, OpenCV's rational model): its radial magnification falls monotonically
+from the centre to the rim of the circular field, 70 deg off the axis. Projection uses
+``cv2.projectPoints``; the inverse ``cv2.undistortPoints``.
 """
 
 from __future__ import annotations
@@ -23,6 +23,17 @@ PAPER_IMAGE_SIZE = 710
 SENSOR_SIZE = 400
 _UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-14)
 MPE_PX = 30.0
+# The simulated lens, OpenCV's rational model (k1, k2, p1, p2, k3, k4, k5, k6):
+#   r_d = r (1 + k1 r^2 + k2 r^4 + k3 r^6) / (1 + k4 r^2 + k5 r^4 + k6 r^6).
+# Within 45 deg of the axis it is the polynomial barrel k1 = -0.25, k2 = 0.05 that this project
+# simulated before, to 0.02 px (0.14 px at 50 deg). That polynomial is not a lens: its radial
+# magnification d r_d / d r fell to 0.44 at 50 deg and rose again, to 1.7 at the field's rim,
+# so the outer ring was stretched 4x. A tag servoed there (the pineal marker to (520, 160) px)
+# reached past the rim and was lost, inside the servo's reach. A barrel's magnification
+# falls all the way out: here from 1 at the centre to 0.37 at the rim, which the field's
+# radius (97 % of the half-width) puts at 70 deg (a 140 deg field). Fitted to the old
+# polynomial's centre under that constraint (tests/test_camera.py checks it).
+LENS_DISTORTION = np.array([-0.0836, 0.1968, 0.0, 0.0, 0.0354, 0.167, 0.1837, 0.0849])
 MPE_M = 2.6e-3
 WORKING_DISTANCE_M = 20e-3
 
@@ -133,7 +144,7 @@ def default_camera(name: str = "inner", size: int = PAPER_IMAGE_SIZE) -> CameraM
         fy=f400,
         cx=(SENSOR_SIZE - 1) / 2,
         cy=(SENSOR_SIZE - 1) / 2,
-        dist=np.array([-0.25, 0.05, 0.0, 0.0, 0.0]),
+        dist=LENS_DISTORTION,
         field_radius_px=0.97 * SENSOR_SIZE / 2,
     )
     return native.scaled(size, size)

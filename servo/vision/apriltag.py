@@ -138,8 +138,8 @@ class TagDetector:
         cam, size = self.camera, 2 * int(half_px)
         # the window sees what the image's (2 half_px)^2 box around the centre sees: the
         # box's outline in ideal (normalised) coordinates, at one scale in x and y. With the
-        # image's own focal length, the barrel's magnification at the edge (2x at the rim)
-        # would leave the tag's quiet zone outside the window
+        # image's own focal length, the barrel's squeeze at the edge (the rim imaged at 0.37
+        # of the centre's scale, radially) would leave the tag's quiet zone outside the window
         u = np.linspace(-1.0, 1.0, 9) * half_px
         outline = np.concatenate(
             [np.column_stack([u, np.full(9, v)]) for v in (-half_px, half_px)]
