@@ -385,7 +385,7 @@ def test_a_tag_found_straightened_is_where_the_plain_search_finds_it(
     assert np.median(errors) <= 0.5 and max(errors) <= 1.0, errors
 
 
-@pytest.mark.parametrize("desired_px", [(510.0, 170.0), (540.0, 220.0)])
+@pytest.mark.parametrize("desired_px", [(510.0, 170.0), (540.0, 220.0), (520.0, 160.0)])
 def test_the_pineal_marker_servoed_near_the_field_s_rim_stays_in_view(
     params: RobotParams, desired_px: tuple[float, float]
 ) -> None:
@@ -394,7 +394,10 @@ def test_the_pineal_marker_servoed_near_the_field_s_rim_stays_in_view(
     ring (its magnification rose again past 50 deg, to 1.7 at the rim), the tag reached
     past the rim, and both goals lost it for 6 frames on the way; with a barrel's
     magnification (falling out to the rim) it is seen in every frame and brought within
-    10 px (the second goal then closes slowly, 4 px after 5 s: not looked into)."""
+    10 px (the second goal then closes slowly, 4 px after 5 s: not looked into). At the
+    third the tag is whole and clear, but its paper reaches past the rim, whose dark met
+    the tag's border at a corner: lost for good until the detector lit the dark beyond the
+    rim (apriltag.py, ``TagDetector._window``)."""
     base = load_scenario("biopsy").model_dump()
     sc = scenario_from_dict({**base, "disturbances": [], "desired_px": list(desired_px)})
     trace = Trial(sc, params, target=30).run(duration_s=1.5)

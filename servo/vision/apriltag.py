@@ -77,6 +77,15 @@ def _diagonal_centre(c: np.ndarray) -> np.ndarray:
     return p[:2] / p[2]
 
 
+def _beyond_rim(camera: CameraModel) -> np.ndarray | None:
+    """255 beyond the camera's circular field, 0 inside it (None: no circular field)."""
+    if camera.field_radius_px is None:
+        return None
+    y, x = np.mgrid[: camera.height, : camera.width]
+    beyond = np.hypot(x - camera.cx, y - camera.cy) > camera.field_radius_px
+    return np.where(beyond, 255, 0).astype(np.uint8)
+
+
 def _grey(image: np.ndarray) -> np.ndarray:
     """The 8-bit grey image the detector reads, from a BGR or grey frame."""
     grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
@@ -104,6 +113,19 @@ class TagDetector:
         # IPPE_SQUARE's required object points, in the tag frame x right, y down (as printed),
         # z into the print: bottom-left, bottom-right, top-right, top-left
         self._object = np.array([[-h, h, 0], [h, h, 0], [h, -h, 0], [-h, -h, 0]], np.float64)
+        self._beyond_rim = _beyond_rim(camera)
+
+    def _window(self, grey: np.ndarray, x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
+        """The window [y0:y1, x0:x1] of the frame, with the dark beyond the field's rim made
+        white, as a tag's quiet zone is. That dark is no surface, and a marker whose paper
+        reaches past the rim had its black border joined to it at a corner: the detector
+        then found no quad for a tag in plain view (the biopsy's pineal marker servoed to
+        (520, 160) px, lost for good on a clear frame; with the rim lit, found at a decision
+        margin of 108). A frame of another size than the camera's is left as it is."""
+        rim = self._beyond_rim
+        if rim is None or rim.shape != grey.shape:
+            return np.ascontiguousarray(grey[y0:y1, x0:x1])
+        return cv2.bitwise_or(grey[y0:y1, x0:x1], rim[y0:y1, x0:x1])
 
     def detect(
         self, image: np.ndarray, roi: tuple[int, int, int, int] | None = None
@@ -111,17 +133,16 @@ class TagDetector:
         """Tags in ``image``; ``roi = (x0, y0, x1, y1)`` searches only that window (a tracked
         tag's neighbourhood: a fraction of the full frame's cost)."""
         grey = _grey(image)
-        x0 = y0 = 0
+        h, w = grey.shape
+        x0, y0, x1, y1 = 0, 0, w, h
         if roi is not None:
-            h, w = grey.shape
             x0, y0 = max(0, int(roi[0])), max(0, int(roi[1]))
             x1, y1 = min(w, int(roi[2])), min(h, int(roi[3]))
             if x1 - x0 < 16 or y1 - y0 < 16:
                 return []
-            grey = np.ascontiguousarray(grey[y0:y1, x0:x1])
         # pupil-apriltags puts pixel centres at +0.5 (the image's corner is 0, 0); ours are
         # at integers, as in OpenCV
-        found = self._det.detect(grey)
+        found = self._det.detect(self._window(grey, x0, y0, x1, y1))
         return [self._detection(d, np.asarray(d.corners, float) - 0.5 + [x0, y0]) for d in found]
 
     def detect_undistorted(
@@ -135,6 +156,7 @@ class TagDetector:
         corners found in it are distorted back, so what it returns is in the image's pixels,
         as ``detect``'s is."""
         grey = _grey(image)
+        grey = self._window(grey, 0, 0, grey.shape[1], grey.shape[0])  # the rim lit
         cam, size = self.camera, 2 * int(half_px)
         # the window sees what the image's (2 half_px)^2 box around the centre sees: the
         # box's outline in ideal (normalised) coordinates, at one scale in x and y. With the

@@ -14,13 +14,16 @@ stays until the next ``start``. So is a fit that rests on inliers strung along a
 positions' spread across it under ``min_aspect`` of the spread along it, as for texture seen
 more than ~80 deg off the view axis): those are an edge's features (the rim of a board
 against the dark, say), which Lucas-Kanade cannot follow along the edge, and a point tracked
-by them slides along it while the servo holds it "on target". A click on the static board's edge at
-(480, 300) px ended 192 px from the true point that way, reporting no alarm; with the check
-the patch is lost and SERVO pauses with "target lost". On the markerless bench's patches
-(5 seeds, MPC and IBVS) the aspect never fell below 0.24, and their figures are unchanged to
-the digit; on that edge it fell to 0.10. (Losing a fit on fewer than ``min_features`` inliers
-too was tried: it also lost tissue patches on the biopsy's third-ventricle wall that the
-servo holds, 7 of 15 clicked around (80, 420) px, so it was not kept.)
+by them slides along it while the servo holds it "on target". On the markerless bench's
+patches (5 seeds, MPC and IBVS) the aspect never fell below 0.24. A click on blank paper
+(features that are sensor noise) is refused at the start, on the disc's texture over its
+finest detail (``_texture_to_noise``): such features follow the light, which moves with the
+camera, and the point slid 160 px with no alarm. (Until 2026-12-24 the static board's
+(480, 300) px was this docstring's edge example, lost by the aspect check; it is blank paper
+30 px inside the rim, lost by luck on the old lens, followed on the barrel one.) Losing a
+fit on fewer than ``min_features`` inliers too was tried: it also lost tissue patches on the
+biopsy's third-ventricle wall that the servo holds, 7 of 15 clicked around (80, 420) px, so
+it was not kept.
 
 The features' answer carries a small error that stays (Lucas-Kanade's bias as the patch's
 scale and shape change, a re-keyed frame's error kept): on 36 clicks across the markerless
