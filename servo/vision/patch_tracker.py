@@ -110,13 +110,14 @@ def _texture_to_noise(grey: np.ndarray, point: np.ndarray, radius: float) -> flo
     over the SD of its detail finer than 1.5 px. Noise alone gives a ratio that its level
     does not change, only its spectrum: 0.55 for the simulated sensor's (white at 400 px,
     resized to the output: correlated over ~2 px), 0.18 for white noise; textured tissue gives
-    more (0.9-3.8 on 80 random clicks of the markerless view at twice the default noise, the
-    lowest 0.71). Why not the square window's SD (``min_contrast``): on the static board a
-    click 30 px inside its rim (480, 300) px measured 17 there, from the rim in the window's
-    corners and the light's gradient, yet its disc is blank paper (0.51), and its features,
-    sensor noise, followed the light that moves with the camera: the point slid 161 px with
-    no alarm. The fine band cannot vanish: quantisation alone keeps it above 0.3 grey levels
-    on a lit surface; a dark one is refused by ``min_contrast`` first."""
+    more (80 random clicks of the markerless view: lowest 1.02, 5th percentile 1.40; at twice
+    the default noise lowest 0.71, 5th percentile 0.90). Why not the square window's SD
+    (``min_contrast``): on the static board a click 30 px inside its rim (480, 300) px
+    measured 17 there, from the rim in the window's corners and the light's gradient, yet its
+    disc is blank paper (0.51), and its features, sensor noise, followed the light that moves
+    with the camera: the point slid 160 px with no alarm. The fine band cannot vanish:
+    quantisation alone keeps it above 0.3 grey levels on a lit surface; a dark one is
+    refused by ``min_contrast`` first."""
     reach = round(radius + 4 * _TEXTURE_SIGMA_PX)  # the disc and its blurs' support
     x, y = round(point[0]), round(point[1])
     x0, y0 = max(0, x - reach), max(0, y - reach)
@@ -147,7 +148,7 @@ class PatchTracker:
         field_margin_px: float = 10.0,
         min_contrast: float = 6.0,  # grey-level SD a patch needs to be trackable
         # the patch's texture (1.5-6 px scale) over its finest detail (< 1.5 px): sensor noise
-        # alone measures 0.51-0.57 (see _texture_to_noise), tissue 0.9-3.8
+        # alone measures 0.51-0.57, tissue 0.71 and up (see _texture_to_noise)
         min_texture_to_noise: float = 0.75,
         min_aspect: float = 0.15,  # the inliers' spread across their main axis / along it
         # the drift's correction against the click's template (patch_anchor.py); None: off
