@@ -82,8 +82,8 @@ def _beyond_rim(camera: CameraModel) -> np.ndarray | None:
     if camera.field_radius_px is None:
         return None
     y, x = np.mgrid[: camera.height, : camera.width]
-    beyond = np.hypot(x - camera.cx, y - camera.cy) > camera.field_radius_px
-    return np.where(beyond, 255, 0).astype(np.uint8)
+    inside = camera.in_field(np.column_stack([x.ravel(), y.ravel()])).reshape(x.shape)
+    return np.where(inside, 0, 255).astype(np.uint8)
 
 
 def _grey(image: np.ndarray) -> np.ndarray:
