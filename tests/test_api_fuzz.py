@@ -8,8 +8,10 @@ import random
 import time
 import urllib.request
 
+import pytest
 import schemathesis
-from hypothesis import HealthCheck, settings
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from app.console.factory import build_console
 from app.console.harness import local_app
@@ -22,9 +24,17 @@ APP = local_app(CONSOLE.loop, TOKEN, origins=set())
 schema = schemathesis.openapi.from_asgi("/openapi.json", APP)
 
 
-@schema.parametrize()
+# one test per operation, each with its own node id (`-k "POST /api/command"` runs one,
+# `--lf` reruns the one that failed): schemathesis's own parametrize gives all seven the same
+# id, and pytest-xdist ran only one of them
+OPERATIONS = {op.label: op for op in (result.ok() for result in schema.get_all_operations())}
+
+
+@pytest.mark.parametrize("label", sorted(OPERATIONS))
+@given(data=st.data())
 @settings(max_examples=40, deadline=None, suppress_health_check=list(HealthCheck))
-def test_api_conforms_to_its_schema_and_never_errors(case) -> None:
+def test_api_conforms_to_its_schema_and_never_errors(label: str, data: st.DataObject) -> None:
+    case = data.draw(OPERATIONS[label].as_strategy())
     case.call_and_validate(headers={"X-Token": TOKEN})
     CONSOLE.loop.tick()  # what was accepted is applied; the loop survives it
     assert CONSOLE.loop.mode in ("HOLD", "TELEOP", "SERVO", "ESTOP")
@@ -86,8 +96,12 @@ def test_twenty_thousand_random_messages_with_the_loop_at_rate() -> None:
         # max_queue=None: the client's reader keeps reading (and answering the server's
         # keepalive pings) while this thread sends, as a page does; with its default 16-frame
         # queue it stopped reading once the replies filled it, and an idle run was closed
-        # with 1011 "keepalive ping timeout" before the replies were read
-        with connect(ws_url, origin=base.rstrip("/"), max_size=2**22, max_queue=None) as ws:
+        # with 1011 "keepalive ping timeout" before the replies were read. ping_interval=None:
+        # the client sends no pings of its own; with a second test run beside it, its 20 s ping
+        # timed out behind 20,000 queued replies and the client closed the link ("sent 1011")
+        with connect(
+            ws_url, origin=base.rstrip("/"), max_size=2**22, max_queue=None, ping_interval=None
+        ) as ws:
             t0 = time.monotonic()
             for k in range(MESSAGES):
                 ws.send(_random_message(rng))
