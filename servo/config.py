@@ -92,10 +92,17 @@ class SettleConfig(_C):
         return self
 
 
+class ShortfallConfig(_C):
+    hold_s: Pos
+    min_error_px: Pos
+    closing_px_s: Pos
+
+
 class ServoConfig(_C):
     tick: TickConfig
     watchdogs: ServoWatchdogConfig
     settle: SettleConfig
+    shortfall: ShortfallConfig
     anatomy: AnatomyConfig
     play_identification: PlayIdentificationConfig
 

@@ -15,7 +15,7 @@ nothing.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -26,6 +26,7 @@ from servo.config import ServoConfig
 from servo.safety import SHEATH_STOP, WALL_STOP, CommandRecord
 from servo.scenarios.world import robot_clearance, wall_fixture
 from servo.settle import SettleLatch
+from servo.shortfall import ShortfallLatch
 from servo.visual_servo import ServoStep, VisualServo
 from servo.watchdogs import ServoWatchdogs
 
@@ -39,6 +40,7 @@ class ServoOutcome:
     stale: str | None = None  # why the frame was not servoed on (no step ran, nothing sent)
     # the frame was stepped on already (no step ran, nothing sent): the step that ran on it
     repeat: ServoStep | None = None
+    notice: str | None = None  # the servo became held short of its target (for the audit trail)
 
 
 class ServoTick:
@@ -56,11 +58,13 @@ class ServoTick:
         # and a servo that has arrived holds still, in the console and on the bench alike
         servo.settle = SettleLatch.from_config(config.settle)
         self.watchdogs = ServoWatchdogs.from_config(config.watchdogs, self.period_s)
+        self.shortfall = ShortfallLatch.from_config(config.shortfall)
         self._servoed: tuple[int, ServoStep] | None = None  # the last step, and its frame
 
     def start(self) -> None:
         """A new SERVO run (the target is chosen on ``servo``): clean watchdog counters."""
         self.watchdogs.reset()
+        self.shortfall.reset()
         self._servoed = None
 
     def run(
@@ -92,6 +96,7 @@ class ServoTick:
             goal_ahead_px,
             state.drive_lag_s,
         )
+        step, notice = self._shortfall(t, step, goal_px, goal_ahead_px)
         self._servoed = (frame.seq, step)
         if step.centre_px is None:  # hold while the target is out of sight
             return ServoOutcome(step, stop=True, pause=wd.target_lost.update(False))
@@ -110,7 +115,22 @@ class ServoTick:
             # transmission.py), and the held cables read a play away from where they stood
             # (a tip 2.05 mm from a wall read 1.78 mm, inside the 2 mm margin)
             return ServoOutcome(step, pause=pause)
-        return ServoOutcome(step, send)
+        return ServoOutcome(step, send, notice=notice)
+
+    def _shortfall(
+        self, t: float, step: ServoStep, goal_px: np.ndarray, goal_ahead_px: np.ndarray | None
+    ) -> tuple[ServoStep, str | None]:
+        """The step with what holds it short of the target, if anything, and the audit
+        trail's line when it first is for this goal (a new goal may be reported again)."""
+        moving = goal_ahead_px is not None and bool(np.any(goal_ahead_px != goal_px))
+        constraints = (*step.active, *step.reasons)
+        held = self.shortfall.update(t, step.error_px, constraints, goal_px, moving)
+        if held is None:
+            return step, None
+        notice = None
+        if self.shortfall.take_notice():
+            notice = f"SERVO held {step.error_px:.1f} px short of the target by: {held}"
+        return replace(step, held_short=held), notice
 
 
 def _held_at_wall(step: ServoStep) -> str | None:

@@ -101,6 +101,7 @@ class ServoStep:
     jacobian_weight: float | None = None  # w of eq. (jhat) when blending, else None
     limit_clip_m: float = 0.0  # how far the position and bend limits pulled it back [m]
     settled: bool = False  # the servo had arrived: the setpoint held (servo/settle.py)
+    held_short: str | None = None  # the limits holding it short of the target (servo/shortfall.py)
 
 
 @dataclass

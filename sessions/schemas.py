@@ -22,7 +22,7 @@ class AuditEntry:
     t: float  # time.monotonic() [s]
     client: str  # "loop" for the loop's own decisions (watchdogs)
     lease: int | None  # the lease id in force
-    kind: str  # accepted, refused, lease, mode, alarm, info
+    kind: str  # accepted, refused, lease, mode, alarm, warning, info
     text: str
 
 
@@ -213,6 +213,9 @@ class TelemetryMsg(_Model):
     # recorded before the console could calibrate it)
     play_mm: Vec | None = None
     play: str | None = None
+    # the limits holding the servo short of its target (servo/shortfall.py; None: not held
+    # short, or a session recorded before the console told)
+    held_short: str | None = None
 
 
 Channel = tuple[str, type[BaseModel]]  # schema name, model

@@ -28,7 +28,7 @@ FRAME_PARENTS = {  # child -> parent for /tf (the robot's chain, base frame "bas
     "inner_camera": "base",
     "sheath_camera": "base",
 }
-LEVELS = {"accepted": 1, "lease": 2, "mode": 2, "info": 2, "refused": 3, "alarm": 4}
+LEVELS = {"accepted": 1, "lease": 2, "mode": 2, "info": 2, "refused": 3, "warning": 3, "alarm": 4}
 Message = tuple[str, int, dict[str, Any]]  # topic, log_time [ns], JSON-able payload
 
 

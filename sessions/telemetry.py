@@ -87,6 +87,7 @@ def tick_telemetry(
         wall_mm=None if clearance is None else wall_mm(clearance),
         play_mm=play_mm,
         play=play,
+        held_short=None if step is None else step.held_short,
         detections=dets if dets is not None else detection_dicts(detections),  # type: ignore[arg-type]
         aux={
             "illumination": aux.illumination,

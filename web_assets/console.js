@@ -212,7 +212,10 @@ function renderStatus() {
   const fmt = (v, d = 1) => (v === null || v === undefined ? "-" : Number(v).toFixed(d));
   const rows = [
     // settled: the servo has arrived and holds still (servo/settle.py) until the error grows
-    ["tracking error", `${fmt(t.error_px)} px / ${fmt(t.error_mm, 2)} mm${settled ? ", holding" : ""}`, settled ? "ok" : ""],
+    // held short: a limit stops the servo before the target (servo/shortfall.py); which
+    // ones, the active-constraints row below and the event say
+    ["tracking error", `${fmt(t.error_px)} px / ${fmt(t.error_mm, 2)} mm${settled ? ", holding" : t.held_short ? ", held short" : ""}`,
+      settled ? "ok" : t.held_short ? "warn" : ""],
     ["loop rate", `${fmt(t.loop_hz)} Hz (missed ${t.missed})`],
     ["solve time", `${fmt(t.solve_ms, 2)} ms (${t.status || "-"})`],
     ["image latency", `${fmt(t.image_age_ms)} ms${stale ? " (stale)" : ""}`, stale ? "alarm" : ""],

@@ -300,6 +300,8 @@ class ControlLoop:
         if out.send is not None:
             self.driver.command(out.send.commanded)
             self.command_log = self.state.last_command = out.send
+        if out.notice is not None:
+            self.event("warning", out.notice)  # SERVO goes on
         if out.pause is not None:
             self._pause(out.pause)
         return out

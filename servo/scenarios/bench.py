@@ -33,6 +33,7 @@ WORST_OF_TRIALS = (
     "lost_frames",
     "stale_frames",
     "alarms",
+    "held_short_s",
     "settled_drive_travel_mm_per_s",
 )
 

@@ -189,5 +189,6 @@ def safety_metrics(trace: Trace) -> dict[str, float]:
         "repeated_frames": float(trace.status.count("repeat")),  # stepped on already: the same
         "solve_median_ms": float(np.median(solve) * 1e3) if len(solve) else float("nan"),
         "alarms": float(len(trace.alarms)),  # watchdogs that paused SERVO (as in the console)
+        "held_short_s": trace.held_short_frames * trace.period_s,  # a limit before the target
         "realtime_factor": len(trace.t) * trace.period_s / max(trace.wall_s, 1e-9),
     }

@@ -56,6 +56,7 @@ class Trace:
     frame_s: list[float] = field(default_factory=list)  # wall time of each loop iteration
     period_s: float = FRAME_S  # one row: one tick
     alarms: list[tuple[float, str]] = field(default_factory=list)  # (t, why SERVO paused)
+    held_short_frames: int = 0  # frames the servo was held short of its target (servo/shortfall.py)
     # a markerless trial's truth: where the clicked point really is in each frame (NaN in tag
     # trials), and its distance to the goal, beside what the patch tracker measured
     true_feature: list[np.ndarray] = field(default_factory=list)
@@ -267,6 +268,8 @@ class Trial:
                     trace.alarms.append((t, out.pause))
                     driver.stop()
                     servoing = False
+            if step is not None and step.held_short is not None:
+                trace.held_short_frames += 1
             if step is not None and step.centre_px is not None:
                 if not servo.in_output_box(step.features_px):
                     trace.out_of_bounds += 1
