@@ -457,3 +457,14 @@ def test_a_goal_outside_the_servo_s_reach_is_refused(console) -> None:
     loop.submit(parse_command({"type": "desired", "x": 555.0, "y": 154.0}))  # the box's corner
     _tick(loop)
     assert np.array_equal(loop.state.desired_px, [555.0, 154.0])
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 7, 100, 900])
+def test_the_tick_figures_read_as_numpy_s_median_and_99th_percentile(n: int) -> None:
+    """/api/health's tick median and p99 come from one sort (the link publishes them at the
+    loop's rate): the same numbers np.median and np.percentile give."""
+    from app.console.deadlines import _median_p99_ms
+
+    seconds = np.random.default_rng(n).random(n) * 0.01
+    expected = (np.median(seconds) * 1e3, np.percentile(seconds, 99) * 1e3)
+    assert np.allclose(_median_p99_ms(seconds), expected, rtol=0, atol=1e-12)

@@ -114,7 +114,15 @@ class TickTimes:
 def _median_p99_ms(seconds: np.ndarray) -> tuple[float, float]:
     if not len(seconds):
         return float("nan"), float("nan")
-    return float(np.median(seconds)) * 1e3, float(np.percentile(seconds, 99)) * 1e3
+    # one sort for both, read as np.percentile's linear method reads it: the link's
+    # publisher asks at the loop's rate, and np.median with np.percentile took 0.43 ms for
+    # the two windows, most of it their overhead on 900 numbers
+    ordered = np.sort(seconds)
+    at = np.array([0.50, 0.99]) * (len(ordered) - 1)
+    below = np.floor(at).astype(int)
+    above = np.minimum(below + 1, len(ordered) - 1)
+    median_s, p99_s = ordered[below] + (ordered[above] - ordered[below]) * (at - below)
+    return float(median_s) * 1e3, float(p99_s) * 1e3
 
 
 USER_HZ = 100  # /proc/stat's unit: 1/100 s on every Linux architecture the console runs on
