@@ -42,6 +42,7 @@ class Deadlines:
     missed_host: int = 0
     late_max_s: float = 0.0  # the latest any tick ended past its deadline (0: none was)
     _recent: collections.deque = field(init=False)
+    _recent_dicts: list[dict] | None = field(default=None, init=False)  # recent(), until one more
     _lock: threading.Lock = field(default_factory=threading.Lock)
     _steal_s: float = field(init=False)  # the host's steal when the last tick ended
 
@@ -77,10 +78,15 @@ class Deadlines:
             ms = [v * 1e3 for v in (late_s, woke_s, ran_s, stolen_s)]
             parts = [None if v is None else v * 1e3 for v in (cpu_s, simulator_s)]
             self._recent.append(LateTick(tick, *ms, *parts))
+            self._recent_dicts = None
 
     def recent(self) -> list[dict]:
+        """The newest late ticks, as dicts (built once per late tick: the link publishes them
+        at the loop's rate, and dataclasses.asdict took a tenth of its time)."""
         with self._lock:
-            return [asdict(t) for t in self._recent]
+            if self._recent_dicts is None:
+                self._recent_dicts = [asdict(t) for t in self._recent]
+            return [dict(t) for t in self._recent_dicts]
 
 
 class TickTimes:
