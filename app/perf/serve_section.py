@@ -43,6 +43,9 @@ def loop_figures(h0: dict, h1: dict, elapsed: float) -> dict:
         "controller_tick_median_ms": h1["controller_tick_median_ms"],
         "controller_tick_p99_ms": h1["controller_tick_p99_ms"],
         "internal_errors": h1["internal_errors"],
+        # the newest late ticks, each with how late the thread woke, how long its work ran,
+        # its own CPU time and the simulator's part: where a miss came from
+        "late_recent": h1.get("late_recent", []) if missed else [],
     }
 
 
