@@ -3,6 +3,7 @@ over the WebSocket with the loop running at rate."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import random
 import time
@@ -76,6 +77,13 @@ def _random_message(rng: random.Random) -> str:
 
 
 MESSAGES = 20_000  # 1,000 a second (33 per loop tick) for 20 s: 600 ticks
+# at most this many unanswered at once (a second's worth): the client waits for replies
+# rather than queue more than the server has caught up on. Unbounded, a web process slowed
+# by two CPU-bound processes beside the suite fell 20 s behind, read the client's pong only
+# after the messages queued before it, and closed the link on its own 20 s keepalive timeout
+# (1011 "keepalive ping timeout", 2026-12-24): the flood outran the server, which is not what
+# this test measures
+IN_FLIGHT = 1_000
 
 
 def test_twenty_thousand_random_messages_with_the_loop_at_rate() -> None:
@@ -93,6 +101,10 @@ def test_twenty_thousand_random_messages_with_the_loop_at_rate() -> None:
         ws_url = base.replace("http://", "ws://") + "ws?" + query
         health0 = _json(api_url(url, "health"))
         replies = 0
+
+        def answered(msg: str | bytes) -> int:
+            return int(isinstance(msg, str) and json.loads(msg)["type"] in ("ack", "error"))
+
         # max_queue=None: the client's reader keeps reading (and answering the server's
         # keepalive pings) while this thread sends, as a page does; with its default 16-frame
         # queue it stopped reading once the replies filled it, and an idle run was closed
@@ -103,14 +115,18 @@ def test_twenty_thousand_random_messages_with_the_loop_at_rate() -> None:
             ws_url, origin=base.rstrip("/"), max_size=2**22, max_queue=None, ping_interval=None
         ) as ws:
             t0 = time.monotonic()
+            deadline = t0 + 120
             for k in range(MESSAGES):
+                while k - replies >= IN_FLIGHT and time.monotonic() < deadline:
+                    replies += answered(ws.recv(timeout=10))
                 ws.send(_random_message(rng))
+                with contextlib.suppress(TimeoutError):  # what has come back meanwhile
+                    while True:
+                        replies += answered(ws.recv(timeout=0))
                 time.sleep(max(0.0, t0 + k * 1e-3 - time.monotonic()))
             deadline = time.monotonic() + 60
             while replies < MESSAGES and time.monotonic() < deadline:
-                msg = ws.recv(timeout=10)
-                if isinstance(msg, str) and json.loads(msg)["type"] in ("ack", "error"):
-                    replies += 1
+                replies += answered(ws.recv(timeout=10))
         health = _json(api_url(url, "health"))
         audit = _json(api_url(url, "audit") + "&n=2000")
     ticks, missed = health["ticks"] - health0["ticks"], health["missed"] - health0["missed"]
