@@ -28,6 +28,7 @@ import numpy as np
 
 from robot.params import MM  # metres per millimetre
 from servo.config import SettleConfig
+from servo.goal_watch import GoalWatch
 
 
 @dataclass
@@ -39,7 +40,7 @@ class SettleLatch:
     settled: bool = False
     _window: np.ndarray = field(default_factory=lambda: np.empty((0, 0)))  # (frames, n) setpoints
     _count: int = 0  # frames in a row that met the entry test (error, goal), up to ``frames``
-    _goal_px: np.ndarray | None = None
+    _goal: GoalWatch = field(default_factory=GoalWatch)
 
     @classmethod
     def from_config(cls, config: SettleConfig) -> SettleLatch:
@@ -47,16 +48,15 @@ class SettleLatch:
 
     def reset(self) -> None:
         """A new target or a new servo run: not settled, nothing remembered."""
-        self.settled, self._count, self._goal_px = False, 0, None
+        self.settled, self._count = False, 0
+        self._goal.reset()
 
     def hold(
         self, error_px: float, setpoint: np.ndarray, goal_px: np.ndarray, moving: bool
     ) -> bool:
         """This frame's decision: True, hold ``setpoint`` (settled); False, servo.
         ``moving``: the goal's path ahead is not a held point (a trajectory)."""
-        goal = np.asarray(goal_px, float)
-        previous, self._goal_px = self._goal_px, goal
-        goal_moved = moving or (previous is not None and not np.array_equal(goal, previous))
+        goal_moved = self._goal.moved(goal_px, moving)
         band_px = self.leave_px if self.settled else self.enter_px
         if goal_moved or not error_px <= band_px:  # (NaN: not seen, not settled)
             self.settled, self._count = False, 0

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from servo.config import ShortfallConfig
+from servo.goal_watch import GoalWatch
 
 # what only slows the servo (the controller's rate rows, the safety layer's rate limit)
 SPEED_ONLY = frozenset({"rate", "rate limit"})
@@ -39,7 +40,7 @@ class ShortfallLatch:
     closing_px_s: float
     held: str | None = None  # what holds it short (None: it is not)
     _window: deque[tuple[float, float, frozenset[str]]] = field(default_factory=deque)
-    _goal_px: np.ndarray | None = None
+    _goal: GoalWatch = field(default_factory=GoalWatch)
     _noticed: bool = False  # reported held short for this goal already
 
     @classmethod
@@ -48,7 +49,8 @@ class ShortfallLatch:
 
     def reset(self) -> None:
         """A new servo run: nothing remembered."""
-        self.held, self._goal_px, self._noticed = None, None, False
+        self.held, self._noticed = None, False
+        self._goal.reset()
         self._window.clear()
 
     def take_notice(self) -> bool:
@@ -69,9 +71,7 @@ class ShortfallLatch:
         """One frame servoed on (``constraints``: the controller's active groups and the
         safety layer's reasons; ``moving``: the goal follows a path). Returns what holds the
         servo short of the target, or None."""
-        goal = np.asarray(goal_px, float)
-        previous, self._goal_px = self._goal_px, goal
-        goal_moved = moving or (previous is not None and not np.array_equal(goal, previous))
+        goal_moved = self._goal.moved(goal_px, moving)
         self._noticed = self._noticed and not goal_moved
         reach = frozenset(constraints) - SPEED_ONLY
         if goal_moved or not reach or not error_px > self.min_error_px:  # (NaN: not seen)

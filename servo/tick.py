@@ -23,6 +23,7 @@ from robot.driver import RobotState
 from robot.meshes.clearance import RobotClearance
 from servo.camera.sources import Frame
 from servo.config import ServoConfig
+from servo.goal_watch import follows_path
 from servo.safety import SHEATH_STOP, WALL_STOP, CommandRecord
 from servo.scenarios.world import robot_clearance, wall_fixture
 from servo.settle import SettleLatch
@@ -122,7 +123,7 @@ class ServoTick:
     ) -> tuple[ServoStep, str | None]:
         """The step with what holds it short of the target, if anything, and the audit
         trail's line when it first is for this goal (a new goal may be reported again)."""
-        moving = goal_ahead_px is not None and bool(np.any(goal_ahead_px != goal_px))
+        moving = follows_path(goal_px, goal_ahead_px)
         constraints = (*step.active, *step.reasons)
         held = self.shortfall.update(t, step.error_px, constraints, goal_px, moving)
         if held is None:

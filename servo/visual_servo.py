@@ -26,6 +26,7 @@ from servo.controllers.mpc import MPCSettings, VisualMPC
 from servo.controllers.trend import TrendSettings
 from servo.estimator import JacobianEstimator
 from servo.features import feature_vector, goal_vector
+from servo.goal_watch import follows_path
 from servo.safety import SafetyLayer
 from servo.scenarios.schema import Scenario
 from servo.settle import SettleLatch
@@ -262,7 +263,7 @@ class VisualServo:
             )
         )
         error_px = float(np.linalg.norm(centre - np.asarray(goal_px, float)))
-        moving = goal_ahead_px is not None and bool(np.any(goal_ahead_px != goal_px))
+        moving = follows_path(goal_px, goal_ahead_px)
         settled = self.settle is not None and self.settle.hold(error_px, hold, goal_px, moving)
         # settled, the controller still ran (its trend and internal model see every frame)
         # and is told that nothing was applied

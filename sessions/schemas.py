@@ -161,7 +161,7 @@ class AuditMsg(_Model):
     t_monotonic: float  # the console's monotonic clock [s]
     client: str  # "loop" for the loop's own decisions (watchdogs)
     lease: int | None
-    kind: str  # accepted, refused, lease, mode, alarm, info
+    kind: str  # accepted, refused, lease, mode, alarm, warning, info
     text: str
 
 
