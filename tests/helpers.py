@@ -3,4 +3,21 @@ too)."""
 
 from app.console.harness import serve_process, wait_for
 
-__all__ = ["serve_process", "wait_for"]
+__all__ = ["late_ticks_text", "serve_process", "wait_for"]
+
+
+def late_ticks_text(late_recent: list[dict], after_tick: int = 0) -> str:
+    """The controller's late ticks (``/api/health``'s ``late_recent``) after ``after_tick``,
+    one line each with every part of it: what a failed deadline test shows. Raise it with
+    ``pytest.fail``: an assertion's message is cut to 640 characters under ``-q``."""
+    lines = [
+        "  tick {tick}: {late_ms:.1f} ms late, woke {woke_ms:.1f} ms late, ran {ran_ms:.1f} ms"
+        " (cpu {cpu}, simulator {sim}), host stole {stolen_ms:.1f} ms".format(
+            **t,
+            cpu="?" if t.get("cpu_ms") is None else f"{t['cpu_ms']:.1f} ms",
+            sim="?" if t.get("simulator_ms") is None else f"{t['simulator_ms']:.1f} ms",
+        )
+        for t in late_recent
+        if t["tick"] > after_tick
+    ]
+    return "\n".join(lines) or "  (none of them kept)"

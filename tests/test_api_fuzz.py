@@ -11,6 +11,7 @@ import urllib.request
 
 import pytest
 import schemathesis
+from helpers import late_ticks_text
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -134,10 +135,11 @@ def test_twenty_thousand_random_messages_with_the_loop_at_rate() -> None:
     # the host's (a busy CI run: ticks of 30-60 ms with 30-80 ms stolen), not the web side's
     host = health["missed_host"] - health0["missed_host"]
     assert replies == MESSAGES  # every message answered
-    late = [t for t in health["late_recent"] if t["tick"] > health0["ticks"]]
-    assert missed - host <= 0.005 * ticks, (
-        f"{missed} deadlines missed in {ticks} ticks ({host} while the host stole): {late}"
-    )
+    if missed - host > 0.005 * ticks:
+        late = late_ticks_text(health["late_recent"], health0["ticks"])
+        pytest.fail(
+            f"{missed} deadlines missed in {ticks} ticks ({host} while the host stole):\n{late}"
+        )
     assert health["internal_errors"] == 0
     assert not [e for e in audit if "internal error" in e["text"]]
 

@@ -22,6 +22,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
+from helpers import late_ticks_text
 from websockets.sync.client import ClientConnection, connect
 
 from app.console.config import load_console_config
@@ -388,7 +389,9 @@ def test_huge_token_less_bodies_cost_the_controller_nothing(tmp_path: Path) -> N
                 stop_process(web)
         # a miss during which the hypervisor took the CPU (missed_host) is not the attack's
         ours = [h["missed"] - h["missed_host"] for h in (before, after)]
-        assert ours[1] - ours[0] == 0, (before["late_recent"], after["late_recent"])
+        if ours[1] != ours[0]:
+            late = late_ticks_text(after["late_recent"], before["ticks"])
+            pytest.fail(f"{ours[1] - ours[0]} deadlines missed during the attack:\n{late}")
         assert after["ticks"] > before["ticks"]
     finally:
         stop_process(robot)
