@@ -403,10 +403,20 @@ def _closed(sockets: list) -> list[bool]:
     return [s.fileno() in ready for s in sockets]
 
 
+# how long the cap's closes may take: well inside the tests' 60 s header deadline, so only
+# the cap can have closed them, and loose enough for a machine beside three CPU-bound
+# processes (10 s was not, once: a busy fresh-clone run)
+CAP_WAIT_S = 40.0
+
+
+def _open_of(sockets: list) -> str:
+    return f"{len(sockets) - sum(_closed(sockets))} of the {len(sockets)} oldest stay open"
+
+
 def test_idle_connections_over_the_cap_cannot_keep_the_token_holder_out(tmp_path: Path) -> None:
     """The cap closes the oldest connections that sent nothing; the header deadline is a
-    minute here, so an answer within ``get``'s 10 s is the cap's doing, not the deadline's
-    (no bound on how fast: speed is ``microneuro perf``'s to measure)."""
+    minute here, so closes within CAP_WAIT_S are the cap's doing, not the deadline's (no
+    bound on how fast: speed is ``microneuro perf``'s to measure)."""
     bounds = tmp_path / "bounds.toml"
     bounds.write_text("[access]\nheader_timeout_s = 60.0\nmax_connections = 300\n")
     with serve_process("--scenario", "static", "--console-config", str(bounds)) as (_, url):
@@ -415,7 +425,7 @@ def test_idle_connections_over_the_cap_cannot_keep_the_token_holder_out(tmp_path
         health = get(api_url(url, "health"))  # a new connection with the token gets in
         assert health["controller_up"]
         oldest, newest = idle[:250], idle[-250:]
-        assert wait_for(lambda: all(_closed(oldest)), 10.0), "the oldest stay open"
+        assert wait_for(lambda: all(_closed(oldest)), CAP_WAIT_S), _open_of(oldest)
         assert not any(_closed(newest)), "the cap closed more than it needed"
         for s in idle:
             s.close()
@@ -432,7 +442,7 @@ def test_one_address_cannot_take_the_whole_connection_cap(tmp_path: Path) -> Non
         other = _open_idle(port, 50, "127.0.0.3")
         flood = _open_idle(port, 200, "127.0.0.2")
         assert get(api_url(url, "health"))["controller_up"]
-        assert wait_for(lambda: all(_closed(flood[:100])), 10.0), "the oldest stay open"
+        assert wait_for(lambda: all(_closed(flood[:100])), CAP_WAIT_S), _open_of(flood[:100])
         assert not any(_closed(flood[-100:])), "the cap closed more than it needed"
         assert not any(_closed(other)), "another address's connections were closed"
         for s in other + flood:
