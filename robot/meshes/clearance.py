@@ -7,12 +7,13 @@ x_i = a_i^2 p_i / (a_i^2 + t), with t the root of S(t) = sum_i (a_i p_i / (a_i^2
 subproblem's secular equation, so Moré and Sorensen's (1983) answer applies:
 psi(t) = S(t)^(-1/2) - 1 is increasing and concave there and nearly linear (one term of S
 makes it exactly linear), so Newton's method on psi from a t left of the root stays left of
-it and converges monotonically and quadratically (7 steps typically, 13 at most in the test,
-for every point at once; no per-point loop). Start: just right of the pole for a point
-inside, t = 0 for one outside (S(0) = sum (p/a)^2 > 1 there). Newton on S itself crawls near
-the pole, where a point near a principal plane puts the root (within 1e-7 of it); the
-bisection used before took 36 halvings and, for a point far outside a large ellipsoid whose
-bracket was wide, could be micrometres off (tests/test_anatomy.py).
+it and converges monotonically and quadratically (7 steps typically, 13 at most in the test;
+each point's own, compiled by numba: as numpy calls a step cost more than its arithmetic).
+Start: just right of the pole for a point inside, t = 0 for one outside (S(0) = sum (p/a)^2
+> 1 there). Newton on S itself crawls near the pole, where a point near a principal plane
+puts the root (within 1e-7 of it); the bisection used before took 36 halvings and, for a
+point far outside a large ellipsoid whose bracket was wide, could be micrometres off
+(tests/test_anatomy.py).
 
 The access tract the sheath made through the brain (a capped cylinder) is free space too.
 The union: a point inside several spaces is at least as far from the union's wall as the
@@ -27,6 +28,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TypeVar
 
+import numba
 import numpy as np
 
 from robot import kinematics as K
@@ -41,27 +43,51 @@ _DEGENERATE_M = 1e-9  # a point exactly on a principal plane: nudged (the medial
 
 
 def _signed(p: np.ndarray, a: np.ndarray) -> np.ndarray:
-    """Signed distances for points p (K, N, 3) in the frames of K ellipsoids with semi-axes
-    a (K, 1, 3): all K x N roots found together by Newton's method on psi (above)."""
-    p = np.where(np.abs(p) < _DEGENERATE_M, _DEGENERATE_M, p)
-    inside = ((p / a) ** 2).sum(-1) <= 1.0
-    a2 = a**2
-    ap2 = (a * p) ** 2  # S(t) = sum_i ap2_i / (a_i^2 + t)^2: the numerators once
-    t = np.where(inside, -a2.min(-1) * (1 - 1e-12), 0.0)  # left of the root
-    scale = a2.max(-1)
-    for _ in range(NEWTON_MAX_STEPS):
-        w = 1.0 / (a2 + t[..., None])
-        s_w2 = ap2 * w * w
-        s = s_w2.sum(-1)  # S(t)
-        s3 = (s_w2 * w).sum(-1)  # -S'(t) / 2
-        root_s = np.sqrt(s)
-        step = (1.0 / root_s - 1.0) * s * root_s / s3  # psi / psi', psi' = s3 S^(-3/2)
-        t = t - step
-        if np.all(np.abs(step) <= NEWTON_TOLERANCE * (scale + np.abs(t))):
-            break
-    x = a2 * p / (a2 + t[..., None])
-    d = np.linalg.norm(x - p, axis=-1)
-    return np.where(inside, d, -d)
+    """Signed distances (K, N) for points p (K, N, 3) in the frames of K ellipsoids with
+    semi-axes a (K, 1, 3): every root by Newton's method on psi (above), compiled."""
+    p = np.require(p, float, "CW")  # the kernel's layout: C order, writeable, float64
+    a = np.require(np.broadcast_to(a, (p.shape[0], 1, 3)), float, "CW")
+    return _signed_kernel(p, a, NEWTON_TOLERANCE, NEWTON_MAX_STEPS, _DEGENERATE_M)
+
+
+# Compiled ahead of the first call (the signature), and cached beside this file: a reading
+# is a few hundred scalar Newton steps, and as numpy calls on (K, N, 3) arrays each step cost
+# ~70 us of per-call overhead (8 steps: 0.55 ms for 24 points in 5 cavities, a third of the
+# control loop's tick); compiled, the same steps take 0.03 ms. nogil: the link's publisher
+# and the overlay's search run meanwhile.
+@numba.njit("f8[:, :](f8[:, :, :], f8[:, :, :], f8, i8, f8)", cache=True, nogil=True)
+def _signed_kernel(
+    p: np.ndarray, a: np.ndarray, tolerance: float, max_steps: int, degenerate_m: float
+) -> np.ndarray:
+    k_count, n_count = p.shape[0], p.shape[1]
+    out = np.empty((k_count, n_count))
+    for k in range(k_count):
+        a0, a1, a2 = a[k, 0, 0], a[k, 0, 1], a[k, 0, 2]
+        b0, b1, b2 = a0 * a0, a1 * a1, a2 * a2  # a_i^2
+        pole, scale = min(b0, b1, b2), max(b0, b1, b2)
+        for n in range(n_count):
+            x0, x1, x2 = p[k, n, 0], p[k, n, 1], p[k, n, 2]
+            x0 = degenerate_m if abs(x0) < degenerate_m else x0  # the medial ridge: nudged
+            x1 = degenerate_m if abs(x1) < degenerate_m else x1
+            x2 = degenerate_m if abs(x2) < degenerate_m else x2
+            inside = (x0 / a0) ** 2 + (x1 / a1) ** 2 + (x2 / a2) ** 2 <= 1.0
+            c0, c1, c2 = (a0 * x0) ** 2, (a1 * x1) ** 2, (a2 * x2) ** 2  # S's numerators
+            t = -pole * (1 - 1e-12) if inside else 0.0  # left of the root
+            for _ in range(max_steps):
+                w0, w1, w2 = 1.0 / (b0 + t), 1.0 / (b1 + t), 1.0 / (b2 + t)
+                s = c0 * w0 * w0 + c1 * w1 * w1 + c2 * w2 * w2  # S(t)
+                s3 = c0 * w0**3 + c1 * w1**3 + c2 * w2**3  # -S'(t) / 2
+                root_s = np.sqrt(s)
+                step = (1.0 / root_s - 1.0) * s * root_s / s3  # psi / psi', psi' = s3 S^(-3/2)
+                t -= step
+                if abs(step) <= tolerance * (scale + abs(t)):
+                    break
+            d0 = b0 * x0 / (b0 + t) - x0  # the nearest surface point less the point
+            d1 = b1 * x1 / (b1 + t) - x1
+            d2 = b2 * x2 / (b2 + t) - x2
+            d = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+            out[k, n] = d if inside else -d
+    return out
 
 
 def _stacked(cavities: Sequence[Ellipsoid]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
