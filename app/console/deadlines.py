@@ -91,17 +91,19 @@ class Deadlines:
 
 class TickTimes:
     """The last ticks' compute times (a ring of ``TICK_WINDOW``; the sleep excluded), and of
-    each the simulator's part: the plant's step and a simulated frame rendered inline, what a
-    real robot and camera do on their own hardware."""
+    each the simulator's part (the plant's step and a simulated frame rendered inline, what a
+    real robot and camera do on their own hardware) and the loop thread's own CPU time (the
+    rest of a tick it waited: for the GIL, a lock, the scheduler, a simulated frame)."""
 
     def __init__(self, window: int = TICK_WINDOW) -> None:
         self._compute_s = np.zeros(window)
         self._simulator_s = np.zeros(window)
+        self._cpu_s = np.zeros(window)
         self._n = 0
 
-    def add(self, compute_s: float, simulator_s: float) -> None:
+    def add(self, compute_s: float, simulator_s: float, cpu_s: float) -> None:
         k = self._n % len(self._compute_s)
-        self._compute_s[k], self._simulator_s[k] = compute_s, simulator_s
+        self._compute_s[k], self._simulator_s[k], self._cpu_s[k] = compute_s, simulator_s, cpu_s
         self._n += 1
 
     def tick_ms(self) -> tuple[float, float]:
@@ -112,6 +114,11 @@ class TickTimes:
         """``tick_ms`` less the simulator's part of each tick: the controller's own compute."""
         n = self._filled()
         return _median_p99_ms(self._compute_s[:n] - self._simulator_s[:n])
+
+    def cpu_ms(self) -> tuple[float, float]:
+        """Median and p99 of the loop thread's CPU time per tick [ms] (the simulator's
+        included): a p99 of ``tick_ms`` far above this one is waiting, not computing."""
+        return _median_p99_ms(self._cpu_s[: self._filled()])
 
     def _filled(self) -> int:
         return min(self._n, len(self._compute_s))

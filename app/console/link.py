@@ -87,6 +87,7 @@ class ControllerLink(Protocol):
 def health_of(loop: ControlLoop) -> dict:
     tick_median_ms, tick_p99_ms = loop.tick_times.tick_ms()  # one pass over the window
     own_median_ms, own_p99_ms = loop.tick_times.controller_tick_ms()
+    cpu_median_ms, cpu_p99_ms = loop.tick_times.cpu_ms()
     return {
         "controller_pid": os.getpid(),
         "ticks": loop.ticks,
@@ -105,6 +106,9 @@ def health_of(loop: ControlLoop) -> dict:
         # the same less the simulator's part (its plant's step, the wait for its frames)
         "controller_tick_median_ms": own_median_ms,
         "controller_tick_p99_ms": own_p99_ms,
+        # the loop thread's CPU time per tick (the simulator's included): the rest it waited
+        "tick_cpu_median_ms": cpu_median_ms,
+        "tick_cpu_p99_ms": cpu_p99_ms,
     }
 
 

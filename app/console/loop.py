@@ -215,7 +215,9 @@ class ControlLoop:
             self._next_tick_at = next_t + self.dt
             try:
                 self.tick()
-                self.tick_times.add(time.monotonic() - now, self._tick_simulator_s)
+                self.tick_times.add(
+                    time.monotonic() - now, self._tick_simulator_s, time.thread_time() - cpu0
+                )
             except Exception as err:  # the loop must survive to hold the robot
                 self.internal_errors += 1
                 self.enter(Mode.ESTOP, f"internal error in the control loop: {err!r}", Actor.FAULT)

@@ -42,6 +42,8 @@ def loop_figures(h0: dict, h1: dict, elapsed: float) -> dict:
         "tick_p99_ms": h1["tick_p99_ms"],
         "controller_tick_median_ms": h1["controller_tick_median_ms"],
         "controller_tick_p99_ms": h1["controller_tick_p99_ms"],
+        "tick_cpu_median_ms": h1["tick_cpu_median_ms"],
+        "tick_cpu_p99_ms": h1["tick_cpu_p99_ms"],
         "internal_errors": h1["internal_errors"],
         # the newest late ticks, each with how late the thread woke, how long its work ran,
         # its own CPU time and the simulator's part: where a miss came from
