@@ -395,22 +395,27 @@ def test_the_segment_reading_follows_the_endoscope_and_the_sheath_its_tract(
     assert abs(bent.sheath_m - start.sheath_m) < 1e-9  # the sheath did not move
 
 
-def test_the_tip_alone_reads_what_the_whole_body_reading_says(params: RobotParams) -> None:
-    """``RobotClearance.tip`` (the fixture's, the wall constraint's and the retraction's
-    question, the tip's point alone) is ``at``'s tip reading, to a picometre, at configurations
-    it has not seen (the body's reading is not measured for them)."""
-    from servo.scenarios.runner import start_q
+def test_the_clearance_s_rings_are_the_mesh_s_and_its_tip_the_chain_s(
+    params: RobotParams,
+) -> None:
+    """The clearance's ring centres, built as points (``RobotClearance._ring_points``), are
+    the robot mesh's ring frames' origins and its tip the chain's tip pose (eq. (base2tip)),
+    to a picometre, anywhere in the actuators' box; ``tip`` reads the body's tip."""
+    from robot import kinematics as K
     from servo.scenarios.world import robot_clearance
 
-    scenario = load_scenario("biopsy")
-    q0 = start_q(scenario, params)
+    clearance = robot_clearance(load_scenario("biopsy"), params)
     rng = np.random.default_rng(3)
-    for _ in range(12):
-        q = q0 + rng.uniform(-1.5e-3, 1.5e-3, 8)
-        tip = robot_clearance(scenario, params).tip(q)
-        full = robot_clearance(scenario, params).at(q)
-        assert abs(tip.tip_m - full.tip_m) < 1e-12
-        np.testing.assert_allclose(tip.tip_point, full.tip_point, rtol=0, atol=1e-12)
+    for _ in range(60):
+        q = rng.uniform(params.q_min, params.q_max)
+        q[4] = abs(q[4])  # the endoscope out of the sheath
+        frames = clearance.mesh.ring_frames_phi(K.configuration(q, params))
+        rings = np.vstack([frames[b][:, :3, 3] for b in ("sheath", "endoscope", "tip_housing")])
+        np.testing.assert_allclose(clearance._ring_points(q), rings, rtol=0, atol=1e-12)
+        tip = clearance.tip(q)
+        chain_tip = K.tip_pose(K.configuration(q, params), params)[:3, 3]
+        np.testing.assert_allclose(tip.tip_point, chain_tip, rtol=0, atol=1e-12)
+        assert tip.tip_m == clearance.at(q).tip_m
 
 
 def test_the_sheath_s_rows_are_its_rings_clearances_and_their_gradients(

@@ -116,11 +116,16 @@ def arc_transform(
     f1, f2 = shapes[:2] if shapes is not None else shape_functions(u, v, derivatives=False)
     t = np.zeros((*u.shape, 4, 4))
     t[..., :3, :3] = arc_rotation(u, v, f1, f2)
-    t[..., 0, 3] = length * u * f2
-    t[..., 1, 3] = length * v * f2
-    t[..., 2, 3] = length * f1
+    t[..., :3, 3] = arc_position(u, v, length, f1, f2)
     t[..., 3, 3] = 1.0
     return t
+
+
+def arc_position(
+    u: np.ndarray, v: np.ndarray, length: np.ndarray, f1: np.ndarray, f2: np.ndarray
+) -> np.ndarray:
+    """The arc's end point in its base frame, (..., 3): L (u f2, v f2, f1)."""
+    return np.stack([length * u * f2, length * v * f2, length * f1], axis=-1)
 
 
 def arc_derivatives(

@@ -32,9 +32,9 @@ import numba
 import numpy as np
 
 from robot import kinematics as K
-from robot.kinematics.arc import arc_derivatives
+from robot.kinematics.arc import arc_derivatives, arc_position, arc_rotation, shape_functions
 from robot.meshes.phantom import Cylinder, Ellipsoid
-from robot.meshes.robot_mesh import RobotMesh
+from robot.meshes.robot_mesh import HOUSING_LENGTH, RobotMesh
 from robot.params import RobotParams
 
 NEWTON_TOLERANCE = 4 * np.finfo(float).eps  # a step this small relative to t's scale: done
@@ -228,10 +228,14 @@ class RobotClearance:
             raise ValueError("RobotClearance needs at least one cavity")
         self.params, self.walls = params, walls
         self._recent: dict[bytes, ClearanceReading] = {}
-        self._recent_tips: dict[bytes, TipClearance] = {}
         self.mesh = RobotMesh(params, subdivisions=1)
+        rings = self.mesh.rings
         r_s, r_e = params.sheath.outer_radius, params.endoscope.outer_radius
-        self._bodies = (("sheath", r_s), ("endoscope", r_e), ("tip_housing", r_e))
+        bodies = (("sheath", r_s), ("endoscope", r_e), ("tip_housing", r_e))
+        self._radii = np.concatenate([np.full(rings[b], r) for b, r in bodies])
+        # the rings' fractions along the sheath's bending section and the endoscope's arc
+        self._s_sheath = np.linspace(0.0, 1.0, rings["sheath"])
+        self._s_endoscope = np.linspace(0.0, 1.0, rings["endoscope"])
 
     def at(self, q: np.ndarray) -> ClearanceReading:
         """The clearance at q; the last few configurations are remembered (a tick asks at the
@@ -241,26 +245,15 @@ class RobotClearance:
 
     def tip(self, q: np.ndarray) -> TipClearance:
         """The tip's clearance at q, all the fixture, the controller's wall constraint and the
-        retraction ask: the inner tip's point from the chain's frames, not every ring of
-        the body (``at(q).tip_m`` to a picometre, tested; remembered as ``at`` is)."""
-        q = np.asarray(q, float)
-        key = q.tobytes()
-        if key in self._recent:
-            full = self._recent[key]
-            return TipClearance(full.tip_m, full.tip_point)
-        return _remembered(self._recent_tips, key, lambda: self._measure_tip(q))
-
-    def _measure_tip(self, q: np.ndarray) -> TipClearance:
-        point = K.tip_pose(K.configuration(q, self.params), self.params)[:3, 3]  # its last ring
-        d = self.walls.distance(point[None])[0] - self.params.endoscope.outer_radius
-        return TipClearance(float(d), point.copy())
+        retraction ask: the whole body's reading's tip (``_ring_points`` made it cheaper than
+        the tip's point alone from the chain's frames: 0.5 against 0.65 ms), remembered."""
+        full = self.at(q)
+        return TipClearance(full.tip_m, full.tip_point)
 
     def _measure(self, q: np.ndarray) -> ClearanceReading:
-        frames = self.mesh.ring_frames_phi(K.configuration(np.asarray(q, float), self.params))
-        points = np.vstack([frames[b][:, :3, 3] for b, _ in self._bodies])
-        radii = np.concatenate([np.full(len(frames[b]), r) for b, r in self._bodies])
-        d = self.walls.distance(points) - radii
-        n_sheath = len(frames["sheath"])  # then the endoscope's rings and the tip housing's
+        points = self._ring_points(q)
+        d = self.walls.distance(points) - self._radii
+        n_sheath = len(self._s_sheath)  # then the endoscope's rings and the tip housing's
         return ClearanceReading(
             tip_m=float(d[-1]),
             tip_point=points[-1].copy(),
@@ -268,6 +261,29 @@ class RobotClearance:
             sheath_rings_m=d[:n_sheath].copy(),
             sheath_points=points[:n_sheath].copy(),
         )
+
+    def _ring_points(self, q: np.ndarray) -> np.ndarray:
+        """The centres (R, 3) of the sheath's rings, the endoscope's and the tip housing's two,
+        base frame [m]: ``mesh.ring_frames_phi``'s origins (to 1e-15 m, tested), as points
+        only. Both arcs' fractions share one shape-function call and the housing's rings sit
+        on the tip's axis, so a reading builds no 4 x 4 frame per ring (the frames were 1.05
+        ms of numpy on small arrays, most of a reading's cost)."""
+        p = self.params
+        xi = K.xi_from_phi(K.configuration(np.asarray(q, float), p))
+        s_s, s_e = self._s_sheath, self._s_endoscope
+        n = len(s_s)
+        u = np.concatenate([s_s * xi[1], s_e * xi[4]])
+        v = np.concatenate([s_s * xi[2], s_e * xi[5]])
+        length = np.concatenate([s_s * p.sheath_length, s_e * xi[3]])
+        f1, f2 = shape_functions(u, v, derivatives=False)
+        local = arc_position(u, v, length, f1, f2)  # each ring in its own arc's base frame
+        sheath = local[:n] + np.array([0.0, 0.0, xi[0]])  # the sheath's base: z_b along z
+        r_sheath_tip = arc_rotation(u[n - 1], v[n - 1], f1[n - 1], f2[n - 1])
+        endoscope = sheath[-1] + local[n:] @ r_sheath_tip.T
+        tip = endoscope[-1]
+        axis = r_sheath_tip @ arc_rotation(u[-1], v[-1], f1[-1], f2[-1])[:, 2]  # the tip's z
+        housing = np.stack([tip - HOUSING_LENGTH * axis, tip])
+        return np.concatenate([sheath, endoscope, housing])
 
     def sheath(self, q: np.ndarray) -> LinearClearance:
         """Each of the sheath's rings' clearance at q and its gradient, for the servo's plan
