@@ -1,9 +1,27 @@
 """Small helpers shared by tests (they live in app.console.harness, which the benchmarks use
 too)."""
 
+import time
+from collections.abc import Callable
+
 from app.console.harness import serve_process, wait_for
 
-__all__ = ["late_ticks_text", "serve_process", "wait_for"]
+__all__ = ["late_ticks_text", "serve_process", "wait_for", "wait_while_progressing"]
+
+
+def wait_while_progressing(count: Callable[[], int], target: int, stall_s: float = 15.0) -> bool:
+    """Poll ``count()`` until it reaches ``target``; give up only when it has not grown for
+    ``stall_s``. A slow machine gets there later, a broken server does not get there at all:
+    what this tells apart is progress and none, not fast and slow."""
+    best, last_growth = count(), time.monotonic()
+    while best < target:
+        if time.monotonic() - last_growth > stall_s:
+            return False
+        time.sleep(0.05)
+        now = count()
+        if now > best:
+            best, last_growth = now, time.monotonic()
+    return True
 
 
 def late_ticks_text(late_recent: list[dict], after_tick: int = 0) -> str:

@@ -16,10 +16,11 @@ from pathlib import Path
 import psutil
 import pytest
 import viser
+from helpers import wait_while_progressing
 from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidStatus
 from websockets.sync.client import connect
 
-from app.console.harness import api_url, serve_process, wait_for
+from app.console.harness import api_url, serve_process
 
 
 @pytest.fixture(scope="module")
@@ -403,10 +404,14 @@ def _closed(sockets: list) -> list[bool]:
     return [s.fileno() in ready for s in sockets]
 
 
-# how long the cap's closes may take: well inside the tests' 60 s header deadline, so only
-# the cap can have closed them, and loose enough for a machine beside three CPU-bound
-# processes (10 s was not, once: a busy fresh-clone run)
-CAP_WAIT_S = 40.0
+# the header deadline in the cap's tests: an hour, so that nothing but the cap closes a
+# connection while they wait, however slow the machine (they wait while closes go on)
+NO_HEADER_DEADLINE = "header_timeout_s = 3600.0"
+
+
+def _cap_closed(sockets: list) -> bool:
+    """All of ``sockets`` closed by the server, waited for while closes go on."""
+    return wait_while_progressing(lambda: sum(_closed(sockets)), len(sockets))
 
 
 def _open_of(sockets: list) -> str:
@@ -414,18 +419,18 @@ def _open_of(sockets: list) -> str:
 
 
 def test_idle_connections_over_the_cap_cannot_keep_the_token_holder_out(tmp_path: Path) -> None:
-    """The cap closes the oldest connections that sent nothing; the header deadline is a
-    minute here, so closes within CAP_WAIT_S are the cap's doing, not the deadline's (no
-    bound on how fast: speed is ``microneuro perf``'s to measure)."""
+    """The cap closes the oldest connections that sent nothing; the header deadline is an
+    hour here, so every close is the cap's doing (no bound on how fast: speed is
+    ``microneuro perf``'s to measure)."""
     bounds = tmp_path / "bounds.toml"
-    bounds.write_text("[access]\nheader_timeout_s = 60.0\nmax_connections = 300\n")
+    bounds.write_text(f"[access]\n{NO_HEADER_DEADLINE}\nmax_connections = 300\n")
     with serve_process("--scenario", "static", "--console-config", str(bounds)) as (_, url):
         port = int(url.split(":")[2].split("/")[0])
         idle = _open_idle(port, 600)  # twice the cap
         health = get(api_url(url, "health"))  # a new connection with the token gets in
         assert health["controller_up"]
         oldest, newest = idle[:250], idle[-250:]
-        assert wait_for(lambda: all(_closed(oldest)), CAP_WAIT_S), _open_of(oldest)
+        assert _cap_closed(oldest), _open_of(oldest)
         assert not any(_closed(newest)), "the cap closed more than it needed"
         for s in idle:
             s.close()
@@ -436,13 +441,13 @@ def test_one_address_cannot_take_the_whole_connection_cap(tmp_path: Path) -> Non
     """Over ``max_per_address`` waiting connections from one address, that address's oldest
     go; another address's are not touched, and the token holder still gets in."""
     bounds = tmp_path / "bounds.toml"
-    bounds.write_text("[access]\nheader_timeout_s = 60.0\nmax_per_address = 100\n")
+    bounds.write_text(f"[access]\n{NO_HEADER_DEADLINE}\nmax_per_address = 100\n")
     with serve_process("--scenario", "static", "--console-config", str(bounds)) as (_, url):
         port = int(url.split(":")[2].split("/")[0])
         other = _open_idle(port, 50, "127.0.0.3")
         flood = _open_idle(port, 200, "127.0.0.2")
         assert get(api_url(url, "health"))["controller_up"]
-        assert wait_for(lambda: all(_closed(flood[:100])), CAP_WAIT_S), _open_of(flood[:100])
+        assert _cap_closed(flood[:100]), _open_of(flood[:100])
         assert not any(_closed(flood[-100:])), "the cap closed more than it needed"
         assert not any(_closed(other)), "another address's connections were closed"
         for s in other + flood:
@@ -458,7 +463,7 @@ def test_connections_that_send_no_request_are_closed_at_the_header_deadline(
     with serve_process("--scenario", "static", "--console-config", str(bounds)) as (_, url):
         port = int(url.split(":")[2].split("/")[0])
         idle = _open_idle(port, 40)
-        assert wait_for(lambda: all(_closed(idle)), 15.0), (
+        assert wait_while_progressing(lambda: sum(_closed(idle)), len(idle)), (
             f"{len(idle) - sum(_closed(idle))} of {len(idle)} still open"
         )
         for s in idle:
