@@ -213,19 +213,20 @@ class ControlLoop:
             self._rate = 0.9 * self._rate + 0.1 / max(now - last, 1e-6)
             last = now
             self._next_tick_at = next_t + self.dt
+            ticked = True
             try:
                 self.tick()
-                self.tick_times.add(
-                    time.monotonic() - now, self._tick_simulator_s, time.thread_time() - cpu0
-                )
             except Exception as err:  # the loop must survive to hold the robot
+                ticked = False
                 self.internal_errors += 1
                 self.enter(Mode.ESTOP, f"internal error in the control loop: {err!r}", Actor.FAULT)
                 self.driver.stop()
+            ran_s, cpu_s = time.monotonic() - now, time.thread_time() - cpu0  # read once
+            sim_s = self._tick_simulator_s
+            if ticked:
+                self.tick_times.add(ran_s, sim_s, cpu_s)
             next_t += self.dt
             delay = next_t - time.monotonic()
-            ran_s, cpu_s = time.monotonic() - now, time.thread_time() - cpu0
-            sim_s = self._tick_simulator_s
             self.deadlines.ended(self._ticks, -delay, woke_late, ran_s, cpu_s, sim_s)
             if delay < 0:
                 next_t = time.monotonic() + cfg.overrun_sleep_s
