@@ -42,10 +42,12 @@ With the tip's row alone, servoing the pineal marker to (400, 200) px bent the s
 0.56 mm into the foramen's rim, which the fixture then held (SERVO paused); with the
 sheath's rows it gets there touching (0.015 mm clear, tests/test_anatomy.py).
 
-The QP is condensed (U = u(0..Np-1) with Nc = Np), built in numpy by its structure
+The QP is condensed (U = u(0..Np-1) with Nc = Np), built by its structure
 (servo/controllers/mpc_qp.py: one Kronecker product per step where a dense build multiplied
-80 x 80 matrices) and solved by DAQP, a dual active-set solver made for MPC, called directly
-from numpy. Before, CasADi built it and DAQP solved it through ``casadi.conic``: the same QP
+80 x 80 matrices; the step's numbers written by one compiled call, qp_kernel.py, as are the
+reductions below and the rows found at a bound) and solved by DAQP, a dual active-set solver
+made for MPC, called directly from numpy. Before, CasADi built it and DAQP solved it
+through ``casadi.conic``: the same QP
 (``mpc_qp.casadi_qp_function``, kept as the reference; the two agree to 1e-12 and their
 solutions to 1e-9, tested) in about twice the time; actuators pinned for the whole horizon
 (the retracted endoscope's cables) are left out of the QP before DAQP sees it (``_solve``:
@@ -75,6 +77,7 @@ from servo.controllers.mpc_qp import (
     Weights,
     casadi_qp_function,
 )
+from servo.controllers.qp_kernel import groups_at_bound, reduce_into
 from servo.controllers.trend import DisturbanceTrend, TrendSettings
 
 MM_PER_M = 1e3  # QP inputs in millimetres
@@ -160,10 +163,15 @@ class VisualMPC:
         self._open3, self._open_y = np.full(3, OPEN), np.full(n_features, OPEN)
         self._no_jp = np.zeros((3, nu))
         self._no_wall = np.zeros(nu), -OPEN  # a wall row that cannot bind
-        self._free: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}  # by pinned pattern
-        self._group_rows = np.zeros((len(self._groups), self.na), bool)  # membership
-        for i, (_, rows) in enumerate(self._groups):
-            self._group_rows[i, rows] = True
+        # ``active``'s names (a step at its rate bound last), their rows, and what held
+        self._active_names = (*(name for name, _ in self._groups), "rate")
+        self._starts = np.array([rows.start for _, rows in self._groups], np.int64)
+        self._stops = np.array([rows.stop for _, rows in self._groups], np.int64)
+        self._held = np.zeros(len(self._active_names), bool)
+        # the QP as DAQP is handed it (``_solve``), flat buffers of the full QP's sizes
+        nv, na = self.nv, self.na
+        self._reduced = (np.empty(nv * nv), np.empty(nv), np.empty(na * nv))
+        self._bounds = (np.empty(nv + na), np.empty(nv + na), np.empty(nv, np.int64))
         self.reset(np.zeros(n_features))
 
     def reset(self, features: np.ndarray) -> None:
@@ -228,7 +236,7 @@ class VisualMPC:
             jp=self._no_jp if inp.camera_jacobian is None else inp.camera_jacobian / MM_PER_M,
             p_lo=-big if inp.camera_lo is None else inp.camera_lo,
             p_hi=big if inp.camera_hi is None else inp.camera_hi,
-            wall_g=np.stack([g for g, _ in rows]),
+            wall_g=np.array([g for g, _ in rows]),  # (N_WALLS, nu); np.stack costs 5x
             wall_lo=np.array([lo for _, lo in rows]),
             pending=self._gap * MM_PER_M,
             drift=(self.trend.predicted() if drift is None else drift).ravel(),
@@ -287,21 +295,17 @@ class VisualMPC:
         arrived = self.condensed.resp @ steps  # [mm], the pending motion's part apart
         arrived += self.condensed.pend_resp[:, None] * args.pending[None, :]
         predicted = inp.features + arrived @ args.b.T + drift  # s_L + motion + e(k+i|k)
-        act = qp.a @ u
-        tol = 1e-6
-        at_bound = (act <= qp.lba + tol) | (act >= qp.uba - tol)
-        hit = self._group_rows @ at_bound  # does any of a group's rows hold at a bound
-        active = [name for (name, _), h in zip(self._groups, hit, strict=True) if h]
-        if (np.abs(u) >= qp.ubx - tol).any():
-            active.append("rate")
+        held, tol = self._held, 1e-6  # does any of a group's rows hold at a bound
+        groups_at_bound(qp.a, u, qp.lba, qp.uba, qp.ubx, self._starts, self._stops, tol, held)
+        active = [name for name, h in zip(self._active_names, held, strict=True) if h]
         self._advance(dq, inp.jacobian)
         return ServoOutput(
             dq, "ok", elapsed, predicted, predicted_dq=cum / MM_PER_M, active=tuple(active)
         )
 
     def _solve(self, qp: QP) -> tuple[np.ndarray, bool]:
-        """U for the QP, by DAQP, and whether it solved; two reductions first, neither of
-        which changes the QP's solution:
+        """U for the QP, by DAQP, and whether it solved; two reductions first (one compiled
+        call, ``qp_kernel.reduce_into``), neither of which changes the QP's solution:
         - an actuator whose cumulative box is [0, 0] for the whole horizon (pinned: the
           endoscope's cables while it is retracted, whose bend the exposed length limits to
           zero; or a zero rate) takes no step at any stage, so its Np columns are left out and
@@ -311,36 +315,21 @@ class VisualMPC:
         - rows the bounds on U already imply (no U in lbx..ubx can violate them: far from a
           limit, an actuator cannot reach it within the horizon) are left out, so the
           feasible set is the same and DAQP's setup (~2 us a row) is shorter."""
-        h, g, a, lbx, ubx = qp.h, qp.g, qp.a, qp.lbx, qp.ubx
-        nu = self.nu
-        # the cumulative box is lba <= 0 <= uba (u = 0 is feasible): [0, 0] where they meet
-        pinned = np.minimum(qp.uba[:nu] - qp.lba[:nu], ubx[:nu]) <= 0.0
-        free = None
-        if pinned.any():
-            free, idx = self._free_columns(pinned)
-            h, g, a = h.take(idx, 0).take(idx, 1), g[idx], a[:, free]
-            lbx, ubx = lbx[idx], ubx[idx]
-        reach = np.abs(a) @ ubx  # the largest |a U| in the box (lbx = -ubx)
-        keep = (qp.lba > -reach) | (qp.uba < reach)
-        # simple bounds first: DAQP takes the leading entries of the bounds as bounds on U
+        (h, f, a), (upper, lower, free) = self._reduced, self._bounds
+        bufs = (*self._reduced, *self._bounds)
+        nv, m = reduce_into(qp.h, qp.g, qp.a, qp.lba, qp.uba, qp.ubx, self.nu, *bufs)
         x, _, exitflag, _ = daqp.solve(
-            h, g, a[keep], np.concatenate([ubx, qp.uba[keep]]), np.concatenate([lbx, qp.lba[keep]])
+            h[: nv * nv].reshape(nv, nv),
+            f[:nv],
+            a[: m * nv].reshape(m, nv),
+            upper[: nv + m],
+            lower[: nv + m],
         )
-        ok = exitflag == DAQP_OPTIMAL
-        if free is None:
-            return x, ok
+        if nv == self.nv:
+            return x, exitflag == DAQP_OPTIMAL
         u = np.zeros(self.nv)  # the pinned actuators' steps are 0
-        u[free] = x
-        return u, ok
-
-    def _free_columns(self, pinned: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """U's columns of the actuators not ``pinned`` (nu,), as a mask and as indices (a
-        few patterns recur: retracted or not, so each is built once)."""
-        key = pinned.tobytes()
-        if key not in self._free:
-            free = np.tile(~pinned, self.s.horizon)
-            self._free[key] = (free, np.flatnonzero(free))
-        return self._free[key]
+        u[free[:nv]] = x
+        return u, exitflag == DAQP_OPTIMAL
 
     def applied(self, dq: np.ndarray, jacobian: np.ndarray) -> None:
         """Tell the internal model what was actually applied when the safety layer changed

@@ -18,17 +18,18 @@ matrix product; every other block is constant and built once. The rows: the cumu
 setpoint box (T (x) I: the setpoints are what is limited), the outputs (L (x) B), the camera
 box (L (x) J_p) and the walls (L (x) G, G's rows the tip's clearance gradient n^T J_p and
 the sheath's), the last three shifted by their part of the pending motion. Built this way
-in numpy the QP is the CasADi function's to 1e-12 (``tests/test_servo.py``), at a fraction
-of its cost (``microneuro perf``).
+(the step's part by one compiled call, qp_kernel.py) the QP is the CasADi function's to
+1e-12 (``tests/test_servo.py``), at a fraction of its cost (``microneuro perf``).
 """
 
 from __future__ import annotations
 
-import itertools
 from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
+
+from servo.controllers.qp_kernel import fill_step
 
 OPEN = 1e9  # a bound that cannot bind (the walls' upper side, a box without limits)
 # wall rows per stage: the inner tip's clearance, then the sheath's rings nearest a wall (a
@@ -101,73 +102,55 @@ class Weights:
 
 
 class CondensedQP:
-    """The QP's constant blocks, built once; ``build`` writes one step's numbers into them.
-
-    The Kronecker products T (x) M are written in place through 4-D views of the matrices
-    (rows (stage, row of M), columns (stage, column of M)): one broadcast multiply each,
-    no temporary. ``build`` returns views of these buffers: valid until the next call."""
+    """The QP's constant blocks, built once; ``build`` writes one step's numbers into them
+    (the Kronecker products L (x) M row by row, no temporary) and returns views of these
+    buffers: valid until the next call."""
 
     def __init__(self, w: Weights, nu: int = 8) -> None:
         n, nf = w.horizon, w.n_features
         self.w, self.nu, self.nf = w, nu, nf
         self.tril = np.tril(np.ones((n, n)))
         self.resp, self.pend_resp = w.response()
-        self._resp4 = self.resp[:, None, :, None]  # (n, 1, n, 1): L's entries by stage
-        self._ltl4 = (self.resp.T @ self.resp)[:, None, :, None]
-        self.q_blk = np.diag(w.q_weight)
         rate_d = np.eye(n * nu) - np.eye(n * nu, k=-nu)  # u(i) - u(i-1)
         self.h_const = 2 * (np.diag(np.tile(w.r_weight, n)) + w.rate_weight * rate_d.T @ rate_d)
         self.rate_u0 = 2 * w.rate_weight * rate_d.T[:, :nu]  # times u_prev: the D^T u0 term
         # actuators, outputs, camera box, walls (the tip's and the sheath's at each stage)
         self.rows = [nu * n, nf * n, 3 * n if w.camera_box else 0, N_WALLS * n]
-        self._h = np.empty((n * nu, n * nu))
+        self._h, self._g = np.empty((n * nu, n * nu)), np.empty(n * nu)
         self._a = np.zeros((sum(self.rows), n * nu))
         self._a[: nu * n] = np.kron(self.tril, np.eye(nu))  # the cumulative sum: constant
-        edges = np.cumsum([0, *self.rows])
-        self._blocks = [
-            self._a[a:b].reshape(n, -1, n, nu) for a, b in itertools.pairwise(edges[1:])
-        ]
-        # the bounds, written in place each step: per group a (stage, row) view
         self._lba, self._uba = np.empty(len(self._a)), np.empty(len(self._a))
-        self._lo = [self._lba[a:b].reshape(n, -1) for a, b in itertools.pairwise(edges)]
-        self._hi = [self._uba[a:b].reshape(n, -1) for a, b in itertools.pairwise(edges)]
-        self._uba[edges[-2] :] = OPEN  # the walls' upper side
+        self._uba[-N_WALLS * n :] = OPEN  # the walls' upper side
         self._ubx = np.empty(n * nu)
+        ltl = self.resp.T @ self.resp
+        blocks = (self.resp, self.pend_resp, ltl, self.h_const, self.rate_u0, w.decay, w.q_weight)
+        self._const = tuple(map(_contiguous, blocks))
 
     def build(self, x: QPArgs) -> QP:
-        n, w = self.w.horizon, self.w
-        bq = x.b.T @ self.q_blk  # (nu, nf)
-        np.multiply(
-            self._ltl4,
-            2 * (bq @ x.b)[None, :, None, :],
-            out=self._h.reshape(n, self.nu, n, self.nu),
+        """This step's QP (eq. (objective) and the rows above), written into the buffers by
+        one compiled call (qp_kernel.py: the sums of the module docstring, in loops)."""
+        c = _contiguous
+        fill_step(
+            *self._const,
+            c(x.b),
+            c(x.jp),
+            c(x.wall_g),
+            *map(c, (x.feat, x.goal, x.goals, x.q, x.q_lo, x.q_hi, x.rate, x.y_lo, x.y_hi)),
+            *map(c, (x.u_prev, x.p, x.p_lo, x.p_hi, x.wall_lo, x.pending, x.drift)),
+            self.w.camera_box,
+            self._h,
+            self._g,
+            self._a,
+            self._lba,
+            self._uba,
+            self._ubx,
         )
-        self._h += self.h_const
-        # x0 - y_ref(i) = s - s_G(k+i) + (1 - a^i)(s_G - s): eq. (referenceimage) shifted
-        # ... plus the pending motion's part, f(i) = (1 - a^(i+1)) B g0
-        pend = self.pend_resp[:, None] * x.pending[None, :]  # (n, nu) still to arrive [mm]
-        free_y = pend @ x.b.T + x.drift.reshape(n, self.nf)  # (n, nf), and e's trend
-        dev = x.feat - x.goals.reshape(n, self.nf) + w.decay[:, None] * (x.goal - x.feat)
-        dev += free_y
-        g = 2 * (bq @ dev.T @ self.resp).T.ravel() - self.rate_u0 @ x.u_prev
-        out_y, *rest = self._blocks
-        np.multiply(self._resp4, x.b[None, :, None, :], out=out_y)
-        lo, hi = self._lo, self._hi
-        np.subtract(x.q_lo, x.q, out=lo[0])
-        np.subtract(x.q_hi, x.q, out=hi[0])
-        np.subtract(np.fmin(x.y_lo, x.feat) - x.feat, free_y, out=lo[1])
-        np.subtract(np.fmax(x.y_hi, x.feat) - x.feat, free_y, out=hi[1])
-        if w.camera_box:
-            free_p = pend @ x.jp.T  # (n, 3)
-            np.multiply(self._resp4, x.jp[None, :, None, :], out=rest[0])
-            np.subtract(np.fmin(x.p_lo, x.p) - x.p, free_p, out=lo[2])
-            np.subtract(np.fmax(x.p_hi, x.p) - x.p, free_p, out=hi[2])
-        np.multiply(self._resp4, x.wall_g[None, :, None, :], out=rest[-1])
-        np.subtract(x.wall_lo, pend @ x.wall_g.T, out=lo[-1])
-        np.fmin(self._lba, 0.0, out=self._lba)  # u = 0 is feasible
-        np.fmax(self._uba, 0.0, out=self._uba)
-        self._ubx.reshape(n, self.nu)[:] = x.rate
-        return QP(self._h, g, self._a, self._lba, self._uba, -self._ubx, self._ubx)
+        return QP(self._h, self._g, self._a, self._lba, self._uba, -self._ubx, self._ubx)
+
+
+def _contiguous(v: np.ndarray) -> np.ndarray:
+    """``v`` as the compiled kernel takes it: C-contiguous float64 (no copy when it is)."""
+    return np.ascontiguousarray(v, np.float64)
 
 
 def casadi_qp_function(w: Weights, nu: int = 8) -> ca.Function:

@@ -61,7 +61,7 @@ class DisturbanceTrend:
 
     def predicted(self) -> np.ndarray:
         """The predicted change over the horizon (Np, nf) [px], without a new observation."""
-        size = float(np.linalg.norm(self._change))
+        size = float(np.sqrt(self._change @ self._change))  # |v|, as norm (a tenth its cost)
         if self.s.decay <= 0 or size <= self.s.noise_px:
             return np.zeros(self._shape)
         v = self._change * (size - self.s.noise_px) / size

@@ -1,0 +1,251 @@
+"""One step's numbers written into the condensed QP's buffers, compiled (numba).
+
+``CondensedQP.build`` (mpc_qp.py, where the equations are) did this in about twenty numpy
+calls on matrices of at most 80 x 80: a step's arithmetic is a few thousand multiplies, and
+numpy's per-call overhead was most of the build's 0.15-0.2 ms (``microneuro perf``). Here it is
+one call with the same sums, in loops; the result is the numpy build's to rounding (the sums'
+order differs), and the CasADi reference (``casadi_qp_function``) still checks both
+(tests/test_servo.py, ``microneuro perf``).
+
+Index conventions, as in mpc_qp.py: U's entry (stage l, actuator k) is l nu + k; a row group
+of m rows per stage has its row (stage i, row r) at its offset + i m + r. The signature is
+explicit, so the kernel is compiled (or loaded from numba's cache) when this module is
+imported, never in the control loop's first step.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+_VEC = "f8[::1]"
+_MAT = "f8[:, ::1]"
+_SIGNATURE = (
+    "void("
+    + ", ".join(
+        [_MAT, _VEC, _MAT, _MAT, _MAT, _VEC, _VEC]  # resp, pend_resp, ltl, h_const, rate_u0,
+        # decay, q_weight
+        + [_MAT, _MAT, _MAT]  # b, jp, wall_g
+        + [_VEC] * 16  # feat .. drift (QPArgs' vectors)
+        + ["b1"]  # camera_box
+        + [_MAT, _VEC, _MAT, _VEC, _VEC, _VEC]  # h, g, a, lba, uba, ubx (written)
+    )
+    + ")"
+)
+
+
+@numba.njit(_SIGNATURE, cache=True, nogil=True)
+def fill_step(
+    resp: np.ndarray,
+    pend_resp: np.ndarray,
+    ltl: np.ndarray,
+    h_const: np.ndarray,
+    rate_u0: np.ndarray,
+    decay: np.ndarray,
+    q_weight: np.ndarray,
+    b: np.ndarray,
+    jp: np.ndarray,
+    wall_g: np.ndarray,
+    feat: np.ndarray,
+    goal: np.ndarray,
+    goals: np.ndarray,
+    q: np.ndarray,
+    q_lo: np.ndarray,
+    q_hi: np.ndarray,
+    rate: np.ndarray,
+    y_lo: np.ndarray,
+    y_hi: np.ndarray,
+    u_prev: np.ndarray,
+    p: np.ndarray,
+    p_lo: np.ndarray,
+    p_hi: np.ndarray,
+    wall_lo: np.ndarray,
+    pending: np.ndarray,
+    drift: np.ndarray,
+    camera_box: bool,
+    h: np.ndarray,
+    g: np.ndarray,
+    a: np.ndarray,
+    lba: np.ndarray,
+    uba: np.ndarray,
+    ubx: np.ndarray,
+) -> None:
+    """H, g, the step-dependent blocks of A and every bound, in place (see mpc_qp.py)."""
+    n, nf, nu = resp.shape[0], b.shape[0], b.shape[1]
+    nw = wall_g.shape[0]
+    # B^T Q B (nu, nu)
+    bqb = np.zeros((nu, nu))
+    for f in range(nf):
+        for j in range(nu):
+            bj = b[f, j] * q_weight[f]
+            for k in range(nu):
+                bqb[j, k] += bj * b[f, k]
+    # H = 2 (L^T L) (x) (B^T Q B) + the constant blocks
+    for i in range(n):
+        for j in range(nu):
+            r = i * nu + j
+            for m in range(n):
+                c = 2.0 * ltl[i, m]
+                for k in range(nu):
+                    h[r, m * nu + k] = c * bqb[j, k] + h_const[r, m * nu + k]
+    # the pending motion still to arrive, (1 - a^(i+1)) g0, and its image: f(i) + d(i)
+    pend = np.empty((n, nu))
+    free_y = np.empty((n, nf))
+    for i in range(n):
+        for j in range(nu):
+            pend[i, j] = pend_resp[i] * pending[j]
+        for f in range(nf):
+            s = drift[i * nf + f]
+            for j in range(nu):
+                s += pend[i, j] * b[f, j]
+            free_y[i, f] = s
+    # g = 2 vec(B^T Q V L) - 2 S D^T u0, V the deviations x0 - y_ref (nf, Np)
+    bqv = np.zeros((nu, n))  # B^T Q V
+    for i in range(n):
+        for f in range(nf):
+            dev = feat[f] - goals[i * nf + f] + decay[i] * (goal[f] - feat[f]) + free_y[i, f]
+            w = q_weight[f] * dev
+            for j in range(nu):
+                bqv[j, i] += b[f, j] * w
+    for m in range(n):
+        for j in range(nu):
+            s = 0.0
+            for i in range(n):
+                s += bqv[j, i] * resp[i, m]
+            r = m * nu + j
+            t = 0.0
+            for k in range(nu):
+                t += rate_u0[r, k] * u_prev[k]
+            g[r] = 2.0 * s - t
+    # rows: the cumulative actuator box (its matrix is constant), then outputs, camera, walls
+    row = 0
+    for _stage in range(n):
+        for j in range(nu):
+            lba[row] = q_lo[j] - q[j]
+            uba[row] = q_hi[j] - q[j]
+            row += 1
+    for i in range(n):
+        for f in range(nf):
+            for m in range(n):
+                c = resp[i, m]
+                for k in range(nu):
+                    a[row, m * nu + k] = c * b[f, k]
+            lba[row] = (np.fmin(y_lo[f], feat[f]) - feat[f]) - free_y[i, f]
+            uba[row] = (np.fmax(y_hi[f], feat[f]) - feat[f]) - free_y[i, f]
+            row += 1
+    if camera_box:
+        for i in range(n):
+            for e in range(3):
+                free_p = 0.0
+                for j in range(nu):
+                    free_p += pend[i, j] * jp[e, j]
+                for m in range(n):
+                    c = resp[i, m]
+                    for k in range(nu):
+                        a[row, m * nu + k] = c * jp[e, k]
+                lba[row] = (np.fmin(p_lo[e], p[e]) - p[e]) - free_p
+                uba[row] = (np.fmax(p_hi[e], p[e]) - p[e]) - free_p
+                row += 1
+    for i in range(n):
+        for w in range(nw):
+            free_w = 0.0
+            for j in range(nu):
+                free_w += pend[i, j] * wall_g[w, j]
+            for m in range(n):
+                c = resp[i, m]
+                for k in range(nu):
+                    a[row, m * nu + k] = c * wall_g[w, k]
+            lba[row] = wall_lo[w] - free_w  # the upper side stays open (set once)
+            row += 1
+    for r in range(lba.shape[0]):  # u = 0 is feasible
+        lba[r] = np.fmin(lba[r], 0.0)
+        uba[r] = np.fmax(uba[r], 0.0)
+    for i in range(n):
+        for j in range(nu):
+            ubx[i * nu + j] = rate[j]
+
+
+@numba.njit(
+    "UniTuple(i8, 2)(f8[:, ::1], f8[::1], f8[:, ::1], f8[::1], f8[::1], f8[::1], i8, "
+    "f8[::1], f8[::1], f8[::1], f8[::1], f8[::1], i8[::1])",
+    cache=True,
+    nogil=True,
+)
+def reduce_into(
+    h: np.ndarray,
+    g: np.ndarray,
+    a: np.ndarray,
+    lba: np.ndarray,
+    uba: np.ndarray,
+    ubx: np.ndarray,
+    nu: int,
+    h_out: np.ndarray,
+    f_out: np.ndarray,
+    a_out: np.ndarray,
+    upper: np.ndarray,
+    lower: np.ndarray,
+    free: np.ndarray,
+) -> tuple[int, int]:
+    """The QP as DAQP is handed it (``VisualMPC._solve`` says why neither step changes its
+    solution): the columns of the actuators pinned for the whole horizon left out, then the
+    rows no U within -ubx..ubx can violate. Written into flat buffers of the full QP's sizes
+    (H and A row-major, the bounds U's first, then the rows', as DAQP takes them, ``free``
+    the columns kept); returns (columns kept, rows kept)."""
+    nv = h.shape[0]
+    nfree = 0
+    for c in range(nv):
+        j = c % nu
+        # pinned: the cumulative box lba <= 0 <= uba is [0, 0], or no rate (NaN: not pinned)
+        if not np.minimum(uba[j] - lba[j], ubx[j]) <= 0.0:
+            free[nfree] = c
+            nfree += 1
+    for r in range(nfree):
+        f_out[r] = g[free[r]]
+        upper[r], lower[r] = ubx[free[r]], -ubx[free[r]]
+        for c in range(nfree):
+            h_out[r * nfree + c] = h[free[r], free[c]]
+    nkeep = 0
+    for r in range(a.shape[0]):
+        reach = 0.0  # the largest |a U| in the box
+        for c in range(nfree):
+            reach += abs(a[r, free[c]]) * ubx[free[c]]
+        if lba[r] > -reach or uba[r] < reach:
+            upper[nfree + nkeep], lower[nfree + nkeep] = uba[r], lba[r]
+            for c in range(nfree):
+                a_out[nkeep * nfree + c] = a[r, free[c]]
+            nkeep += 1
+    return nfree, nkeep
+
+
+@numba.njit(
+    "void(f8[:, ::1], f8[::1], f8[::1], f8[::1], f8[::1], i8[::1], i8[::1], f8, b1[::1])",
+    cache=True,
+    nogil=True,
+)
+def groups_at_bound(
+    a: np.ndarray,
+    u: np.ndarray,
+    lba: np.ndarray,
+    uba: np.ndarray,
+    ubx: np.ndarray,
+    starts: np.ndarray,
+    stops: np.ndarray,
+    tol: float,
+    held: np.ndarray,
+) -> None:
+    """``held[i]``: a row of group i (rows starts[i]..stops[i]) is at a bound at U; the last
+    entry: a step is at its rate bound."""
+    for i in range(starts.shape[0]):
+        held[i] = False
+        for r in range(starts[i], stops[i]):
+            s = 0.0
+            for c in range(u.shape[0]):
+                s += a[r, c] * u[c]
+            if s <= lba[r] + tol or s >= uba[r] - tol:
+                held[i] = True
+                break
+    held[-1] = False
+    for c in range(u.shape[0]):
+        if abs(u[c]) >= ubx[c] - tol:
+            held[-1] = True
+            break
