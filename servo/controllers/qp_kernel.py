@@ -1,15 +1,17 @@
-"""One step's numbers written into the condensed QP's buffers, compiled (numba).
+"""The MPC step's arithmetic on small arrays, compiled (numba): one step's numbers written
+into the condensed QP's buffers (``fill_step``), the reduced QP DAQP is handed
+(``reduce_into``) and the constraint groups found at a bound (``groups_at_bound``).
 
-``CondensedQP.build`` (mpc_qp.py, where the equations are) did this in about twenty numpy
-calls on matrices of at most 80 x 80: a step's arithmetic is a few thousand multiplies, and
-numpy's per-call overhead was most of the build's 0.15-0.2 ms (``microneuro perf``). Here it is
-one call with the same sums, in loops; the result is the numpy build's to rounding (the sums'
-order differs), and the CasADi reference (``casadi_qp_function``) still checks both
-(tests/test_servo.py, ``microneuro perf``).
+``CondensedQP.build`` (mpc_qp.py, where the equations are) did the first in about twenty
+numpy calls on matrices of at most 80 x 80, ``VisualMPC._solve`` and ``step`` the others in
+about twenty more: a step's arithmetic is a few thousand multiplies, and numpy's per-call
+overhead was most of their 0.4 ms (profiled). Here each is one call with the same sums, in
+loops; the result is numpy's to rounding (the sums' order differs), and the CasADi reference
+(``casadi_qp_function``) still checks the QP (tests/test_servo.py, ``microneuro perf``).
 
 Index conventions, as in mpc_qp.py: U's entry (stage l, actuator k) is l nu + k; a row group
-of m rows per stage has its row (stage i, row r) at its offset + i m + r. The signature is
-explicit, so the kernel is compiled (or loaded from numba's cache) when this module is
+of m rows per stage has its row (stage i, row r) at its offset + i m + r. The signatures are
+explicit, so the kernels are compiled (or loaded from numba's cache) when this module is
 imported, never in the control loop's first step.
 """
 
@@ -23,8 +25,8 @@ _MAT = "f8[:, ::1]"
 _SIGNATURE = (
     "void("
     + ", ".join(
-        [_MAT, _VEC, _MAT, _MAT, _MAT, _VEC, _VEC]  # resp, pend_resp, ltl, h_const, rate_u0,
-        # decay, q_weight
+        # the constant blocks: resp, pend_resp, ltl, h_const, rate_u0, decay, q_weight
+        [_MAT, _VEC, _MAT, _MAT, _MAT, _VEC, _VEC]
         + [_MAT, _MAT, _MAT]  # b, jp, wall_g
         + [_VEC] * 16  # feat .. drift (QPArgs' vectors)
         + ["b1"]  # camera_box
