@@ -317,18 +317,18 @@ class VisualMPC:
           feasible set is the same and DAQP's setup (~2 us a row) is shorter."""
         (h, f, a), (upper, lower, free) = self._reduced, self._bounds
         bufs = (*self._reduced, *self._bounds)
-        nv, m = reduce_into(qp.h, qp.g, qp.a, qp.lba, qp.uba, qp.ubx, self.nu, *bufs)
+        cols, rows = reduce_into(qp.h, qp.g, qp.a, qp.lba, qp.uba, qp.ubx, self.nu, *bufs)
         x, _, exitflag, _ = daqp.solve(
-            h[: nv * nv].reshape(nv, nv),
-            f[:nv],
-            a[: m * nv].reshape(m, nv),
-            upper[: nv + m],
-            lower[: nv + m],
+            h[: cols * cols].reshape(cols, cols),
+            f[:cols],
+            a[: rows * cols].reshape(rows, cols),
+            upper[: cols + rows],
+            lower[: cols + rows],
         )
-        if nv == self.nv:
+        if cols == self.nv:
             return x, exitflag == DAQP_OPTIMAL
         u = np.zeros(self.nv)  # the pinned actuators' steps are 0
-        u[free[:nv]] = x
+        u[free[:cols]] = x
         return u, exitflag == DAQP_OPTIMAL
 
     def applied(self, dq: np.ndarray, jacobian: np.ndarray) -> None:
