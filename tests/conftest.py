@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import gc
+from collections.abc import Iterator
+
 import numpy as np
 import pytest
 
@@ -22,3 +25,26 @@ def plant_config() -> PlantConfig:
 @pytest.fixture()
 def rng() -> np.random.Generator:
     return np.random.default_rng(12345)
+
+
+# young objects are still collected automatically (generations 0 and 1, well under 1 ms);
+# a full collection waits for the next test's start (below)
+YOUNG_THRESHOLDS = (700, 10)
+NO_AUTOMATIC_FULL_COLLECTION = 2**31 - 1
+
+
+@pytest.fixture(autouse=True)
+def _heap_frozen_before_each_test() -> Iterator[None]:
+    """The test process's collector kept off a test's real-time loops, as the controller's is
+    kept off its own (app/console/realtime.py ``freeze_startup_heap``). The test process
+    holds every library and every earlier test's survivors, and a full collection walked
+    them all while holding the GIL: 300 ms at most, 14 times in one 66 s run of two test
+    files (measured with a gc callback), long enough to silence an in-process robot bridge
+    (``test_silent_bridge_estops_within_100_ms`` E-STOPped in its first five ticks on a fresh
+    clone). Frozen before each test, a full collection still walked what the test itself
+    built (a console: 112 ms at most). So before each test: collect everything (the last
+    test's garbage), freeze what is alive, and run no full collection during the test."""
+    gc.set_threshold(*YOUNG_THRESHOLDS, NO_AUTOMATIC_FULL_COLLECTION)
+    gc.collect()
+    gc.freeze()
+    yield
