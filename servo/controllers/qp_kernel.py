@@ -36,6 +36,51 @@ _SIGNATURE = (
 )
 
 
+@numba.njit(cache=True, nogil=True)
+def _pending_image(pend: np.ndarray, gain: np.ndarray, offset: np.ndarray) -> np.ndarray:
+    """offset + pend gain^T (n, m): what the motion still to arrive adds to the m outputs
+    of gain ``gain`` (m, nu) at each stage, the offset summed first."""
+    image = offset.copy()
+    for i in range(pend.shape[0]):
+        for e in range(gain.shape[0]):
+            for j in range(gain.shape[1]):
+                image[i, e] += pend[i, j] * gain[e, j]
+    return image
+
+
+@numba.njit(cache=True, nogil=True)
+def _response_rows(resp: np.ndarray, gain: np.ndarray, a: np.ndarray, row: int) -> None:
+    """A's rows from ``row`` on for the m outputs of gain ``gain`` (m, nu) at every stage:
+    output e at stage i responds to step s by resp[i, s] gain[e] (row + i m + e)."""
+    n, m, nu = resp.shape[0], gain.shape[0], gain.shape[1]
+    for i in range(n):
+        for e in range(m):
+            for s in range(n):
+                c = resp[i, s]
+                for k in range(nu):
+                    a[row + i * m + e, s * nu + k] = c * gain[e, k]
+
+
+@numba.njit(cache=True, nogil=True)
+def _box_bounds(
+    lo: np.ndarray,
+    hi: np.ndarray,
+    x: np.ndarray,
+    free: np.ndarray,
+    lba: np.ndarray,
+    uba: np.ndarray,
+    row: int,
+) -> None:
+    """The bounds of the rows from ``row`` on that keep outputs x + change in [lo, hi],
+    widened to where x already is (a box it is outside of is approached, not jumped to),
+    less the change ``free`` (n, m) that comes without any step."""
+    m = x.shape[0]
+    for i in range(free.shape[0]):
+        for e in range(m):
+            lba[row + i * m + e] = (np.fmin(lo[e], x[e]) - x[e]) - free[i, e]
+            uba[row + i * m + e] = (np.fmax(hi[e], x[e]) - x[e]) - free[i, e]
+
+
 @numba.njit(_SIGNATURE, cache=True, nogil=True)
 def fill_step(
     resp: np.ndarray,
@@ -92,15 +137,10 @@ def fill_step(
                     h[r, m * nu + k] = c * bqb[j, k] + h_const[r, m * nu + k]
     # the pending motion still to arrive, (1 - a^(i+1)) g0, and its image: f(i) + d(i)
     pend = np.empty((n, nu))
-    free_y = np.empty((n, nf))
     for i in range(n):
         for j in range(nu):
             pend[i, j] = pend_resp[i] * pending[j]
-        for f in range(nf):
-            s = drift[i * nf + f]
-            for j in range(nu):
-                s += pend[i, j] * b[f, j]
-            free_y[i, f] = s
+    free_y = _pending_image(pend, b, drift.reshape((n, nf)))
     # g = 2 vec(B^T Q V L) - 2 S D^T u0, V the deviations x0 - y_ref (nf, Np)
     bqv = np.zeros((nu, n))  # B^T Q V
     for i in range(n):
@@ -126,39 +166,18 @@ def fill_step(
             lba[row] = q_lo[j] - q[j]
             uba[row] = q_hi[j] - q[j]
             row += 1
-    for i in range(n):
-        for f in range(nf):
-            for m in range(n):
-                c = resp[i, m]
-                for k in range(nu):
-                    a[row, m * nu + k] = c * b[f, k]
-            lba[row] = (np.fmin(y_lo[f], feat[f]) - feat[f]) - free_y[i, f]
-            uba[row] = (np.fmax(y_hi[f], feat[f]) - feat[f]) - free_y[i, f]
-            row += 1
+    _response_rows(resp, b, a, row)
+    _box_bounds(y_lo, y_hi, feat, free_y, lba, uba, row)
+    row += n * nf
     if camera_box:
-        for i in range(n):
-            for e in range(3):
-                free_p = 0.0
-                for j in range(nu):
-                    free_p += pend[i, j] * jp[e, j]
-                for m in range(n):
-                    c = resp[i, m]
-                    for k in range(nu):
-                        a[row, m * nu + k] = c * jp[e, k]
-                lba[row] = (np.fmin(p_lo[e], p[e]) - p[e]) - free_p
-                uba[row] = (np.fmax(p_hi[e], p[e]) - p[e]) - free_p
-                row += 1
+        _response_rows(resp, jp, a, row)
+        _box_bounds(p_lo, p_hi, p, _pending_image(pend, jp, np.zeros((n, 3))), lba, uba, row)
+        row += n * 3
+    _response_rows(resp, wall_g, a, row)
+    free_w = _pending_image(pend, wall_g, np.zeros((n, nw)))
     for i in range(n):
-        for w in range(nw):
-            free_w = 0.0
-            for j in range(nu):
-                free_w += pend[i, j] * wall_g[w, j]
-            for m in range(n):
-                c = resp[i, m]
-                for k in range(nu):
-                    a[row, m * nu + k] = c * wall_g[w, k]
-            lba[row] = wall_lo[w] - free_w  # the upper side stays open (set once)
-            row += 1
+        for w in range(nw):  # the upper side stays open (set once)
+            lba[row + i * nw + w] = wall_lo[w] - free_w[i, w]
     for r in range(lba.shape[0]):  # u = 0 is feasible
         lba[r] = np.fmin(lba[r], 0.0)
         uba[r] = np.fmax(uba[r], 0.0)
