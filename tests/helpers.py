@@ -24,16 +24,29 @@ def wait_while_progressing(count: Callable[[], int], target: int, stall_s: float
     return True
 
 
+def _ms(value: float | None) -> str:
+    return "?" if value is None else f"{value:.1f} ms"
+
+
+def _or_unknown(value: int | None) -> str:
+    return "?" if value is None else str(value)
+
+
 def late_ticks_text(late_recent: list[dict], after_tick: int = 0) -> str:
     """The controller's late ticks (``/api/health``'s ``late_recent``) after ``after_tick``,
     one line each with every part of it: what a failed deadline test shows. Raise it with
     ``pytest.fail``: an assertion's message is cut to 640 characters under ``-q``."""
     lines = [
         "  tick {tick}: {late_ms:.1f} ms late, woke {woke_ms:.1f} ms late, ran {ran_ms:.1f} ms"
-        " (cpu {cpu}, simulator {sim}), host stole {stolen_ms:.1f} ms".format(
+        " (cpu {cpu} of which kernel {system}, {faults} page faults; simulator {sim};"
+        " garbage collector {gc}, {full} full), host stole {stolen_ms:.1f} ms".format(
             **t,
-            cpu="?" if t.get("cpu_ms") is None else f"{t['cpu_ms']:.1f} ms",
-            sim="?" if t.get("simulator_ms") is None else f"{t['simulator_ms']:.1f} ms",
+            cpu=_ms(t.get("cpu_ms")),
+            system=_ms(t.get("system_ms")),
+            faults=_or_unknown(t.get("faults")),
+            sim=_ms(t.get("simulator_ms")),
+            gc=_ms(t.get("collector_ms")),
+            full=_or_unknown(t.get("full_collections")),
         )
         for t in late_recent
         if t["tick"] > after_tick

@@ -393,12 +393,14 @@ def _until_reply(ws) -> int:
 
 def test_a_late_tick_misses_one_deadline_per_period_and_is_named_with_its_parts() -> None:
     from app.console.deadlines import Deadlines
+    from app.console.tick_usage import ThreadUsage
 
     d = Deadlines(period_s=0.1, keep=2)
     d.ended(4, -0.02, woke_s=0.0, ran_s=0.01)  # in time: nothing missed
     d.ended(5, 0.05, woke_s=0.04, ran_s=0.02)  # within one period late: one deadline
     d.ended(9, 0.25, woke_s=0.0, ran_s=0.3)  # two and a half periods: three
-    d.ended(12, 0.01, woke_s=0.0, ran_s=0.11, cpu_s=0.004, simulator_s=0.002)
+    used = ThreadUsage(0.004, 0.001, 12, collector_s=0.0005, full_collections=0)
+    d.ended(12, 0.01, woke_s=0.0, ran_s=0.11, used=used, simulator_s=0.002)
     assert d.missed == 5 and d.late_max_s == 0.25
     assert [t["tick"] for t in d.recent()] == [9, 12]  # the newest two kept
     late = d.recent()[0]
@@ -408,6 +410,35 @@ def test_a_late_tick_misses_one_deadline_per_period_and_is_named_with_its_parts(
     # of its 110 ms the loop thread computed 4, the simulator took 2: it waited the rest
     newest = d.recent()[1]
     assert (newest["cpu_ms"], newest["simulator_ms"]) == pytest.approx((4.0, 2.0))
+    assert (newest["system_ms"], newest["collector_ms"]) == pytest.approx((1.0, 0.5))
+    assert (newest["faults"], newest["full_collections"]) == (12, 0)
+
+
+def test_a_tick_s_usage_names_the_collector_and_the_kernel() -> None:
+    """What a late tick's record splits its CPU time by: a full collection is seen however
+    short, fresh memory shows as page faults and kernel time (where the platform tells them
+    per thread), and the collector's clock leaves gc.callbacks when detached."""
+    import gc
+
+    from app.console.tick_usage import CollectorClock, ThreadUsage
+
+    clock = CollectorClock()
+    clock.attach()
+    try:
+        before = ThreadUsage.now(clock)
+        gc.collect()
+        pages = np.ones(64 * 2**20 // 8)  # 64 MiB, touched: 16,384 fresh pages
+        used = ThreadUsage.now(clock).since(before)
+    finally:
+        clock.detach()
+    assert clock not in gc.callbacks
+    assert used.full_collections == 1 and used.collector_s > 0.0
+    assert used.cpu_s >= (used.system_s or 0.0) >= 0.0
+    if used.faults is not None:  # Linux: at least one fault per 2 MiB (huge pages), as a floor
+        assert used.faults >= 32 and used.system_s > 0.0
+    del pages
+    gc.collect()
+    assert ThreadUsage.now(clock).since(before).full_collections == 1  # detached: not counted
 
 
 def test_a_miss_the_host_s_steal_explains_is_told_apart(monkeypatch) -> None:

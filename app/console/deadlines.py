@@ -15,6 +15,8 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from app.console.tick_usage import ThreadUsage
+
 TICK_WINDOW = 900  # ticks over which the tick time is summarised (30 s at 30 Hz)
 
 
@@ -29,6 +31,13 @@ class LateTick:
     # the scheduler) and the simulator's part (the plant's step, a simulated frame rendered inline)
     cpu_ms: float | None = None
     simulator_ms: float | None = None
+    # of cpu_ms, the kernel's (page faults, reclaim, system calls), and the faults it took
+    system_ms: float | None = None
+    faults: int | None = None
+    # the garbage collector's time during the tick, in any thread (it holds the GIL), and how
+    # many of its collections were full ones
+    collector_ms: float | None = None
+    full_collections: int | None = None
 
 
 @dataclass
@@ -57,13 +66,14 @@ class Deadlines:
         late_s: float,
         woke_s: float,
         ran_s: float,
-        cpu_s: float | None = None,
+        used: ThreadUsage | None = None,
         simulator_s: float | None = None,
     ) -> None:
         """A tick ended, ``late_s`` past its deadline (<= 0: in time). Reads /proc/stat (a
         few microseconds, no disk): a late tick says what the host took meanwhile; what the
-        loop thread computed itself (``cpu_s``) and the simulator's part (``simulator_s``),
-        where known, say whether it worked or waited."""
+        loop thread used itself (``used``: its CPU time, the kernel's part, the collector's)
+        and the simulator's part (``simulator_s``), where known, say whether it worked or
+        waited, and on what."""
         cpu = host_cpu()
         steal_s = self._steal_s if cpu is None else cpu.steal_s
         stolen_s, self._steal_s = steal_s - self._steal_s, steal_s
@@ -76,8 +86,7 @@ class Deadlines:
                 self.missed_host += missed
             self.late_max_s = max(self.late_max_s, late_s)
             ms = [v * 1e3 for v in (late_s, woke_s, ran_s, stolen_s)]
-            parts = [None if v is None else v * 1e3 for v in (cpu_s, simulator_s)]
-            self._recent.append(LateTick(tick, *ms, *parts))
+            self._recent.append(LateTick(tick, *ms, **_parts_ms(used, simulator_s)))
             self._recent_dicts = None
 
     def recent(self) -> list[dict]:
@@ -87,6 +96,18 @@ class Deadlines:
             if self._recent_dicts is None:
                 self._recent_dicts = [asdict(t) for t in self._recent]
             return [dict(t) for t in self._recent_dicts]
+
+
+def _parts_ms(used: ThreadUsage | None, simulator_s: float | None) -> dict:
+    """A late tick's parts, in LateTick's fields (None: not known, not made up)."""
+    parts: dict = {"simulator_ms": None if simulator_s is None else simulator_s * 1e3}
+    if used is not None:
+        parts["cpu_ms"] = used.cpu_s * 1e3
+        parts["system_ms"] = None if used.system_s is None else used.system_s * 1e3
+        parts["faults"] = used.faults
+        parts["collector_ms"] = used.collector_s * 1e3
+        parts["full_collections"] = used.full_collections
+    return parts
 
 
 class TickTimes:

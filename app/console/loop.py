@@ -39,6 +39,7 @@ from app.console.realtime import (
 from app.console.snapshot import BodyFrames, Recorder, Snapshot
 from app.console.state import LoopState
 from app.console.telemetry import build_telemetry, new_frames, tick_record
+from app.console.tick_usage import CollectorClock, ThreadUsage
 from app.console.watchdogs import Watchdogs
 from robot.driver import RobotDriver
 from robot.params import MM, RobotParams
@@ -122,6 +123,7 @@ class ControlLoop:
         self._ticks = 0
         self.tick_started_at = float("nan")  # time.monotonic() at the newest tick's start
         self.deadlines = Deadlines(self.dt)
+        self.collector = CollectorClock()  # the garbage collector's time, for late ticks
         self._errors: list[float] = []
         self._rate = 0.0
         self.tick_times = TickTimes()
@@ -175,6 +177,7 @@ class ControlLoop:
         # shorter GIL switch interval lets it take the GIL back within a fraction of its period
         shorten_gil_switch()
         single_threaded_native_libraries()  # no normal-priority pool a loop thread waits on
+        self.collector.attach()
         self.start_workers()
         self._thread = threading.Thread(target=self._run, name="control-loop", daemon=True)
         self._thread.start()
@@ -195,6 +198,7 @@ class ControlLoop:
         if self._thread is not None:
             self._thread.join(timeout=2.0)
         self.stop_workers()
+        self.collector.detach()
         self.driver.stop()
 
     def _run(self) -> None:
@@ -208,7 +212,7 @@ class ControlLoop:
         self.event("info", f"control loop scheduling: {self.scheduling}")
         next_t = last = time.monotonic()
         while not self._stop.is_set():
-            now, cpu0 = time.monotonic(), time.thread_time()
+            now, used0 = time.monotonic(), ThreadUsage.now(self.collector)
             woke_late = max(0.0, now - next_t)
             self._rate = 0.9 * self._rate + 0.1 / max(now - last, 1e-6)
             last = now
@@ -221,13 +225,14 @@ class ControlLoop:
                 self.internal_errors += 1
                 self.enter(Mode.ESTOP, f"internal error in the control loop: {err!r}", Actor.FAULT)
                 self.driver.stop()
-            ran_s, cpu_s = time.monotonic() - now, time.thread_time() - cpu0  # read once
+            ran_s = time.monotonic() - now  # each read once, for both records
+            used = ThreadUsage.now(self.collector).since(used0)
             sim_s = self._tick_simulator_s
             if ticked:
-                self.tick_times.add(ran_s, sim_s, cpu_s)
+                self.tick_times.add(ran_s, sim_s, used.cpu_s)
             next_t += self.dt
             delay = next_t - time.monotonic()
-            self.deadlines.ended(self._ticks, -delay, woke_late, ran_s, cpu_s, sim_s)
+            self.deadlines.ended(self._ticks, -delay, woke_late, ran_s, used, sim_s)
             if delay < 0:
                 next_t = time.monotonic() + cfg.overrun_sleep_s
                 time.sleep(cfg.overrun_sleep_s)  # never a busy loop at real-time priority
