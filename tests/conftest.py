@@ -33,6 +33,11 @@ YOUNG_THRESHOLDS = (700, 10)
 NO_AUTOMATIC_FULL_COLLECTION = 2**31 - 1
 
 
+def pytest_configure(config: pytest.Config) -> None:
+    """Once, before the tests are collected: no automatic full collection in this process."""
+    gc.set_threshold(*YOUNG_THRESHOLDS, NO_AUTOMATIC_FULL_COLLECTION)
+
+
 @pytest.fixture(autouse=True)
 def _heap_frozen_before_each_test() -> Iterator[None]:
     """The test process's collector kept off a test's real-time loops, as the controller's is
@@ -43,8 +48,8 @@ def _heap_frozen_before_each_test() -> Iterator[None]:
     (``test_silent_bridge_estops_within_100_ms`` E-STOPped in its first five ticks on a fresh
     clone). Frozen before each test, a full collection still walked what the test itself
     built (a console: 112 ms at most). So before each test: collect everything (the last
-    test's garbage), freeze what is alive, and run no full collection during the test."""
-    gc.set_threshold(*YOUNG_THRESHOLDS, NO_AUTOMATIC_FULL_COLLECTION)
+    test's garbage), freeze what is alive, and run no full collection during the test
+    (``pytest_configure`` set the thresholds)."""
     gc.collect()
     gc.freeze()
     yield
