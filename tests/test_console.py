@@ -433,7 +433,9 @@ def test_a_tick_s_usage_names_the_collector_and_the_kernel() -> None:
         clock.detach()
     assert clock not in gc.callbacks
     assert used.full_collections == 1 and used.collector_s > 0.0
-    assert used.cpu_s >= (used.system_s or 0.0) >= 0.0
+    # the kernel's part is the scheduler tick's sampled split of the same total: equal to
+    # it, when every sample fell in the kernel, but for rounding
+    assert used.cpu_s + 1e-9 >= (used.system_s or 0.0) >= 0.0
     if used.faults is not None:  # Linux: at least one fault per 2 MiB (huge pages), as a floor
         assert used.faults >= 32 and used.system_s > 0.0
     del pages

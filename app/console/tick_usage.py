@@ -50,7 +50,10 @@ class ThreadUsage:
     ``system_s`` and ``faults`` are None where the platform does not tell them per thread."""
 
     cpu_s: float  # user and system time together
-    system_s: float | None  # of cpu_s, the kernel's: page faults, reclaim, system calls
+    # of cpu_s, the kernel's: page faults, reclaim, system calls. Linux splits a thread's
+    # exact run time by how the scheduler's ticks (every 1-10 ms) found it, so this part is
+    # sampled: telling for a tick of tens of milliseconds, noise for one of one
+    system_s: float | None
     faults: int | None  # page faults, minor and major
     collector_s: float  # the garbage collector's time, any thread's (it holds the GIL)
     full_collections: int
