@@ -109,6 +109,9 @@ def health_of(loop: ControlLoop) -> dict:
         # the loop thread's CPU time per tick (the simulator's included): the rest it waited
         "tick_cpu_median_ms": cpu_median_ms,
         "tick_cpu_p99_ms": cpu_p99_ms,
+        # the controller process's garbage collector so far (any thread's; it holds the GIL)
+        "collector_ms": loop.collector.total_s * 1e3,
+        "full_collections": loop.collector.full_collections,
     }
 
 

@@ -45,6 +45,9 @@ def loop_figures(h0: dict, h1: dict, elapsed: float) -> dict:
         "tick_cpu_median_ms": h1["tick_cpu_median_ms"],
         "tick_cpu_p99_ms": h1["tick_cpu_p99_ms"],
         "internal_errors": h1["internal_errors"],
+        # the controller's garbage collector meanwhile (it holds the GIL while it runs)
+        "collector_ms": h1["collector_ms"] - h0["collector_ms"],
+        "full_collections": h1["full_collections"] - h0["full_collections"],
         # the newest late ticks, each with how late the thread woke, how long its work ran,
         # its own CPU time and the simulator's part: where a miss came from
         "late_recent": h1.get("late_recent", []) if missed else [],
