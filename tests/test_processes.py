@@ -13,6 +13,7 @@ import json
 import os
 import secrets
 import signal
+import subprocess
 import threading
 import time
 import urllib.error
@@ -30,11 +31,14 @@ from app.console.harness import (
     api_url,
     controller_process,
     free_port,
+    launch_web_process,
     start_web_process,
     wait_for,
+    wait_for_web_process,
 )
 from app.console.ipc import Endpoints
 from app.console.ipc_client import RemoteLink
+from app.console.supervisor import stop_process
 from sessions.reader import load, recover, verify
 
 LINK = load_console_config().link
@@ -60,15 +64,28 @@ def _ask(ws: ClientConnection, msg: dict) -> dict:
             return json.loads(reply)
 
 
+@contextmanager
+def _stopped_at_the_end(proc: subprocess.Popen) -> Iterator[subprocess.Popen]:
+    """``proc`` stopped however the block ends (a controller that never came up included)."""
+    try:
+        yield proc
+    finally:
+        stop_process(proc)
+
+
 @pytest.fixture()
 def rig(tmp_path: Path):
     """A recording controller, its web process, and an observer link (the test's own view)."""
     ipc = tmp_path / "ipc"
-    with controller_process(
-        ipc, "--scenario", "static", "--record", "--sessions-dir", str(tmp_path)
-    ) as controller:
-        port, token = free_port(), secrets.token_urlsafe(12)
-        web = start_web_process(ipc, port, token, "--scenario", "static")
+    port, token = free_port(), secrets.token_urlsafe(12)
+    web = launch_web_process(ipc, port, token, "--scenario", "static")  # both start at once
+    with (
+        _stopped_at_the_end(web),
+        controller_process(
+            ipc, "--scenario", "static", "--record", "--sessions-dir", str(tmp_path)
+        ) as controller,
+    ):
+        wait_for_web_process(web, port, token)
         observer = RemoteLink(Endpoints(ipc), LINK, observer=True)
         rig = {
             "controller": controller,
@@ -343,7 +360,6 @@ def test_huge_token_less_bodies_cost_the_controller_nothing(tmp_path: Path) -> N
     of JSON without a token. Refused from the headers (never read), 0 missed deadlines, no
     E-STOP, no HOLD."""
     from app.console.harness import _cli
-    from app.console.supervisor import stop_process
 
     robot_port = free_port()
     robot = _cli("virtual-robot", "--port", str(robot_port))
@@ -361,12 +377,13 @@ def test_huge_token_less_bodies_cost_the_controller_nothing(tmp_path: Path) -> N
         slow_release.write_text("[watchdogs]\nteleop_release_hold_s = 600.0\n")
         extra = ("--scenario", "static", "--robot", f"tcp://127.0.0.1:{robot_port}")
         extra += ("--console-config", str(slow_release))
-        with controller_process(ipc, *extra):
-            port, token = free_port(), secrets.token_urlsafe(12)
-            web = start_web_process(ipc, port, token, "--scenario", "static")
+        port, token = free_port(), secrets.token_urlsafe(12)
+        web = launch_web_process(ipc, port, token, "--scenario", "static")  # both at once
+        with _stopped_at_the_end(web), controller_process(ipc, *extra):
             observer = RemoteLink(Endpoints(ipc), LINK, observer=True)
             url = f"http://127.0.0.1:{port}/?token={token}"
             try:
+                wait_for_web_process(web, port, token)
                 with page(url) as ws:
                     assert _ask(ws, {"type": "lease_claim"})["type"] == "ack"
                     teleop = {"type": "teleop", "insertion": 0.1, "deadman": True}

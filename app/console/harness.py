@@ -25,7 +25,7 @@ from app.console.link import LocalLink
 from app.console.loop import ControlLoop
 from app.console.server import create_app, uvicorn_options
 from app.console.sessions_api import Recording, Replays
-from app.console.supervisor import stop_process
+from app.console.supervisor import CONTROLLER_WAIT_ENV, stop_process
 from app.console.viser_proxy import SceneUpstream
 
 # headless, as root and offline (the machine notes: background networking must be off)
@@ -144,12 +144,13 @@ def serve_process(*extra: str) -> Iterator[tuple[subprocess.Popen, str]]:
         stop_process(proc)
 
 
-def _cli(*words: str, **popen: Any) -> subprocess.Popen:
+def _cli(*words: str, env: dict[str, str] | None = None, **popen: Any) -> subprocess.Popen:
+    """``microneuro WORDS`` from this checkout, with ``env`` added to our environment."""
     root = Path(__file__).resolve().parent.parent.parent
     return subprocess.Popen(
         [sys.executable, "-m", "app.cli", *words],
         cwd=root,
-        env={**os.environ, "PYTHONPATH": str(root)},
+        env={**os.environ, "PYTHONPATH": str(root), **(env or {})},
         **popen,
     )
 
@@ -171,9 +172,11 @@ def controller_process(ipc_dir: Path, *extra: str) -> Iterator[subprocess.Popen]
         stop_process(proc)
 
 
-def start_web_process(ipc_dir: Path, port: int, token: str, *extra: str) -> subprocess.Popen:
-    """``microneuro web`` attached to the controller on ``ipc_dir``; returns once it answers."""
-    proc = _cli(
+def launch_web_process(ipc_dir: Path, port: int, token: str, *extra: str) -> subprocess.Popen:
+    """``microneuro web`` attached to the controller on ``ipc_dir``, not waited for: it waits
+    for the controller's answer on its IPC, so both may start at once, as ``serve`` starts
+    them (the rig is up in the longer of the two start-ups, not in their sum)."""
+    return _cli(
         "web",
         "--ipc",
         str(ipc_dir),
@@ -183,13 +186,23 @@ def start_web_process(ipc_dir: Path, port: int, token: str, *extra: str) -> subp
         "--viser-port",
         str(free_port(avoid=(port,))),
         *extra,
+        env={CONTROLLER_WAIT_ENV: str(STARTUP_TIMEOUT_S)},  # a controller slow to start
     )
+
+
+def wait_for_web_process(proc: subprocess.Popen, port: int, token: str) -> subprocess.Popen:
+    """Returns ``proc`` once it answers on ``port``; stops it if it exits or never does."""
     url = f"http://127.0.0.1:{port}/?token={token}"
     answers = lambda: _answers(api_url(url, "config")) or proc.poll() is not None  # noqa: E731
     if not wait_for(answers, STARTUP_TIMEOUT_S, 0.1) or proc.poll() is not None:
         stop_process(proc)
         raise RuntimeError("the web process did not come up")
     return proc
+
+
+def start_web_process(ipc_dir: Path, port: int, token: str, *extra: str) -> subprocess.Popen:
+    """``microneuro web`` attached to the controller on ``ipc_dir``; returns once it answers."""
+    return wait_for_web_process(launch_web_process(ipc_dir, port, token, *extra), port, token)
 
 
 def api_url(page_url: str, route: str) -> str:
