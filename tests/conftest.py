@@ -8,6 +8,7 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
+from app.console.realtime import freeze_startup_heap
 from robot.params import RobotParams, load
 from robot.plant import PlantConfig, load_plant_config
 
@@ -50,6 +51,5 @@ def _heap_frozen_before_each_test() -> Iterator[None]:
     built (a console: 112 ms at most). So before each test: collect everything (the last
     test's garbage), freeze what is alive, and run no full collection during the test
     (``pytest_configure`` set the thresholds)."""
-    gc.collect()
-    gc.freeze()
+    freeze_startup_heap()
     yield
