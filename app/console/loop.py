@@ -30,21 +30,20 @@ from app.console.modes import Actor, Mode, transition
 from app.console.operator import CommandHandler
 from app.console.overlay import TagOverlay
 from app.console.play_calibration import PlayCalibration
+from app.console.publish import Publisher
 from app.console.realtime import (
     prioritise_this_process,
     prioritise_this_thread,
     shorten_gil_switch,
     single_threaded_native_libraries,
 )
-from app.console.snapshot import BodyFrames, Recorder, Snapshot
+from app.console.snapshot import Recorder, Snapshot
 from app.console.state import LoopState
-from app.console.telemetry import build_telemetry, new_frames, tick_record
 from app.console.tick_usage import CollectorClock, ThreadUsage
 from app.console.watchdogs import Watchdogs
 from robot.driver import RobotDriver
 from robot.params import MM, RobotParams
 from robot.simulated_driver import SimulatedRobot
-from servo.camera.jpeg import LazyJpeg, LazyJpegs
 from servo.camera.model import CameraModel, default_camera
 from servo.camera.sources import CameraSource
 from servo.retract import RetractTrail
@@ -52,7 +51,7 @@ from servo.safety import CommandRecord, SafetyLayer
 from servo.scenarios.schema import Scenario
 from servo.scenarios.world import robot_clearance, sample_path, wall_fixture
 from servo.tick import ServoOutcome, ServoTick
-from servo.visual_servo import ServoStep, VisualServo
+from servo.visual_servo import VisualServo
 from sessions.tap import AuditEntry
 
 Requester = tuple[str, int | None]  # who sent a command: client id, lease id
@@ -109,26 +108,23 @@ class ControlLoop:
         self.handler = CommandHandler(self)
         self.calibration = PlayCalibration(self)  # "Calibrate play" (play_calibration.py)
         self.audit = AuditLog(sink=self._to_recorder)
+        self.publisher = Publisher(self)  # telemetry, frames, the recorder (publish.py)
         self.state = LoopState(Mode.HOLD, np.asarray(scenario.desired_px, float))
         self.recorder: Recorder | None = None  # set by the server; read once per tick
         self.command_log: CommandRecord | None = None  # this tick's command, for the recorder
         self.operator_log: dict | None = None  # this tick's fresh operator input
         self._inbox: queue.Queue[tuple[Command, Requester]] = queue.Queue(maxsize=256)
         self._actor: Requester = ("loop", None)
-        self._snapshot = Snapshot()
-        self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._t0 = clock()
+        self.t0 = clock()  # the loop's time at its start: telemetry's t is measured from it
         self._ticks = 0
         self.tick_started_at = float("nan")  # time.monotonic() at the newest tick's start
         self.deadlines = Deadlines(self.dt)
         self.collector = CollectorClock()  # the garbage collector's time, for late ticks
-        self._errors: list[float] = []
         self._rate = 0.0
         self.tick_times = TickTimes()
         self._tick_simulator_s = 0.0  # this tick's simulator part, so far
-        self._jpegs: dict[str, LazyJpeg] = {}  # each camera's newest frame
         self.internal_errors = 0  # exceptions the loop caught (each one ESTOPs)
         self.scheduling = "not started"  # the loop thread's priority, in words
         # called after each new snapshot (e.g. to wake the WebSocket senders); must not block
@@ -168,8 +164,7 @@ class ControlLoop:
         return self.deadlines.missed
 
     def snapshot(self) -> Snapshot:
-        with self._lock:
-            return self._snapshot
+        return self.publisher.snapshot()
 
     # ---- thread ---------------------------------------------------------------------------
     def start(self) -> None:
@@ -243,7 +238,7 @@ class ControlLoop:
     def tick(self) -> None:
         self.tick_started_at = time.monotonic()  # CLOCK_MONOTONIC: one clock machine-wide
         now = self.clock()
-        t = now - self._t0
+        t = now - self.t0
         self._handle_commands(t)
         state = self._check_robot(t)
         self._check_web_link()
@@ -262,7 +257,7 @@ class ControlLoop:
             self.trail.offer(state.setpoint)
         self.calibration.tick(t, state, servoed)
         # HOLD and ESTOP: the driver holds its last setpoint (ESTOP stopped it on entry)
-        self._publish(t, state, frames, servoed)
+        self.publisher.publish(t, state, frames, servoed)
         self.command_log = self.operator_log = None
         self._ticks += 1
         if self.simulator is not None:  # its time passes while the loop sleeps
@@ -270,7 +265,7 @@ class ControlLoop:
             self.simulator.advance(self.dt)
             self._tick_simulator_s += time.monotonic() - stepped
         at = now + self.dt if self._next_tick_at is None else self._next_tick_at
-        self.exposure.schedule(at - self._t0, at, self._ticks, self.state.aux.illumination)
+        self.exposure.schedule(at - self.t0, at, self._ticks, self.state.aux.illumination)
 
     def _check_robot(self, t: float):
         """The driver's health (a silent or babbling bridge) and the dVRK's tracking check."""
@@ -321,7 +316,7 @@ class ControlLoop:
         self.event("alarm", reason)
 
     def start_servo(self, reason: str) -> None:
-        self._errors.clear()
+        self.publisher.errors_px.clear()
         self.servo_tick.start()
         self.enter(Mode.SERVO, reason, Actor.OPERATOR)
 
@@ -371,42 +366,3 @@ class ControlLoop:
         recorder = self.recorder
         if recorder is not None:
             recorder.audit(entry)
-
-    def _publish(self, t: float, state, frames: dict, servoed: ServoOutcome | None) -> None:
-        step = None if servoed is None else servoed.step
-        prev = self._snapshot
-        jseq, jtime = dict(prev.jpeg_seq), dict(prev.jpeg_time)
-        new = new_frames(frames, jseq, self.clock, self.exposure.jpegs)  # or on first read
-        for name, (seq, data, t_wall) in new.items():
-            self._jpegs[name], jseq[name], jtime[name] = data, seq, t_wall
-        jpeg = LazyJpegs(self._jpegs)
-        if step is None and "inner" in frames and self._ticks % 6 == 1:  # tags at 5 Hz
-            self.overlay.offer(frames["inner"].image)
-        detections = step.detections if step is not None else self.overlay.take()
-        if step is not None and np.isfinite(step.error_px):
-            self._errors.append(step.error_px)
-            del self._errors[:-300]
-        telemetry = build_telemetry(self, t, state, frames, servoed, detections, prev.telemetry)
-        self._record(t, state, new, step, telemetry)
-        page = {  # the recorded message is the strict one; the page also gets these
-            **telemetry,
-            "errors": self._errors[-150:],
-            "events": [
-                {"t": e.t - self._t0, "kind": e.kind, "text": e.text, "client": e.client}
-                for e in self.audit.for_page()
-            ],
-        }
-        truth = state.truth
-        bodies = None
-        if truth is not None:
-            bodies = BodyFrames(truth.sheath_frames, truth.inner_frames, dict(truth.frames))
-        with self._lock:
-            self._snapshot = Snapshot(prev.seq + 1, page, jpeg, jseq, jtime, bodies)
-        for notify in self.on_publish:
-            notify()
-
-    def _record(self, t: float, state, new: dict, step: ServoStep | None, telemetry: dict) -> None:
-        """Hand this tick to the session recorder, if one is attached (a non-blocking put;
-        perf's session section times this call)."""
-        if self.recorder is not None:
-            self.recorder.tap(tick_record(self, t, state, new, step, telemetry))

@@ -37,7 +37,7 @@ def session_section(params: RobotParams, cycles: int) -> tuple[list[Timing], dic
     on: list[float] = []
     off: list[float] = []
     handover: list[float] = []
-    record = loop._record
+    record = loop.publisher.record
 
     def timed_record(*args) -> None:  # the loop's own cost of recording: this call
         t0 = time.perf_counter()
@@ -45,7 +45,7 @@ def session_section(params: RobotParams, cycles: int) -> tuple[list[Timing], dic
         if loop.recorder is not None:
             handover.append(time.perf_counter() - t0)
 
-    loop._record = timed_record
+    loop.publisher.record = timed_record
     # as the running console has them (ControlLoop.start_workers): the simulated cameras exposed on
     # their worker while the loop sleeps, the overlay's tag search on its thread (inline, in
     # a loop ticked by hand, they put a render and a 10 ms search into the tick's own time)
