@@ -39,6 +39,15 @@ def pytest_configure(config: pytest.Config) -> None:
     gc.set_threshold(*YOUNG_THRESHOLDS, NO_AUTOMATIC_FULL_COLLECTION)
 
 
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """The files marked ``long_file`` first, each file's tests kept together and in order.
+    ``./dev test`` hands whole files to its workers in collection order (xdist's loadfile),
+    so a long file collected last is a tail one worker runs alone: the software-rendered
+    scene took 8 minutes of a 17.6 minute run beside two CPU-bound processes, started
+    10 minutes in."""
+    items.sort(key=lambda item: item.get_closest_marker("long_file") is None)  # stable
+
+
 @pytest.fixture(autouse=True)
 def _heap_frozen_before_each_test() -> Iterator[None]:
     """The test process's collector kept off a test's real-time loops, as the controller's is

@@ -22,6 +22,8 @@ from websockets.sync.client import connect
 
 from app.console.harness import api_url, serve_process
 
+pytestmark = pytest.mark.long_file  # serve started per attack
+
 
 @pytest.fixture(scope="module")
 def serving(tmp_path_factory) -> Iterator[tuple[str, Path, object]]:

@@ -41,6 +41,8 @@ from app.console.ipc_client import RemoteLink
 from app.console.supervisor import stop_process
 from sessions.reader import load, recover, verify
 
+pytestmark = pytest.mark.long_file  # a controller and a web process per test
+
 LINK = load_console_config().link
 
 

@@ -9,8 +9,11 @@ from collections.abc import Callable
 
 import cv2
 import numpy as np
+import pytest
 
 from app.console.harness import CHROMIUM_ARGS, PAGE_TIMEOUT_MS, chromium_path, serve_process
+
+pytestmark = pytest.mark.long_file  # its own Chromium and a software-rendered WebGL scene
 
 
 def _largest_blob(png: bytes, hue: int, saturation_min: int = 120) -> int:
