@@ -163,7 +163,8 @@ def test_wall_tissue_is_drawn_where_the_geometry_puts_it(params: RobotParams) ->
     they must match the ray through that pixel's centre, or the bench judges a tracker
     against a point the renderer did not draw there. With the grid spaced corner to corner
     the tissue was drawn a median 2.6 px (90th percentile 5.3 px) from its place."""
-    from servo.render.renderer import COARSE, wall_texture
+    from servo.render.renderer import COARSE
+    from servo.render.walls import wall_texture
     from servo.scenarios.runner import simulated_robot
     from servo.scenarios.schema import load_scenario
     from servo.scenarios.world import World
