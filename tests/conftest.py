@@ -40,12 +40,17 @@ def pytest_configure(config: pytest.Config) -> None:
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """The files marked ``long_file`` first, each file's tests kept together and in order.
-    ``./dev test`` hands whole files to its workers in collection order (xdist's loadfile),
-    so a long file collected last is a tail one worker runs alone: the software-rendered
-    scene took 8 minutes of a 17.6 minute run beside two CPU-bound processes, started
-    10 minutes in."""
-    items.sort(key=lambda item: item.get_closest_marker("long_file") is None)  # stable
+    """The files marked ``long_file`` first, the longest first, each file's tests kept
+    together and in order. ``./dev test`` hands whole files to its workers in collection
+    order (xdist's loadfile, without its reordering by test count), so a long file collected
+    late is a tail one worker runs alone: beside two CPU-bound processes the software-rendered
+    scene took 8 minutes of a 17.6 minute run, started 10 minutes in."""
+
+    def busy_s(item: pytest.Item) -> float:
+        mark = item.get_closest_marker("long_file")
+        return 0.0 if mark is None else float(mark.kwargs["busy_s"])
+
+    items.sort(key=lambda item: -busy_s(item))  # stable: a file's tests stay in order
 
 
 @pytest.fixture(autouse=True)

@@ -22,7 +22,7 @@ from websockets.sync.client import connect
 
 from app.console.harness import api_url, serve_process
 
-pytestmark = pytest.mark.long_file  # serve started per attack
+pytestmark = pytest.mark.long_file(busy_s=130)  # serve started per attack
 
 
 @pytest.fixture(scope="module")

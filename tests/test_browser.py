@@ -16,6 +16,8 @@ from app.console.messages import parse_command
 from robot.params import load
 from servo.scenarios.schema import load_scenario
 
+pytestmark = pytest.mark.long_file(busy_s=180)  # Chromium pages against serve
+
 # a wait for what the page makes happen (its input reaching the loop, its drawing), or for
 # the console to be ready (its tag overlay's first search): bounded like any Playwright
 # action (PAGE_TIMEOUT_MS), since a starved machine is slow, not wrong

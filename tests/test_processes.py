@@ -41,7 +41,7 @@ from app.console.ipc_client import RemoteLink
 from app.console.supervisor import stop_process
 from sessions.reader import load, recover, verify
 
-pytestmark = pytest.mark.long_file  # a controller and a web process per test
+pytestmark = pytest.mark.long_file(busy_s=70)  # a controller and a web process per test
 
 LINK = load_console_config().link
 

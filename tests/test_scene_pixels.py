@@ -13,7 +13,7 @@ import pytest
 
 from app.console.harness import CHROMIUM_ARGS, PAGE_TIMEOUT_MS, chromium_path, serve_process
 
-pytestmark = pytest.mark.long_file  # its own Chromium and a software-rendered WebGL scene
+pytestmark = pytest.mark.long_file(busy_s=480)  # its own Chromium, a software-rendered scene
 
 
 def _largest_blob(png: bytes, hue: int, saturation_min: int = 120) -> int:

@@ -12,7 +12,7 @@ from app.commands.bench_sweep import run_sweep
 from servo.scenarios.schema import ScenarioError
 from servo.scenarios.sweep import expand, load_sweep, with_params
 
-pytestmark = pytest.mark.long_file  # a local Ray instance and its workers
+pytestmark = pytest.mark.long_file(busy_s=230)  # a local Ray instance and its workers
 
 SWEEP = """
 name = "t"
