@@ -39,6 +39,7 @@ class SceneConfig(_C):
 
 class StreamsConfig(_C):
     observer_frame_rate_hz: Annotated[float, Field(gt=0, le=240)]
+    overlay_rate_hz: Annotated[float, Field(gt=0, le=240)]
 
 
 class WatchdogConfig(_C):

@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from app.console.snapshot import BodyFrames, Snapshot
-from app.console.telemetry import build_telemetry, new_frames, tick_record
+from app.console.telemetry import NewFrame, build_telemetry, new_frames, tick_record
 from robot.driver import RobotState
 from servo.camera.jpeg import LazyJpeg, LazyJpegs
 from servo.camera.sources import Frame
@@ -31,6 +31,10 @@ class Publisher:
         self._lock = threading.Lock()
         self._jpegs: dict[str, LazyJpeg] = {}  # each camera's newest frame
         self.errors_px: list[float] = []  # the servo error's history (cleared on SERVO)
+        # outside SERVO the overlay is offered a frame every this many ticks (at 30 Hz and
+        # 5 Hz: 6), on the ticks 1, 1 + n, ... (the first tick's frame is searched at once)
+        rate_hz = loop.config.streams.overlay_rate_hz
+        self._overlay_every = max(1, round(1.0 / (rate_hz * loop.dt)))
 
     def snapshot(self) -> Snapshot:
         with self._lock:
@@ -44,10 +48,11 @@ class Publisher:
         prev = self._snapshot
         jseq, jtime = dict(prev.jpeg_seq), dict(prev.jpeg_time)
         new = new_frames(frames, jseq, lp.clock, lp.exposure.jpegs)  # or on first read
-        for name, (seq, data, t_wall) in new.items():
-            self._jpegs[name], jseq[name], jtime[name] = data, seq, t_wall
+        for name, f in new.items():
+            self._jpegs[name], jseq[name], jtime[name] = f.jpeg, f.seq, f.t_wall_s
         jpeg = LazyJpegs(self._jpegs)
-        if step is None and "inner" in frames and lp.ticks % 6 == 1:  # tags at 5 Hz
+        overlay_tick = (lp.ticks - 1) % self._overlay_every == 0
+        if step is None and "inner" in frames and overlay_tick:
             lp.overlay.offer(frames["inner"].image)
         detections = step.detections if step is not None else lp.overlay.take()
         if step is not None and np.isfinite(step.error_px):
@@ -73,7 +78,12 @@ class Publisher:
             notify()
 
     def record(
-        self, t: float, state: RobotState, new: dict, step: ServoStep | None, telemetry: dict
+        self,
+        t: float,
+        state: RobotState,
+        new: dict[str, NewFrame],
+        step: ServoStep | None,
+        telemetry: dict,
     ) -> None:
         """Hand this tick to the session recorder, if one is attached (a non-blocking put;
         perf's session section times this call)."""

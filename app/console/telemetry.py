@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 from robot.driver import RobotState
 from servo.camera.jpeg import LazyJpeg
@@ -19,21 +19,29 @@ if TYPE_CHECKING:
     from servo.visual_servo import ServoStep
 
 
+class NewFrame(NamedTuple):
+    """A camera frame not yet published: its sequence number, its JPEG and when it was shot."""
+
+    seq: int
+    jpeg: LazyJpeg
+    t_wall_s: float  # the capture time on the wall clock [s] (latency, session stamps)
+
+
 def new_frames(
     frames: dict[str, Frame],
     seqs: dict[str, int],
     clock: Callable[[], float] = time.monotonic,
     encoded: dict[str, tuple[int, LazyJpeg]] | None = None,
-) -> dict[str, tuple[int, LazyJpeg, float]]:
-    """The frames not yet published, JPEG-encoded off the loop (servo.camera.jpeg; already,
-    if ``encoded`` holds the frame): name -> (seq, JPEG, capture wall time [s])."""
-    out = {}
+) -> dict[str, NewFrame]:
+    """The frames not yet published, by camera name, JPEG-encoded off the loop
+    (servo.camera.jpeg; already, if ``encoded`` holds the frame)."""
+    out: dict[str, NewFrame] = {}
     for name, frame in frames.items():
         if seqs.get(name) != frame.seq:  # wall-clock capture time: latency, session stamps
             t_wall = time.time() - (clock() - frame.t_capture)
             ready = (encoded or {}).get(name)
             data = ready[1] if ready is not None and ready[0] == frame.seq else None
-            out[name] = (frame.seq, data or LazyJpeg(frame.image), t_wall)
+            out[name] = NewFrame(frame.seq, data or LazyJpeg(frame.image), t_wall)
     return out
 
 
@@ -77,7 +85,7 @@ def tick_record(
     loop: ControlLoop,
     t: float,
     state: RobotState,
-    new: dict[str, tuple[int, LazyJpeg, float]],
+    new: dict[str, NewFrame],
     step: ServoStep | None,
     telemetry: dict,
 ) -> TickRecord:
@@ -90,7 +98,7 @@ def tick_record(
         setpoint=state.setpoint,
         telemetry=telemetry,
         truth_frames=None if truth is None else dict(truth),
-        images={n: (int(tw * 1e9), data) for n, (_, data, tw) in new.items()},
+        images={n: (int(f.t_wall_s * 1e9), f.jpeg) for n, f in new.items()},
         command=None if loop.command_log is None else loop.command_log.message(),
         operator=loop.operator_log,
         features_px=None if step is None else step.features_px,
