@@ -33,7 +33,16 @@ from servo.settle import SettleLatch
 from servo.vision.apriltag import Detection, TagDetector
 from servo.vision.patch_tracker import PatchTracker
 
-ROI_HALF_PX = 90
+ROI_HALF_PX = 90  # the tracked tag's search window, half its side, at most [px]
+# ... and as wide as the tag needs: its own size (the corners' reach from the centre) with
+# the quiet zone around it, and its last motion between detections again (half an
+# accelerating step more). A 17 px tag at rest is searched in a 51 px half-width, a third
+# of the ROI_HALF_PX window's cost (0.2 ms, not 0.7); one that left the window is found by
+# the whole-frame search after it, as before
+WINDOW_TAG_SCALE = 2.5
+WINDOW_MOTION_SCALE = 2.0
+WINDOW_MARGIN_PX = 8.0
+WINDOW_MIN_HALF_PX = 32.0
 # the straightened search (``TagDetector.detect_undistorted``) is for the lens's bending of a
 # tag's sides, which matters in the field's outer half only: nearer the centre a tag lost
 # by the plain searches (the LED's glare, blur) is not helped by straightening, and there a
@@ -148,6 +157,7 @@ class VisualServo:
         )
         self.patch: PatchTracker | None = None
         self._last: np.ndarray | None = None
+        self._window_half_px = float(ROI_HALF_PX)
         self._prev: tuple[np.ndarray, np.ndarray] | None = None
         self._started = False
         if self.settle is not None:
@@ -165,11 +175,8 @@ class VisualServo:
         return True
 
     def detect(self, image: np.ndarray) -> list[Detection]:
-        roi = (
-            None
-            if self._last is None
-            else (*(self._last - ROI_HALF_PX), *(self._last + ROI_HALF_PX))
-        )
+        half = self._window_half_px
+        roi = None if self._last is None else (*(self._last - half), *(self._last + half))
         found = self.detector.detect(image, roi)
         if roi is None or self._has_target(found):
             return found
@@ -182,6 +189,14 @@ class VisualServo:
             return found
         straightened = self.detector.detect_undistorted(image, self._last, ROI_HALF_PX)
         return straightened if self._has_target(straightened) else found
+
+    def _track(self, det: Detection) -> None:
+        """The target found: the next frame's search window is around it (ROI_HALF_PX)."""
+        reach_px = float(np.max(np.abs(det.corners_px - det.centre_px)))
+        moved_px = 0.0 if self._last is None else float(np.hypot(*(det.centre_px - self._last)))
+        half = WINDOW_TAG_SCALE * reach_px + WINDOW_MOTION_SCALE * moved_px + WINDOW_MARGIN_PX
+        self._window_half_px = float(np.clip(half, WINDOW_MIN_HALF_PX, ROI_HALF_PX))
+        self._last = det.centre_px
 
     def _has_target(self, found: list[Detection]) -> bool:
         return any(d.tag_id == self.target for d in found)
@@ -215,7 +230,8 @@ class VisualServo:
             det = next((d for d in detections if d.tag_id == self.target), None)
             if det is None:
                 return ServoStep(hold, "lost" if self.target is not None else "idle", detections)
-            self._last = centre = det.centre_px
+            self._track(det)
+            centre = det.centre_px
             depth = z_star if sc.jacobian.depth == "desired" or det.depth is None else det.depth
             s = feature_vector(det, sc.features)
             goal_s = goal_vector(
