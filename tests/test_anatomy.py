@@ -1,87 +1,21 @@
-"""The robot's distance to the ventricle walls (robot/meshes/clearance.py) and teleoperation's
-virtual fixture at them (servo/safety.py WallFixture), in the biopsy scenario's phantom."""
+"""Teleoperation's and the servo's virtual fixture at the ventricle walls (servo/safety.py
+WallFixture) in the biopsy scenario's phantom (the distances themselves: test_clearance.py;
+retract to safe: test_retract.py)."""
 
 from __future__ import annotations
 
 import cv2
 import numpy as np
 import pytest
+from phantom_console import biopsy_loop, run_ticks, tip_in_cavities
 
 from app.console.clock import SimClock
 from app.console.factory import build_console
 from app.console.messages import parse_command
-from robot.meshes.clearance import _signed, ellipsoid_distance, union_distance
-from robot.meshes.phantom import Ellipsoid
 from robot.params import MM, RobotParams
 from servo.safety import SHEATH_STOP, WALL_STOP
 from servo.scenarios.schema import load_scenario
 from servo.scenarios.world import cavities_of
-
-
-def test_distances_to_a_sphere_and_an_ellipsoid_are_exact() -> None:
-    ball = Ellipsoid(np.array([0.01, 0.02, 0.03]), np.full(3, 0.01))
-    pts = ball.centre + np.array([[0, 0, 0.004], [0, 0.03, 0], [0, 0, 0]])
-    assert ellipsoid_distance(ball, pts) == pytest.approx([0.006, -0.02, 0.01], abs=1e-8)  # 10 nm
-    # an elongated, rotated ellipsoid against the nearest vertex of a fine mesh of it
-    rot = cv2.Rodrigues(np.array([0.3, -0.5, 0.2]))[0]
-    e = Ellipsoid(np.array([0.0, 0.01, 0.05]), np.array([0.0075, 0.0255, 0.0095]), rot)
-    pts = e.centre + np.random.default_rng(1).normal(scale=0.012, size=(40, 3))
-    nearest = np.linalg.norm(e.mesh(7).vertices[None] - pts[:, None], axis=-1).min(axis=1)
-    signed = ellipsoid_distance(e, pts)
-    assert np.abs(np.abs(signed) - nearest).max() < 0.02 * MM  # the mesh's own coarseness
-    assert np.array_equal(signed > 0, e.contains(pts))
-
-
-def _bisected(p: np.ndarray, a: np.ndarray, halvings: int = 200) -> np.ndarray:
-    """The reference: the same Lagrange condition bisected to float64's last digit."""
-    p = np.where(np.abs(p) < 1e-9, 1e-9, p)
-    inside = ((p / a) ** 2).sum(-1) <= 1.0
-    lo = np.where(inside, -(a**2).min(-1) * (1 - 1e-12), 0.0)
-    hi = np.where(inside, 0.0, a.max(-1) * np.linalg.norm(p, axis=-1))
-    for _ in range(halvings):
-        t = 0.5 * (lo + hi)
-        above = ((a * p) ** 2 / (a**2 + t[..., None]) ** 2).sum(-1) > 1.0
-        lo, hi = np.where(above, t, lo), np.where(above, hi, t)
-    x = a**2 * p / (a**2 + 0.5 * (lo + hi)[..., None])
-    return np.where(inside, 1.0, -1.0) * np.linalg.norm(x - p, axis=-1)
-
-
-def test_distances_match_a_full_bisection_everywhere_even_on_the_medial_ridge() -> None:
-    """Newton's method on the secular function (clearance.py) against a 200-step bisection:
-    points far out, near the surface, at the centre and on principal planes (where the root
-    sits at the pole), in batches of several ellipsoids as union_distance asks: within a
-    nanometre (the 36-step bisection used before was up to 5 um off far out)."""
-    rng = np.random.default_rng(0)
-    worst = 0.0
-    for _ in range(200):
-        k, n = rng.integers(1, 6), rng.integers(4, 40)
-        a = rng.uniform(1e-3, 30e-3, (k, 1, 3))
-        p = rng.normal(scale=rng.uniform(1e-3, 40e-3), size=(k, n, 3))
-        p[:, : n // 4, rng.integers(0, 3)] = 0.0  # on a principal plane
-        p[:, n // 4 : n // 3] *= 1e-6  # at the centre
-        near = p[:, n // 3 : n // 2]  # within a micrometre of the surface
-        near /= np.sqrt(((near / a) ** 2).sum(-1, keepdims=True))
-        near *= 1 + rng.normal(scale=1e-6, size=(*near.shape[:-1], 1))
-        worst = max(worst, float(np.abs(_signed(p, a) - _bisected(p, a)).max()))
-    assert worst < 1e-9, worst
-
-
-def test_the_union_is_never_farther_than_the_truth() -> None:
-    """Inside two overlapping spheres the reported distance is a lower bound (the safe side);
-    outside both it is the nearest one's."""
-    a = Ellipsoid(np.zeros(3), np.full(3, 0.01))
-    b = Ellipsoid(np.array([0.015, 0.0, 0.0]), np.full(3, 0.01))
-    pts = np.array([[0.0075, 0.0, 0.0], [-0.005, 0.0, 0.0], [0.04, 0.0, 0.0]])
-    d = union_distance([a, b], pts)
-    true_mid = np.sqrt(0.01**2 - 0.0075**2)  # the waist where the spheres meet
-    assert d[0] <= true_mid + 1e-12 and d[1] == pytest.approx(0.005)
-    assert d[2] == pytest.approx(-0.015)
-
-
-def _tip_in_cavities(loop) -> float:
-    """The plant's true tip (not the model's) against the walls [m] (negative: in tissue)."""
-    tip = loop.simulator.plant.state.frames["inner_tip"][:3, 3]
-    return float(loop.clearance.walls.distance(tip[None])[0])
 
 
 def test_holding_insertion_stops_the_tip_before_the_wall_and_backing_out_is_free(
@@ -115,7 +49,7 @@ def test_holding_insertion_stops_the_tip_before_the_wall_and_backing_out_is_free
     assert loop.mode == "TELEOP" and stopped
     assert min(lows) >= margin_m - 0.05 * MM, (start, min(lows))  # the model's tip
     assert -press_m - 1e-9 <= min(sheaths) < 0.0, min(sheaths)
-    assert _tip_in_cavities(loop) > 0  # the true tip too: still in the fluid
+    assert tip_in_cavities(loop) > 0  # the true tip too: still in the fluid
     assert min(brightness) > 0.5 * brightness[0], (brightness[0], min(brightness))
     assert loop.driver.read_state().q[0] > q0[0] + 1 * MM  # it did go in before it stopped
     for _ in range(round(3.0 / loop.dt)):  # back out along the insertion axis
@@ -133,12 +67,12 @@ def _servo_the_marker_to(
 ) -> tuple[float, set[str]]:
     """The pineal marker servoed to ``desired_px`` for ``seconds``: the sheath's smallest
     clearance at the setpoints [m], and the constraints and fixture reasons shown."""
-    _run(loop, 3)
+    run_ticks(loop, 3)
     loop.submit(parse_command({"type": "desired", "x": desired_px[0], "y": desired_px[1]}))
     loop.submit(parse_command({"type": "click", "x": 349.0, "y": 438.0}))  # the marker
     deepest, active = np.inf, set()
     for _ in range(round(seconds / loop.dt)):
-        tel = _run(loop, 1)
+        tel = run_ticks(loop, 1)
         setpoint = loop.driver.read_state().setpoint
         deepest = min(deepest, loop.clearance.at(setpoint).sheath_m)
         active.update(tel["active"])
@@ -154,7 +88,7 @@ def test_the_mpc_plans_the_sheath_clear_of_the_rim_and_reaches_what_pressing_did
     (kept at sheath_plan_mm, touching), it gets there without pressing: the sheath stays
     short of the fixture's stop, which never cuts a step, and the marker converges (within
     4 s: the scenario's forceps push it 5 s after the click)."""
-    loop = _biopsy_loop(params)
+    loop = biopsy_loop(params)
     deepest, active = _servo_the_marker_to(loop, (400.0, 200.0), seconds=4.0)
     plan_m = loop.config.servo.anatomy.sheath_plan_mm * MM
     press_m = loop.config.servo.anatomy.sheath_press_mm * MM
@@ -170,7 +104,7 @@ def test_the_marker_servoed_near_the_field_s_edge_is_held_not_lost(params: Robot
     lens bends its sides past the detector's quad fit: before the straightened search
     (``TagDetector.detect_undistorted``) it was lost 3-5 px from the goal from one frame to
     the next, in plain view, and SERVO paused ("target lost"). Now it converges."""
-    loop = _biopsy_loop(params)
+    loop = biopsy_loop(params)
     _servo_the_marker_to(loop, (480.0, 200.0), seconds=4.0)
     tel = loop.snapshot().telemetry
     lost = [e.text for e in loop.audit.entries() if "lost" in e.text]
@@ -193,10 +127,10 @@ def test_behind_the_plan_the_fixture_holds_a_sheath_pressed_into_the_rim(
         VisualServo, "_walls_at", lambda self, q, jp: {**walls_at(self, q, jp), "sheath_walls": ()}
     )
     unguarded, _ = _servo_the_marker_to(
-        _biopsy_loop(params, "[servo.anatomy]\nsheath_press_mm = 1.0\n", tmp_path), (400.0, 200.0)
+        biopsy_loop(params, "[servo.anatomy]\nsheath_press_mm = 1.0\n", tmp_path), (400.0, 200.0)
     )
     assert unguarded < -0.3 * MM
-    loop = _biopsy_loop(params)
+    loop = biopsy_loop(params)
     deepest, active = _servo_the_marker_to(loop, (400.0, 200.0))
     press_m = loop.config.servo.anatomy.sheath_press_mm * MM
     assert deepest >= -press_m - 1e-9 and SHEATH_STOP in active
@@ -210,7 +144,7 @@ def test_the_fixture_leaves_a_step_that_does_not_move_the_sheath_to_the_tip(para
     measured only when it would move); a sheath already past its stop is not held."""
     from dataclasses import replace
 
-    loop = _biopsy_loop(params)
+    loop = biopsy_loop(params)
     fixture = replace(loop.safety.wall, sheath_keep_m=0.0)  # a stop at contact
     q = loop.driver.read_state().setpoint.copy()
     sheath_only = q.copy()
@@ -233,18 +167,18 @@ def test_withdrawing_the_bent_sheath_from_the_biopsy_start_is_stopped_at_its_pre
     fixture until 2026-12-23: 1.5 s of full-speed teleop withdrawal took the sheath 3.3 mm
     into the fornix and the tip into the wall (the tracking check E-STOPped). Now the sheath
     stops at its press, the page is told why, the tip stays in the fluid, no E-STOP."""
-    loop = _biopsy_loop(params)
+    loop = biopsy_loop(params)
     press_m = loop.config.servo.anatomy.sheath_press_mm * MM
-    _run(loop, 3)
+    run_ticks(loop, 3)
     z0 = loop.driver.read_state().setpoint[0]
     deepest, tip, active = np.inf, np.inf, set()
     for _ in range(45):
-        tel = _run(loop, 1, insertion=-1.0)
+        tel = run_ticks(loop, 1, insertion=-1.0)
         reading = loop.clearance.at(loop.driver.read_state().setpoint)
         deepest, tip = min(deepest, reading.sheath_m), min(tip, reading.tip_m)
         active.update(tel["active"])
     assert loop.mode == "TELEOP" and SHEATH_STOP in active
-    assert deepest >= -press_m - 1e-9 and tip > 0.0 and _tip_in_cavities(loop) > 0
+    assert deepest >= -press_m - 1e-9 and tip > 0.0 and tip_in_cavities(loop) > 0
     # at the press, not short of it: the linear cut overshot the curved sweep and the step
     # was refused whole, 0.03 mm clear (bisected since)
     assert deepest <= -press_m + 0.01 * MM, deepest
@@ -322,7 +256,7 @@ def test_servoing_to_a_point_behind_the_wall_stops_the_tip_and_pauses(
     for _ in range(round(3.0 / loop.dt)):
         tips += ticks(1)
         modes.append(loop.mode)
-    assert min(tips) >= margin_m - 0.05 * MM and _tip_in_cavities(loop) > 0
+    assert min(tips) >= margin_m - 0.05 * MM and tip_in_cavities(loop) > 0
     press_m = loop.config.servo.anatomy.sheath_press_mm * MM
     assert min(sheaths) >= -press_m - 1e-9, min(sheaths)
     assert loop.mode == "HOLD" and held_by
@@ -395,175 +329,16 @@ def test_the_segment_reading_follows_the_endoscope_and_the_sheath_its_tract(
     assert abs(bent.sheath_m - start.sheath_m) < 1e-9  # the sheath did not move
 
 
-def test_the_clearance_s_rings_are_the_mesh_s_and_its_tip_the_chain_s(
-    params: RobotParams,
-) -> None:
-    """The clearance's ring centres, built as points (``RobotClearance._ring_points``), are
-    the robot mesh's ring frames' origins and its tip the chain's tip pose (eq. (base2tip)),
-    to a picometre, anywhere in the actuators' box; ``tip`` reads the body's tip."""
-    from robot import kinematics as K
-    from servo.scenarios.world import robot_clearance
-
-    clearance = robot_clearance(load_scenario("biopsy"), params)
-    rng = np.random.default_rng(3)
-    for _ in range(60):
-        q = rng.uniform(params.q_min, params.q_max)
-        q[4] = abs(q[4])  # the endoscope out of the sheath
-        frames = clearance.mesh.ring_frames_phi(K.configuration(q, params))
-        rings = np.vstack([frames[b][:, :3, 3] for b in ("sheath", "endoscope", "tip_housing")])
-        np.testing.assert_allclose(clearance._ring_points(q), rings, rtol=0, atol=1e-12)
-        tip = clearance.tip(q)
-        chain_tip = K.tip_pose(K.configuration(q, params), params)[:3, 3]
-        np.testing.assert_allclose(tip.tip_point, chain_tip, rtol=0, atol=1e-12)
-        assert tip.tip_m == clearance.at(q).tip_m
-
-
-def test_the_sheath_s_rows_are_its_rings_clearances_and_their_gradients(
-    params: RobotParams,
-) -> None:
-    """``RobotClearance.sheath`` (the MPC's sheath rows): one clearance per ring, the body
-    reading's (its smallest is ``sheath_m``), and analytic gradients that predict the
-    clearance after small steps of insertion and of the sheath's cables as central
-    differences do (to 2 %), and that do not see the endoscope's actuators."""
-    from servo.scenarios.runner import start_q
-    from servo.scenarios.world import robot_clearance
-
-    scenario = load_scenario("biopsy")
-    clearance = robot_clearance(scenario, params)
-    q0 = start_q(scenario, params)
-    rng = np.random.default_rng(5)
-    h = 1e-6  # [m] of actuator
-    for _ in range(4):
-        q = q0 + np.r_[rng.uniform(-1e-3, 1e-3), rng.uniform(-0.3e-3, 0.3e-3, 3), np.zeros(4)]
-        rows = clearance.sheath(q)
-        assert rows.clearance_m.min() == clearance.at(q).sheath_m
-        assert np.all(rows.gradient[:, 4:] == 0.0)
-        for j in range(4):
-            step = h * np.eye(8)[j]
-            central = (
-                clearance.at(q + step).sheath_rings_m - clearance.at(q - step).sheath_rings_m
-            ) / (2 * h)
-            scale = np.abs(central).max()
-            np.testing.assert_allclose(rows.gradient[:, j], central, atol=0.02 * scale)
-
-
-def _biopsy_loop(params: RobotParams, overrides: str | None = None, tmp_path=None):
-    from app.console.config import load_console_config
-
-    config = None
-    if overrides is not None:
-        path = tmp_path / "console.toml"
-        path.write_text(overrides)
-        config = load_console_config(path)
-    return build_console(params, load_scenario("biopsy"), config=config, clock=SimClock()).loop
-
-
-def _run(loop, n: int, **move: float) -> dict:
-    """n ticks; with ``move``, full-speed teleop input held each tick."""
-    for _ in range(n):
-        if move:
-            msg = {"type": "teleop", "deadman": True, "speed": 1.0, **move}
-            loop.submit(parse_command(msg))
-        loop.clock.advance(loop.dt)
-        loop.tick()
-    return loop.snapshot().telemetry
-
-
-def _retract(loop, bound_ticks: int = 600) -> tuple[dict, list[float]]:
-    """Press "retract to safe" and tick until it ends; the true tip's clearances on the way."""
-    loop.submit(parse_command({"type": "retract"}))
-    tel, true_tip = _run(loop, 1), []
-    assert loop.mode == "RETRACT", [e.text for e in loop.audit.entries()][-3:]
-    for _ in range(bound_ticks):
-        tel = _run(loop, 1)
-        true_tip.append(_tip_in_cavities(loop))
-        if loop.mode != "RETRACT":
-            break
-    return tel, true_tip
-
-
-def test_retract_to_safe_retraces_the_way_in_until_the_tip_is_clear(params, tmp_path) -> None:
-    """The view swung toward one wall, then insertion held into another: "retract to safe"
-    backs out along the robot's own trail until the tip is retract_clear_mm from the walls
-    (above the margin), staying in the fluid, and holds. The shipped margins."""
-    loop = _biopsy_loop(params)
-    anatomy = loop.config.servo.anatomy
-    _run(loop, 90, y=1.0)
-    tel = _run(loop, 150, insertion=1.0)
-    assert tel["wall_mm"][0] < anatomy.wall_margin_mm and WALL_STOP in tel["active"]
-    tel, true_tip = _retract(loop)
-    assert loop.mode == "HOLD" and min(true_tip) > 0
-    setpoint = loop.driver.read_state().setpoint
-    assert loop.clearance.at(setpoint).tip_m >= anatomy.retract_clear_mm * MM - 1e-9
-    tel = _run(loop, round(0.5 / loop.dt))  # the plant settles: the measured tip is clear too
-    assert tel["wall_mm"][0] > anatomy.wall_margin_mm
-    texts = [e.text for e in loop.audit.entries()]
-    assert any("RETRACT -> HOLD: retract to safe done: tip" in t for t in texts)
-    assert not any("could not clear" in t for t in texts)
-
-
-def test_retract_that_cannot_clear_the_margin_ends_where_the_trail_began(params, tmp_path) -> None:
-    """A clearance asked for that nowhere on the way in had (4.5 mm; the start has 3.6): the
-    retraction retraces the whole trail to the start pose and raises an alarm that says so."""
-    overrides = "[servo.anatomy]\nwall_slow_mm = 5.0\nretract_clear_mm = 4.5\n"
-    loop = _biopsy_loop(params, overrides, tmp_path)
-    q_start = loop.driver.read_state().setpoint.copy()
-    _run(loop, 150, insertion=1.0)
-    _, true_tip = _retract(loop)
-    assert loop.mode == "HOLD" and min(true_tip) > 0
-    setpoint = loop.driver.read_state().setpoint
-    spacing = loop.config.servo.anatomy.trail_spacing_mm * MM
-    assert np.abs(setpoint - q_start).max() <= spacing
-    alarms = [e.text for e in loop.audit.entries() if e.kind == "alarm"]
-    assert alarms and "could not clear the wall: back where the trail began" in alarms[-1]
-
-
-def test_stick_motion_takes_over_from_a_retraction_and_estop_stops_it(params) -> None:
-    loop = _biopsy_loop(params)
-    _run(loop, 60, insertion=1.0)
-    loop.submit(parse_command({"type": "retract"}))
-    _run(loop, 2)
-    assert loop.mode == "RETRACT"
-    _run(loop, 1, x=0.5)
-    assert loop.mode == "TELEOP" and loop.state.retraction is None
-    loop.submit(parse_command({"type": "retract"}))
-    _run(loop, 2)
-    loop.submit(parse_command({"type": "estop"}))
-    _run(loop, 1)  # E-STOP holds where the robot is
-    q = loop.driver.read_state().setpoint.copy()
-    _run(loop, 10)
-    assert loop.mode == "ESTOP" and np.array_equal(loop.driver.read_state().setpoint, q)
-
-
-def test_retract_needs_an_anatomy(params) -> None:
-    loop = build_console(params, load_scenario("static"), clock=SimClock()).loop
-    loop.submit(parse_command({"type": "retract"}))
-    _run(loop, 2)
-    assert loop.mode == "HOLD"
-    assert "no anatomy" in [e.text for e in loop.audit.entries() if e.kind == "refused"][-1]
-
-
-def test_the_trail_is_thinned_and_bounded() -> None:
-    from servo.retract import RetractTrail
-
-    trail = RetractTrail(spacing_m=0.99e-4, capacity=5)
-    for k in range(100):  # 10 um steps: one point per 0.1 mm
-        trail.offer(np.full(8, k * 1e-5))
-    assert len(trail) == 5 and trail.newest(1)[0] == pytest.approx(np.full(8, 9e-4))
-    trail.drop_newest(10)  # where the trail begins is kept
-    assert len(trail) == 1 and trail.newest(3)[0] == pytest.approx(np.full(8, 5e-4))
-
-
 def test_without_the_fixture_the_plant_keeps_the_tip_out_and_the_drives_stall(params) -> None:
     """The virtual fixture taken away, ten seconds of insertion: the plant's own contact keeps
     the true tip within max_indentation_mm of the wall, the image stays an image, and the
     stalled drive's tracking error is what stops the robot (E-STOP, the dVRK's check)."""
-    loop = _biopsy_loop(params)
+    loop = biopsy_loop(params)
     loop.safety.wall = None
     limit = loop.simulator.plant.config.contact.max_indentation_mm * MM
     deepest, brightness = 0.0, []
     for _ in range(round(10.0 / loop.dt)):
-        _run(loop, 1, insertion=1.0)
+        run_ticks(loop, 1, insertion=1.0)
         deepest = max(deepest, loop.simulator.plant.state.indentation_m)
         image = cv2.imdecode(np.frombuffer(loop.snapshot().jpeg["inner"], np.uint8), 0)
         brightness.append(float(image.mean()))
@@ -572,27 +347,3 @@ def test_without_the_fixture_the_plant_keeps_the_tip_out_and_the_drives_stall(pa
     assert loop.mode == "ESTOP"
     alarms = [e.text for e in loop.audit.entries() if e.kind == "alarm"]
     assert alarms and alarms[0].startswith("tracking error")
-
-
-@pytest.mark.parametrize("name", ["biopsy", "markerless"])
-def test_each_scenario_in_the_phantom_starts_with_the_body_out_of_the_tissue(
-    params: RobotParams, name: str
-) -> None:
-    """The foramen of Monro opens into the third ventricle: along the line from it to the
-    floor the fluid is never a neck (one ellipsoid for the ventricle left 0.45 mm around the
-    line 8 mm below the foramen), and at the start of every shipped scenario in the phantom
-    the whole body is in the fluid or on the access tract's wall (the tract is the sheath's
-    own width), the tip clear. (The markerless scenario's start put the sheath 0.73 mm into
-    the foramen's wall until 2026-12-22.)"""
-    from robot.meshes.phantom import default_phantom
-    from servo.scenarios.runner import start_q
-    from servo.scenarios.world import robot_clearance
-
-    phantom = default_phantom()
-    fm = phantom.to_base(0.5 * (phantom.foramen_of_monro.p0 + phantom.foramen_of_monro.p1))
-    length = 2.0 * phantom.anterior_third_ventricle.semi_axes[2]  # the foramen to the floor
-    line = fm + np.linspace(0.0, 0.8, 30)[:, None] * np.array([0.0, 0.0, length])
-    assert union_distance(phantom.cavities("base"), line).min() > 2.0 * MM
-    scenario = load_scenario(name)
-    reading = robot_clearance(scenario, params).at(start_q(scenario, params))
-    assert reading.body_m > -0.02 * MM and reading.tip_m > 1.0 * MM
