@@ -7,11 +7,10 @@ import contextlib
 import json
 import random
 import time
-import urllib.request
 
 import pytest
 import schemathesis
-from helpers import late_ticks_text
+from helpers import get_json, late_ticks_text
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -100,7 +99,7 @@ def test_twenty_thousand_random_messages_with_the_loop_at_rate() -> None:
     with serve_process("--scenario", "static") as (_, url):
         base, _, query = url.partition("?")
         ws_url = base.replace("http://", "ws://") + "ws?" + query
-        health0 = _json(api_url(url, "health"))
+        health0 = get_json(api_url(url, "health"))
         replies = 0
 
         def answered(msg: str | bytes) -> int:
@@ -128,8 +127,8 @@ def test_twenty_thousand_random_messages_with_the_loop_at_rate() -> None:
             deadline = time.monotonic() + 60
             while replies < MESSAGES and time.monotonic() < deadline:
                 replies += answered(ws.recv(timeout=10))
-        health = _json(api_url(url, "health"))
-        audit = _json(api_url(url, "audit") + "&n=2000")
+        health = get_json(api_url(url, "health"))
+        audit = get_json(api_url(url, "audit") + "&n=2000")
     ticks, missed = health["ticks"] - health0["ticks"], health["missed"] - health0["missed"]
     # a tick late while the hypervisor took the machine's CPU for longer than the lateness is
     # the host's (a busy CI run: ticks of 30-60 ms with 30-80 ms stolen), not the web side's
@@ -142,8 +141,3 @@ def test_twenty_thousand_random_messages_with_the_loop_at_rate() -> None:
         )
     assert health["internal_errors"] == 0
     assert not [e for e in audit if "internal error" in e["text"]]
-
-
-def _json(url: str):
-    with urllib.request.urlopen(url, timeout=10) as r:
-        return json.loads(r.read())

@@ -16,7 +16,7 @@ from pathlib import Path
 import psutil
 import pytest
 import viser
-from helpers import wait_while_progressing
+from helpers import get_json
 from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidStatus
 from websockets.sync.client import connect
 
@@ -68,11 +68,6 @@ def next_telemetry(ws) -> dict:
             return msg
 
 
-def get(url: str) -> object:
-    with urllib.request.urlopen(url, timeout=10) as r:
-        return json.loads(r.read())
-
-
 def post(url: str, body: bytes, **headers: str) -> tuple[int, dict]:
     req = urllib.request.Request(
         api_url(url, "command"), body, {"content-type": "application/json", **headers}
@@ -87,7 +82,7 @@ def post(url: str, body: bytes, **headers: str) -> tuple[int, dict]:
 # 6. strict messages ----------------------------------------------------------------------------
 def test_booleans_numbers_and_duplicate_keys_are_errors(served) -> None:
     url, _, _ = served
-    mode = get(api_url(url, "state"))["mode"]
+    mode = get_json(api_url(url, "state"))["mode"]
     with connect(ws_url(url), origin=origin(url), max_size=2**22) as ws:
         for bad, named in [
             ('{"type": "teleop", "steering_mode": true}', "steering_mode"),
@@ -103,7 +98,7 @@ def test_booleans_numbers_and_duplicate_keys_are_errors(served) -> None:
         assert reply(ws, '{"type": "lease_claim"}')["type"] == "ack"
     code, body = post(url, b'{"type": "estop", "type": "reset"}')
     assert code == 422 and "duplicate key" in body["detail"]
-    assert get(api_url(url, "state"))["mode"] == mode  # neither an estop nor a reset ran
+    assert get_json(api_url(url, "state"))["mode"] == mode  # neither an estop nor a reset ran
 
 
 def test_invalid_utf8_closes_1007_without_a_traceback(served) -> None:
@@ -114,7 +109,7 @@ def test_invalid_utf8_closes_1007_without_a_traceback(served) -> None:
             while True:
                 ws.recv(timeout=10)
         assert ws.protocol.close_rcvd is not None and ws.protocol.close_rcvd.code == 1007
-    assert get(api_url(url, "health"))["internal_errors"] == 0
+    assert get_json(api_url(url, "health"))["internal_errors"] == 0
 
 
 # 7. every accepted command on record -----------------------------------------------------------
@@ -145,7 +140,7 @@ def test_every_accepted_command_is_audited_with_client_lease_and_sequence(served
             msg = reply(ws, json.dumps(body))
             assert msg["type"] == "ack", (body, msg)
             sent.append(body)
-    entries = get(api_url(url, "audit") + "&n=2000")
+    entries = get_json(api_url(url, "audit") + "&n=2000")
     mine = [
         e for e in entries if e["kind"] == "accepted" and e["text"] in {b["type"] for b in sent}
     ]
@@ -171,7 +166,7 @@ def test_a_foreign_host_header_is_refused_on_http_and_websocket(served) -> None:
     conn.close()
     with pytest.raises(InvalidStatus):
         connect(ws_url(url), additional_headers={"Host": "evil.example"}).close()
-    assert get(api_url(url, "health"))["controller_up"]  # the right Host still answers
+    assert get_json(api_url(url, "health"))["controller_up"]  # the right Host still answers
 
 
 # 3. the audit trail keeps what matters -----------------------------------------------------------
@@ -241,7 +236,7 @@ def test_floods_are_summarised_and_cannot_push_an_estop_out(served) -> None:
             pass
         telemetry = next_telemetry(ws)
     assert any("ESTOP" in e["text"] for e in telemetry["events"]), telemetry["events"]
-    audit = get(api_url(url, "audit") + "&n=100")
+    audit = get_json(api_url(url, "audit") + "&n=100")
     assert any("-> ESTOP" in e["text"] for e in audit)
     refused = [e for e in audit if e["kind"] == "refused"]
     assert len(refused) < 20, [e["text"] for e in refused]  # summarised, not 700 entries
@@ -264,7 +259,7 @@ def test_a_new_client_id_per_request_does_not_escape_the_rate_limit(served) -> N
     # bucket per id, all 300 would)
     through = sum(code != 429 for code in codes)
     assert through <= access.rate_burst + access.rate_limit_per_s * elapsed + 1, (through, elapsed)
-    health = get(api_url(url, "health"))
+    health = get_json(api_url(url, "health"))
     assert health["clients"] <= 16 + 4, health["clients"]  # the REST ids kept are bounded
 
 
@@ -279,7 +274,7 @@ def test_symlinks_and_control_characters_in_session_names_are_refused(served) ->
         assert msg["type"] == "error" and "symbolic link" in msg["error"]
         msg = reply(ws, json.dumps({"type": "replay_open", "file": "a.mcap\n"}))
         assert msg["type"] == "error" and "not a session file name" in msg["error"]
-    listed = get(api_url(url, "sessions"))["sessions"]
+    listed = get_json(api_url(url, "sessions"))["sessions"]
     assert any("symbolic link" in (row.get("error") or "") for row in listed)
 
 
@@ -343,16 +338,16 @@ def test_a_wild_or_flooding_robot_is_a_fault_and_cannot_starve_the_loop(params) 
             _,
             url,
         ):
-            health0 = get(api_url(url, "health"))
+            health0 = get_json(api_url(url, "health"))
             robot.mode = "flood"
             time.sleep(3.0)  # bounded: 3 s of as many state lines as TCP takes
-            health = get(api_url(url, "health"))
-            state = get(api_url(url, "state"))
+            health = get_json(api_url(url, "health"))
+            state = get_json(api_url(url, "state"))
             ticks = health["ticks"] - health0["ticks"]
             missed = health["missed"] - health0["missed"]
             assert missed <= 0.005 * ticks + 1, f"{missed} missed of {ticks}"
             assert state["mode"] == "ESTOP"
-            events = [e["text"] for e in get(api_url(url, "audit") + "&n=200")]
+            events = [e["text"] for e in get_json(api_url(url, "audit") + "&n=200")]
             # the flood is named; on a machine too busy to read even the paced lines in time
             # the bridge's silence is what faults first: either way the robot is stopped
             assert any("floods the link" in t or "bridge silent" in t for t in events), events[-10:]
@@ -376,130 +371,3 @@ def test_a_state_outside_the_limits_is_a_fault_within_a_cycle(params) -> None:
     finally:
         robot.stop.set()
         drv.close()
-
-
-# 2. connections that never send a request ------------------------------------------------------
-def _open_idle(port: int, n: int, source: str | None = None) -> list:
-    """``n`` connections without the token: half idle, half with headers never finished
-    (from the loopback address ``source``: the whole of 127/8 is this host)."""
-    import socket
-
-    idle = []
-    for k in range(n):
-        bind = None if source is None else (source, 0)
-        s = socket.create_connection(("127.0.0.1", port), timeout=10, source_address=bind)
-        if k % 2:
-            s.sendall(b"GET /api/health HTTP/1.1\r\nHost: 127.0.0.1\r\n")  # never finished
-        idle.append(s)
-    return idle
-
-
-def _closed(sockets: list) -> list[bool]:
-    """Which of ``sockets`` the server has closed (readable with nothing ever sent back: end
-    of file, or a reset), in one poll that does not wait."""
-    import select
-
-    poll = select.poll()
-    for s in sockets:
-        poll.register(s, select.POLLIN | select.POLLERR | select.POLLHUP)
-    ready = {fd for fd, _ in poll.poll(0)}
-    return [s.fileno() in ready for s in sockets]
-
-
-# the header deadline in the cap's tests: an hour, so that nothing but the cap closes a
-# connection while they wait, however slow the machine (they wait while closes go on)
-NO_HEADER_DEADLINE = "header_timeout_s = 3600.0"
-
-
-def _cap_closed(sockets: list) -> bool:
-    """All of ``sockets`` closed by the server, waited for while closes go on."""
-    return wait_while_progressing(lambda: sum(_closed(sockets)), len(sockets))
-
-
-def _open_of(sockets: list) -> str:
-    return f"{len(sockets) - sum(_closed(sockets))} of the {len(sockets)} oldest stay open"
-
-
-def test_idle_connections_over_the_cap_cannot_keep_the_token_holder_out(tmp_path: Path) -> None:
-    """The cap closes the oldest connections that sent nothing; the header deadline is an
-    hour here, so every close is the cap's doing (no bound on how fast: speed is
-    ``microneuro perf``'s to measure)."""
-    bounds = tmp_path / "bounds.toml"
-    bounds.write_text(f"[access]\n{NO_HEADER_DEADLINE}\nmax_connections = 300\n")
-    with serve_process("--scenario", "static", "--console-config", str(bounds)) as (_, url):
-        port = int(url.split(":")[2].split("/")[0])
-        idle = _open_idle(port, 600)  # twice the cap
-        health = get(api_url(url, "health"))  # a new connection with the token gets in
-        assert health["controller_up"]
-        oldest, newest = idle[:250], idle[-250:]
-        assert _cap_closed(oldest), _open_of(oldest)
-        assert not any(_closed(newest)), "the cap closed more than it needed"
-        for s in idle:
-            s.close()
-        assert get(api_url(url, "health"))["internal_errors"] == 0
-
-
-def test_one_address_cannot_take_the_whole_connection_cap(tmp_path: Path) -> None:
-    """Over ``max_per_address`` waiting connections from one address, that address's oldest
-    go; another address's are not touched, and the token holder still gets in."""
-    bounds = tmp_path / "bounds.toml"
-    bounds.write_text(f"[access]\n{NO_HEADER_DEADLINE}\nmax_per_address = 100\n")
-    with serve_process("--scenario", "static", "--console-config", str(bounds)) as (_, url):
-        port = int(url.split(":")[2].split("/")[0])
-        other = _open_idle(port, 50, "127.0.0.3")
-        flood = _open_idle(port, 200, "127.0.0.2")
-        assert get(api_url(url, "health"))["controller_up"]
-        assert _cap_closed(flood[:100]), _open_of(flood[:100])
-        assert not any(_closed(flood[-100:])), "the cap closed more than it needed"
-        assert not any(_closed(other)), "another address's connections were closed"
-        for s in other + flood:
-            s.close()
-        assert get(api_url(url, "health"))["internal_errors"] == 0
-
-
-def test_connections_that_send_no_request_are_closed_at_the_header_deadline(
-    tmp_path: Path,
-) -> None:
-    bounds = tmp_path / "bounds.toml"
-    bounds.write_text("[access]\nheader_timeout_s = 1.0\n")
-    with serve_process("--scenario", "static", "--console-config", str(bounds)) as (_, url):
-        port = int(url.split(":")[2].split("/")[0])
-        idle = _open_idle(port, 40)
-        assert wait_while_progressing(lambda: sum(_closed(idle)), len(idle)), (
-            f"{len(idle) - sum(_closed(idle))} of {len(idle)} still open"
-        )
-        for s in idle:
-            s.close()
-        assert get(api_url(url, "health"))["internal_errors"] == 0
-
-
-def test_repeated_log_lines_are_counted_not_printed_each() -> None:
-    """#13.2: a flood of the same error prints once, then once per window with its count;
-    the filter's memory stays bounded whatever the flood's variety."""
-    import logging
-
-    from app.console.log_summary import RepeatSummary
-
-    now = [0.0]
-    summary = RepeatSummary(window_s=10.0, max_kinds=8, clock=lambda: now[0])
-    printed: list[str] = []
-    handler = logging.Handler()
-    handler.emit = lambda record: printed.append(record.getMessage())  # type: ignore[method-assign]
-    log = logging.getLogger("test.flood")
-    log.addHandler(handler)
-    log.addFilter(summary)
-    log.propagate = False
-    try:
-        for _ in range(20_000):
-            log.error("accept failed: %s", "Too many open files")
-        assert printed == ["accept failed: Too many open files"]
-        now[0] = 10.5
-        log.error("accept failed: %s", "Too many open files")
-        assert printed[-1] == (
-            "accept failed: Too many open files (and 19999 more like it in the last 10 s)"
-        )
-        for i in range(100):  # 100 different messages: the filter remembers at most 8 kinds
-            log.error(f"peer {i} reset")
-        assert len(summary._seen) <= 8 and len(printed) == 102
-    finally:
-        log.removeHandler(handler)

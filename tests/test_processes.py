@@ -23,7 +23,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
-from helpers import late_ticks_text
+from helpers import get_json, late_ticks_text
 from websockets.sync.client import ClientConnection, connect
 
 from app.console.config import load_console_config
@@ -44,11 +44,6 @@ from sessions.reader import load, recover, verify
 pytestmark = pytest.mark.long_file(busy_s=70)  # a controller and a web process per test
 
 LINK = load_console_config().link
-
-
-def _get(url: str) -> dict | list:
-    with urllib.request.urlopen(url, timeout=5) as r:
-        return json.loads(r.read())
 
 
 @contextmanager
@@ -286,10 +281,10 @@ def test_a_restarted_web_process_reattaches_and_the_robot_never_moves(rig) -> No
     assert wait_for(lambda: _mode(observer) == "HOLD", 5)
     q = observer.snapshot().telemetry["q"]
     rig["web"] = start_web_process(rig["ipc"], rig["port"], rig["token"], "--scenario", "static")
-    health = _get(api_url(rig["url"], "health"))
+    health = get_json(api_url(rig["url"], "health"))
     assert health["controller_up"] and health["web_link"] == "alive"
     assert health["controller_pid"] == rig["controller"].pid
-    state = _get(api_url(rig["url"], "state"))
+    state = get_json(api_url(rig["url"], "state"))
     assert state["mode"] == "HOLD" and state["q"] == pytest.approx(q, abs=2e-5)
     with page(rig["url"]) as ws:  # a new page: the old lease is stale, it must claim again
         reply = _ask(ws, {"type": "teleop", "insertion": 0.2, "deadman": True})
@@ -310,7 +305,7 @@ def test_a_killed_controller_shows_on_the_page_and_nothing_is_commanded(rig) -> 
         assert time.monotonic() - t_kill < 1.0
         reply = _ask(ws, {"type": "estop"})
         assert reply["type"] == "error" and "controller down" in reply["error"]
-    health = _get(api_url(rig["url"], "health"))
+    health = get_json(api_url(rig["url"], "health"))
     assert health["controller_up"] is False
     req = urllib.request.Request(
         api_url(rig["url"], "command"), b'{"type":"hold"}', {"Content-Type": "application/json"}
