@@ -155,6 +155,35 @@ def test_audit_entries_are_ordered_and_attributed(console) -> None:
     assert any(e.kind == "refused" and "invalid message" in e.text for e in entries)
 
 
+def test_a_page_without_the_lease_holding_a_key_is_audited_once_a_window(params) -> None:
+    """An observer's operator holds an arrow key: its page sends teleop 25 times a second and
+    each is refused. The audit trail gets the first, then one a window with the count, so a
+    second of it cannot push the safety events off the page (seen: a screen of "refused:
+    teleop: the lease is stale" lines)."""
+    from app.console.clock import SimClock
+
+    loop = build_console(params, load_scenario("static"), clock=SimClock()).loop
+    d = local_dispatcher(loop)
+    holder, observer = d.connect(), d.connect()
+    d.handle({"type": "lease_claim"}, holder)
+    teleop = {"type": "teleop", "x": 1.0, "deadman": True}
+
+    def refused() -> list[str]:
+        return [
+            e.text for e in loop.audit.entries() if e.kind == "refused" and e.client == observer.id
+        ]
+
+    replies = [d.handle(teleop, observer) for _ in range(25)]
+    assert all(r["type"] == "error" and r["kind"] == "refused" for r in replies)
+    why = f"observer: {holder.id} holds the lease"
+    assert refused() == [f"teleop: {why}"]
+    loop.clock.advance(loop.config.access.refusal_summary_s)
+    d.handle(teleop, observer)
+    assert refused()[-1] == f"teleop: {why} (and 24 more like it)"
+    d.handle({"type": "hold"}, observer)  # another refusal: audited at once
+    assert refused()[-1] == f"hold: {why}"
+
+
 class LeaseProtocol(RuleBasedStateMachine):
     """Clients connect, claim, take over, release, command, E-STOP, reset and disconnect in
     any order; the loop ticks after every step."""

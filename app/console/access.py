@@ -138,12 +138,13 @@ class RefusalSummary:
 
     window_s: float
     max_keys: int = 1024
+    clock: Callable[[], float] = time.monotonic  # [s]
     _windows: dict[tuple[str, str], tuple[float, int]] = field(default_factory=dict)
     _lock: threading.Lock = field(default_factory=threading.Lock)
 
     def admit(self, client: str, kind: str, now: float | None = None) -> int | None:
         """None: counted, not audited; else audit now (with this many counted since)."""
-        now = time.monotonic() if now is None else now
+        now = self.clock() if now is None else now
         key = (client, kind)
         with self._lock:
             start, counted = self._windows.get(key, (float("-inf"), 0))

@@ -15,7 +15,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from app.console.access import Lease, LeaseError
+from app.console.access import Lease, LeaseError, RefusalSummary
 from app.console.loop import ControlLoop
 from app.console.messages import (
     ROBOT_COMMANDS,
@@ -50,6 +50,11 @@ class CommandGate:
 
     def __post_init__(self) -> None:
         self.lease = Lease(self.loop.audit, notify=lambda c, m: self.notify(c, m))
+        # a page without the lease whose operator holds a key sends teleop 25 times a second:
+        # each refusal is answered, the same one audited once a window, the rest counted
+        self.refusals = RefusalSummary(
+            self.loop.config.access.refusal_summary_s, clock=self.loop.clock
+        )
 
     # ---- clients -----------------------------------------------------------------------------
     def connect(self, client: str) -> None:
@@ -91,9 +96,13 @@ class CommandGate:
         try:
             reply = self._act(msg, client)
         except (LeaseError, SessionError, ValueError) as err:
-            self.loop.audit.log("refused", f"{msg.type}: {err}", client, self.lease.lease_id)
+            text = f"{msg.type}: {err}"
+            self.refusals.audit(self._log_refused, client, text, text)
             return error_reply("refused", msg.type, str(err))
         return {"type": "ack", "command": msg.type, **reply}
+
+    def _log_refused(self, kind: str, text: str, client: str) -> None:
+        self.loop.audit.log(kind, text, client, self.lease.lease_id)
 
     def _act(self, msg: Any, client: str) -> dict[str, Any]:
         audit = self.loop.audit
