@@ -35,10 +35,10 @@ from servo.vision.patch_tracker import PatchTracker
 
 ROI_HALF_PX = 90  # the tracked tag's search window, half its side, at most [px]
 # ... and as wide as the tag needs: its own size (the corners' reach from the centre) with
-# the quiet zone around it, and its last motion between detections again (half an
-# accelerating step more). A 17 px tag at rest is searched in a 51 px half-width, a third
-# of the ROI_HALF_PX window's cost (0.2 ms, not 0.7); one that left the window is found by
-# the whole-frame search after it, as before
+# the quiet zone around it, and twice its last motion between detections (the same step
+# again, and as much more for an accelerating one). A 17 px tag at rest is searched in a
+# 51 px half-width, a third of the ROI_HALF_PX window's cost (0.2 ms, not 0.7); one that
+# left the window is found by the whole-frame search after it, as before
 WINDOW_TAG_SCALE = 2.5
 WINDOW_MOTION_SCALE = 2.0
 WINDOW_MARGIN_PX = 8.0
@@ -190,8 +190,13 @@ class VisualServo:
         straightened = self.detector.detect_undistorted(image, self._last, ROI_HALF_PX)
         return straightened if self._has_target(straightened) else found
 
+    @property
+    def search_half_px(self) -> float:
+        """Half the side of the window the tracked tag is searched in first [px]."""
+        return self._window_half_px
+
     def _track(self, det: Detection) -> None:
-        """The target found: the next frame's search window is around it (ROI_HALF_PX)."""
+        """The target found: the next frame's search window is around it, sized for it."""
         reach_px = float(np.max(np.abs(det.corners_px - det.centre_px)))
         moved_px = 0.0 if self._last is None else float(np.hypot(*(det.centre_px - self._last)))
         half = WINDOW_TAG_SCALE * reach_px + WINDOW_MOTION_SCALE * moved_px + WINDOW_MARGIN_PX

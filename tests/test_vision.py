@@ -56,6 +56,45 @@ def _board_views(params: RobotParams, seed: int, views: list[tuple[float, float,
         yield renderer.render(pose, scene), centre
 
 
+def test_the_tracked_tag_s_window_fits_the_tag_and_its_motion(params: RobotParams) -> None:
+    """The servo searches its tag first in a window sized by the tag's image and its last
+    motion (servo/visual_servo.py); a tag that jumped past it is found in the whole frame."""
+    from servo.scenarios.runner import start_q
+    from servo.visual_servo import (
+        ROI_HALF_PX,
+        WINDOW_MARGIN_PX,
+        WINDOW_MOTION_SCALE,
+        WINDOW_TAG_SCALE,
+        VisualServo,
+    )
+
+    sc = load_scenario("static")
+    target = sc.targets[0]
+    servo = VisualServo(params, default_camera(), sc, "mpc", None, target, {})
+    q = start_q(sc, params)
+    views = [(0, 0, 0), (0, 0, 0), (6e-3, -4e-3, 0.0)]
+    goal = np.array([355.0, 355.0])
+    halves, tags = [], []
+    for image, _ in _board_views(params, 3, views):
+        step = servo.step(image, q, q, goal, 1 / 30)
+        assert step.centre_px is not None  # found in every view
+        tags.append(next(d for d in step.detections if d.tag_id == target))
+        halves.append(servo.search_half_px)
+
+    def reach(d) -> float:
+        return float(np.max(np.abs(d.corners_px - d.centre_px)))
+
+    # at rest: the tag's own size and its quiet zone, far less than the whole window
+    rest = WINDOW_TAG_SCALE * reach(tags[1]) + WINDOW_MARGIN_PX
+    assert halves[1] == pytest.approx(rest, abs=1.0) and halves[1] < 0.7 * ROI_HALF_PX
+    # the jump left that window, tag and all: found by the whole-frame search, and the
+    # next window allows for twice the jump
+    moved = float(np.hypot(*(tags[2].centre_px - tags[1].centre_px)))
+    assert moved > halves[1] + reach(tags[2])
+    grown = WINDOW_TAG_SCALE * reach(tags[2]) + WINDOW_MOTION_SCALE * moved + WINDOW_MARGIN_PX
+    assert halves[2] == pytest.approx(min(grown, ROI_HALF_PX))
+
+
 def test_tag_centres_within_half_a_pixel_across_the_field(params: RobotParams) -> None:
     cam = default_camera()
     det = TagDetector(cam)
