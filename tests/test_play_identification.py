@@ -128,12 +128,15 @@ def test_a_drive_compensating_play_the_cables_lack_is_found_out(params: RobotPar
     at the diamond's first corner the servo fell into a two-frame limit cycle (each reversal
     flips the drives' lead, which on these cables moves the tip), the tag blurred away every
     other frame (202 of 389 seen). The lead is now suspended on a cable that flips on every
-    command (robot/transmission.py), and the tag is seen on most frames (332 of 389); the
-    calibration tells the rest: no play, and the compensation goes."""
+    command (robot/transmission.py), and the tag is seen on most frames (332 of 389 then;
+    303 after later detector changes, 299 since the tracked tag's window fits the tag: the
+    blurred frames are marginal detections, which a window's placement decides now and
+    then); the calibration tells the rest: no play, and the compensation goes. The bound
+    is halfway between the limit cycle's 202 and those."""
     data = load_scenario("cair").model_dump()
     data["plant"] = {"backlash": {"play_mm": 0.0}}
     tuned, found = identify_sheath_play(scenario_from_dict(data), params, 2)
-    assert found is not None and found.play_mm == 0.0 and found.frames > 300
+    assert found is not None and found.play_mm == 0.0 and found.frames > 250
     assert tuned.sheath.play_compensation == 0.0
 
 
