@@ -1,5 +1,5 @@
-"""Small helpers shared by tests (they live in app.console.harness, which the benchmarks use
-too)."""
+"""Small helpers shared by tests (serve_process and wait_for live in app.console.harness,
+which the benchmarks use too)."""
 
 import json
 import time
