@@ -178,8 +178,11 @@ def _cycles_to_hold(rig: dict, sig: signal.Signals, mode: str) -> tuple[int, dic
     if seen[-1][2] != mode:
         observer.on_publish.remove(note)
         return None
-    t_fault = time.monotonic()
+    # the fault's time: when the signal was certainly pending. Read before the kill, a test
+    # process preempted between the two (beside two CPU-bound processes and another test)
+    # counted ticks the web process still beat through: 4 cycles once, for the controller's 3
     os.kill(rig["web"].pid, sig)
+    t_fault = time.monotonic()
     assert wait_for(lambda: any(mode == "HOLD" for *_, mode in seen[-3:]), 5)
     entry = _hold_entry(observer, t_fault)
     assert entry is not None, _trail(observer)

@@ -368,7 +368,9 @@ def test_the_web_process_is_alive_when_its_heartbeat_was_sent_not_when_it_was_re
 
 def test_a_process_runs_until_it_is_stopped_killed_or_gone() -> None:
     """liveness.process_running: this process runs; a child stopped (SIGSTOP) does not, nor a
-    killed one before it is reaped (a zombie), nor after; an unknown pid is taken as dead."""
+    killed one before it is reaped (a zombie), nor after; an unknown pid is taken as dead.
+    Each signal counts from the moment ``kill`` returns (pending), not once the child has
+    acted on it, which on a busy machine took it up to 20 ms."""
     import signal
     import subprocess
     import sys
@@ -380,11 +382,11 @@ def test_a_process_runs_until_it_is_stopped_killed_or_gone() -> None:
     try:
         assert process_running(child.pid)
         os.kill(child.pid, signal.SIGSTOP)
-        assert wait_for(lambda: not process_running(child.pid), 10)
+        assert not process_running(child.pid)  # at once: pending, or stopped
         os.kill(child.pid, signal.SIGCONT)
         assert wait_for(lambda: process_running(child.pid), 10)
         os.kill(child.pid, signal.SIGKILL)
-        assert wait_for(lambda: not process_running(child.pid), 10)  # a zombie: not running
+        assert not process_running(child.pid)  # at once: pending, dying or a zombie
     finally:
         child.kill()
         child.wait()
