@@ -1,20 +1,12 @@
 """Small helpers shared by tests (serve_process and wait_for live in app.console.harness,
 which the benchmarks use too)."""
 
-import json
 import time
-import urllib.request
 from collections.abc import Callable
 
-from app.console.harness import serve_process, wait_for
+from app.console.harness import get_json, serve_process, wait_for
 
 __all__ = ["get_json", "late_ticks_text", "serve_process", "wait_for", "wait_while_progressing"]
-
-
-def get_json(url: str, timeout_s: float = 10.0) -> object:
-    """GET ``url`` and parse its JSON body (an HTTP error status raises)."""
-    with urllib.request.urlopen(url, timeout=timeout_s) as r:
-        return json.loads(r.read())
 
 
 def wait_while_progressing(count: Callable[[], int], target: int, stall_s: float = 15.0) -> bool:

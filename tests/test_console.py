@@ -6,12 +6,11 @@ from __future__ import annotations
 import json
 import subprocess
 import time
-import urllib.request
 
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from helpers import serve_process, wait_for
+from helpers import get_json, serve_process, wait_for
 
 from app.console.clock import SimClock
 from app.console.config import load_console_config
@@ -161,16 +160,14 @@ def test_rest_and_websocket(console) -> None:
 def test_real_server_on_loopback(console) -> None:
     with serving(console.loop, start_loop=False) as url:
         _tick(console.loop)
-        with urllib.request.urlopen(api_url(url, "state"), timeout=5) as r:
-            assert json.loads(r.read())["mode"] == "HOLD"
+        assert get_json(api_url(url, "state"), timeout_s=5)["mode"] == "HOLD"
 
 
 def test_serve_prints_the_url_and_stops_on_ctrl_c() -> None:
     import signal
 
     with serve_process("--scenario", "static") as (proc, url):
-        with urllib.request.urlopen(api_url(url, "config"), timeout=5) as r:
-            cfg = json.loads(r.read())
+        cfg = get_json(api_url(url, "config"), timeout_s=5)
         assert cfg["image_size"] == [710, 710] and cfg["viser_url"] == "/viser/"
         # the servo's reach across the IPC to the page (drawn there as a dashed square)
         assert cfg["reach_px"] == pytest.approx([153.43, 153.43, 555.57, 555.57], abs=0.01)

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import serve_process
+from helpers import get_json, serve_process
 from mcap.reader import make_reader
 
 from app.cli import main as cli
@@ -312,8 +312,7 @@ def test_kill_9_while_recording_loses_at_most_the_last_second(tmp_path) -> None:
         time.sleep(2.0)
         _post(url, {"type": "estop"})  # a mode change: it must survive
         time.sleep(2.0)
-        with urllib.request.urlopen(api_url(url, "health"), timeout=5) as r:
-            pid = json.loads(r.read())["controller_pid"]
+        pid = get_json(api_url(url, "health"), timeout_s=5)["controller_pid"]
         killed_ns = time.time_ns()
         os.kill(pid, signal.SIGKILL)
     (path,) = tmp_path.glob("*.mcap")

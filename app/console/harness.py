@@ -3,6 +3,7 @@ chromium headless: shared by the browser tests and ``microneuro perf --serve``."
 
 from __future__ import annotations
 
+import json
 import os
 import secrets
 import shutil
@@ -209,6 +210,12 @@ def api_url(page_url: str, route: str) -> str:
     """``http://host:port/api/<route>?token=...`` from the page's URL."""
     base, _, query = page_url.partition("?")
     return f"{base}api/{route}?{query}"
+
+
+def get_json(url: str, timeout_s: float = 10.0) -> Any:
+    """GET ``url`` and parse its JSON body (an HTTP error status raises)."""
+    with urllib.request.urlopen(url, timeout=timeout_s) as r:
+        return json.loads(r.read())
 
 
 def local_app(

@@ -6,10 +6,8 @@ deadlines, image-to-browser latency, the frame rate each page really got, the sc
 
 from __future__ import annotations
 
-import json
 import tempfile
 import time
-import urllib.request
 
 import numpy as np
 
@@ -18,10 +16,9 @@ IN_CONTROL = "document.getElementById('lease').textContent === 'you have control
 
 
 def _get(page_url: str, route: str) -> dict:
-    from app.console.harness import api_url
+    from app.console.harness import api_url, get_json
 
-    with urllib.request.urlopen(api_url(page_url, route), timeout=5) as r:
-        return json.loads(r.read())
+    return get_json(api_url(page_url, route), timeout_s=5)
 
 
 def loop_figures(h0: dict, h1: dict, elapsed: float) -> dict:
