@@ -12,6 +12,9 @@ from app.console.realtime import freeze_startup_heap
 from robot.params import RobotParams, load
 from robot.plant import PlantConfig, load_plant_config
 
+# the browser tests' fixtures (console_url, browser, page): tests/browser_rig.py
+pytest_plugins = ["browser_rig"]
+
 
 @pytest.fixture(scope="session")
 def params() -> RobotParams:
