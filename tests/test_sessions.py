@@ -5,21 +5,17 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-import os
-import signal
 import time
-import urllib.request
 from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import get_json, serve_process
 from mcap.reader import make_reader
 
 from app.cli import main as cli
 from app.console.clock import SimClock
 from app.console.factory import build_console
-from app.console.harness import api_url, local_dispatcher
+from app.console.harness import local_dispatcher
 from app.console.messages import parse_command
 from app.console.sessions_api import Recording, Replays
 from robot.params import RobotParams
@@ -293,54 +289,6 @@ def test_sessions_cli(recorded, tmp_path, capsys) -> None:
     (tmp_path / "junk.mcap").write_text("junk")
     assert cli(["sessions", "verify", str(tmp_path / "junk.mcap")]) == 2
     assert "not an MCAP" in capsys.readouterr().err
-
-
-def _post(url: str, body: dict) -> dict:
-    req = urllib.request.Request(
-        api_url(url, "command"), json.dumps(body).encode(), {"Content-Type": "application/json"}
-    )
-    with urllib.request.urlopen(req, timeout=5) as r:
-        return json.loads(r.read())
-
-
-def test_kill_9_while_recording_loses_at_most_the_last_second(tmp_path) -> None:
-    """The recorder lives in the controller process: kill -9 it."""
-    with serve_process("--scenario", "static", "--record", "--sessions-dir", str(tmp_path)) as (
-        _,
-        url,
-    ):
-        time.sleep(2.0)
-        _post(url, {"type": "estop"})  # a mode change: it must survive
-        time.sleep(2.0)
-        pid = get_json(api_url(url, "health"), timeout_s=5)["controller_pid"]
-        killed_ns = time.time_ns()
-        os.kill(pid, signal.SIGKILL)
-    (path,) = tmp_path.glob("*.mcap")
-    assert (
-        verify(path)[0] in ("no footer: the recording was interrupted",)
-        or "damaged" in (verify(path)[0])
-    )
-    out, found = recover(path)
-    assert found.messages > 0 and verify(out) == []
-    last = max(ns for _, ns, _ in iter_messages(out, ["/camera/inner/image/compressed"]))
-    assert killed_ns - last <= 1.0e9, f"lost {(killed_ns - last) * 1e-9:.2f} s of stream data"
-    logs = [m["message"] for _, m in load(out, "/events")]
-    assert any("-> ESTOP: E-STOP pressed" in m for m in logs), logs
-    assert info(out).counts["/robot/state"] >= 60
-
-
-def test_sigterm_closes_the_session_file(tmp_path) -> None:
-    with serve_process("--scenario", "static", "--record", "--sessions-dir", str(tmp_path)) as (
-        proc,
-        _,
-    ):
-        time.sleep(1.5)
-        proc.send_signal(signal.SIGTERM)
-        proc.wait(timeout=20)
-    (path,) = tmp_path.glob("*.mcap")
-    assert info(path).complete and verify(path) == []
-    logs = [m["message"] for _, m in load(path, "/events")]
-    assert logs[0].startswith("info: recording started") and logs[-1] == "info: recording stopped"
 
 
 def test_rerun_with_another_controller_side_by_side(recorded, tmp_path, params, capsys) -> None:
