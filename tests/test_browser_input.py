@@ -10,7 +10,7 @@ import pytest
 from browser_rig import PAGE_WAIT_S, has_control
 from helpers import wait_for
 
-pytestmark = pytest.mark.long_file(busy_s=90)  # Chromium pages against serve
+pytestmark = pytest.mark.long_file(busy_s=70)  # Chromium pages against serve
 
 
 def test_keyboard_teleop_moves_the_robot(console_url, page) -> None:

@@ -13,20 +13,16 @@ import json
 import os
 import secrets
 import signal
-import subprocess
-import threading
 import time
 import urllib.error
 import urllib.request
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
-from helpers import get_json, late_ticks_text
-from websockets.sync.client import ClientConnection, connect
+from helpers import get_json
+from process_rig import LINK, ask, mode_of, page, stopped_at_the_end, thread_scheduling, trail
+from websockets.sync.client import ClientConnection
 
-from app.console.config import load_console_config
 from app.console.harness import (
     api_url,
     controller_process,
@@ -38,36 +34,9 @@ from app.console.harness import (
 )
 from app.console.ipc import Endpoints
 from app.console.ipc_client import RemoteLink
-from app.console.supervisor import stop_process
 from sessions.reader import load, recover, verify
 
-pytestmark = pytest.mark.long_file(busy_s=70)  # a controller and a web process per test
-
-LINK = load_console_config().link
-
-
-@contextmanager
-def page(url: str) -> Iterator[ClientConnection]:
-    base, _, query = url.partition("?")
-    with connect(base.replace("http://", "ws://") + "ws?" + query, origin=base.rstrip("/")) as ws:
-        yield ws
-
-
-def _ask(ws: ClientConnection, msg: dict) -> dict:
-    ws.send(json.dumps(msg))
-    while True:
-        reply = ws.recv(timeout=10)
-        if isinstance(reply, str) and json.loads(reply)["type"] in ("ack", "error"):
-            return json.loads(reply)
-
-
-@contextmanager
-def _stopped_at_the_end(proc: subprocess.Popen) -> Iterator[subprocess.Popen]:
-    """``proc`` stopped however the block ends (a controller that never came up included)."""
-    try:
-        yield proc
-    finally:
-        stop_process(proc)
+pytestmark = pytest.mark.long_file(busy_s=60)  # a controller and a web process per test
 
 
 @pytest.fixture()
@@ -77,7 +46,7 @@ def rig(tmp_path: Path):
     port, token = free_port(), secrets.token_urlsafe(12)
     web = launch_web_process(ipc, port, token, "--scenario", "static")  # both start at once
     with (
-        _stopped_at_the_end(web),
+        stopped_at_the_end(web),
         controller_process(
             ipc, "--scenario", "static", "--record", "--sessions-dir", str(tmp_path)
         ) as controller,
@@ -103,19 +72,6 @@ def rig(tmp_path: Path):
                 os.kill(web.pid, signal.SIGCONT)
                 web.terminate()
                 web.wait(timeout=15)
-
-
-def _mode(observer: RemoteLink) -> str | None:
-    return observer.snapshot().telemetry.get("mode")
-
-
-def _trail(observer: RemoteLink) -> str:
-    """The audit trail's newest entries and the controller's missed deadlines (the host's
-    steal among them): what a failed wait for a mode shows (a string: pytest shows it
-    whole)."""
-    health = observer.health()
-    missed = {k: health.get(k) for k in ("ticks", "missed", "missed_host", "late_recent")}
-    return f"{missed}; " + "; ".join(f"{e['t']:.2f} {e['text']}" for e in observer.audit_tail(40))
 
 
 def _holds(observer: RemoteLink, after: float) -> list[dict]:
@@ -149,15 +105,15 @@ def _servo_a_tag(ws: ClientConnection, observer: RemoteLink, clicks: int = 5) ->
         clicked = time.monotonic()
         tag = observer.snapshot().telemetry["detections"][0]
         click = {"type": "click", "x": tag["centre"][0], "y": tag["centre"][1]}
-        assert _ask(ws, click)["type"] == "ack"
+        assert ask(ws, click)["type"] == "ack"
 
         def servoing_or_paused(t: float = clicked) -> bool:
-            return _mode(observer) == "SERVO" or _paused_for_the_camera(observer, t)
+            return mode_of(observer) == "SERVO" or _paused_for_the_camera(observer, t)
 
-        assert wait_for(servoing_or_paused, 5), _trail(observer)
-        if _mode(observer) == "SERVO":
+        assert wait_for(servoing_or_paused, 5), trail(observer)
+        if mode_of(observer) == "SERVO":
             return
-    raise AssertionError(f"{clicks} clicks, each paused by a late camera frame: {_trail(observer)}")
+    raise AssertionError(f"{clicks} clicks, each paused by a late camera frame: {trail(observer)}")
 
 
 def _cycles_to_hold(rig: dict, sig: signal.Signals, mode: str) -> tuple[int, dict] | None:
@@ -171,7 +127,7 @@ def _cycles_to_hold(rig: dict, sig: signal.Signals, mode: str) -> tuple[int, dic
 
     def note() -> None:
         health = observer.health()
-        seen.append((health["ticks"], health["tick_started_at"], _mode(observer)))
+        seen.append((health["ticks"], health["tick_started_at"], mode_of(observer)))
 
     observer.on_publish.append(note)
     assert wait_for(lambda: len(seen) >= 2, 5)
@@ -185,23 +141,11 @@ def _cycles_to_hold(rig: dict, sig: signal.Signals, mode: str) -> tuple[int, dic
     t_fault = time.monotonic()
     assert wait_for(lambda: any(mode == "HOLD" for *_, mode in seen[-3:]), 5)
     entry = _hold_entry(observer, t_fault)
-    assert entry is not None, _trail(observer)
+    assert entry is not None, trail(observer)
     ticks_at_fault = max(ticks for ticks, started, _ in seen if started <= t_fault)
     held = (ticks for ticks, _, mode in seen if ticks > ticks_at_fault and mode == "HOLD")
     ticks_at_hold = next(held)
     return ticks_at_hold - ticks_at_fault, entry
-
-
-def _thread_scheduling(pid: int) -> dict[int, tuple[int, int]]:
-    """Each of ``pid``'s threads: (policy, priority). One that ended meanwhile (the session
-    thread of a connection just closed) is left out."""
-    scheduling = {}
-    for tid in map(int, os.listdir(f"/proc/{pid}/task")):
-        try:
-            scheduling[tid] = (os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority)
-        except ProcessLookupError:
-            pass
-    return scheduling
 
 
 def test_every_controller_thread_is_real_time_and_none_above_the_loop(rig) -> None:
@@ -212,7 +156,7 @@ def test_every_controller_thread_is_real_time_and_none_above_the_loop(rig) -> No
     health = rig["observer"].health()
     if not health["scheduling"].startswith("SCHED_FIFO"):
         pytest.skip(f"real-time scheduling is not allowed here: {health['scheduling']}")
-    policies = _thread_scheduling(rig["controller"].pid)
+    policies = thread_scheduling(rig["controller"].pid)
     assert {policy for policy, _ in policies.values()} == {os.SCHED_FIFO}, policies
     loop_priority = int(health["scheduling"].split(",")[0].split()[-1])
     assert max(priority for _, priority in policies.values()) == loop_priority
@@ -239,21 +183,21 @@ def test_the_controller_s_pages_stay_in_ram(rig) -> None:
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGSTOP], ids=["kill-9", "SIGSTOP"])
 def test_a_dead_or_frozen_web_process_holds_the_robot_within_3_cycles(rig, mode, sig) -> None:
     with page(rig["url"]) as ws:
-        assert _ask(ws, {"type": "lease_claim"})["type"] == "ack"
+        assert ask(ws, {"type": "lease_claim"})["type"] == "ack"
         faulted = None
         for _ in range(5):  # again only if a camera pause ended SERVO before the fault
             attempt = time.monotonic()
             if mode == "TELEOP":
                 teleop = {"type": "teleop", "insertion": 0.2, "deadman": True}
-                assert _ask(ws, teleop)["type"] == "ack"
-                assert wait_for(lambda: _mode(rig["observer"]) == mode, 5), _trail(rig["observer"])
+                assert ask(ws, teleop)["type"] == "ack"
+                assert wait_for(lambda: mode_of(rig["observer"]) == mode, 5), trail(rig["observer"])
             else:
                 _servo_a_tag(ws, rig["observer"])  # returns in SERVO
             faulted = _cycles_to_hold(rig, sig, mode)
             if faulted is not None:
                 break
             assert mode == "SERVO" and _paused_for_the_camera(rig["observer"], attempt)
-        assert faulted is not None, _trail(rig["observer"])
+        assert faulted is not None, trail(rig["observer"])
         cycles, entry = faulted
         assert cycles <= 3, entry
         assert "web process silent" in entry["text"]
@@ -262,7 +206,7 @@ def test_a_dead_or_frozen_web_process_holds_the_robot_within_3_cycles(rig, mode,
             os.kill(rig["web"].pid, signal.SIGCONT)
             ticks = rig["observer"].health()["ticks"]
             assert wait_for(lambda: rig["observer"].health()["ticks"] > ticks + 15, 5)
-            assert _mode(rig["observer"]) == "HOLD"
+            assert mode_of(rig["observer"]) == "HOLD"
             assert rig["observer"].snapshot().telemetry["q"] == pytest.approx(setpoint, abs=2e-5)
     # the recording went on: the controller closes it on SIGTERM, with the alarm in it
     rig["controller"].terminate()
@@ -276,12 +220,12 @@ def test_a_dead_or_frozen_web_process_holds_the_robot_within_3_cycles(rig, mode,
 def test_a_restarted_web_process_reattaches_and_the_robot_never_moves(rig) -> None:
     observer = rig["observer"]
     with page(rig["url"]) as ws:
-        assert _ask(ws, {"type": "lease_claim"})["type"] == "ack"
-        assert _ask(ws, {"type": "teleop", "insertion": 0.2, "deadman": True})["type"] == "ack"
-        assert wait_for(lambda: _mode(observer) == "TELEOP", 5)
+        assert ask(ws, {"type": "lease_claim"})["type"] == "ack"
+        assert ask(ws, {"type": "teleop", "insertion": 0.2, "deadman": True})["type"] == "ack"
+        assert wait_for(lambda: mode_of(observer) == "TELEOP", 5)
         rig["web"].kill()
         rig["web"].wait(timeout=10)
-    assert wait_for(lambda: _mode(observer) == "HOLD", 5)
+    assert wait_for(lambda: mode_of(observer) == "HOLD", 5)
     q = observer.snapshot().telemetry["q"]
     rig["web"] = start_web_process(rig["ipc"], rig["port"], rig["token"], "--scenario", "static")
     health = get_json(api_url(rig["url"], "health"))
@@ -290,11 +234,11 @@ def test_a_restarted_web_process_reattaches_and_the_robot_never_moves(rig) -> No
     state = get_json(api_url(rig["url"], "state"))
     assert state["mode"] == "HOLD" and state["q"] == pytest.approx(q, abs=2e-5)
     with page(rig["url"]) as ws:  # a new page: the old lease is stale, it must claim again
-        reply = _ask(ws, {"type": "teleop", "insertion": 0.2, "deadman": True})
+        reply = ask(ws, {"type": "teleop", "insertion": 0.2, "deadman": True})
         assert reply["type"] == "error" and "lease" in reply["error"]
-        assert _ask(ws, {"type": "lease_claim"})["type"] == "ack"
-        assert _ask(ws, {"type": "teleop", "insertion": 0.2, "deadman": True})["type"] == "ack"
-        assert wait_for(lambda: _mode(observer) == "TELEOP", 5)
+        assert ask(ws, {"type": "lease_claim"})["type"] == "ack"
+        assert ask(ws, {"type": "teleop", "insertion": 0.2, "deadman": True})["type"] == "ack"
+        assert wait_for(lambda: mode_of(observer) == "TELEOP", 5)
 
 
 def test_a_killed_controller_shows_on_the_page_and_nothing_is_commanded(rig) -> None:
@@ -306,7 +250,7 @@ def test_a_killed_controller_shows_on_the_page_and_nothing_is_commanded(rig) -> 
             if isinstance(msg, str) and json.loads(msg) == {"type": "controller", "up": False}:
                 break
         assert time.monotonic() - t_kill < 1.0
-        reply = _ask(ws, {"type": "estop"})
+        reply = ask(ws, {"type": "estop"})
         assert reply["type"] == "error" and "controller down" in reply["error"]
     health = get_json(api_url(rig["url"], "health"))
     assert health["controller_up"] is False
@@ -320,115 +264,3 @@ def test_a_killed_controller_shows_on_the_page_and_nothing_is_commanded(rig) -> 
     (path,) = rig["dir"].glob("*.mcap")
     out, found = recover(path)
     assert found.messages > 0 and verify(out) == []
-
-
-def _post_raw(url: str, body: bytes) -> int:
-    """A token-less POST of ``body`` to /api/command; the status code (0: connection cut)."""
-    base = url.partition("?")[0]
-    req = urllib.request.Request(
-        f"{base}api/command", body, {"Content-Type": "application/json"}, method="POST"
-    )
-    try:
-        with urllib.request.urlopen(req, timeout=30) as r:
-            return r.status
-    except urllib.error.HTTPError as err:
-        return err.code
-    except (ConnectionError, urllib.error.URLError):
-        return 0
-
-
-def _real_time_allowed() -> bool:
-    """Whether this process may take SCHED_FIFO (root or CAP_SYS_NICE): tried on a thread
-    that ends at once, so the test's own threads keep their policy."""
-    allowed: list[bool] = []
-
-    def attempt() -> None:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
-            allowed.append(True)
-        except OSError:
-            allowed.append(False)
-
-    trial = threading.Thread(target=attempt)
-    trial.start()
-    trial.join()
-    return allowed[0]
-
-
-def test_huge_token_less_bodies_cost_the_controller_nothing(tmp_path: Path) -> None:
-    """The issue's reproduction, with the robot on the TCP bridge in TELEOP: 10 MB and 20 MB
-    of JSON without a token. Refused from the headers (never read), 0 missed deadlines, no
-    E-STOP, no HOLD."""
-    from app.console.harness import _cli
-
-    robot_port = free_port()
-    robot = _cli("virtual-robot", "--port", str(robot_port))
-    ipc = tmp_path / "ipc"
-    try:
-        assert wait_for(lambda: _connectable(robot_port), 30)
-        # the simulated robot runs as a robot's own controller would, ahead of the machine's
-        # other work: at normal priority beside two hogs its state came 115-124 ms late
-        if _real_time_allowed():
-            policies = {policy for policy, _ in _thread_scheduling(robot.pid).values()}
-            assert policies == {os.SCHED_FIFO}
-        # one teleop command puts it in TELEOP; the deadman's own return to HOLD (input stale
-        # for 0.75 s) is pushed past the test, which is about the attack, not the deadman
-        slow_release = tmp_path / "slow_release.toml"
-        slow_release.write_text("[watchdogs]\nteleop_release_hold_s = 600.0\n")
-        extra = ("--scenario", "static", "--robot", f"tcp://127.0.0.1:{robot_port}")
-        extra += ("--console-config", str(slow_release))
-        port, token = free_port(), secrets.token_urlsafe(12)
-        web = launch_web_process(ipc, port, token, "--scenario", "static")  # both at once
-        with _stopped_at_the_end(web), controller_process(ipc, *extra):
-            observer = RemoteLink(Endpoints(ipc), LINK, observer=True)
-            url = f"http://127.0.0.1:{port}/?token={token}"
-            try:
-                wait_for_web_process(web, port, token)
-                with page(url) as ws:
-                    assert _ask(ws, {"type": "lease_claim"})["type"] == "ack"
-                    teleop = {"type": "teleop", "insertion": 0.1, "deadman": True}
-                    assert _ask(ws, teleop)["type"] == "ack"
-                    assert wait_for(lambda: _mode(observer) == "TELEOP", 5), _trail(observer)
-                    before = observer.health()
-                    for n in (10, 20):  # megabytes
-                        body = (
-                            b'{"type":"path","points":['
-                            + b",".join([b"[1.5,2.5]"] * (n * 10**5))
-                            + b"]}"
-                        )
-                        assert _post_raw(url, body) in (401, 0)
-                    ticks = observer.health()["ticks"]
-                    assert wait_for(lambda: observer.health()["ticks"] > ticks + 5, 5)
-                    after = observer.health()
-                    assert _mode(observer) == "TELEOP", _trail(observer)
-            finally:
-                observer.close()
-                stop_process(web)
-        # a miss during which the hypervisor took the CPU (missed_host) is not the attack's
-        ours = [h["missed"] - h["missed_host"] for h in (before, after)]
-        if ours[1] != ours[0]:
-            late = late_ticks_text(after["late_recent"], before["ticks"])
-            pytest.fail(f"{ours[1] - ours[0]} deadlines missed during the attack:\n{late}")
-        assert after["ticks"] > before["ticks"]
-    finally:
-        stop_process(robot)
-
-
-def _connectable(port: int) -> bool:
-    import socket
-
-    try:
-        socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
-        return True
-    except OSError:
-        return False
-
-
-def test_perf_serve_with_page_like_clients_runs_end_to_end_for_a_moment() -> None:
-    """``perf --serve --ws-clients``'s plumbing: serve as deployed, clients that read and ack
-    frames; its numbers are for the benchmark, not for a test."""
-    from app.perf.ws_clients import ws_clients_benchmark
-
-    res = ws_clients_benchmark(clients=3, seconds=3.0)
-    assert res["loop_hz"] > 0 and res["clients_failed"] == 0 and res["internal_errors"] == 0
-    assert res["frames_per_s_per_client"] > 0 and res["telemetry_per_s_per_client"] > 0
