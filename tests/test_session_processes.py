@@ -9,7 +9,7 @@ import signal
 import time
 import urllib.request
 
-from helpers import get_json, serve_process
+from helpers import get_json, serve_process, wait_while_progressing
 
 from app.console.harness import api_url
 from sessions.reader import info, iter_messages, load, recover, verify
@@ -23,15 +23,26 @@ def _post(url: str, body: dict) -> dict:
         return json.loads(r.read())
 
 
+def _ticks(url: str) -> int:
+    return get_json(api_url(url, "health"), timeout_s=5)["ticks"]
+
+
+def _run_ticks(url: str, n: int) -> None:
+    """Until the controller has ticked ``n`` more times (its cycles, not the test's clock: a
+    busy machine takes longer, and the recording holds the same)."""
+    target = _ticks(url) + n
+    assert wait_while_progressing(lambda: _ticks(url), target), f"stuck at {_ticks(url)} ticks"
+
+
 def test_kill_9_while_recording_loses_at_most_the_last_second(tmp_path) -> None:
     """The recorder lives in the controller process: kill -9 it."""
     with serve_process("--scenario", "static", "--record", "--sessions-dir", str(tmp_path)) as (
         _,
         url,
     ):
-        time.sleep(2.0)
+        _run_ticks(url, 60)
         _post(url, {"type": "estop"})  # a mode change: it must survive
-        time.sleep(2.0)
+        _run_ticks(url, 60)
         pid = get_json(api_url(url, "health"), timeout_s=5)["controller_pid"]
         killed_ns = time.time_ns()
         os.kill(pid, signal.SIGKILL)
@@ -52,9 +63,9 @@ def test_kill_9_while_recording_loses_at_most_the_last_second(tmp_path) -> None:
 def test_sigterm_closes_the_session_file(tmp_path) -> None:
     with serve_process("--scenario", "static", "--record", "--sessions-dir", str(tmp_path)) as (
         proc,
-        _,
+        url,
     ):
-        time.sleep(1.5)
+        _run_ticks(url, 45)
         proc.send_signal(signal.SIGTERM)
         proc.wait(timeout=20)
     (path,) = tmp_path.glob("*.mcap")
