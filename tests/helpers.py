@@ -1,4 +1,4 @@
-"""Small helpers shared by tests (serve_process and wait_for live in app.console.harness,
+"""Small helpers shared by tests (get_json, serve_process and wait_for live in app.console.harness,
 which the benchmarks use too)."""
 
 import time

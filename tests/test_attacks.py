@@ -20,7 +20,7 @@ from helpers import get_json
 from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidStatus
 from websockets.sync.client import connect
 
-from app.console.harness import api_url, serve_process
+from app.console.harness import api_url, post_command, serve_process
 
 pytestmark = pytest.mark.long_file(busy_s=130)  # serve started per attack
 
@@ -68,17 +68,6 @@ def next_telemetry(ws) -> dict:
             return msg
 
 
-def post(url: str, body: bytes, **headers: str) -> tuple[int, dict]:
-    req = urllib.request.Request(
-        api_url(url, "command"), body, {"content-type": "application/json", **headers}
-    )
-    try:
-        with urllib.request.urlopen(req, timeout=10) as r:
-            return r.status, json.loads(r.read())
-    except urllib.error.HTTPError as err:
-        return err.code, json.loads(err.read())
-
-
 # 6. strict messages ----------------------------------------------------------------------------
 def test_booleans_numbers_and_duplicate_keys_are_errors(served) -> None:
     url, _, _ = served
@@ -96,7 +85,7 @@ def test_booleans_numbers_and_duplicate_keys_are_errors(served) -> None:
         msg = reply(ws, b"\x00\x01binary")  # a binary frame: a clear reply, the socket lives
         assert msg["type"] == "error" and "binary" in msg["error"]
         assert reply(ws, '{"type": "lease_claim"}')["type"] == "ack"
-    code, body = post(url, b'{"type": "estop", "type": "reset"}')
+    code, body = post_command(url, b'{"type": "estop", "type": "reset"}')
     assert code == 422 and "duplicate key" in body["detail"]
     assert get_json(api_url(url, "state"))["mode"] == mode  # neither an estop nor a reset ran
 
@@ -229,7 +218,7 @@ def test_floods_are_summarised_and_cannot_push_an_estop_out(served) -> None:
             with pytest.raises(InvalidStatus):
                 connect(bad).close()
         for _ in range(200):
-            post(url.replace("token=", "token=wrong"), b"{}")
+            post_command(url.replace("token=", "token=wrong"), b"{}")
         time.sleep(1.2)  # past the summary window: the next refusal reports the count
         ws.send('{"type": "teleop", "x": "faster"}')  # its error names it: wait for that one
         while "faster" not in next_reply(ws).get("error", ""):
@@ -253,7 +242,9 @@ def test_a_new_client_id_per_request_does_not_escape_the_rate_limit(served) -> N
     url, _, _ = served
     access = load_console_config().access
     t0 = time.monotonic()
-    codes = [post(url, b'{"type": "hold"}', **{"X-Client-Id": f"id-{k}"})[0] for k in range(300)]
+    codes = [
+        post_command(url, b'{"type": "hold"}', **{"X-Client-Id": f"id-{k}"})[0] for k in range(300)
+    ]
     elapsed = time.monotonic() - t0
     # one bucket for all of them: no more than its burst and its refill got through (with a
     # bucket per id, all 300 would)

@@ -14,8 +14,6 @@ import os
 import secrets
 import signal
 import time
-import urllib.error
-import urllib.request
 from pathlib import Path
 
 import pytest
@@ -28,6 +26,7 @@ from app.console.harness import (
     controller_process,
     free_port,
     launch_web_process,
+    post_command,
     start_web_process,
     wait_for,
     wait_for_web_process,
@@ -254,12 +253,8 @@ def test_a_killed_controller_shows_on_the_page_and_nothing_is_commanded(rig) -> 
         assert reply["type"] == "error" and "controller down" in reply["error"]
     health = get_json(api_url(rig["url"], "health"))
     assert health["controller_up"] is False
-    req = urllib.request.Request(
-        api_url(rig["url"], "command"), b'{"type":"hold"}', {"Content-Type": "application/json"}
-    )
-    with pytest.raises(urllib.error.HTTPError) as err:
-        urllib.request.urlopen(req, timeout=5)
-    assert err.value.code == 409 and "controller down" in err.value.read().decode()
+    status, reply = post_command(rig["url"], b'{"type":"hold"}', timeout_s=5)
+    assert status == 409 and "controller down" in reply["detail"]
     # the session file survives a kill -9 of its recorder: recoverable, events inside
     (path,) = rig["dir"].glob("*.mcap")
     out, found = recover(path)

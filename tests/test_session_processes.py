@@ -3,24 +3,14 @@ most the last second lost, recoverable) or stopped (SIGTERM: closed whole)."""
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import time
-import urllib.request
 
 from helpers import get_json, serve_process, wait_while_progressing
 
-from app.console.harness import api_url
+from app.console.harness import api_url, post_command
 from sessions.reader import info, iter_messages, load, recover, verify
-
-
-def _post(url: str, body: dict) -> dict:
-    req = urllib.request.Request(
-        api_url(url, "command"), json.dumps(body).encode(), {"Content-Type": "application/json"}
-    )
-    with urllib.request.urlopen(req, timeout=5) as r:
-        return json.loads(r.read())
 
 
 def _ticks(url: str) -> int:
@@ -41,7 +31,7 @@ def test_kill_9_while_recording_loses_at_most_the_last_second(tmp_path) -> None:
         url,
     ):
         _run_ticks(url, 60)
-        _post(url, {"type": "estop"})  # a mode change: it must survive
+        assert post_command(url, b'{"type": "estop"}', timeout_s=5)[0] == 200  # it must survive
         _run_ticks(url, 60)
         pid = get_json(api_url(url, "health"), timeout_s=5)["controller_pid"]
         killed_ns = time.time_ns()

@@ -12,6 +12,7 @@ import subprocess
 import sys
 import threading
 import time
+import urllib.error
 import urllib.request
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
@@ -216,6 +217,21 @@ def get_json(url: str, timeout_s: float = 10.0) -> Any:
     """GET ``url`` and parse its JSON body (an HTTP error status raises)."""
     with urllib.request.urlopen(url, timeout=timeout_s) as r:
         return json.loads(r.read())
+
+
+def post_command(
+    page_url: str, body: bytes, timeout_s: float = 10.0, **headers: str
+) -> tuple[int, Any]:
+    """POST ``body`` to ``/api/command`` of the page's console: the status and the parsed
+    JSON reply, an error status's included (its ``detail`` says why)."""
+    req = urllib.request.Request(
+        api_url(page_url, "command"), body, {"content-type": "application/json", **headers}
+    )
+    try:
+        with urllib.request.urlopen(req, timeout=timeout_s) as r:
+            return r.status, json.loads(r.read())
+    except urllib.error.HTTPError as err:
+        return err.code, json.loads(err.read())
 
 
 def local_app(
