@@ -20,7 +20,7 @@ LINK = load_console_config().link
 
 
 @contextmanager
-def page(url: str) -> Iterator[ClientConnection]:
+def page_socket(url: str) -> Iterator[ClientConnection]:
     base, _, query = url.partition("?")
     with connect(base.replace("http://", "ws://") + "ws?" + query, origin=base.rstrip("/")) as ws:
         yield ws

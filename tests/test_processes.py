@@ -18,7 +18,15 @@ from pathlib import Path
 
 import pytest
 from helpers import get_json
-from process_rig import LINK, ask, mode_of, page, stopped_at_the_end, thread_scheduling, trail
+from process_rig import (
+    LINK,
+    ask,
+    mode_of,
+    page_socket,
+    stopped_at_the_end,
+    thread_scheduling,
+    trail,
+)
 from websockets.sync.client import ClientConnection
 
 from app.console.harness import (
@@ -181,7 +189,7 @@ def test_the_controller_s_pages_stay_in_ram(rig) -> None:
 @pytest.mark.parametrize("mode", ["TELEOP", "SERVO"])
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGSTOP], ids=["kill-9", "SIGSTOP"])
 def test_a_dead_or_frozen_web_process_holds_the_robot_within_3_cycles(rig, mode, sig) -> None:
-    with page(rig["url"]) as ws:
+    with page_socket(rig["url"]) as ws:
         assert ask(ws, {"type": "lease_claim"})["type"] == "ack"
         faulted = None
         for _ in range(5):  # again only if a camera pause ended SERVO before the fault
@@ -218,7 +226,7 @@ def test_a_dead_or_frozen_web_process_holds_the_robot_within_3_cycles(rig, mode,
 
 def test_a_restarted_web_process_reattaches_and_the_robot_never_moves(rig) -> None:
     observer = rig["observer"]
-    with page(rig["url"]) as ws:
+    with page_socket(rig["url"]) as ws:
         assert ask(ws, {"type": "lease_claim"})["type"] == "ack"
         assert ask(ws, {"type": "teleop", "insertion": 0.2, "deadman": True})["type"] == "ack"
         assert wait_for(lambda: mode_of(observer) == "TELEOP", 5)
@@ -232,7 +240,7 @@ def test_a_restarted_web_process_reattaches_and_the_robot_never_moves(rig) -> No
     assert health["controller_pid"] == rig["controller"].pid
     state = get_json(api_url(rig["url"], "state"))
     assert state["mode"] == "HOLD" and state["q"] == pytest.approx(q, abs=2e-5)
-    with page(rig["url"]) as ws:  # a new page: the old lease is stale, it must claim again
+    with page_socket(rig["url"]) as ws:  # a new page: the old lease is stale, it must claim again
         reply = ask(ws, {"type": "teleop", "insertion": 0.2, "deadman": True})
         assert reply["type"] == "error" and "lease" in reply["error"]
         assert ask(ws, {"type": "lease_claim"})["type"] == "ack"
@@ -241,7 +249,7 @@ def test_a_restarted_web_process_reattaches_and_the_robot_never_moves(rig) -> No
 
 
 def test_a_killed_controller_shows_on_the_page_and_nothing_is_commanded(rig) -> None:
-    with page(rig["url"]) as ws:
+    with page_socket(rig["url"]) as ws:
         rig["controller"].kill()
         t_kill = time.monotonic()
         while True:  # the page is told at once

@@ -13,7 +13,15 @@ from pathlib import Path
 
 import pytest
 from helpers import late_ticks_text
-from process_rig import LINK, ask, mode_of, page, stopped_at_the_end, thread_scheduling, trail
+from process_rig import (
+    LINK,
+    ask,
+    mode_of,
+    page_socket,
+    stopped_at_the_end,
+    thread_scheduling,
+    trail,
+)
 
 from app.console.harness import (
     controller_process,
@@ -91,7 +99,7 @@ def test_huge_token_less_bodies_cost_the_controller_nothing(tmp_path: Path) -> N
             url = f"http://127.0.0.1:{port}/?token={token}"
             try:
                 wait_for_web_process(web, port, token)
-                with page(url) as ws:
+                with page_socket(url) as ws:
                     assert ask(ws, {"type": "lease_claim"})["type"] == "ack"
                     teleop = {"type": "teleop", "insertion": 0.1, "deadman": True}
                     assert ask(ws, teleop)["type"] == "ack"
