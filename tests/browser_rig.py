@@ -1,7 +1,8 @@
 """The browser tests' rig: a console served on a free loopback port, one Chromium per test
 module (Playwright), a fresh page per test, and what the tests read off the loop and the
-page. Shared by tests/test_browser.py and tests/test_browser_input.py, which import its
-fixtures by name."""
+page. Its fixtures (console_url, browser, page) reach every test module as a pytest plugin
+(tests/conftest.py); tests/test_browser.py and tests/test_browser_input.py import its
+helpers."""
 
 from __future__ import annotations
 
