@@ -4,14 +4,19 @@ WebGL scene after a dozen other pages drew nothing in four minutes on a busy mac
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 import pytest
 
 from app.console.harness import CHROMIUM_ARGS, PAGE_TIMEOUT_MS, chromium_path, serve_process
+
+if TYPE_CHECKING:
+    from playwright.sync_api import CDPSession
 
 pytestmark = pytest.mark.long_file(busy_s=480)  # its own Chromium, a software-rendered scene
 
@@ -34,6 +39,24 @@ def _within_screenshots(seen: Callable[[], bool], screenshots: int = 240) -> boo
             return True
         time.sleep(1.0)
     return False
+
+
+def _button_centre(scene_session: CDPSession, label: str) -> tuple[float, float] | None:
+    """The centre of the scene's button ``label`` in the scene frame's own pixels, asked of
+    the frame's renderer through its DevTools session. A locator's ``evaluate`` first adopts
+    the button into the frame's main world, and beside two CPU-bound processes and the Ray
+    sweep that adoption once waited out its 240 s on a button found visible; this is one
+    ``Runtime.evaluate`` in the frame's process."""
+    script = f"""(() => {{
+        const b = [...document.querySelectorAll("button")]
+            .find(e => e.textContent.trim() === {json.dumps(label)});
+        if (!b) return null;
+        const r = b.getBoundingClientRect();
+        return [r.x + r.width / 2, r.y + r.height / 2];
+    }})()"""
+    reply = scene_session.send("Runtime.evaluate", {"expression": script, "returnByValue": True})
+    value = reply["result"].get("value")
+    return None if value is None else (float(value[0]), float(value[1]))
 
 
 SHEATH_HUE = 101  # scene3d.ROBOT_COLOURS["sheath"] (0, 170, 255), lit: 200 degrees
@@ -71,12 +94,12 @@ def test_the_scene_shows_the_robot_in_view_at_both_screen_sizes(tmp_path) -> Non
             assert shown, (width, sheath_px(), floor)
         # seen close, through a translucent ventricle, the sheath is paler: a looser mask
         overview = sheath_px(60)
-        # a real mouse click where the button shows (the page zooms the scene to fit)
-        button = page.frame_locator("#scene").get_by_role("button", name="Follow tip")
-        centre = """b => { const r = b.getBoundingClientRect();
-            return [r.x + r.width / 2, r.y + r.height / 2]; }"""
-        x, y = button.evaluate(centre, timeout=240_000)
+        # a real mouse click where the button shows (the page zooms the scene to fit, which
+        # Playwright's own click misplaces)
+        session = context.new_cdp_session(scene.element_handle().content_frame())
+        centre = _button_centre(session, "Follow tip")
+        assert centre is not None, "no Follow tip button in the scene's panel"
         zoom = float(scene.evaluate("f => f.style.zoom || '1'", timeout=240_000))
-        page.mouse.click(box["x"] + x * zoom, box["y"] + y * zoom)
+        page.mouse.click(box["x"] + centre[0] * zoom, box["y"] + centre[1] * zoom)
         assert _within_screenshots(lambda: sheath_px(60) > 3 * overview), overview
         browser.close()
