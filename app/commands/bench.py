@@ -11,7 +11,7 @@ import json
 import os
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
@@ -227,6 +227,31 @@ def print_table(report: list[dict]) -> None:
             cells = "".join(_cell(rows.get(c), k) for c in columns)
             paper = next(iter(rows.values()))["paper"].get(PAPER_KEY.get(k, k))
             print(f"{name:{w}s}{k:30s}{cells}{'' if paper is None else f'{paper:10.2f}'}")
+        for line in alarm_lines(rows.values()):
+            print(f"{name:{w}s}{line}")
+
+
+ALARM_LINES_MAX = 6  # per scenario: the rest are counted
+
+
+def alarm_lines(rows: Iterable[dict]) -> list[str]:
+    """What paused SERVO in a scenario's runs, each trial and watchdog once with the seeds
+    it happened on: a NaN in the table (a target never seen, a path not followed) says
+    why here."""
+    seen: dict[tuple[str, str, str], list[int]] = {}
+    for row in rows:
+        for run in row["per_seed"]:
+            for alarm in run["alarms"]:
+                key = (row["controller"], alarm["trial"], alarm["text"])
+                seen.setdefault(key, []).append(run["seed"])
+    lines = [
+        f"alarm ({ctrl}, seed {', '.join(map(str, dict.fromkeys(seeds)))}): {trial}: {text}"
+        for (ctrl, trial, text), seeds in seen.items()
+    ]
+    if len(lines) > ALARM_LINES_MAX:
+        rest = len(lines) - ALARM_LINES_MAX
+        lines = [*lines[:ALARM_LINES_MAX], f"alarm: (and {rest} more trials and watchdogs)"]
+    return lines
 
 
 def run(args: argparse.Namespace) -> int:
@@ -321,7 +346,14 @@ def run(args: argparse.Namespace) -> int:
                 "median": seeds.median,
                 "worst": seeds.worst,
                 "worst_seed": seeds.worst_seed,
-                "per_seed": [{"seed": r.seed, "metrics": r.metrics} for r in mine],
+                "per_seed": [
+                    {
+                        "seed": r.seed,
+                        "metrics": r.metrics,
+                        "alarms": [{"trial": a, "t_s": t, "text": w} for a, t, w in r.alarms()],
+                    }
+                    for r in mine
+                ],
                 "paper": PAPER.get(sc.name, {}),
             }
             report.append(row)

@@ -36,15 +36,6 @@ OUT = Path("sweep-robustness")
 Labelled = list[tuple[str, Run]]  # (case label, run)
 
 
-def with_worst_path(metrics: dict[str, float]) -> dict[str, float]:
-    """CAIR's figures per path (``rmse_<path>_px``), and the worst of them (what the floor is
-    checked against)."""
-    keys = [k for k in metrics if k.startswith("rmse_") and "after_capture" not in k]
-    if not keys:
-        return metrics
-    return {**metrics, "rmse_worst_path_px": max(metrics[k] for k in keys)}
-
-
 def _runs(
     scenarios: dict[str, Scenario], cases: dict[str, list[Case]], controllers, args
 ) -> Labelled:
@@ -74,7 +65,7 @@ def _round(
     for label, r in labelled:
         result = ScenarioResult(r.scenario, r.controller, "", r.seed, metrics_of[r.run_id])
         groups.setdefault((r.scenario, label, r.controller), []).append(result)
-    return ran, metrics_of, {k: with_worst_path(over_seeds(v).worst) for k, v in groups.items()}
+    return ran, metrics_of, {k: over_seeds(v).worst for k, v in groups.items()}
 
 
 def run_robustness(args: argparse.Namespace, names: list[str], controllers: list[str]) -> int:

@@ -47,6 +47,10 @@ class ScenarioResult:
     metrics: dict[str, float]
     traces: dict[str, Trace] = field(default_factory=dict, repr=False)
 
+    def alarms(self) -> list[tuple[str, float, str]]:
+        """Why SERVO paused, trial by trial: (trial, t [s], the watchdog's words)."""
+        return [(label, t, text) for label, tr in self.traces.items() for t, text in tr.alarms]
+
 
 def run_scenario(
     scenario: Scenario,
@@ -114,17 +118,39 @@ def run_scenario(
         if identify:  # NaN: not told, the device's value used
             m["identified_sheath_play_mm"] = float("nan") if found is None else found.play_mm
         per.append({**m, **M.safety_metrics(tr)})
-    keys = sorted({k for m in per for k in m})
+    summary = summarise_trials(per, duration_s or scenario.duration_s)
+    if scenario.trajectory is not None:  # the worst path: what the floors judge (NaN: one lost)
+        paths = [
+            summary[k] for k in (f"rmse_{x}_px" for x in scenario.trajectory.paths) if k in summary
+        ]
+        summary["rmse_worst_path_px"] = float(np.max(paths))
+    return ScenarioResult(scenario.name, ctrl, upd, seed, summary, traces)
+
+
+# figures a trial may lack without having failed (no solve ran, no play was told): their
+# scenario value is the mean of the trials that have one
+MEAN_OF_MEASURED = frozenset({"solve_median_ms", "realtime_factor", "identified_sheath_play_mm"})
+
+
+def summarise_trials(per: list[dict[str, float]], duration_s: float) -> dict[str, float]:
+    """A scenario's figures from its trials' (a marker, a letter or a patch each). Breaches:
+    the worst trial. Times to capture: the mean, a trial never captured counted at the full
+    duration. Every other figure: the mean over *all* the trials that report it, so a trial
+    that could not measure it (NaN: its target never seen or lost, never captured) makes the
+    scenario's figure NaN too; averaging the others would report, say, the terminal error of
+    the one marker of six that was seen as the board's."""
     summary: dict[str, float] = {}
-    for k in keys:
+    for k in sorted({k for m in per for k in m}):
         vals = np.array([m[k] for m in per if k in m], float)
         if k in WORST_OF_TRIALS or k.startswith(("disturbance_", "over_mpe", "longest_", "max_")):
             summary[k] = float(np.max(vals))  # the worst trial (NaN: one never recovered)
         elif k in ("time_s", "patch_time_s"):  # never captured: the full duration
-            summary[k] = float(np.mean(np.nan_to_num(vals, nan=duration_s or scenario.duration_s)))
-        else:
+            summary[k] = float(np.mean(np.nan_to_num(vals, nan=duration_s)))
+        elif k in MEAN_OF_MEASURED:
             summary[k] = float(np.nanmean(vals)) if np.isfinite(vals).any() else float("nan")
-    return ScenarioResult(scenario.name, ctrl, upd, seed, summary, traces)
+        else:
+            summary[k] = float(np.mean(vals))
+    return summary
 
 
 # the metrics where more is better; for every other one a larger value (or NaN: never

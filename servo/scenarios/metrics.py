@@ -114,8 +114,16 @@ def dynamic_metrics(trace: Trace) -> dict[str, float]:
 
 
 def cair_metrics(trace: Trace) -> dict[str, float]:
-    err = np.asarray(trace.error_px)[np.asarray(trace.following)]
-    return {"rmse_px": float(np.sqrt(np.nanmean(err**2))) if len(err) else float("nan")}
+    """The RMSE over the frames that follow the path. A frame the detector missed has no
+    error and is left out (``lost_frames`` counts it); a path on which the servo stopped
+    (a watchdog paused it: the target lost too long, say) was not followed, and its RMSE is
+    NaN, not the RMSE of the stretch before the stop."""
+    following = np.asarray(trace.following, bool)
+    err = np.asarray(trace.error_px)[following]
+    paused = np.asarray(trace.status, dtype=object)[following] == "paused"
+    if len(err) == 0 or paused.any() or not np.isfinite(err).any():
+        return {"rmse_px": float("nan")}
+    return {"rmse_px": float(np.sqrt(np.nanmean(err**2)))}
 
 
 def disturbance_recovery(
