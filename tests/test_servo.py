@@ -17,7 +17,7 @@ from servo.controllers.ibvs import AdaptiveGain, IBVSController
 from servo.controllers.mpc import MPCSettings, VisualMPC
 from servo.safety import SafetyLayer
 from servo.scenarios.bench import run_scenario
-from servo.scenarios.schema import ScenarioError, load_scenario, shipped
+from servo.scenarios.schema import ScenarioError, load_scenario, scenario_from_dict, shipped
 
 
 def test_qp_solution_matches_an_independent_solver(params: RobotParams) -> None:
@@ -216,6 +216,37 @@ def test_mpc_holds_on_a_failed_solve(params: RobotParams) -> None:
     bad = ServoInput(**{**inp.__dict__, "jacobian": np.full((2, 8), np.nan)})
     out = VisualMPC(2).step(bad)
     assert out.status == "failed" and np.all(out.dq == 0)
+
+
+def test_a_retracted_endoscope_s_box_is_pinned_to_rounding(params: RobotParams) -> None:
+    """The retracted endoscope's cables have a cumulative box of zero width, which rounding
+    in q can leave at 1e-18 m rather than 0: those cables are still pinned (left out of the
+    QP), not 30 rows of width 1e-18 that DAQP, on a biopsy start, called infeasible (a QP that
+    U = 0 satisfies), three solves in a row, which paused SERVO."""
+    inp = _example_input(params)
+    assert np.all(inp.q_hi[5:] == inp.q_lo[5:])  # retracted: the endoscope's cables pinned
+    q_hi = inp.q_hi.copy()
+    q_hi[5:] += 6e-21  # [m] the width measured on that start
+    at_rounding = ServoInput(**{**inp.__dict__, "q_hi": q_hi})
+    mpc = VisualMPC(2)
+    exact, rounded = VisualMPC(2).step(inp), mpc.step(at_rounding)
+    assert rounded.status == "ok"
+    np.testing.assert_allclose(rounded.dq, exact.dq, atol=1e-15)
+    assert np.all(rounded.dq[5:] == 0.0)
+
+
+def test_the_biopsy_start_where_daqp_failed_servos_through_the_forceps(
+    params: RobotParams,
+) -> None:
+    """The unseen biopsy start (a random sweep's point) on which those rows made DAQP fail
+    at 6.57 s, under the forceps: every solve now succeeds and the marker stays held."""
+    biopsy = load_scenario("biopsy").model_dump()
+    start = {**biopsy["start"], "insertion_mm": 48.2697, "sheath_bend_deg": 64.5842}
+    sc = scenario_from_dict({**biopsy, "start": {**start, "endoscope_bend_deg": 10.716}})
+    res = run_scenario(sc, params, "mpc", seed=100, duration_s=7.0)
+    (trace,) = res.traces.values()
+    assert "failed" not in trace.status and res.alarms() == []
+    assert res.metrics["disturbance_1_peak_px"] < 35.0
 
 
 def test_safety_layer(params: RobotParams) -> None:

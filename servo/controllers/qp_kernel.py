@@ -20,6 +20,11 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+# [mm] a cumulative box narrower than this is a pinned actuator's: the retracted endoscope's
+# cables, whose box [q_lo - q, q_hi - q] is zero up to the rounding in q (6e-18 mm was
+# measured; left in, 30 such rows, dependent through the cables' zero sum, made DAQP report
+# a QP that U = 0 satisfies infeasible: three failed solves paused SERVO on a biopsy start)
+PINNED_WIDTH_MM = 1e-9
 _VEC = "f8[::1]"
 _MAT = "f8[:, ::1]"
 _SIGNATURE = (
@@ -216,8 +221,9 @@ def reduce_into(
     nfree = 0
     for c in range(nv):
         j = c % nu
-        # pinned: the cumulative box lba <= 0 <= uba is [0, 0], or no rate (NaN: not pinned)
-        if not np.minimum(uba[j] - lba[j], ubx[j]) <= 0.0:
+        # pinned: the cumulative box lba <= 0 <= uba is [0, 0] (to rounding), or no rate
+        # (NaN: not pinned)
+        if not np.minimum(uba[j] - lba[j], ubx[j]) <= PINNED_WIDTH_MM:
             free[nfree] = c
             nfree += 1
     for r in range(nfree):
