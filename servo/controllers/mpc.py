@@ -306,12 +306,12 @@ class VisualMPC:
     def _solve(self, qp: QP) -> tuple[np.ndarray, bool]:
         """U for the QP, by DAQP, and whether it solved; two reductions first (one compiled
         call, ``qp_kernel.reduce_into``), neither of which changes the QP's solution:
-        - an actuator whose cumulative box is [0, 0] for the whole horizon (pinned: the
-          endoscope's cables while it is retracted, whose bend the exposed length limits to
-          zero; or a zero rate) takes no step at any stage, so its Np columns are left out and
-          its steps are 0. With the endoscope retracted this makes 80 variables 50, and
-          DAQP's setup (a Cholesky factor and its inverse, then A R^-1 row by row) shrinks
-          with the square to the cube of that;
+        - an actuator whose cumulative box is [0, 0] (to within ``PINNED_WIDTH_MM``) for the
+          whole horizon (pinned: the endoscope's cables while it is retracted, whose bend the
+          exposed length limits to zero; or a zero rate) takes no step at any stage, so its
+          Np columns are left out and its steps are 0. With the endoscope retracted this
+          makes 80 variables 50, and DAQP's setup (a Cholesky factor and its inverse, then
+          A R^-1 row by row) shrinks with the square to the cube of that;
         - rows the bounds on U already imply (no U in lbx..ubx can violate them: far from a
           limit, an actuator cannot reach it within the horizon) are left out, so the
           feasible set is the same and DAQP's setup (~2 us a row) is shorter."""
