@@ -10,7 +10,7 @@ import pytest
 
 from app.commands.bench_sweep import run_sweep
 from servo.scenarios.schema import ScenarioError
-from servo.scenarios.sweep import expand, load_sweep, with_params
+from servo.scenarios.sweep import check_runs, expand, load_sweep, with_params
 
 pytestmark = pytest.mark.long_file(busy_s=230)  # a local Ray instance and its workers
 
@@ -122,3 +122,15 @@ def test_eight_runs_on_the_pool_and_on_a_local_ray_give_the_same_numbers(tmp_pat
     assert figures("pool") == figures("ray") and len(figures("pool")) == 8
     assert (tmp_path / "ray" / "runs.csv").read_text().count("\n") == 9
     assert (tmp_path / "ray" / "plots" / "static.png").stat().st_size > 1000
+
+
+SHIPPED_SWEEPS = sorted((Path(__file__).parents[1] / "servo/scenarios/sweeps").glob("*.toml"))
+
+
+@pytest.mark.parametrize("path", SHIPPED_SWEEPS, ids=lambda p: p.stem)
+def test_every_shipped_sweep_file_is_valid(path: Path) -> None:
+    """The example and the unseen-case sweeps (docs/servoing.md) load, and every point of
+    each is a valid scenario (and plant), checked as ``--sweep`` checks them before a run."""
+    runs = expand(load_sweep(path))
+    check_runs(runs, path.name)
+    assert runs
