@@ -134,3 +134,23 @@ def test_every_shipped_sweep_file_is_valid(path: Path) -> None:
     runs = expand(load_sweep(path))
     check_runs(runs, path.name)
     assert runs
+
+
+def test_a_sweep_says_what_paused_its_runs_and_refuses_a_bad_record(tmp_path) -> None:
+    """A point whose tags no detector reads (1.5 mm, 40 mm away): its summary row names the
+    watchdog that paused each trial, from the run's result file; a result file whose alarms
+    are not trial and text is an error naming it, not a traceback."""
+    text = (
+        'name = "far"\nscenarios = ["static"]\ncontrollers = ["mpc"]\nseeds = [0]\n'
+        "short_s = 0.5\n[[points]]\n"
+        '"board_layout.distance_mm" = 40.0\n"board_layout.tag_size_mm" = 1.5\n'
+    )
+    res = run_sweep(_write(tmp_path, text), tmp_path / "out", 1, None, None)
+    (row,) = res["summary"]
+    assert row["alarms"][0] == "alarm (mpc, seed 0): marker 0: target lost for more than 5 frames"
+    assert len(row["alarms"]) == 6  # the six markers, each once
+    (record,) = (tmp_path / "out" / "runs").glob("*.json")
+    bad = json.loads(record.read_text())
+    record.write_text(json.dumps({**bad, "alarms": [{"trial": 3}]}))
+    with pytest.raises(ValueError, match=r"not a sweep result \(its alarms"):
+        run_sweep(_write(tmp_path, text), tmp_path / "out", 1, None, None)

@@ -23,17 +23,18 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from app.commands.bench import alarm_lines
 from servo.scenarios.bench import ScenarioResult, over_seeds
 from servo.scenarios.robustness import HEADLINE
-from servo.scenarios.sweep import Run, expand, load_sweep, run_one, with_params
+from servo.scenarios.sweep import Run, RunResult, expand, load_sweep, run_one, with_params
 
 
-def _run(task: tuple[Run, str | None]) -> tuple[Run, dict[str, float]]:
+def _run(task: tuple[Run, str | None]) -> tuple[Run, RunResult]:
     run, params_path = task
     return run, run_one(run, params_path)
 
 
-def _on_pool(tasks: list[tuple[Run, str | None]], jobs: int) -> Iterator[tuple[Run, dict]]:
+def _on_pool(tasks: list[tuple[Run, str | None]], jobs: int) -> Iterator[tuple[Run, RunResult]]:
     if jobs == 1:
         yield from map(_run, tasks)
         return
@@ -70,7 +71,7 @@ def ray_connected(address: str | None) -> Iterator[None]:
         ray.shutdown()
 
 
-def _on_ray(tasks: list[tuple[Run, str | None]], address: str) -> Iterator[tuple[Run, dict]]:
+def _on_ray(tasks: list[tuple[Run, str | None]], address: str) -> Iterator[tuple[Run, RunResult]]:
     with ray_connected(address):  # first: without Ray installed, it says how to install it
         import ray
 
@@ -104,8 +105,9 @@ def execute(
         disable=None,
     )
     with progress:
-        for run, metrics in results:
-            record = {"run": run.__dict__, "metrics": metrics}
+        for run, result in results:
+            alarms = [{"trial": a, "t_s": t, "text": w} for a, t, w in result.alarms]
+            record = {"run": run.__dict__, "metrics": result.metrics, "alarms": alarms}
             (out / "runs" / f"{run.run_id}.json").write_text(json.dumps(record, indent=1))
             progress.update()
     return len(todo), {r.run_id: _read(out / "runs" / f"{r.run_id}.json") for r in runs}
@@ -120,7 +122,7 @@ def run_sweep(
     runs = with_params(expand(sweep), params_path)
     ran, metrics_of = execute(runs, out, jobs, ray_address, params_path, f"sweep {sweep.name}")
     write_csv(out / "runs.csv", runs, metrics_of)
-    summary = _summary(runs, metrics_of)
+    summary = _summary(runs, metrics_of, _alarms_in(out, runs))
     _plots(out / "plots", sweep.name, summary)
     return {
         "sweep": sweep.name,
@@ -131,10 +133,31 @@ def run_sweep(
     }
 
 
+def _alarms_in(out: Path, runs: list[Run]) -> dict[str, list[dict]]:
+    """run id -> what paused SERVO on its trials, as its result file has it (none in a
+    file written before the files carried them)."""
+    return {r.run_id: _record(out / "runs" / f"{r.run_id}.json").get("alarms", []) for r in runs}
+
+
 def _read(path: Path) -> dict[str, float]:
+    return _record(path)["metrics"]
+
+
+def _record(path: Path) -> dict:
     try:
-        return json.loads(path.read_text())["metrics"]
-    except (OSError, ValueError, KeyError) as err:
+        record = json.loads(path.read_text())
+        if not isinstance(record, dict) or not isinstance(record.get("metrics"), dict):
+            raise ValueError("no metrics in it")
+        alarms = record.get("alarms", [])
+        if not isinstance(alarms, list) or not all(
+            isinstance(a, dict)
+            and isinstance(a.get("trial"), str)
+            and isinstance(a.get("text"), str)
+            for a in alarms
+        ):
+            raise ValueError("its alarms are not a list of trial and text")
+        return record
+    except (OSError, ValueError) as err:
         raise ValueError(f"{path}: not a sweep result ({err}); delete it to run it again") from None
 
 
@@ -158,16 +181,22 @@ def write_csv(path: Path, runs: list[Run], metrics_of: dict[str, dict]) -> None:
             )
 
 
-def _summary(runs: list[Run], metrics_of: dict[str, dict]) -> list[dict]:
-    """Per scenario, point and controller: each metric's median and worst over the seeds."""
+def _summary(
+    runs: list[Run], metrics_of: dict[str, dict], alarms_of: dict[str, list[dict]]
+) -> list[dict]:
+    """Per scenario, point and controller: each metric's median and worst over the seeds,
+    and what paused SERVO on which seed (``bench``'s alarm lines)."""
     groups: dict[tuple, list[ScenarioResult]] = {}
+    paused: dict[tuple, list[dict]] = {}
     for r in runs:
         key = (r.scenario, json.dumps(r.point, sort_keys=True), r.controller)
         result = ScenarioResult(r.scenario, r.controller, "", r.seed, metrics_of[r.run_id])
         groups.setdefault(key, []).append(result)
+        paused.setdefault(key, []).append({"seed": r.seed, "alarms": alarms_of[r.run_id]})
     rows = []
     for (scenario, point, controller), results in groups.items():
         s = over_seeds(results)
+        per_seed = paused[(scenario, point, controller)]
         rows.append(
             {
                 "scenario": scenario,
@@ -177,6 +206,7 @@ def _summary(runs: list[Run], metrics_of: dict[str, dict]) -> list[dict]:
                 "median": s.median,
                 "worst": s.worst,
                 "worst_seed": s.worst_seed,
+                "alarms": alarm_lines([{"controller": controller, "per_seed": per_seed}]),
             }
         )
     return rows
@@ -202,6 +232,8 @@ def print_summary(res: dict) -> None:
             f"(worst {row['worst'].get(key, float('nan')):.2f} s{row['worst_seed'].get(key, 0)})"
         )
         print(f"  {row['scenario']:10s} {row['controller']:5s} {point:50s} {cell}")
+        for line in row["alarms"]:
+            print(f"    {line}")
 
 
 def _plots(where: Path, name: str, summary: list[dict]) -> None:

@@ -179,9 +179,17 @@ def scenario_of(run: Run, source: str = "sweep point"):
     return scenario_from_dict(deep_merge(base, nested(run.point)), source)
 
 
-def run_one(run: Run, params_path: str | None = None) -> dict[str, float]:
-    """The run's metrics (the bench's, as ``bench --json`` gives them per seed)."""
+@dataclass(frozen=True)
+class RunResult:
+    """What a run leaves: the bench's metrics, as ``bench --json`` gives them per seed, and
+    what paused SERVO on its trials: (trial, t [s], the watchdog's words)."""
+
+    metrics: dict[str, float]
+    alarms: list[tuple[str, float, str]]
+
+
+def run_one(run: Run, params_path: str | None = None) -> RunResult:
     result = run_scenario(
         scenario_of(run), load(params_path), run.controller, run.seed, None, run.short_s
     )
-    return result.metrics
+    return RunResult(result.metrics, result.alarms())
