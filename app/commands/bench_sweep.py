@@ -28,6 +28,10 @@ from servo.scenarios.bench import ScenarioResult, over_seeds
 from servo.scenarios.robustness import HEADLINE
 from servo.scenarios.sweep import Run, RunResult, expand, load_sweep, run_one, with_params
 
+# each scenario's headline figure in the summary and the plots: the robustness floors' four
+# experiments', and the clicked patch's terminal error (where it really is)
+SUMMARY_FIGURE = {**HEADLINE, "markerless": "patch_terminal_error_px"}
+
 
 def _run(task: tuple[Run, str | None]) -> tuple[Run, RunResult]:
     run, params_path = task
@@ -217,7 +221,7 @@ def print_summary(res: dict) -> None:
         f"sweep {res['sweep']}: {res['runs']} runs ({res['ran']} run now), results in {res['out']}"
     )
     for row in res["summary"]:
-        key = HEADLINE.get(row["scenario"])
+        key = SUMMARY_FIGURE.get(row["scenario"])
         point = (
             ", ".join(
                 f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}"
@@ -245,7 +249,7 @@ def _plots(where: Path, name: str, summary: list[dict]) -> None:
     where.mkdir(parents=True, exist_ok=True)
     for scenario in dict.fromkeys(r["scenario"] for r in summary):
         rows = [r for r in summary if r["scenario"] == scenario]
-        key = HEADLINE.get(scenario)
+        key = SUMMARY_FIGURE.get(scenario)
         numeric = [k for k, v in rows[0]["point"].items() if isinstance(v, int | float)]
         if key is None or not numeric:
             continue

@@ -31,7 +31,8 @@ from robot.plant.config import deep_merge
 from servo.scenarios.bench import run_scenario
 from servo.scenarios.schema import ScenarioError, load_scenario, scenario_from_dict
 
-Value = bool | int | float | str | list[float]  # a list: a vector key (desired_px)
+# a list: a vector key (desired_px); a list of lists: a key of points (patches_px)
+Value = bool | int | float | str | list[float] | list[list[float]]
 RUNS_MAX = 10_000
 
 
