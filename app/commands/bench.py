@@ -350,7 +350,7 @@ def run(args: argparse.Namespace) -> int:
                     {
                         "seed": r.seed,
                         "metrics": r.metrics,
-                        "alarms": [{"trial": a, "t_s": t, "text": w} for a, t, w in r.alarms()],
+                        "alarms": r.alarm_records(),
                     }
                     for r in mine
                 ],

@@ -60,7 +60,7 @@ def _round(
     worst seed's value of every metric)."""
     runs = [r for _, r in labelled]
     check_runs(runs, "robustness")
-    ran, metrics_of = execute(runs, out, args.jobs, args.ray, args.params, desc)
+    ran, metrics_of, _ = execute(runs, out, args.jobs, args.ray, args.params, desc)
     groups: dict[tuple, list[ScenarioResult]] = {}
     for label, r in labelled:
         result = ScenarioResult(r.scenario, r.controller, "", r.seed, metrics_of[r.run_id])

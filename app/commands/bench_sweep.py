@@ -93,9 +93,10 @@ def execute(
     ray_address: str | None,
     params_path: str | None,
     desc: str,
-) -> tuple[int, dict[str, dict[str, float]]]:
+) -> tuple[int, dict[str, dict[str, float]], dict[str, list[dict]]]:
     """Run those of ``runs`` whose result is not yet in ``out/runs``, writing each one's as it
-    ends; (how many ran now, run id -> metrics of every one of ``runs``)."""
+    ends; (how many ran now, run id -> metrics, run id -> alarms, of every one of ``runs``,
+    each result file read once)."""
     (out / "runs").mkdir(parents=True, exist_ok=True)
     todo = [(r, params_path) for r in runs if not (out / "runs" / f"{r.run_id}.json").exists()]
     results = _on_ray(todo, ray_address) if ray_address else _on_pool(todo, jobs)
@@ -110,11 +111,13 @@ def execute(
     )
     with progress:
         for run, result in results:
-            alarms = [{"trial": a, "t_s": t, "text": w} for a, t, w in result.alarms]
-            record = {"run": run.__dict__, "metrics": result.metrics, "alarms": alarms}
+            record = {"run": run.__dict__, "metrics": result.metrics, "alarms": result.alarms}
             (out / "runs" / f"{run.run_id}.json").write_text(json.dumps(record, indent=1))
             progress.update()
-    return len(todo), {r.run_id: _read(out / "runs" / f"{r.run_id}.json") for r in runs}
+    records = {r.run_id: _record(out / "runs" / f"{r.run_id}.json") for r in runs}
+    metrics_of = {k: v["metrics"] for k, v in records.items()}
+    # a file written before the files carried alarms has none
+    return len(todo), metrics_of, {k: v.get("alarms", []) for k, v in records.items()}
 
 
 def run_sweep(
@@ -124,9 +127,11 @@ def run_sweep(
     sweep = load_sweep(path)
     out = out or Path(f"sweep-{sweep.name}")
     runs = with_params(expand(sweep), params_path)
-    ran, metrics_of = execute(runs, out, jobs, ray_address, params_path, f"sweep {sweep.name}")
+    ran, metrics_of, alarms_of = execute(
+        runs, out, jobs, ray_address, params_path, f"sweep {sweep.name}"
+    )
     write_csv(out / "runs.csv", runs, metrics_of)
-    summary = _summary(runs, metrics_of, _alarms_in(out, runs))
+    summary = _summary(runs, metrics_of, alarms_of)
     _plots(out / "plots", sweep.name, summary)
     return {
         "sweep": sweep.name,
@@ -135,16 +140,6 @@ def run_sweep(
         "ran": ran,
         "summary": summary,
     }
-
-
-def _alarms_in(out: Path, runs: list[Run]) -> dict[str, list[dict]]:
-    """run id -> what paused SERVO on its trials, as its result file has it (none in a
-    file written before the files carried them)."""
-    return {r.run_id: _record(out / "runs" / f"{r.run_id}.json").get("alarms", []) for r in runs}
-
-
-def _read(path: Path) -> dict[str, float]:
-    return _record(path)["metrics"]
 
 
 def _record(path: Path) -> dict:

@@ -51,6 +51,10 @@ class ScenarioResult:
         """Why SERVO paused, trial by trial: (trial, t [s], the watchdog's words)."""
         return [(label, t, text) for label, tr in self.traces.items() for t, text in tr.alarms]
 
+    def alarm_records(self) -> list[dict[str, object]]:
+        """The same as JSON records (``bench --json``'s and a sweep's result file's)."""
+        return [{"trial": a, "t_s": t, "text": w} for a, t, w in self.alarms()]
+
 
 def run_scenario(
     scenario: Scenario,

@@ -183,14 +183,14 @@ def scenario_of(run: Run, source: str = "sweep point"):
 @dataclass(frozen=True)
 class RunResult:
     """What a run leaves: the bench's metrics, as ``bench --json`` gives them per seed, and
-    what paused SERVO on its trials: (trial, t [s], the watchdog's words)."""
+    what paused SERVO on its trials (``ScenarioResult.alarm_records``)."""
 
     metrics: dict[str, float]
-    alarms: list[tuple[str, float, str]]
+    alarms: list[dict[str, object]]
 
 
 def run_one(run: Run, params_path: str | None = None) -> RunResult:
     result = run_scenario(
         scenario_of(run), load(params_path), run.controller, run.seed, None, run.short_s
     )
-    return RunResult(result.metrics, result.alarms())
+    return RunResult(result.metrics, result.alarm_records())
