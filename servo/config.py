@@ -39,6 +39,7 @@ class AnatomyConfig(_C):
     wall_margin_mm: Pos
     sheath_press_mm: Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)]
     sheath_plan_mm: Annotated[float, Field(ge=-1, le=1, allow_inf_nan=False)]
+    sheath_creep_mm: Annotated[float, Field(ge=0, le=0.1, allow_inf_nan=False)]
     retract_clear_mm: Pos
     retract_speed: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)]
     trail_spacing_mm: Pos

@@ -52,10 +52,14 @@ class WallFixture:
     ``sheath_plan_m`` (touching), and this stop is the guard behind that plan (a teleop
     insertion, a linearisation the plan got wrong, a controller without wall rows such as
     IBVS). Only a step that moves the sheath (insertion or its cables) is measured
-    against it. The stop guards the crossing: a sheath already past it is not held, since
-    only a start pose can put it there (the markerless scenario's did, 0.73 mm into the
-    foramen's wall, until 2026-12-22), and a stop there would refuse every step of the servo
-    that starts there; the page shows it in tissue.
+    against it. A sheath already past its stop (only a start pose can put it there: the
+    markerless scenario's did, 0.73 mm into the foramen's wall, until 2026-12-22; the page
+    shows it in tissue) is held where it is, as the tip inside its margin is: a step that
+    takes it no deeper is free, one that would is cut where it would. Until 2026-12-25 such a
+    sheath was not held at all, so that from a biopsy start with the sheath 0.23 mm in the
+    wall (insertion 48.23 mm, sheath bend 56.2 deg, an unseen-case sweep's) IBVS pushed it to
+    0.34 mm while the MPC, whose wall rows already allow no deeper (mpc_qp.py: a row's bound is
+    at most 0), was held there and paused, which made IBVS look the better controller.
 
     Steps away from the wall are free. A pure withdrawal (insertion and extension only
     decreasing, no cable moving) is free of the tip's margin, since the track the body came
@@ -74,6 +78,9 @@ class WallFixture:
     keep_m: float  # ... and no step toward the wall ends closer than this (the margin)
     sheath_keep_m: float  # no step that moves the sheath takes it below this (< 0: a press)
     sheath_plan_m: float  # the servo's plan keeps the sheath this far (above the stop)
+    # past its stop, a step may take the sheath this much deeper, no more [m]: what a plan's
+    # linearisation misses in one step (servo.toml [anatomy] sheath_creep_mm)
+    sheath_creep_m: float = 0.0
 
     def scale(self, q_now: np.ndarray, q_next: np.ndarray) -> tuple[float, str | None]:
         """(the fraction of the step to take, the reason when it is less than all). A step
@@ -90,13 +97,16 @@ class WallFixture:
             tip, tip_why = self._tip_scale(q_now, step)
         if np.abs(step[:4]).max() <= 1e-12:  # the sheath does not move
             return tip, tip_why
-        if self._sheath_m(q_now) < self.sheath_keep_m:  # already past its stop (see above)
-            return tip, tip_why
+        # past its stop already (only a start pose puts it there), no step takes it deeper
+        # than the creep; short of it, none takes it past (a creep there would carry a
+        # sheath cut at its stop past it, then on, a creep a step)
+        now_m = self._sheath_m(q_now)
+        keep = self.sheath_keep_m if now_m >= self.sheath_keep_m else now_m - self.sheath_creep_m
         # the sheath on the step the tip allows: measured on the whole step instead, a step
         # the tip's band slowed could end past the stop where the whole one did not (a ring
         # whose clearance dips and recovers along it), and from there, past it, go on
         # unheld (0.127 mm, 2026-12-23)
-        sheath = _cut(self._sheath_m, self.sheath_keep_m, q_now, tip * step, 1.0)
+        sheath = _cut(self._sheath_m, keep, q_now, tip * step, 1.0)
         if sheath < 1.0:
             return tip * sheath, SHEATH_STOP
         return tip, tip_why

@@ -141,7 +141,7 @@ def test_behind_the_plan_the_fixture_holds_a_sheath_pressed_into_the_rim(
 def test_the_fixture_leaves_a_step_that_does_not_move_the_sheath_to_the_tip(params) -> None:
     """Insertion moves the sheath and is cut where it meets its stop (here: contact); the
     endoscope's cables do not move it, so such a step is never cut for it (the sheath is
-    measured only when it would move); a sheath already past its stop is not held."""
+    measured only when it would move); a sheath already past its stop is held where it is."""
     from dataclasses import replace
 
     loop = biopsy_loop(params)
@@ -154,9 +154,34 @@ def test_the_fixture_leaves_a_step_that_does_not_move_the_sheath_to_the_tip(para
     endoscope_only = q.copy()
     endoscope_only[[5, 6, 7]] += np.array([0.05, -0.1, 0.05]) * MM
     assert fixture.scale(q, endoscope_only) == (1.0, None)
-    # a sheath already past its stop (only a start pose puts it there) is not held by it
+    # a sheath already past its stop (only a start pose puts it there) goes no deeper
     past = replace(fixture, sheath_keep_m=loop.clearance.at(q).sheath_m + 0.01 * MM)
-    assert past.scale(q, sheath_only)[1] != SHEATH_STOP
+    fraction, why = past.scale(q, sheath_only)
+    assert why == SHEATH_STOP and fraction < 0.05  # a creep's worth (1 um) of a 1 mm step
+    assert past.scale(q, endoscope_only) == (1.0, None)
+
+
+def test_a_sheath_that_starts_in_the_wall_may_come_out_but_not_go_deeper() -> None:
+    """The sheath 0.3 mm into the wall at the start, past its 0.1 mm stop (clearance made up,
+    linear in q[0]): a step that brings it out is free, one that takes it deeper is cut at
+    the creep (1 um, what a plan's linearisation misses in a step), as the tip inside its
+    margin is held. Until 2026-12-25 it was not held: from biopsy starts 0.23-0.29 mm in the
+    wall both controllers took it to 0.34-0.36 mm, with no alarm."""
+    from types import SimpleNamespace
+
+    from servo.safety import WallFixture
+
+    fake = SimpleNamespace(
+        tip=lambda q: SimpleNamespace(tip_m=5.0 * MM),  # the tip far from any wall
+        at=lambda q: SimpleNamespace(sheath_m=-0.3 * MM + 0.1 * q[0]),
+    )
+    creep_m = 0.001 * MM
+    fixture = WallFixture(fake, 3.0 * MM, 2.0 * MM, -0.1 * MM, 0.0, creep_m)  # type: ignore[arg-type]
+    out, deeper = np.r_[1.0 * MM, np.zeros(7)], np.r_[-1.0 * MM, np.zeros(7)]
+    assert fixture.scale(np.zeros(8), out) == (1.0, None)
+    fraction, why = fixture.scale(np.zeros(8), deeper)  # 0.1 mm deeper: a creep's worth of it
+    assert why == SHEATH_STOP and fraction == pytest.approx(creep_m / (0.1 * MM))
+    assert fixture.scale(np.zeros(8), 0.5 * creep_m / 0.1 * deeper / MM) == (1.0, None)
 
 
 def test_withdrawing_the_bent_sheath_from_the_biopsy_start_is_stopped_at_its_press(

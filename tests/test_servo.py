@@ -12,6 +12,7 @@ from app.cli import main
 from app.perf.servo_sections import _example_input, naive_opti_step
 from robot import kinematics as K
 from robot.params import RobotParams
+from servo.config import default_servo_config
 from servo.controllers.base import ComputeBudget, ServoInput, WallRow
 from servo.controllers.ibvs import AdaptiveGain, IBVSController
 from servo.controllers.mpc import MPCSettings, VisualMPC
@@ -239,11 +240,17 @@ def test_the_biopsy_start_where_daqp_failed_servos_through_the_forceps(
     params: RobotParams,
 ) -> None:
     """The unseen biopsy start (a random sweep's point) on which those rows made DAQP fail
-    at 6.57 s, under the forceps: every solve now succeeds and the marker stays held."""
+    at 6.57 s, under the forceps: every solve now succeeds and the marker stays held. That
+    start has the sheath 0.29 mm in the wall, past the fixture's 0.1 mm stop, which since
+    2026-12-25 holds it there (servo/safety.py) and pauses SERVO within 1.2 s: the stop is
+    set beyond it (0.5 mm), as it was in effect until then, to reach the forceps."""
     biopsy = load_scenario("biopsy").model_dump()
     start = {**biopsy["start"], "insertion_mm": 48.2697, "sheath_bend_deg": 64.5842}
     sc = scenario_from_dict({**biopsy, "start": {**start, "endoscope_bend_deg": 10.716}})
-    res = run_scenario(sc, params, "mpc", seed=100, duration_s=7.0)
+    shipped = default_servo_config()
+    anatomy = shipped.anatomy.model_copy(update={"sheath_press_mm": 0.5})
+    config = shipped.model_copy(update={"anatomy": anatomy})
+    res = run_scenario(sc, params, "mpc", seed=100, duration_s=7.0, config=config)
     (trace,) = res.traces.values()
     assert "failed" not in trace.status and res.alarms() == []
     assert res.metrics["disturbance_1_peak_px"] < 35.0

@@ -142,6 +142,7 @@ def wall_fixture(clearance: RobotClearance | None, anatomy: AnatomyConfig) -> Wa
         anatomy.wall_margin_mm * MM,
         -anatomy.sheath_press_mm * MM,
         anatomy.sheath_plan_mm * MM,
+        anatomy.sheath_creep_mm * MM,
     )
 
 
