@@ -55,7 +55,8 @@ class WallFixture:
     against it. A sheath already past its stop (only a start pose can put it there: the
     markerless scenario's did, 0.73 mm into the foramen's wall, until 2026-12-22; the page
     shows it in tissue) is held where it is, as the tip inside its margin is: a step that
-    takes it no deeper is free, one that would is cut where it would. Until 2026-12-25 such a
+    takes it no deeper is free, one that would is cut where it is ``sheath_creep_m`` deeper
+    (what a plan's linearisation misses in a step). Until 2026-12-25 such a
     sheath was not held at all, so that from a biopsy start with the sheath 0.23 mm in the
     wall (insertion 48.23 mm, sheath bend 56.2 deg, an unseen-case sweep's) IBVS pushed it to
     0.34 mm while the MPC, whose wall rows already allow no deeper (mpc_qp.py: a row's bound is

@@ -181,7 +181,8 @@ def test_a_sheath_that_starts_in_the_wall_may_come_out_but_not_go_deeper() -> No
     assert fixture.scale(np.zeros(8), out) == (1.0, None)
     fraction, why = fixture.scale(np.zeros(8), deeper)  # 0.1 mm deeper: a creep's worth of it
     assert why == SHEATH_STOP and fraction == pytest.approx(creep_m / (0.1 * MM))
-    assert fixture.scale(np.zeros(8), 0.5 * creep_m / 0.1 * deeper / MM) == (1.0, None)
+    half_a_creep = np.r_[-0.5 * creep_m / 0.1, np.zeros(7)]  # the slope: 0.1 m per m of q[0]
+    assert fixture.scale(np.zeros(8), half_a_creep) == (1.0, None)
 
 
 def test_withdrawing_the_bent_sheath_from_the_biopsy_start_is_stopped_at_its_press(
