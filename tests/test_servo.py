@@ -229,8 +229,7 @@ def test_a_retracted_endoscope_s_box_is_pinned_to_rounding(params: RobotParams) 
     q_hi = inp.q_hi.copy()
     q_hi[5:] += 6e-21  # [m] the width measured on that start
     at_rounding = ServoInput(**{**inp.__dict__, "q_hi": q_hi})
-    mpc = VisualMPC(2)
-    exact, rounded = VisualMPC(2).step(inp), mpc.step(at_rounding)
+    exact, rounded = VisualMPC(2).step(inp), VisualMPC(2).step(at_rounding)
     assert rounded.status == "ok"
     np.testing.assert_allclose(rounded.dq, exact.dq, atol=1e-15)
     assert np.all(rounded.dq[5:] == 0.0)

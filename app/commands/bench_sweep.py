@@ -115,9 +115,8 @@ def execute(
             (out / "runs" / f"{run.run_id}.json").write_text(json.dumps(record, indent=1))
             progress.update()
     records = {r.run_id: _record(out / "runs" / f"{r.run_id}.json") for r in runs}
-    metrics_of = {k: v["metrics"] for k, v in records.items()}
-    # a file written before the files carried alarms has none
-    return len(todo), metrics_of, {k: v.get("alarms", []) for k, v in records.items()}
+    metrics_of = {k: v.metrics for k, v in records.items()}
+    return len(todo), metrics_of, {k: v.alarms for k, v in records.items()}
 
 
 def run_sweep(
@@ -142,7 +141,9 @@ def run_sweep(
     }
 
 
-def _record(path: Path) -> dict:
+def _record(path: Path) -> RunResult:
+    """A run's result file as the run left it (a file written before the files carried
+    alarms has none)."""
     try:
         record = json.loads(path.read_text())
         if not isinstance(record, dict) or not isinstance(record.get("metrics"), dict):
@@ -155,7 +156,7 @@ def _record(path: Path) -> dict:
             for a in alarms
         ):
             raise ValueError("its alarms are not a list of trial and text")
-        return record
+        return RunResult(record["metrics"], alarms)
     except (OSError, ValueError) as err:
         raise ValueError(f"{path}: not a sweep result ({err}); delete it to run it again") from None
 
