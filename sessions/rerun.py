@@ -18,14 +18,14 @@ from pathlib import Path
 import numpy as np
 
 from robot.params import RobotParams
+from servo.camera.model import MPE_PX
+from servo.scenarios.metrics import judged_error
 from servo.scenarios.runner import FRAME_S, Trace, Trial
 from servo.scenarios.schema import Scenario
 from sessions.bench_record import TrialRecorder
 from sessions.library import SessionLibrary
 from sessions.play_history import checked_plays
 from sessions.reader import SessionError, info, load_checked
-
-MPE_PX = 30.0
 
 
 @dataclass
@@ -132,7 +132,8 @@ def rerun(
         recorder.close()
     return Comparison(
         figures(seg.t, seg.error_px),
-        figures(np.asarray(trace.t), np.asarray(trace.error_px, float)),
+        # a frame lost on its way holds the last one's error, as the console's telemetry does
+        figures(np.asarray(trace.t), judged_error(trace)),
         scenario.controller.kind,
         controller,
         out,

@@ -59,6 +59,52 @@ def test_a_lost_target_after_capture_counts_as_over() -> None:
     assert m["over_mpe_frames"] == 2 and m["longest_over_mpe_frames"] == 2
 
 
+def with_status(tr: Trace, status: list[str]) -> Trace:
+    tr.status = status
+    return tr
+
+
+def test_a_frame_lost_on_its_way_holds_the_last_judgement_a_lost_target_does_not() -> None:
+    """No new frame (dropped on the way: "repeat"; too late: "stale") says nothing about the
+    target: it holds the frame before's error. A frame searched and the target not found
+    ("lost") counts as over the MPE."""
+    nan = np.nan
+    err = [50.0, 5.0, 6.0, nan, nan, 7.0, 40.0, nan, 5.0, nan]
+    status = ["servo"] * 3 + ["repeat", "stale"] + ["servo"] * 2 + ["repeat", "servo", "lost"]
+    m = M.dynamic_metrics(with_status(trace_of(err), status))
+    # over: the 40 px frame, the repeat that holds it, the lost one
+    assert m["over_mpe_frames"] == 3 and m["longest_over_mpe_frames"] == 2
+    assert m["max_after_capture_px"] == np.inf  # the lost frame
+    seen = np.array([5.0, 6.0, 7.0, 40.0, 5.0])  # each frame once, the held ones not again
+    assert m["sd_after_capture_px"] == pytest.approx(seen.std())
+    # the same trace, every NaN counted as lost (no statuses): five frames over
+    assert M.dynamic_metrics(trace_of(err))["over_mpe_frames"] == 5
+
+
+def test_a_settled_board_with_frames_dropped_on_the_way_has_settled() -> None:
+    n = round(1 / DT)
+    err = [40.0] * 12 + [0.2] * (3 * n)
+    status = ["servo"] * len(err)
+    for k in range(20, len(err), 7):  # a frame in seven dropped, to the last second
+        err[k], status[k] = np.nan, "repeat"
+    m = M.static_metrics(with_status(trace_of(err), status), 3.0)
+    assert m["time_s"] == pytest.approx(12 * DT)
+    assert m["terminal_error_px"] == pytest.approx(0.2)
+    # counted as a lost target, the last dropped frame would set the time
+    assert M.static_metrics(trace_of(err), 3.0)["time_s"] > 2.9
+
+
+def test_a_disturbance_with_a_frame_dropped_on_the_way_is_not_over() -> None:
+    err = [5.0] * 30 + [20.0, np.nan, 25.0, 20.0, np.nan] + [5.0] * 25
+    status = ["servo"] * 31 + ["repeat", "servo", "servo", "lost"] + ["servo"] * 25
+    disturbed = [30 <= k < 40 for k in range(len(err))]
+    tr = with_status(trace_of(err, disturbed), status)
+    m = M.biopsy_metrics(tr, [Push(30 * DT)])
+    # the dropped frame holds 20 px; the lost one (frame 34) is one step over
+    assert m["recovery_steps"] == 1 and m["lost_disturbed_frames"] == 1
+    assert m["max_error_px"] == 25.0
+
+
 def test_never_captured() -> None:
     m = M.dynamic_metrics(trace_of([50.0] * 20))
     assert np.isnan(m["capture_s"]) and np.isnan(m["over_mpe_frames"])

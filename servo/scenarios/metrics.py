@@ -19,6 +19,27 @@ PAPER = {
 }
 
 
+# ticks on which no new frame reached the servo: the camera lost it on its way ("repeat": the
+# newest frame had been stepped on already) or it came too late to servo on ("stale"). The
+# target was not looked for on them, so they hold the last frame's judgement. A frame in which
+# it was looked for and not found ("lost"), and a paused servo, stay unseen (NaN), and the
+# metrics count those as over the MPE. Counted as lost too, 8 % of frames dropped on the way
+# read as 30-66 frames over the MPE in a dynamic run whose error never left 30 px, and as
+# 11 s to settle on a static board that settled in 0.4 s (an unseen-camera sweep, 2026-12-25).
+NO_NEW_FRAME = ("repeat", "stale")
+
+
+def judged_error(trace: Trace) -> np.ndarray:
+    """The error per tick as the servo could judge it: a tick without a new frame holds the
+    last frame's error (a trace without statuses, a hand-made one, is taken as it is)."""
+    err = np.asarray(trace.error_px, float)
+    if len(trace.status) != len(err):
+        return err
+    held = np.isin(np.asarray(trace.status, dtype=object), NO_NEW_FRAME)
+    last = np.maximum.accumulate(np.where(held, 0, np.arange(len(err))))
+    return err[last]
+
+
 def _stays_below(err: np.ndarray, bound: float) -> int | None:
     """First index after which the error stays below ``bound`` (lost frames count as above)."""
     above = ~(np.nan_to_num(err, nan=np.inf) < bound)
@@ -29,10 +50,10 @@ def _stays_below(err: np.ndarray, bound: float) -> int | None:
 
 
 def static_metrics(trace: Trace, capture_px: float) -> dict[str, float]:
-    err = np.asarray(trace.error_px)
+    err = np.asarray(trace.error_px, float)
     n = round(1.0 / trace.period_s)
-    tail = err[-n:]
-    k = _stays_below(err, capture_px)
+    tail = err[-n:]  # the frames seen: a held one would count twice
+    k = _stays_below(judged_error(trace), capture_px)
     return {
         "terminal_error_px": float(np.nanmean(tail)) if np.isfinite(tail).any() else np.nan,
         "time_s": float("nan") if k is None else k * trace.period_s,
@@ -74,11 +95,14 @@ def _runs(flags: np.ndarray) -> list[tuple[int, int]]:
     return [(int(a), int(b - a)) for a, b in zip(starts, ends, strict=True)]
 
 
-def after_capture_metrics(err: np.ndarray, k: int | None, period_s: float) -> dict[str, float]:
+def after_capture_metrics(
+    judged: np.ndarray, err: np.ndarray, k: int | None, period_s: float
+) -> dict[str, float]:
     """Everything after the capture frame ``k``, breaches included: the frames over the MPE
-    (a lost target counts as over), the longest such run, the time over, the worst error, SD
-    and RMSE of what was seen. Taken over the last seconds only, a run that went over the MPE
-    at every stroke reversal looked steady."""
+    (``judged``: a lost target counts as over, a tick without a new frame holds the last
+    one's error), the longest such run, the time over, the worst error, and the SD and RMSE
+    of what was seen (``err``, each frame once). Taken over the last seconds only, a run that
+    went over the MPE at every stroke reversal looked steady."""
     if k is None:
         nan = float("nan")
         keys = ("over_mpe_frames", "longest_over_mpe_frames", "over_mpe_s", "max_after_capture_px")
@@ -87,15 +111,15 @@ def after_capture_metrics(err: np.ndarray, k: int | None, period_s: float) -> di
             "sd_after_capture_px": nan,
             "rmse_after_capture_px": nan,
         }
-    after = err[k:]
-    over = ~(np.nan_to_num(after, nan=np.inf) < MPE_PX)
+    after = np.nan_to_num(judged[k:], nan=np.inf)
+    over = ~(after < MPE_PX)
     runs = _runs(over)
-    seen = after[np.isfinite(after)]
+    seen = err[k:][np.isfinite(err[k:])]
     return {
         "over_mpe_frames": float(over.sum()),
         "longest_over_mpe_frames": float(max((n for _, n in runs), default=0)),
         "over_mpe_s": float(over.sum()) * period_s,
-        "max_after_capture_px": float(np.nanmax(np.nan_to_num(after, nan=np.inf))),
+        "max_after_capture_px": float(np.max(after)),
         "sd_after_capture_px": float(np.std(seen)) if len(seen) else float("nan"),
         "rmse_after_capture_px": float(np.sqrt(np.mean(seen**2))) if len(seen) else float("nan"),
     }
@@ -103,13 +127,13 @@ def after_capture_metrics(err: np.ndarray, k: int | None, period_s: float) -> di
 
 def dynamic_metrics(trace: Trace) -> dict[str, float]:
     """Capture: the first frame under the MPE (the paper's); then the whole rest of the run."""
-    err = np.asarray(trace.error_px)
+    err = np.asarray(trace.error_px, float)
     under = np.flatnonzero(np.nan_to_num(err, nan=np.inf) < MPE_PX)
     k = int(under[0]) if len(under) else None
     return {
         "capture_s": float("nan") if k is None else k * trace.period_s,
         "lowest_px": float(np.nanmin(err)) if np.isfinite(err).any() else float("nan"),
-        **after_capture_metrics(err, k, trace.period_s),
+        **after_capture_metrics(judged_error(trace), err, k, trace.period_s),
     }
 
 
@@ -131,7 +155,8 @@ def disturbance_recovery(
 ) -> dict[str, float]:
     """One disturbance from ``start_s`` to ``until_s`` (the next one's start, or the end):
     steps from the first frame over the MPE until the error is back under it (0 if it never
-    went over; NaN if it never came back), the peak, and the time back under."""
+    went over; NaN if it never came back), the peak, and the time back under. ``err`` is the
+    judged error (``judged_error``)."""
     window = (t >= start_s) & (t < until_s)
     e = np.nan_to_num(err[window], nan=np.inf)  # a lost target counts as over the MPE
     if not len(e):
@@ -149,7 +174,8 @@ def disturbance_recovery(
 def biopsy_metrics(trace: Trace, disturbances: list | None = None) -> dict[str, float]:
     """Every disturbance gets its own recovery (``disturbances``: the scenario's, each with
     ``start_s``); the headline figures are the worst of them."""
-    raw = np.asarray(trace.error_px)
+    raw = np.asarray(trace.error_px, float)
+    judged = judged_error(trace)
     t = np.asarray(trace.t)
     disturbed = np.asarray(trace.disturbed)
     end = t[-1] if len(t) else float("-inf")  # a short run may end before a disturbance
@@ -166,7 +192,7 @@ def biopsy_metrics(trace: Trace, disturbances: list | None = None) -> dict[str, 
     out: dict[str, float] = {}
     ends = [*starts[1:], float("inf")]
     windows = zip(starts, ends, strict=True)
-    per = [disturbance_recovery(raw, t, a, b, trace.period_s) for a, b in windows]
+    per = [disturbance_recovery(judged, t, a, b, trace.period_s) for a, b in windows]
     for i, r in enumerate(per, start=1):
         out |= {f"disturbance_{i}_{k}": v for k, v in r.items()}
     steps = np.array([r["recovery_steps"] for r in per])
@@ -180,7 +206,7 @@ def biopsy_metrics(trace: Trace, disturbances: list | None = None) -> dict[str, 
         "rms_disturbed_px": float(np.sqrt(np.mean(seen_during**2)))
         if len(seen_during)
         else float("nan"),
-        "lost_disturbed_frames": float(np.isnan(during).sum()),
+        "lost_disturbed_frames": float(np.isnan(judged[disturbed]).sum()),
     }
 
 
