@@ -81,12 +81,14 @@ class ServoTick:
         stale = wd.camera.stale(None if frame is None else frame_age_s)
         if stale is not None or frame is None:  # nothing to servo on: nothing is sent
             # (as on a bad solve: the drives finish the last step, planned on a fresh frame)
+            self.servo.coast(state.q)
             return ServoOutcome(None, pause=wd.camera.update(stale), stale=stale)
         wd.camera.update(None)
         if self._servoed is not None and frame.seq == self._servoed[0]:
             # stepped on already (a lost or a late frame): the image has not changed, so a
             # step would plan again from what it planned on, and the Jacobian's update would
             # read the motion since as no motion in the image
+            self.servo.coast(state.q)
             return ServoOutcome(None, repeat=self._servoed[1])
         step = self.servo.step(
             frame.image,
@@ -96,6 +98,8 @@ class ServoTick:
             self.period_s,
             goal_ahead_px,
             state.drive_lag_s,
+            # the periods since the frame was shot: its features show the plant as it was then
+            round(max(frame_age_s, 0.0) / self.period_s),
         )
         step, notice = self._shortfall(t, step, goal_px, goal_ahead_px)
         self._servoed = (frame.seq, step)

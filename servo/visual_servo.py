@@ -9,6 +9,7 @@ on a failed solve, the command is the current setpoint (hold).
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -20,7 +21,13 @@ from robot.params import (
 )
 from servo.camera.model import CameraModel
 from servo.config import default_servo_config
-from servo.controllers.base import ServoController, ServoInput, SolveStatus, WallRow
+from servo.controllers.base import (
+    PAST_PERIODS,
+    ServoController,
+    ServoInput,
+    SolveStatus,
+    WallRow,
+)
 from servo.controllers.ibvs import AdaptiveGain, IBVSController
 from servo.controllers.mpc import MPCSettings, VisualMPC
 from servo.controllers.trend import TrendSettings
@@ -159,6 +166,9 @@ class VisualServo:
         self._last: np.ndarray | None = None
         self._window_half_px = float(ROI_HALF_PX)
         self._prev: tuple[np.ndarray, np.ndarray] | None = None
+        # the encoders at each period's start, newest last: a late frame's Broyden pair is
+        # the motion between the instants its frames were shot
+        self._q_past: deque[np.ndarray] = deque(maxlen=PAST_PERIODS)
         self._started = False
         if self.settle is not None:
             self.settle.reset()
@@ -215,11 +225,15 @@ class VisualServo:
         dt: float,
         goal_ahead_px: np.ndarray | None = None,
         drive_lag_s: float | None = None,
+        frame_delay: int = 0,
     ) -> ServoStep:
         """``goal_ahead_px`` (Np, 2): where the goal will be at each step of the horizon, when
         its path is known (``ahead_times``); None: it holds. ``drive_lag_s``: the drives' lag
-        as the driver identified it (``RobotState.drive_lag_s``), for the controller's model."""
+        as the driver identified it (``RobotState.drive_lag_s``), for the controller's model.
+        ``frame_delay``: the periods since ``image`` was shot (the camera's latency)."""
         sc = self.scenario
+        self._q_past.append(np.asarray(q_measured, float).copy())
+        q_shot = self._q_past[max(-1 - frame_delay, -len(self._q_past))]  # q when shot
         if drive_lag_s is not None:
             self.controller.drives_lag(drive_lag_s)
         hold = np.asarray(setpoint, float).copy()
@@ -228,13 +242,14 @@ class VisualServo:
             detections: list[Detection] = []
             track = self.patch.update(image)
             if track.point_px is None:
-                return ServoStep(hold, "lost", detections)
+                return self._unseen(hold, "lost", detections)
             centre, s, goal_s, depth = track.point_px, track.point_px, np.asarray(goal_px), z_star
         else:
             detections = self.detect(image)
             det = next((d for d in detections if d.tag_id == self.target), None)
             if det is None:
-                return ServoStep(hold, "lost" if self.target is not None else "idle", detections)
+                status = "lost" if self.target is not None else "idle"
+                return self._unseen(hold, status, detections)
             self._track(det)
             centre = det.centre_px
             depth = z_star if sc.jacobian.depth == "desired" or det.depth is None else det.depth
@@ -248,8 +263,8 @@ class VisualServo:
                 z_star,
             )
         if self._prev is not None and len(self._prev[0]) == len(s):
-            self.estimator.observe(q_measured - self._prev[1], s - self._prev[0])
-        self._prev = (s, np.asarray(q_measured, float).copy())
+            self.estimator.observe(q_shot - self._prev[1], s - self._prev[0])
+        self._prev = (s, q_shot)
         # the model's configuration is the setpoint (the IMC model state); the camera
         # constraint is linearised there too, from the same pose evaluation
         jac = self.estimator.estimate(hold, s, goal_s, depth)
@@ -280,6 +295,7 @@ class VisualServo:
                 camera_jacobian=motion.position_jacobian,
                 camera_lo=None if self.box is None else self.box[:3],
                 camera_hi=None if self.box is None else self.box[3:],
+                frame_delay=frame_delay,
                 **wall,
             )
         )
@@ -310,6 +326,17 @@ class VisualServo:
             safe.limit_clip_m,
             settled,
         )
+
+    def _unseen(self, hold: np.ndarray, status: str, detections: list[Detection]) -> ServoStep:
+        """No target in the frame: the loop holds the drives, the controller's past gains
+        the period."""
+        self.controller.coast(drives_moving=False)
+        return ServoStep(hold, status, detections)
+
+    def coast(self, q_measured: np.ndarray) -> None:
+        """A period with no new frame: nothing is sent, the drives finish the last step."""
+        self._q_past.append(np.asarray(q_measured, float).copy())
+        self.controller.coast(drives_moving=True)
 
     def ahead_times(self, t: float, dt: float) -> np.ndarray:
         """The times of the horizon's steps after ``t``: where a caller samples the goal's

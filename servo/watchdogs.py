@@ -51,6 +51,8 @@ class CameraWatchdog:
         """What is wrong with a frame of this age (None: it is fresh enough to servo on)."""
         if frame_age_s is None:
             return "no camera frame"
+        if not np.isfinite(frame_age_s):  # a camera's stamp that is no time at all
+            return "camera frame of unknown age"
         if frame_age_s > self.max_age_s * (1.0 + 1e-9):  # exactly the bound (rounding): within
             return f"camera frame {frame_age_s * 1e3:.0f} ms old (bound {self.max_age_s * 1e3:.0f})"
         return None

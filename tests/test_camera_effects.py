@@ -98,13 +98,21 @@ def test_gain_scales_the_brightness(params: RobotParams) -> None:
     assert dark.mean() == pytest.approx(0.5 * nominal.mean(), rel=0.05)
 
 
-def test_the_bench_judges_latency_by_the_frame_s_age(params: RobotParams) -> None:
-    """Two frames late is within the camera watchdog's bound (servo.toml, 2 periods): the
-    marker is still brought in. Three is over it: nothing is sent, and the third such frame
-    in a row pauses SERVO, as it would in the console."""
-    late = scenario_from_dict(_static(latency_frames=2))
+@pytest.mark.parametrize("frames", [1, 2])
+def test_a_late_camera_s_marker_is_brought_in_and_held(params: RobotParams, frames: int) -> None:
+    """One or two frames late is within the camera watchdog's bound (servo.toml, 2 periods).
+    The MPC pairs each frame with its model as it was when the frame was shot, so the marker
+    is brought in and held as with a camera on time (0.10 px over the last second): paired
+    with the model now, it rang, 4.5 and 2.4 px at worst over the last second, and 13-15 px
+    off on unseen seeds (docs/servoing.md, "A late camera")."""
+    late = scenario_from_dict(_static(latency_frames=frames))
     trace = Trial(late, params, target=0).run(duration_s=4.0)
-    assert not trace.alarms and np.nanmin(trace.error_px[-10:]) < late.capture_px
+    assert not trace.alarms and np.nanmax(trace.error_px[-30:]) < 0.5
+
+
+def test_the_bench_judges_latency_by_the_frame_s_age(params: RobotParams) -> None:
+    """Three frames late is over the camera watchdog's bound: nothing is sent, and the third
+    such frame in a row pauses SERVO, as it would in the console."""
     too_late = scenario_from_dict(_static(latency_frames=3))
     trace = Trial(too_late, params, target=0).run(duration_s=1.0)
     assert len(trace.alarms) == 1 and "camera frame 100 ms old" in trace.alarms[0][1]

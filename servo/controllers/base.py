@@ -11,6 +11,10 @@ SolveStatus = Literal["ok", "infeasible", "failed", "late"]
 
 
 BUDGET_S = 0.02  # a solve that takes longer than this is "late" (sends nothing)
+# the periods of the past kept for a late frame (its features paired with the plant when it
+# was shot); the camera watchdog refuses a frame older than servo.toml's
+# camera_max_age_periods (2) long before that
+PAST_PERIODS = 8
 SIMULATED_SOLVE_S = 0.0015  # the MPC's measured median solve on 2 cores (docs/servoing.md)
 
 
@@ -71,6 +75,9 @@ class ServoInput:
     # the goal at each step of the horizon, s_G(k+1..k+Np) (Np, 2N), when the path ahead is
     # known (a trajectory); None: the goal holds where it is
     goal_ahead: np.ndarray | None = None
+    # how many control periods before this step the features' frame was shot (the camera's
+    # latency, as the frame's age tells it): s(k) shows the plant as it was then
+    frame_delay: int = 0
 
 
 @dataclass(frozen=True)
@@ -101,3 +108,8 @@ class ServoController(Protocol):
     def drives_lag(self, time_constant_s: float) -> None:
         """The drives' position-loop lag [s] as their encoders tell it (an internal model
         that models the lag takes it)."""
+
+    def coast(self, drives_moving: bool) -> None:
+        """A period without a step. ``drives_moving``: no new frame came, so nothing was
+        sent, and the drives finish the last step (an internal model follows them); else the
+        loop held them (the target was lost) and the model stays where it was."""

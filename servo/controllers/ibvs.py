@@ -49,6 +49,9 @@ class IBVSController:
     def drives_lag(self, time_constant_s: float) -> None:  # no model of the drives
         return None
 
+    def coast(self, drives_moving: bool) -> None:  # no internal model
+        return None
+
     def step(self, inp: ServoInput) -> ServoOutput:
         t0 = time.perf_counter()
         e = np.asarray(inp.features, float) - np.asarray(inp.goal, float)

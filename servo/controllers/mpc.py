@@ -17,6 +17,19 @@ forward too, s_R(i) = s_G(k+i) - e(k+i|k) (trend.py: a drift the paper's model c
 late, such as the biopsy forceps' push, is partly anticipated; ``TrendSettings(decay=0)`` is
 the paper's).
 
+The paper's e(k) takes the frame as showing the plant now. A camera d periods late
+(``ServoInput.frame_delay``, from the frame's age) shows it as it was then, so e(k) = s(k) -
+s_L(k) would read the model's last d steps, not yet in the image, as a model-plant offset and
+step for them again. Here the frame is compared with the model as it was when the frame was
+shot (the Smith predictor's pairing), e(k) = s(k) - s_L(k - d): the model's own motion since
+then is the features' estimate now, s(k) + s_L(k) - s_L(k - d), from which the horizon plans
+as before (d = 0: the paper's). Measured with two frames of latency (an unseen-camera sweep,
+2026-12-25, seeds 100-101) the MPC without it ended static boards 13-15 px off, lost the
+letters' marker in 200 of their frames and the biopsy's peaks reached 69-112 px, where IBVS,
+slow enough not to see it, held 0.13-0.24 px. A period with no step (``coast``) advances the
+model with no new step where the drives finish the last one (no new frame came: nothing was
+sent), and leaves it where the loop held them (the target lost).
+
 Objective, eq. (objective), tracking a reference trajectory from s_L toward s_R with time
 constant ``reference_time_s`` (0 gives the paper's step reference). When the goal's path ahead
 is known (a trajectory: ``ServoInput.goal_ahead``, ``preview``), the reference follows it: with
@@ -59,6 +72,7 @@ returns no motion and says so.
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import asdict, dataclass, field, replace
 
 import casadi as ca
@@ -66,7 +80,14 @@ import daqp
 import numpy as np
 
 from servo.config import default_servo_config
-from servo.controllers.base import BUDGET_S, ComputeBudget, ServoInput, ServoOutput, WallRow
+from servo.controllers.base import (
+    BUDGET_S,
+    PAST_PERIODS,
+    ComputeBudget,
+    ServoInput,
+    ServoOutput,
+    WallRow,
+)
 from servo.controllers.mpc_qp import (
     N_WALLS,
     OPEN,
@@ -185,6 +206,8 @@ class VisualMPC:
         # made the letters' RMSE 2.1 -> 8.0 px and the biopsy lose its marker; bench --seeds 5)
         self._gap = np.zeros(self.nu)
         self._at_step = (self.model, self._gap)  # the model before the last step
+        self._past: deque[np.ndarray] = deque(maxlen=PAST_PERIODS)  # s_L(k), s_L(k-1), ..
+        self._jacobian: np.ndarray | None = None  # B of the last step (``coast``'s)
         self.trend.reset()
 
     def _lag(self) -> float:
@@ -278,7 +301,13 @@ class VisualMPC:
     def step(self, inp: ServoInput) -> ServoOutput:
         t0 = time.perf_counter()
         self._at_step = (self.model, self._gap)  # ``applied`` advances from here
-        drift = self.trend.observe(np.asarray(inp.features, float) - self.model)  # e(k)
+        self._past.append(self.model)
+        then = self._past[max(-1 - inp.frame_delay, -len(self._past))]  # s_L(k - d)
+        # the features now: s(k) + s_L(k) - s_L(k - d)
+        features = np.asarray(inp.features, float) + (self.model - then)
+        drift = self.trend.observe(features - self.model)  # e(k) = s(k) - s_L(k - d)
+        if inp.frame_delay:
+            inp = replace(inp, features=features)
         args = self._qp_args(inp, drift)
         qp = self.condensed.build(args)
         u, ok = self._solve(qp)
@@ -336,6 +365,15 @@ class VisualMPC:
         the step (so s_L follows the command the plant received)."""
         self._advance(np.asarray(dq, float), jacobian)
 
+    def coast(self, drives_moving: bool) -> None:
+        """A period without a step: the model follows the drives finishing the last one, or,
+        with the drives held, stays (its past gains the period either way)."""
+        self._past.append(self.model)
+        if not drives_moving or self._jacobian is None:
+            return
+        self._at_step = (self.model, self._gap)
+        self._advance(np.zeros(self.nu), self._jacobian)
+
     def _advance(self, dq: np.ndarray, jacobian: np.ndarray) -> None:
         """The internal model over one period from where it was before the last step,
         eq. (statespace) with the lag: of the owed motion and the new step, (1 - a) arrives
@@ -345,3 +383,4 @@ class VisualMPC:
         self.model = model + jacobian @ ((1.0 - self.weights.lag) * owed)
         self._gap = self.weights.lag * owed
         self._u_prev = dq
+        self._jacobian = jacobian

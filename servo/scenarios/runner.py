@@ -280,7 +280,11 @@ class Trial:
             )
             seen = step is not None and step.centre_px is not None
             trace.t.append(t)
-            trace.error_px.append(step.error_px if step is not None else float("nan"))
+            error_px = step.error_px if step is not None else float("nan")
+            if seen and age > 0:  # a late frame is judged against the goal when it was shot:
+                # the camera's delay on a moving goal is not the servo's tracking error
+                error_px = float(np.linalg.norm(step.centre_px - goal_of(frame.t_capture)))
+            trace.error_px.append(error_px)
             trace.feature.append(step.centre_px if seen else np.full(2, np.nan))
             trace.goal.append(goal)
             trace.q.append(motor.copy())
