@@ -173,16 +173,18 @@ class VisualServo:
         if self.settle is not None:
             self.settle.reset()
 
-    def start_patch(self, image: np.ndarray, point_px: np.ndarray) -> bool:
-        """Servo a markerless point: track the textured patch under it (Lucas-Kanade)."""
+    def start_patch(self, image: np.ndarray, point_px: np.ndarray) -> str | None:
+        """Servo a markerless point: track the textured patch under it (Lucas-Kanade).
+        None: tracking; else why the patch cannot be tracked (``TrackResult.refused``)."""
         if self.scenario.features != "centre":
             raise ValueError("markerless servoing tracks one point: use features = 'centre'")
         self.reset()
         tracker = PatchTracker(self.camera_model)
-        if tracker.start(image, point_px).state != "tracking":
-            return False
+        started = tracker.start(image, point_px)
+        if started.state != "tracking":
+            return started.refused or "no patch"
         self.patch, self.target = tracker, None
-        return True
+        return None
 
     def detect(self, image: np.ndarray) -> list[Detection]:
         half = self._window_half_px

@@ -97,12 +97,36 @@ def test_a_click_on_blank_paper_is_refused_not_followed_along_the_light(
         return
     trace = trial.run(duration_s=1.0)
     assert trace.alarms and "nothing to track" in trace.alarms[0][1]
+    assert trace.alarms[0][1].endswith("no texture, only the sensor's noise")
     assert not np.any(np.asarray(trace.status) == "ok")
 
 
 def _tissue_frame(size: int) -> np.ndarray:
     grey = cv2.cvtColor(np.tile(tissue_texture(512, seed=4), (2, 2, 1)), cv2.COLOR_BGR2GRAY)
     return grey[:size, :size].copy()
+
+
+def test_a_patch_too_bright_or_too_dark_is_refused_with_what_to_do() -> None:
+    """Tissue clipped white by the light (or lost in the dark) has too little contrast to
+    track, and the refusal says which, and what to change; the same tissue lit well is taken.
+    Sensor noise alone on a lit surface is refused as no texture."""
+    cam = default_camera()
+    tissue = _tissue_frame(cam.width).astype(float)
+    click = np.array([355.0, 355.0])
+
+    def lit(gain: float, offset: float) -> np.ndarray:
+        return np.clip(tissue * gain + offset, 0, 255).astype(np.uint8)
+
+    assert PatchTracker(cam).start(lit(1.0, 0.0), click).state == "tracking"
+    bright = PatchTracker(cam).start(lit(0.25, 225.0), click)
+    assert bright.state == "lost" and "too bright" in bright.refused
+    assert bright.refused.endswith("dim the light")
+    dark = PatchTracker(cam).start(lit(0.05, 0.0), click)
+    assert dark.state == "lost" and dark.refused.endswith("raise the light")
+    rng = np.random.default_rng(0)
+    noise = np.clip(128 + rng.normal(0, 8, tissue.shape), 0, 255).astype(np.uint8)
+    blank = PatchTracker(cam).start(noise, click)
+    assert blank.state == "lost" and blank.refused == "no texture, only the sensor's noise"
 
 
 def test_the_anchor_finds_the_clicked_point_under_a_scaled_turned_patch() -> None:

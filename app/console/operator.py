@@ -163,10 +163,10 @@ class CommandHandler:
         if not lp.model.in_field(click[None], 20.0)[0]:
             lp.event("refused", "click outside the camera's field")
             return
-        if not lp.servo.start_patch(frame.image, click):
-            lp.event(
-                "refused", "no target in view: no tag near the click and no texture to track there"
-            )
+        refused = lp.servo.start_patch(frame.image, click)
+        if refused is not None:
+            why = f"no tag near the click, and the patch there cannot be tracked: {refused}"
+            lp.event("refused", f"no target in view: {why}")
             return
         lp.start_servo(f"servo the patch at ({click[0]:.0f}, {click[1]:.0f}) px")
 

@@ -171,14 +171,17 @@ class Trial:
     click_s: float = 0.0  # the robot holds this long before the servo starts (the click)
     patch_px: tuple[float, float] | None = None  # a markerless trial: the point clicked
 
-    def _click_patch(self, servo: VisualServo, frame: Frame, scene: Scene) -> np.ndarray | None:
-        """Start tracking the clicked point, as the console does; returns where it is in the
-        scene (the truth the trial is judged by), or None if nothing there can be tracked."""
+    def _click_patch(
+        self, servo: VisualServo, frame: Frame, scene: Scene
+    ) -> tuple[np.ndarray | None, str | None]:
+        """Start tracking the clicked point, as the console does: where it is in the scene
+        (the truth the trial is judged by), or None and why nothing there can be tracked."""
         px = np.asarray(self.patch_px, float)
-        if frame.pose is None or not servo.start_patch(frame.image, px):
-            return None
+        refused = "no camera pose" if frame.pose is None else servo.start_patch(frame.image, px)
+        if refused is not None:
+            return None, refused
         ray = np.append(self.camera_model.normalise(px[None])[0], 1.0)
-        return surface_point(scene, frame.pose, ray)
+        return surface_point(scene, frame.pose, ray), None
 
     def _true_image(self, point: np.ndarray | None, frame: Frame) -> np.ndarray:
         if point is None or frame.pose is None:
@@ -249,9 +252,10 @@ class Trial:
             goal_of = world.goal if self.goal_fn is None else self.goal_fn
             goal = goal_of(t)
             if k == n_hold and self.patch_px is not None:
-                clicked = self._click_patch(servo, frame, world.scene)
+                clicked, refused = self._click_patch(servo, frame, world.scene)
                 if clicked is None:
-                    trace.alarms.append((t, f"nothing to track at {self.patch_px} px"))
+                    where = f"({self.patch_px[0]:.0f}, {self.patch_px[1]:.0f}) px"
+                    trace.alarms.append((t, f"nothing to track at {where}: {refused}"))
                     servoing = False
             ahead = goal_of(servo.ahead_times(t, dt))  # the path ahead (a held goal: repeated)
             age = t - frame.t_capture

@@ -136,6 +136,15 @@ class TrackResult:
     point_px: np.ndarray | None
     confidence: float  # 0..1: surviving feature fraction times RANSAC inlier fraction
     n_features: int
+    refused: str | None = None  # why a click's patch cannot be tracked (``start``), in words
+
+
+# a patch without the contrast to track whose grey level is this near either end of the range
+# is said to be too bright or too dark (the words only: the refusal is ``min_contrast``'s).
+# Over-exposed tissue near the light clips to 255 and measured 5.4-5.9 grey levels of SD with a
+# mean of 251-252 on unseen plant seeds (100, 101) of the markerless view: its texture is there
+# (texture to noise 2.0-2.6), and with the light at 0.7 every such click was held within 0.7 px
+_BRIGHT_GREY, _DARK_GREY = 224.0, 32.0
 
 
 class PatchTracker:
@@ -187,17 +196,15 @@ class PatchTracker:
         r = round(self.radius)
         x, y = round(point[0]), round(point[1])
         window = grey[max(0, y - r) : y + r, max(0, x - r) : x + r]
-        if (
-            window.size == 0
-            or float(window.std()) < self.min_contrast
-            or _texture_to_noise(grey, point, self.radius) < self.min_texture_to_noise
-        ):  # blank paper or a dark rim: the features would be sensor noise
+        refused = self._refusal(grey, window, point)
+        if refused is not None:  # blank paper or a dark rim: the features would be sensor noise
             self._state = "lost"
-            return TrackResult("lost", None, 0.0, 0)
+            return TrackResult("lost", None, 0.0, 0, refused)
         pts = self._features(grey, point)
         if len(pts) < self.min_features:
             self._state = "lost"
-            return TrackResult("lost", None, 0.0, len(pts))
+            why = f"too little detail ({len(pts)} features, {self.min_features} needed)"
+            return TrackResult("lost", None, 0.0, len(pts), why)
         self._key(frame, pts, point)
         self._anchor = (
             PatchAnchor(self.camera, grey, point, self.radius, self.anchor_settings)
@@ -207,6 +214,21 @@ class PatchTracker:
         )
         self._state = "tracking"
         return TrackResult("tracking", point.copy(), 1.0, len(pts))
+
+    def _refusal(self, grey: np.ndarray, window: np.ndarray, point: np.ndarray) -> str | None:
+        """Why the patch around ``point`` cannot be tracked, or None."""
+        if window.size == 0:
+            return "off the image"
+        level, contrast = float(window.mean()), float(window.std())
+        if contrast < self.min_contrast:
+            if level >= _BRIGHT_GREY:
+                return f"too bright (grey {level:.0f} of 255): dim the light"
+            if level <= _DARK_GREY:
+                return f"too dark (grey {level:.0f} of 255): raise the light"
+            return f"too little contrast (grey SD {contrast:.1f}, {self.min_contrast:g} needed)"
+        if _texture_to_noise(grey, point, self.radius) < self.min_texture_to_noise:
+            return "no texture, only the sensor's noise"
+        return None
 
     def _key(self, frame: _Frame, pts: np.ndarray, point: np.ndarray) -> None:
         """``frame`` becomes the key frame, with its features and the point in it."""
