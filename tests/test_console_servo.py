@@ -12,7 +12,7 @@ from app.console.factory import build_console
 from app.console.messages import parse_command
 from robot.params import RobotParams
 from servo.camera.model import MPE_PX
-from servo.scenarios.schema import load_scenario, shipped
+from servo.scenarios.schema import load_scenario, scenario_from_dict, shipped
 
 
 def _tick(loop, n: int = 1) -> None:
@@ -53,3 +53,29 @@ def test_a_click_on_the_target_holds_servo_for_the_whole_scenario(
     settled = np.asarray(errors[round(1.0 / loop.dt) :])  # after a second of capture
     assert len(settled) > 0.9 * (len(errors) - 1.0 / loop.dt)
     assert settled.max() < MPE_PX, f"{name}: worst error {settled.max():.1f} px"
+
+
+def test_the_console_servos_through_a_camera_two_frames_late(params: RobotParams) -> None:
+    """The console's simulated camera two frames late (as a USB endoscope camera can be): the
+    loop reads the frame's age from its clock, and the MPC pairs the frame with its model as
+    it was then, so the marker is held within a pixel; paired with the model now it rang
+    (docs/servoing.md, "A late camera")."""
+    late = {"camera_effects": {"latency_frames": 2}}
+    scenario = scenario_from_dict({**load_scenario("static").model_dump(), **late})
+    loop = build_console(params, scenario, clock=SimClock()).loop
+    target = scenario.targets[0]
+    for _ in range(200):
+        _tick(loop)
+        tags = {d["id"]: d for d in loop.snapshot().telemetry.get("detections", [])}
+        if target in tags:
+            break
+    x, y = tags[target]["centre"]
+    loop.submit(parse_command({"type": "click", "x": x, "y": y}))
+    errors = []
+    for _ in range(round(4.0 / loop.dt)):
+        _tick(loop)
+        t = loop.snapshot().telemetry
+        errors.append(np.nan if t["error_px"] is None else t["error_px"])
+    alarms = [e.text for e in loop.audit.entries() if e.kind == "alarm"]
+    assert loop.mode == "SERVO" and not alarms, alarms
+    assert np.nanmax(errors[-round(1.0 / loop.dt) :]) < 1.0
