@@ -85,7 +85,10 @@ def test_click_away_from_tags_is_refused(console) -> None:
     loop.submit(parse_command({"type": "click", "x": 355, "y": 355}))  # between the tags
     _tick(loop)
     assert loop.mode == "HOLD"
-    assert any("no target in view" in e["text"] for e in loop.snapshot().telemetry["events"])
+    events = [e["text"] for e in loop.snapshot().telemetry["events"]]
+    assert any("no target in view" in e for e in events)
+    # blank paper under the light: not "too bright" (dimming would give it no texture)
+    assert any(e.endswith("no texture, only the sensor's noise") for e in events), events
 
 
 def test_click_on_tissue_servos_the_patch(params: RobotParams) -> None:

@@ -108,25 +108,26 @@ def _tissue_frame(size: int) -> np.ndarray:
 
 def test_a_patch_too_bright_or_too_dark_is_refused_with_what_to_do() -> None:
     """Tissue clipped white by the light (or lost in the dark) has too little contrast to
-    track, and the refusal says which, and what to change; the same tissue lit well is taken.
-    Sensor noise alone on a lit surface is refused as no texture."""
+    track, and the refusal says which, and what to change: the same tissue under 0.7 of the
+    light is taken. Sensor noise alone is refused as no texture, bright or not."""
     cam = default_camera()
     tissue = _tissue_frame(cam.width).astype(float)
     click = np.array([355.0, 355.0])
-
-    def lit(gain: float, offset: float) -> np.ndarray:
-        return np.clip(tissue * gain + offset, 0, 255).astype(np.uint8)
-
-    assert PatchTracker(cam).start(lit(1.0, 0.0), click).state == "tracking"
-    bright = PatchTracker(cam).start(lit(0.25, 225.0), click)
-    assert bright.state == "lost" and "too bright" in bright.refused
-    assert bright.refused.endswith("dim the light")
-    dark = PatchTracker(cam).start(lit(0.05, 0.0), click)
-    assert dark.state == "lost" and dark.refused.endswith("raise the light")
     rng = np.random.default_rng(0)
-    noise = np.clip(128 + rng.normal(0, 8, tissue.shape), 0, 255).astype(np.uint8)
-    blank = PatchTracker(cam).start(noise, click)
-    assert blank.state == "lost" and blank.refused == "no texture, only the sensor's noise"
+
+    def shot(scene: np.ndarray, light: float = 1.0) -> np.ndarray:  # with the sensor's noise
+        return np.clip(light * scene + rng.normal(0, 2, scene.shape), 0, 255).astype(np.uint8)
+
+    assert PatchTracker(cam).start(shot(tissue), click).state == "tracking"
+    clipped = PatchTracker(cam).start(shot(tissue + 100), click)  # 83 % of it at 255
+    assert clipped.state == "lost"
+    assert clipped.refused.startswith("too bright") and clipped.refused.endswith("dim the light")
+    assert PatchTracker(cam).start(shot(tissue + 100, light=0.7), click).state == "tracking"
+    dark = PatchTracker(cam).start(shot(tissue, light=0.05), click)
+    assert dark.state == "lost" and dark.refused.endswith("raise the light")
+    for level in (128.0, 250.0):
+        blank = PatchTracker(cam).start(shot(np.full(tissue.shape, level)), click)
+        assert blank.state == "lost" and blank.refused == "no texture, only the sensor's noise"
 
 
 def test_the_anchor_finds_the_clicked_point_under_a_scaled_turned_patch() -> None:

@@ -216,19 +216,21 @@ class PatchTracker:
         return TrackResult("tracking", point.copy(), 1.0, len(pts))
 
     def _refusal(self, grey: np.ndarray, window: np.ndarray, point: np.ndarray) -> str | None:
-        """Why the patch around ``point`` cannot be tracked, or None."""
+        """Why the patch around ``point`` cannot be tracked, or None. Too bright only where
+        there is texture to clip: blank paper under the light is bright too, and dimming it
+        would not give it any."""
         if window.size == 0:
             return "off the image"
         level, contrast = float(window.mean()), float(window.std())
-        if contrast < self.min_contrast:
-            if level >= _BRIGHT_GREY:
-                return f"too bright (grey {level:.0f} of 255): dim the light"
-            if level <= _DARK_GREY:
-                return f"too dark (grey {level:.0f} of 255): raise the light"
-            return f"too little contrast (grey SD {contrast:.1f}, {self.min_contrast:g} needed)"
+        if contrast < self.min_contrast and level <= _DARK_GREY:
+            return f"too dark (grey {level:.0f} of 255): raise the light"
         if _texture_to_noise(grey, point, self.radius) < self.min_texture_to_noise:
             return "no texture, only the sensor's noise"
-        return None
+        if contrast >= self.min_contrast:
+            return None
+        if level >= _BRIGHT_GREY:
+            return f"too bright (grey {level:.0f} of 255): dim the light"
+        return f"too little contrast (grey SD {contrast:.1f}, {self.min_contrast:g} needed)"
 
     def _key(self, frame: _Frame, pts: np.ndarray, point: np.ndarray) -> None:
         """``frame`` becomes the key frame, with its features and the point in it."""
