@@ -6,7 +6,34 @@ from collections.abc import Callable
 
 from app.console.harness import get_json, serve_process, wait_for
 
-__all__ = ["get_json", "late_ticks_text", "serve_process", "wait_for", "wait_while_progressing"]
+__all__ = [
+    "get_json",
+    "late_ticks_text",
+    "serve_process",
+    "tag_shown",
+    "tick",
+    "wait_for",
+    "wait_while_progressing",
+]
+
+
+def tick(loop, n: int = 1) -> None:
+    """``n`` ticks of a console loop on its simulated clock (app.console.clock.SimClock)."""
+    for _ in range(n):
+        loop.clock.advance(loop.dt)
+        loop.tick()
+
+
+def tag_shown(loop, target: int, max_ticks: int = 200) -> tuple[float, float]:
+    """Tick a console loop until tag ``target`` is among its detections (not started, the
+    loop searches tags inline, at 5 Hz): where the page shows its centre [px]."""
+    for _ in range(max_ticks):
+        tick(loop)
+        tags = {d["id"]: d for d in loop.snapshot().telemetry.get("detections", [])}
+        if target in tags:
+            x, y = tags[target]["centre"]
+            return float(x), float(y)
+    raise AssertionError(f"tag {target} never seen")
 
 
 def wait_while_progressing(count: Callable[[], int], target: int, stall_s: float = 15.0) -> bool:

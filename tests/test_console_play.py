@@ -7,6 +7,7 @@ from __future__ import annotations
 from dataclasses import replace
 
 import pytest
+from helpers import tag_shown, tick
 
 from app.console.clock import SimClock
 from app.console.factory import build_console
@@ -17,23 +18,12 @@ from servo.scenarios.schema import Scenario, load_scenario, scenario_from_dict
 from sessions.schemas import TelemetryMsg
 
 
-def _tick(loop: ControlLoop, n: int = 1) -> None:
-    for _ in range(n):
-        loop.clock.advance(loop.dt)
-        loop.tick()
-
-
 def _servoing(params: RobotParams, scenario: Scenario, target: int, seed: int) -> ControlLoop:
     """``scenario``'s console, ``target`` clicked and servoed for a second."""
     loop = build_console(params, scenario, clock=SimClock(), seed=seed).loop
-    for _ in range(200):
-        _tick(loop)
-        tags = {d["id"]: d for d in loop.snapshot().telemetry.get("detections", [])}
-        if target in tags:
-            break
-    x, y = tags[target]["centre"]
+    x, y = tag_shown(loop, target)
     loop.submit(parse_command({"type": "click", "x": x, "y": y}))
-    _tick(loop, round(1.0 / loop.dt))
+    tick(loop, round(1.0 / loop.dt))
     assert loop.mode == "SERVO"
     return loop
 
@@ -70,17 +60,17 @@ def test_calibrating_in_the_console_finds_a_worn_plants_play_and_keeps_the_devic
     every frame, at the end."""
     loop = _servoing_tag_20(params, plant_play_mm, seed=1)
     loop.submit(parse_command({"type": "calibrate_play"}))
-    _tick(loop)
+    tick(loop)
     shown = _shown(loop)
     assert shown.play is not None and shown.play.startswith("calibrating")
     assert loop.state.path is not None
     end = loop.calibration.record.t_end_s
-    _tick(loop, round(12.0 / loop.dt))
+    tick(loop, round(12.0 / loop.dt))
     assert loop.calibration.record is not None  # still on the diamond
     while loop.calibration.record is not None:
-        _tick(loop)
+        tick(loop)
     loop.calibration.wait(timeout_s=60.0)
-    _tick(loop, round(3.0 / loop.dt))  # the path back to the desired point (1.7 s), held
+    tick(loop, round(3.0 / loop.dt))  # the path back to the desired point (1.7 s), held
     assert loop.state.path is None
     shown = _shown(loop)
     assert shown.play_mm == pytest.approx([expected_mm, 0.1])  # the endoscope's untouched
@@ -99,7 +89,7 @@ def test_calibrating_in_the_console_finds_a_worn_plants_play_and_keeps_the_devic
     assert end > 12.0  # the record ran the whole diamond: 3 s at its corner, then 9.5 s
     held = []
     for _ in range(round(2.0 / loop.dt)):
-        _tick(loop)
+        tick(loop)
         held.append(loop.snapshot().telemetry["error_px"])
     assert None not in held and max(held) < 5.0, held  # seen each frame, on the desired point
 
@@ -109,20 +99,20 @@ def test_calibrating_is_refused_outside_servo_and_abandoned_when_servo_ends(
 ) -> None:
     data = load_scenario("cair").model_dump()
     loop = build_console(params, scenario_from_dict(data), clock=SimClock()).loop
-    _tick(loop, 3)
+    tick(loop, 3)
     loop.submit(parse_command({"type": "calibrate_play"}))
-    _tick(loop)
+    tick(loop)
     assert _texts(loop, "refused")[-1].startswith("play calibration: servo a tag")
     assert loop.calibration.record is None and loop.state.path is None
 
     loop = _servoing_tag_20(params, None, seed=0)
     loop.submit(parse_command({"type": "calibrate_play"}))
-    _tick(loop, 30)
+    tick(loop, 30)
     loop.submit(parse_command({"type": "calibrate_play"}))  # a second while one runs
-    _tick(loop)
+    tick(loop)
     assert "already under way" in _texts(loop, "refused")[-1]
     loop.submit(parse_command({"type": "hold"}))
-    _tick(loop)
+    tick(loop)
     assert _texts(loop, "alarm")[-1].startswith("play calibration abandoned: SERVO ended")
     assert loop.calibration.record is None and loop.state.path is None
     assert loop.calibration.play_mm() == pytest.approx([0.1, 0.1])  # as it was
@@ -135,7 +125,7 @@ def test_calibrating_on_a_moving_board_is_refused(params: RobotParams) -> None:
     scenario = load_scenario("dynamic")
     loop = _servoing(params, scenario, scenario.targets[0], seed=0)
     loop.submit(parse_command({"type": "calibrate_play"}))
-    _tick(loop)
+    tick(loop)
     assert "the simulated board moves" in _texts(loop, "refused")[-1]
     assert loop.calibration.record is None
 
@@ -143,9 +133,9 @@ def test_calibrating_on_a_moving_board_is_refused(params: RobotParams) -> None:
 def test_changing_the_desired_point_abandons_the_calibration(params: RobotParams) -> None:
     loop = _servoing_tag_20(params, None, seed=0)
     loop.submit(parse_command({"type": "calibrate_play"}))
-    _tick(loop, 10)
+    tick(loop, 10)
     loop.submit(parse_command({"type": "desired", "x": 300.0, "y": 300.0}))
-    _tick(loop)
+    tick(loop)
     assert "the desired point or the path was changed" in _texts(loop, "alarm")[-1]
     assert loop.calibration.record is None and loop.mode == "SERVO"
 
@@ -158,6 +148,6 @@ def test_a_device_without_play_compensation_refuses_it(params: RobotParams) -> N
     )
     loop = _servoing_tag_20(none, None, seed=0)
     loop.submit(parse_command({"type": "calibrate_play"}))
-    _tick(loop)
+    tick(loop)
     assert "compensates no play" in _texts(loop, "refused")[-1]
     assert _shown(loop).play_mm is None

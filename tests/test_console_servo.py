@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from helpers import tag_shown, tick
 
 from app.console.clock import SimClock
 from app.console.factory import build_console
@@ -15,12 +16,6 @@ from servo.camera.model import MPE_PX
 from servo.scenarios.schema import load_scenario, scenario_from_dict, shipped
 
 
-def _tick(loop, n: int = 1) -> None:
-    for _ in range(n):
-        loop.clock.advance(loop.dt)
-        loop.tick()
-
-
 @pytest.mark.parametrize("name", shipped())
 def test_a_click_on_the_target_holds_servo_for_the_whole_scenario(
     params: RobotParams, name: str
@@ -28,22 +23,14 @@ def test_a_click_on_the_target_holds_servo_for_the_whole_scenario(
     scenario = load_scenario(name)
     loop = build_console(params, scenario, clock=SimClock()).loop
     if scenario.targets:
-        # not started, the loop searches tags inline (at 5 Hz): tick until the target is shown
-        target = scenario.targets[0]
-        for _ in range(200):
-            _tick(loop)
-            tags = {d["id"]: d for d in loop.snapshot().telemetry.get("detections", [])}
-            if target in tags:
-                break
-        assert target in tags, f"tag {target} never seen"
-        x, y = tags[target]["centre"]
+        x, y = tag_shown(loop, scenario.targets[0])
     else:  # markerless: a click on the tissue point
-        _tick(loop, 3)
+        tick(loop, 3)
         x, y = scenario.patches_px[0]
     loop.submit(parse_command({"type": "click", "x": x, "y": y}))
     errors, modes = [], set()
     for _ in range(round(scenario.duration_s / loop.dt)):
-        _tick(loop)
+        tick(loop)
         t = loop.snapshot().telemetry
         modes.add(t["mode"])
         if t["error_px"] is not None:
@@ -63,17 +50,11 @@ def test_the_console_servos_through_a_camera_two_frames_late(params: RobotParams
     late = {"camera_effects": {"latency_frames": 2}}
     scenario = scenario_from_dict({**load_scenario("static").model_dump(), **late})
     loop = build_console(params, scenario, clock=SimClock()).loop
-    target = scenario.targets[0]
-    for _ in range(200):
-        _tick(loop)
-        tags = {d["id"]: d for d in loop.snapshot().telemetry.get("detections", [])}
-        if target in tags:
-            break
-    x, y = tags[target]["centre"]
+    x, y = tag_shown(loop, scenario.targets[0])
     loop.submit(parse_command({"type": "click", "x": x, "y": y}))
     errors = []
     for _ in range(round(4.0 / loop.dt)):
-        _tick(loop)
+        tick(loop)
         t = loop.snapshot().telemetry
         errors.append(np.nan if t["error_px"] is None else t["error_px"])
     alarms = [e.text for e in loop.audit.entries() if e.kind == "alarm"]
