@@ -25,7 +25,7 @@ shot (the Smith predictor's pairing), e(k) = s(k) - s_L(k - d): the model's own 
 then is the features' estimate now, s(k) + s_L(k) - s_L(k - d), from which the horizon plans
 as before (d = 0: the paper's). Measured with two frames of latency (an unseen-camera sweep,
 2026-12-25, seeds 100-101) the MPC without it ended static boards 13-15 px off, lost the
-letters' marker in 200 of their frames and the biopsy's peaks reached 69-112 px, where IBVS,
+letters' marker in 179-203 of their frames and the biopsy's peaks reached 69-112 px, where IBVS,
 slow enough not to see it, held 0.13-0.24 px. A period with no step (``coast``) advances the
 model with no new step where the drives finish the last one (no new frame came: nothing was
 sent), and leaves it where the loop held them (the target lost).

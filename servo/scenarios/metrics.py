@@ -23,9 +23,10 @@ PAPER = {
 # newest frame had been stepped on already) or it came too late to servo on ("stale"). The
 # target was not looked for on them, so they hold the last frame's judgement. A frame in which
 # it was looked for and not found ("lost"), and a paused servo, stay unseen (NaN), and the
-# metrics count those as over the MPE. Counted as lost too, 8 % of frames dropped on the way
-# read as 30-66 frames over the MPE in a dynamic run whose error never left 30 px, and as
-# 11 s to settle on a static board that settled in 0.4 s (an unseen-camera sweep, 2026-12-25).
+# metrics count those as over the MPE. Counted as lost too, 4-9 % of frames dropped on the way
+# read as 29-66 frames over the MPE in dynamic runs whose error never left 30 px, and as
+# 10.7-11.6 s to settle on static boards that settled in 0.3-0.5 s (an unseen-camera sweep,
+# 2026-12-25).
 NO_NEW_FRAME = ("repeat", "stale")
 
 
