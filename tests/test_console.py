@@ -10,7 +10,7 @@ import time
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from helpers import get_json, serve_process, wait_for
+from helpers import get_json, serve_process, tick, wait_for
 
 from app.console.clock import SimClock
 from app.console.config import load_console_config
@@ -26,12 +26,6 @@ def console(params: RobotParams):
     """Ticked by hand in simulated time: a frame's age is counted in ticks, so a busy machine
     (a tick taking 70 ms of wall time) changes nothing."""
     return build_console(params, load_scenario("static"), clock=SimClock())
-
-
-def _tick(loop, n: int = 1) -> None:
-    for _ in range(n):
-        loop.clock.advance(loop.dt)
-        loop.tick()
 
 
 def test_commands_are_validated() -> None:
@@ -53,7 +47,7 @@ def test_commands_are_validated() -> None:
 
 def test_modes_click_to_servo_estop_and_reset(console) -> None:
     loop = console.loop
-    _tick(loop, 3)
+    tick(loop, 3)
     assert loop.mode == "HOLD"  # start-up: never moving until armed
     tags = loop.snapshot().telemetry["detections"]
     assert len(tags) == 6
@@ -61,29 +55,29 @@ def test_modes_click_to_servo_estop_and_reset(console) -> None:
     loop.submit(
         parse_command({"type": "click", "x": first["centre"][0] + 4, "y": first["centre"][1] - 3})
     )
-    _tick(loop, 45)
+    tick(loop, 45)
     tel = loop.snapshot().telemetry
     assert loop.mode == "SERVO" and tel["target"] == first["id"]
     assert tel["error_px"] < 30.0  # under the MPE in simulation
     loop.submit(parse_command({"type": "estop"}))
-    _tick(loop)
+    tick(loop)
     q = loop.driver.read_state().setpoint.copy()
     loop.submit(parse_command({"type": "click", "x": 355, "y": 355}))
-    _tick(loop, 10)
+    tick(loop, 10)
     assert loop.mode == "ESTOP"  # latched
     assert np.array_equal(loop.driver.read_state().setpoint, q)  # nothing moves
     texts = [e["text"] for e in loop.snapshot().telemetry["events"]]
     assert any("E-STOP latched" in t for t in texts)
     loop.submit(parse_command({"type": "reset"}))
-    _tick(loop)
+    tick(loop)
     assert loop.mode == "HOLD"
 
 
 def test_click_away_from_tags_is_refused(console) -> None:
     loop = console.loop
-    _tick(loop, 3)
+    tick(loop, 3)
     loop.submit(parse_command({"type": "click", "x": 355, "y": 355}))  # between the tags
-    _tick(loop)
+    tick(loop)
     assert loop.mode == "HOLD"
     events = [e["text"] for e in loop.snapshot().telemetry["events"]]
     assert any("no target in view" in e for e in events)
@@ -93,14 +87,14 @@ def test_click_away_from_tags_is_refused(console) -> None:
 
 def test_click_on_tissue_servos_the_patch(params: RobotParams) -> None:
     loop = build_console(params, load_scenario("biopsy"), clock=SimClock()).loop
-    _tick(loop, 3)
+    tick(loop, 3)
     tag = loop.snapshot().telemetry["detections"][0]["centre"]
     # tissue, away from the tag, reachable without nearing the wall (to the right the servo
     # would swing the tip into it: test_anatomy.py)
     click = {"type": "click", "x": 355.0, "y": 355.0 - 110.0}
     assert np.hypot(click["x"] - tag[0], click["y"] - tag[1]) > 80
     loop.submit(parse_command(click))
-    _tick(loop, 60)
+    tick(loop, 60)
     tel = loop.snapshot().telemetry
     assert loop.mode == "SERVO", [e["text"] for e in tel["events"]]
     assert tel["error_px"] < 30.0
@@ -108,36 +102,36 @@ def test_click_on_tissue_servos_the_patch(params: RobotParams) -> None:
 
 def test_teleop_needs_the_deadman(console) -> None:
     loop = console.loop
-    _tick(loop)
+    tick(loop)
     q0 = loop.driver.read_state().setpoint.copy()
     for _ in range(10):
         loop.submit(parse_command({"type": "teleop", "x": 1.0, "deadman": False}))
-        _tick(loop)
+        tick(loop)
     assert np.array_equal(loop.driver.read_state().setpoint, q0) and loop.mode == "HOLD"
     for _ in range(10):
         loop.submit(
             parse_command({"type": "teleop", "x": 1.0, "y": 0.5, "deadman": True, "speed": 1.0})
         )
-        _tick(loop)
+        tick(loop)
     assert loop.mode == "TELEOP"
     assert np.abs(loop.driver.read_state().setpoint - q0).max() > 1e-5
     # stale input (no fresh message for more than 250 ms): no motion
     q1 = loop.driver.read_state().setpoint.copy()
     loop.clock.advance(0.3)  # 300 ms of the loop's time without a message
-    _tick(loop, 3)
+    tick(loop, 3)
     assert np.array_equal(loop.driver.read_state().setpoint, q1)
 
 
 def test_rest_and_websocket(console) -> None:
     client = TestClient(local_app(console.loop, "secret"), headers={"X-Token": "secret"})
-    _tick(console.loop)
+    tick(console.loop)
     assert client.get("/").status_code == 200
     assert "MicroNeuro" in client.get("/").text
     assert client.get("/api/state").json()["mode"] == "HOLD"
     bad = client.post("/api/command", json={"type": "teleop", "x": 9})
     assert bad.status_code == 422 and "teleop.x" in bad.json()["detail"]
     assert client.post("/api/command", json={"type": "estop"}).json()["accepted"]
-    _tick(console.loop)
+    tick(console.loop)
     assert client.get("/api/state").json()["mode"] == "ESTOP"
     assert "/api/command" in client.get("/openapi.json").json()["paths"]
     with client.websocket_connect("/ws?token=secret") as ws:
@@ -151,7 +145,7 @@ def test_rest_and_websocket(console) -> None:
         ws.send_text('{"type": "reset"}')
         got_frame = False
         for _ in range(50):
-            _tick(console.loop)
+            tick(console.loop)
             msg = ws.receive()
             if msg.get("bytes"):
                 assert msg["bytes"][0] in (0, 1) and msg["bytes"][9:11] == b"\xff\xd8"  # JPEG
@@ -162,7 +156,7 @@ def test_rest_and_websocket(console) -> None:
 
 def test_real_server_on_loopback(console) -> None:
     with serving(console.loop, start_loop=False) as url:
-        _tick(console.loop)
+        tick(console.loop)
         assert get_json(api_url(url, "state"), timeout_s=5)["mode"] == "HOLD"
 
 
@@ -190,10 +184,10 @@ def test_aux_commands_reach_the_driver_and_the_image(console) -> None:
     from robot.driver import AuxState
 
     loop = console.loop
-    _tick(loop, 2)
+    tick(loop, 2)
     bright = loop.cameras["inner"].latest().image.mean()
     loop.submit(parse_command({"type": "aux", "illumination": 0.3, "suction": True}))
-    _tick(loop, 2)
+    tick(loop, 2)
     assert console.robot.aux == AuxState(0.3, False, True)
     assert loop.cameras["inner"].latest().image.mean() < 0.6 * bright
     assert loop.snapshot().telemetry["aux"]["suction"] is True
@@ -231,7 +225,7 @@ def test_a_page_that_acks_frames_has_at_most_the_window_in_flight(console) -> No
 
         ws.send_text('{"type": "frames_ack", "received": 0}')  # no reply: flow control on
         assert frames_until_reply() == []  # the ack is handled; nothing published yet
-        _tick(console.loop, 8)  # 8 new inner frames (and sheath ones) published
+        tick(console.loop, 8)  # 8 new inner frames (and sheath ones) published
         first = frames(FRAME_WINDOW)
         assert len(first) == FRAME_WINDOW  # the rest skipped, not queued
         ws.send_text(json.dumps({"type": "frames_ack", "received": len(first)}))
@@ -260,11 +254,11 @@ def test_a_page_that_acks_telemetry_skips_to_the_newest(console) -> None:
 
         ws.send_text('{"type": "frames_ack", "received": 0, "telemetry": 0}')
         telemetry_until_reply()
-        _tick(console.loop, 8)
+        tick(console.loop, 8)
         time.sleep(0.3)  # a sender that broke the window would have sent more by now
         first = telemetry_until_reply()
         assert len(first) <= TELEMETRY_WINDOW, first
-        _tick(console.loop, 8)
+        tick(console.loop, 8)
         time.sleep(0.3)
         assert telemetry_until_reply() == []  # nothing acked: nothing more sent
         ws.send_text(json.dumps({"type": "frames_ack", "received": 0, "telemetry": len(first)}))
@@ -284,11 +278,11 @@ def test_the_scene_yields_when_pages_fall_behind_the_camera_stream(console) -> N
     dispatcher.connect()  # a page without flow control (it gets every frame): not counted
     fast.frames_acked = slow.frames_acked = 0
     assert monitor.keeping_up()  # first poll: nothing to compare yet
-    _tick(loop, 12)
+    tick(loop, 12)
     new = sum(loop.snapshot().jpeg_seq.values()) - monitor._published
     fast.frames_sent, slow.frames_sent = new, new // 2
     assert not monitor.keeping_up() and monitor.delivered_share == pytest.approx(0.5, abs=0.1)
-    _tick(loop, 12)
+    tick(loop, 12)
     new = sum(loop.snapshot().jpeg_seq.values()) - monitor._published
     fast.frames_sent += new
     slow.frames_sent += new
@@ -300,7 +294,7 @@ def test_health_reports_the_loop(console) -> None:
         local_app(console.loop, "secret", scene_rate=lambda: 30.0), headers={"X-Token": "s"}
     )
     assert client.get("/api/health").status_code == 401
-    _tick(console.loop, 3)
+    tick(console.loop, 3)
     h = client.get("/api/health", headers={"X-Token": "secret"}).json()
     assert h["ticks"] == 3 and h["missed"] == 0 and h["scene_hz"] == 30.0
 
@@ -338,7 +332,7 @@ def test_observers_are_throttled_before_the_operator(console) -> None:
         while (m := operator.receive()).get("bytes") or json.loads(m["text"])["type"] != "ack":
             pass
         t0 = time.monotonic()
-        _tick(loop, 30)  # 30 inner frames published as fast as the machine ticks
+        tick(loop, 30)  # 30 inner frames published as fast as the machine ticks
         time.sleep(0.3)
         elapsed = time.monotonic() - t0
         seen_by_operator = _until_reply(operator)
@@ -365,11 +359,11 @@ def test_a_goal_outside_the_servo_s_reach_is_refused(console) -> None:
     and the goal stays as it was (a goal there would hold the target at the box's edge, or
     lose the tag at the rim)."""
     loop = console.loop
-    _tick(loop)
+    tick(loop)
     before = loop.state.desired_px.copy()
     loop.submit(parse_command({"type": "desired", "x": 600.0, "y": 300.0}))
     loop.submit(parse_command({"type": "path", "points": [[300, 300], [400, 300], [300, 650]]}))
-    _tick(loop)
+    tick(loop)
     refused = [e.text for e in loop.audit.entries() if e.kind == "refused"]
     assert refused[-2:] == [
         "desired point (600, 300) px is outside the servo's reach: x and y within 154-555 px "
@@ -379,5 +373,5 @@ def test_a_goal_outside_the_servo_s_reach_is_refused(console) -> None:
     ]
     assert np.array_equal(loop.state.desired_px, before) and loop.state.path is None
     loop.submit(parse_command({"type": "desired", "x": 555.0, "y": 154.0}))  # the box's corner
-    _tick(loop)
+    tick(loop)
     assert np.array_equal(loop.state.desired_px, [555.0, 154.0])
