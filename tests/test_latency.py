@@ -88,12 +88,20 @@ def test_a_period_without_a_step_moves_the_model_only_while_the_drives_move(
     held = mpc.model.copy()
     mpc.coast(drives_moving=False)
     np.testing.assert_array_equal(mpc.model, held)
-    np.testing.assert_array_equal(mpc._gap, owed)
+    np.testing.assert_array_equal(mpc._gap, np.zeros(8))  # held: nothing more arrives
+    np.testing.assert_array_equal(mpc._qp_args(inp).pending, np.zeros(8))  # none planned
+    np.testing.assert_array_equal(mpc._qp_args(inp).u_prev, np.zeros(8))
+    mpc.coast(drives_moving=True)  # and nothing arrives while no frame comes either
+    np.testing.assert_array_equal(mpc.model, held)
+    assert len(mpc._past) == 3  # the step's period and the two without a step
+
+    mpc.reset(inp.features)  # not held: the owed share arrives
+    mpc.step(inp)
+    owed, held = mpc._gap.copy(), mpc.model.copy()
     mpc.coast(drives_moving=True)
     a = mpc.weights.lag
     np.testing.assert_allclose(mpc.model, held + inp.jacobian @ ((1 - a) * owed), atol=1e-12)
     np.testing.assert_allclose(mpc._gap, a * owed, atol=1e-18)
-    assert len(mpc._past) == 3  # the step's period and the two without a step
 
 
 def test_a_frame_of_no_age_at_all_is_not_servoed_on() -> None:

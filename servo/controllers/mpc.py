@@ -367,9 +367,18 @@ class VisualMPC:
 
     def coast(self, drives_moving: bool) -> None:
         """A period without a step: the model follows the drives finishing the last one, or,
-        with the drives held, stays (its past gains the period either way)."""
+        with the drives held, stays (its past gains the period either way). Held, the drives'
+        setpoint is where they stand (``driver.stop``), so the motion the lag still owed
+        never arrives: the model owes none, and its last step is none (before, the owed
+        share was added to the first plan after the target came back, and the step-change
+        weight pulled that plan toward the step made before the loss)."""
         self._past.append(self.model)
-        if not drives_moving or self._jacobian is None:
+        if not drives_moving:
+            self._gap = np.zeros(self.nu)
+            self._u_prev = np.zeros(self.nu)
+            self._at_step = (self.model, self._gap)
+            return
+        if self._jacobian is None:
             return
         self._at_step = (self.model, self._gap)
         self._advance(np.zeros(self.nu), self._jacobian)
