@@ -212,6 +212,27 @@ def test_ibvs_and_adaptive_gain(params: RobotParams) -> None:
     assert adaptive < 1e-2 * constant  # never below lambda(inf), 4 / s near the goal
 
 
+def test_ibvs_moves_the_image_as_asked_with_an_actuator_at_its_bound(params) -> None:
+    """A sheath cable at its bound while the least-squares step asks it further: the other
+    actuators take up its share, so the image moves as asked (clipped per actuator, the
+    image moved 0.90 of the way and 7.2 deg off)."""
+    inp0 = _example_input(params)
+    q = inp0.q.copy()
+    q[1] = params.q_max[1]  # its column moves the tag along +x, where the goal lies
+    goal = inp0.features + np.array([3.0, 1.0])
+    inp = _free_input(params, inp0, q, inp0.features, goal, inp0.jacobian)
+    ibvs = IBVSController(gain=1.0)
+    ibvs.budget = ibvs.budget.simulated()
+    out = ibvs.step(inp)
+    wanted = -1.0 * inp.dt * (inp.features - goal)  # [px], no rate limit at this size
+    moved = inp.jacobian @ out.dq
+    assert out.status == "ok" and out.active == ("actuator",)
+    assert out.dq[1] == 0.0  # held at its bound
+    assert np.all(q + out.dq >= params.q_min) and np.all(q + out.dq <= params.q_max)
+    cos = moved @ wanted / (np.linalg.norm(moved) * np.linalg.norm(wanted))
+    assert cos > 0.9999 and np.linalg.norm(moved) == pytest.approx(np.linalg.norm(wanted), 1e-3)
+
+
 def test_mpc_holds_on_a_failed_solve(params: RobotParams) -> None:
     inp = _example_input(params)
     bad = ServoInput(**{**inp.__dict__, "jacobian": np.full((2, 8), np.nan)})

@@ -5,6 +5,14 @@ baseline the paper improves on.
 
 with a constant gain or ViSP's adaptive gain (vpAdaptiveGain):
     lambda(x) = (l0 - linf) exp(-l0' x / (l0 - linf)) + linf.
+
+Beyond the textbook law, which has no bounds: a step over the speed limits is scaled as a
+whole, and one that would leave the actuators' box is the same damped least-squares problem
+solved within the box (scipy's bounded-variable least squares), so that the actuators with
+room take up what a bound one cannot. Clipped per actuator instead, the baseline moved the
+image elsewhere than it asked wherever a bound held (the letters' RMSE 15.6 against 6.5 px,
+``bench cair --controller ibvs --seeds 5``, median): the MPC is compared with an IBVS that
+handles its bounds as well as a least-squares step can, not with one handicapped by them.
 """
 
 from __future__ import annotations
@@ -13,6 +21,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.optimize import lsq_linear
 
 from servo.controllers.base import BUDGET_S, ComputeBudget, ServoInput, ServoOutput
 
@@ -57,20 +66,25 @@ class IBVSController:
         e = np.asarray(inp.features, float) - np.asarray(inp.goal, float)
         # actuators with no room at all (the endoscope's cables while it is retracted) cannot
         # move: leave them out of the least-squares step instead of having it clipped away
-        j = np.where((inp.q_hi - inp.q_lo > 1e-9)[None, :], np.asarray(inp.jacobian, float), 0.0)
+        free = inp.q_hi - inp.q_lo > 1e-9
+        j = np.where(free[None, :], np.asarray(inp.jacobian, float), 0.0)
         lam = self.gain(float(np.linalg.norm(e))) if callable(self.gain) else float(self.gain)
+        wanted = -lam * inp.dt * e  # the image's step asked for [px], eq. (dls)'s -lambda dt e
         jjt = j @ j.T + self.damping * np.eye(len(e))
-        dq = -lam * inp.dt * (j.T @ np.linalg.solve(jjt, e))
-        # speed limits scale the step as a whole (direction kept); the box clips per actuator
+        dq = j.T @ np.linalg.solve(jjt, wanted)
+        # speed limits scale the step as a whole (direction kept)
         active: tuple[str, ...] = ()
-        over = np.abs(dq) / np.maximum(inp.qdot_max * inp.dt, 1e-15)
-        if over.max() > 1.0:
-            dq = dq / over.max()
+        rate = np.maximum(inp.qdot_max * inp.dt, 1e-15)
+        over = float(np.max(np.abs(dq) / rate))
+        if over > 1.0:
+            dq, wanted = dq / over, wanted / over
             active = ("rate",)
-        boxed = np.clip(inp.q + dq, inp.q_lo, inp.q_hi) - inp.q
-        if np.any(boxed != dq):
+        room_lo, room_hi = inp.q_lo - inp.q, inp.q_hi - inp.q
+        if np.any((dq < room_lo) | (dq > room_hi)):
+            dq = self._boxed(j, wanted, free, np.maximum(room_lo, -rate), np.minimum(room_hi, rate))
+            # a box that shrank past q (the endoscope retracting): back into it, as the box is
+            dq = np.clip(dq, room_lo, room_hi)
             active = (*active, "actuator")
-            dq = boxed
         elapsed = time.perf_counter() - t0
         if not np.all(np.isfinite(dq)):
             return ServoOutput(np.zeros(8), "failed", elapsed)
@@ -78,3 +92,28 @@ class IBVSController:
             return ServoOutput(np.zeros(8), "late", elapsed)
         predicted = (inp.features + j @ dq)[None, :]
         return ServoOutput(dq, "ok", elapsed, predicted, predicted_dq=dq[None, :], active=active)
+
+    def _boxed(
+        self,
+        j: np.ndarray,
+        wanted: np.ndarray,
+        free: np.ndarray,
+        lo: np.ndarray,
+        hi: np.ndarray,
+    ) -> np.ndarray:
+        """The damped least-squares step within [lo, hi]: argmin |J dq - wanted|^2 +
+        sigma |dq|^2 over the box, the same objective whose unbounded minimum is eq. (dls)'s
+        J^T (J J^T + sigma I)^-1 wanted. Clipping that minimum per actuator instead keeps the
+        free actuators' share as if the bound one had moved, so the image moves elsewhere
+        than asked: with the endoscope's cables at their bend limit (a goal 100-130 px off the
+        image centre) the dynamic scenario's SD after capture was 6.8-8.9 px against 1.9 px at
+        the centre. Here the free actuators take up what the bound ones cannot."""
+        dq = np.zeros(len(free))
+        if not free.any():
+            return dq
+        cols = np.flatnonzero(free)
+        lo_f, hi_f = lo[cols], np.maximum(hi[cols], lo[cols] + 1e-15)  # lsq_linear: lo < hi
+        a = np.vstack([j[:, cols], np.sqrt(self.damping) * np.eye(len(cols))])
+        b = np.concatenate([wanted, np.zeros(len(cols))])
+        dq[cols] = np.clip(lsq_linear(a, b, bounds=(lo_f, hi_f), method="bvls").x, lo_f, hi_f)
+        return dq
