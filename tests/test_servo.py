@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import casadi as ca
@@ -226,11 +227,16 @@ def test_ibvs_moves_the_image_as_asked_with_an_actuator_at_its_bound(params) -> 
     out = ibvs.step(inp)
     wanted = -1.0 * inp.dt * (inp.features - goal)  # [px], no rate limit at this size
     moved = inp.jacobian @ out.dq
-    assert out.status == "ok" and out.active == ("actuator",)
+    assert out.status == "ok" and out.active == ()  # the box held nothing back
     assert out.dq[1] == 0.0  # held at its bound
     assert np.all(q + out.dq >= params.q_min) and np.all(q + out.dq <= params.q_max)
     cos = moved @ wanted / (np.linalg.norm(moved) * np.linalg.norm(wanted))
     assert cos > 0.9999 and np.linalg.norm(moved) == pytest.approx(np.linalg.norm(wanted), 1e-3)
+    # with no room left to the others, the box does hold the step back, and says so
+    tight = replace(inp, q_lo=q - 1e-8, q_hi=np.where(np.arange(8) == 1, q, q + 1e-8))
+    out = ibvs.step(tight)
+    assert out.active == ("actuator",) and out.dq[1] == 0.0
+    assert np.linalg.norm(tight.jacobian @ out.dq) < 0.5 * np.linalg.norm(wanted)
 
 
 def test_mpc_holds_on_a_failed_solve(params: RobotParams) -> None:

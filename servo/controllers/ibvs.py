@@ -25,6 +25,10 @@ from scipy.optimize import lsq_linear
 
 from servo.controllers.base import BUDGET_S, ComputeBudget, ServoInput, ServoOutput
 
+# the share of the image's step asked that the actuators' box must cost before "actuator" is
+# reported active (the shortfall latch reads it: servo/shortfall.py)
+BOX_COST = 0.01
+
 
 @dataclass(frozen=True)
 class AdaptiveGain:
@@ -81,10 +85,17 @@ class IBVSController:
             active = ("rate",)
         room_lo, room_hi = inp.q_lo - inp.q, inp.q_hi - inp.q
         if np.any((dq < room_lo) | (dq > room_hi)):
-            dq = self._boxed(j, wanted, free, np.maximum(room_lo, -rate), np.minimum(room_hi, rate))
+            boxed = self._boxed(
+                j, wanted, free, np.maximum(room_lo, -rate), np.minimum(room_hi, rate)
+            )
             # a box that shrank past q (the endoscope retracting): back into it, as the box is
-            dq = np.clip(dq, room_lo, room_hi)
-            active = (*active, "actuator")
+            boxed = np.clip(boxed, room_lo, room_hi)
+            # the box holds the step back only where it costs the image part of the step
+            # asked; the endoscope resting retracted against its 0 bound costs nothing
+            cost = np.linalg.norm(j @ boxed - wanted) - np.linalg.norm(j @ dq - wanted)
+            if cost > BOX_COST * np.linalg.norm(wanted):
+                active = (*active, "actuator")
+            dq = boxed
         elapsed = time.perf_counter() - t0
         if not np.all(np.isfinite(dq)):
             return ServoOutput(np.zeros(8), "failed", elapsed)
