@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import random
 import secrets
 import shutil
 import socket
@@ -58,19 +59,37 @@ def chromium_path() -> str:
     return shutil.which("chromium") or "/usr/bin/chromium"
 
 
+def _ephemeral_low() -> int:
+    """The lowest port the kernel hands out to outbound connections (Linux's range)."""
+    try:
+        return int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 32768  # Linux's default
+
+
 def free_ports(n: int, avoid: Sequence[int] = ()) -> list[int]:
     """``n`` distinct free loopback ports, none of ``avoid`` (ports drawn earlier that nothing
     has bound yet). Each is held until all are drawn: drawn one at a time and released, the
-    kernel may hand out the same port twice (a CI run got serve's web and viser ports equal)."""
+    kernel may hand out the same port twice (a CI run got serve's web and viser ports equal).
+    They are drawn below the kernel's ephemeral range: a port the kernel gave us and we let go
+    of is its to give to the next outbound connection, and between the draw and a started
+    process's bind (seconds on a busy machine) a connection flood on the other test worker
+    took one (a busy run: "the 3-D scene: 127.0.0.1:42359 is in use")."""
+    low, high = 20000, _ephemeral_low()
+    rng = random.Random(os.getpid() ^ time.monotonic_ns())
     held: list[socket.socket] = []
     ports: list[int] = []
     try:
         while len(ports) < n:
             sock = socket.socket()
             held.append(sock)
-            sock.bind(("127.0.0.1", 0))
+            port = rng.randrange(low, high) if high - low > 1000 else 0
+            try:
+                sock.bind(("127.0.0.1", port))
+            except OSError:  # taken: draw another
+                continue
             port = sock.getsockname()[1]
-            if port not in avoid:
+            if port not in avoid and port not in ports:
                 ports.append(port)
         return ports
     finally:
