@@ -72,9 +72,10 @@ def free_ports(n: int, avoid: Sequence[int] = ()) -> list[int]:
     has bound yet). Each is held until all are drawn: drawn one at a time and released, the
     kernel may hand out the same port twice (a CI run got serve's web and viser ports equal).
     They are drawn below the kernel's ephemeral range: a port the kernel gave us and we let go
-    of is its to give to the next outbound connection, and between the draw and a started
-    process's bind (seconds on a busy machine) a connection flood on the other test worker
-    took one (a busy run: "the 3-D scene: 127.0.0.1:42359 is in use")."""
+    of is its to give to the next outbound connection (the other test worker's connection
+    floods and polls make thousands), and one was gone between the draw and a started
+    process's bind, seconds on a busy machine (a busy run: "the 3-D scene: 127.0.0.1:42359
+    is in use")."""
     low, high = 20000, _ephemeral_low()
     rng = random.Random(os.getpid() ^ time.monotonic_ns())
     held: list[socket.socket] = []
