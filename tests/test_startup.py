@@ -58,6 +58,18 @@ def test_an_unreachable_robot_bridge() -> None:
     assert_one_clear_line(serve("--robot", f"tcp://127.0.0.1:{port}"), "cannot connect")
 
 
+def test_the_harness_draws_distinct_ports_no_outbound_connection_is_given() -> None:
+    """Below the kernel's ephemeral range (a port let go of there is the kernel's to give to
+    the next outbound connection), distinct, and none that is taken (each is bound to be
+    drawn, so a taken one is never returned)."""
+    low = int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    with socket.create_server(("127.0.0.1", 0)) as taken:
+        held = taken.getsockname()[1]
+        ports = free_ports(40, avoid=(held,))
+    assert len(set(ports)) == 40 and held not in ports
+    assert all(1024 < p < low for p in ports), ports
+
+
 @pytest.mark.parametrize("which", ["--port", "--viser-port"])
 def test_a_busy_port(which: str) -> None:
     with socket.create_server(("127.0.0.1", 0)) as taken:
