@@ -90,7 +90,7 @@ def free_ports(n: int, avoid: Sequence[int] = ()) -> list[int]:
             except OSError:  # taken: draw another
                 continue
             port = sock.getsockname()[1]
-            if port not in avoid and port not in ports:
+            if port not in avoid:  # a port drawn before is still held: its bind fails
                 ports.append(port)
         return ports
     finally:

@@ -376,12 +376,9 @@ class VisualMPC:
         if not drives_moving:
             self._gap = np.zeros(self.nu)
             self._u_prev = np.zeros(self.nu)
-            self._at_step = (self.model, self._gap)
-            return
-        if self._jacobian is None:
-            return
         self._at_step = (self.model, self._gap)
-        self._advance(np.zeros(self.nu), self._jacobian)
+        if drives_moving and self._jacobian is not None:
+            self._advance(np.zeros(self.nu), self._jacobian)
 
     def _advance(self, dq: np.ndarray, jacobian: np.ndarray) -> None:
         """The internal model over one period from where it was before the last step,
