@@ -30,7 +30,7 @@ from servo.config import ShortfallConfig
 from servo.goal_watch import GoalWatch
 
 # what only slows the servo (the controller's rate rows, the safety layer's rate limit)
-SPEED_ONLY = frozenset({"rate", "rate limit"})
+SPEED_ONLY = frozenset({"rate", "rate limit", "image speed"})
 
 
 @dataclass

@@ -34,6 +34,7 @@ from servo.controllers.trend import TrendSettings
 from servo.estimator import JacobianEstimator
 from servo.features import feature_vector, goal_vector
 from servo.goal_watch import follows_path
+from servo.render.renderer import RenderSettings
 from servo.safety import SafetyLayer
 from servo.scenarios.schema import Scenario
 from servo.settle import SettleLatch
@@ -65,6 +66,16 @@ def _ibvs(scenario: Scenario, period_s: float) -> ServoController:
         AdaptiveGain(c.gain_at_zero_per_s, c.gain_per_s, 0.05) if c.adaptive_gain else c.gain_per_s
     )
     return IBVSController(gain=gain)
+
+
+def _tag_step_px(scenario: Scenario) -> float | None:
+    """A tag's largest image step in a period whose motion blur the tag detector still
+    reads: the streak it takes over the shutter's share of the period (None: no bound). A
+    markerless patch is not bounded: its tracker follows blur, and a paced patch was held off
+    its point with no alarm more often (docs/servoing.md, "Unseen cases")."""
+    exposure = scenario.camera_effects.render_settings(RenderSettings()).exposure
+    blur_px = scenario.controller.blur_px
+    return blur_px / exposure if blur_px > 0 and exposure > 0 else None
 
 
 def _mpc(scenario: Scenario, period_s: float) -> ServoController:
@@ -163,6 +174,7 @@ class VisualServo:
             initial_tip_jacobian=self.initial_tip_jacobian,
         )
         self.patch: PatchTracker | None = None
+        self.tag_step_px = _tag_step_px(sc)  # a tag's largest image step in a period
         self._last: np.ndarray | None = None
         self._window_half_px = float(ROI_HALF_PX)
         self._prev: tuple[np.ndarray, np.ndarray] | None = None
@@ -298,6 +310,7 @@ class VisualServo:
                 camera_lo=None if self.box is None else self.box[:3],
                 camera_hi=None if self.box is None else self.box[3:],
                 frame_delay=frame_delay,
+                image_step_px=None if self.patch is not None else self.tag_step_px,
                 **wall,
             )
         )

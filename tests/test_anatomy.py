@@ -119,9 +119,13 @@ def test_behind_the_plan_the_fixture_holds_a_sheath_pressed_into_the_rim(
     MPC before 2026-12-23), servoing to (400, 200) px bent the sheath more than 0.3 mm into
     the rim (the fixture's stop taken away too: a 1 mm press allowed). With the shipped stop
     the sheath presses no deeper than sheath_press_mm, the page is told why, and held short
-    of the target SERVO pauses with an alarm."""
+    of the target SERVO pauses with an alarm. The MPC here is also without its image-speed
+    bound (2026-12-25): paced, it reaches (400, 200) px with the sheath 3 um into the rim and
+    no rows for it, so the plan this guard is for is the unpaced one's wider swing."""
+    import servo.visual_servo
     from servo.visual_servo import VisualServo
 
+    monkeypatch.setattr(servo.visual_servo, "_tag_step_px", lambda scenario: None)
     walls_at = VisualServo._walls_at
     monkeypatch.setattr(
         VisualServo, "_walls_at", lambda self, q, jp: {**walls_at(self, q, jp), "sheath_walls": ()}
@@ -236,9 +240,11 @@ def test_the_sheath_is_measured_on_the_step_the_tip_s_band_allows() -> None:
         assert fake.at(along * q_next).sheath_m >= -0.1 * MM - 1e-12
 
 
-@pytest.mark.parametrize("desired_px", [(550.0, 550.0), (555.0, 300.0)])
+@pytest.mark.parametrize(
+    ("desired_px", "limit_hold_s"), [((550.0, 550.0), None), ((555.0, 300.0), 4.0)]
+)
 def test_servoing_to_a_point_behind_the_wall_stops_the_tip_and_pauses(
-    params: RobotParams, desired_px: tuple[float, float]
+    params: RobotParams, desired_px: tuple[float, float], limit_hold_s: float | None, tmp_path
 ) -> None:
     """The pineal marker clicked with the desired point moved to (550, 550) px: the marker can
     only be brought there by swinging the tip into the third ventricle's wall. The MPC's own
@@ -257,8 +263,14 @@ def test_servoing_to_a_point_behind_the_wall_stops_the_tip_and_pauses(
     2026-12-22 the fixture also stops the sheath at the foramen's rim: at (640, 250) px it is
     the sheath the servo is held by, short of the tip's margin. Since 2026-12-23 a desired
     point outside the servo's output box is refused (docs/servoing.md, "Reach"): the points
-    moved in from (560, 550) and (640, 250) px to the box's edge."""
-    loop = build_console(params, load_scenario("biopsy"), clock=SimClock()).loop
+    moved in from (560, 550) and (640, 250) px to the box's edge. Toward (555, 300) px the
+    endoscope's bend limit is pushed from the first step; since the MPC keeps the tag's image
+    step within what its detector reads through the motion blur (2026-12-25), that limit's
+    1 s pause came before the wall (0.3 mm short of the margin, the error still closing), so
+    there the limit is given 4 s, and the servo slides to the wall first."""
+    hold = f"[servo.watchdogs]\nlimit_hold_s = {limit_hold_s}\n"
+    overrides = None if limit_hold_s is None else hold
+    loop = biopsy_loop(params, overrides, tmp_path)
     margin_m = loop.config.servo.anatomy.wall_margin_mm * MM
 
     held_by: set[str] = set()  # the controller's wall constraint, the fixture's sheath stop
@@ -279,7 +291,7 @@ def test_servoing_to_a_point_behind_the_wall_stops_the_tip_and_pauses(
     loop.submit(parse_command({"type": "desired", "x": desired_px[0], "y": desired_px[1]}))
     loop.submit(parse_command({"type": "click", "x": 349.0, "y": 438.0}))  # the marker
     tips, modes = [], []
-    for _ in range(round(3.0 / loop.dt)):
+    for _ in range(round(5.0 / loop.dt)):
         tips += ticks(1)
         modes.append(loop.mode)
     assert min(tips) >= margin_m - 0.05 * MM and tip_in_cavities(loop) > 0

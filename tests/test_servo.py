@@ -62,6 +62,8 @@ def test_qp_solution_matches_an_independent_solver(params: RobotParams) -> None:
 CASES = ["as perf", "no camera box", "a wall and a path ahead", "the lag and motion pending"]
 CASES += ["the predictive error drifting", "the endoscope out, no actuator pinned"]
 CASES += ["the endoscope out, a sheath cable with no speed (pinned by its rate)"]
+PACED = "the image's step bounded, the lag's motion pending and the error drifting"
+CASES += [PACED]
 
 
 @pytest.mark.parametrize("case", CASES)
@@ -86,15 +88,17 @@ def test_the_numpy_qp_is_the_casadi_one_and_its_solution_the_conic_one(params, c
         walls = {"tip_wall": tip, "sheath_walls": rings}
         inp = ServoInput(**{**inp.__dict__, **walls, "goal_ahead": ahead})
     settings = None
-    if case == "the lag and motion pending":
+    if case in ("the lag and motion pending", PACED):
         settings = MPCSettings(lag_time_constant_s=0.03)
+    if case == PACED:  # the tag's image step within 6 px a period (its motion blur)
+        inp = ServoInput(**{**inp.__dict__, "image_step_px": 6.0})
     mpc = VisualMPC(2, settings, camera_box=case != "no camera box")
     mpc.budget = mpc.budget.simulated()
     mpc.reset(inp.features - np.array([4.0, -3.0]))  # a model-plant offset: e != 0
     if settings is not None:  # motion the model's lag still owes
         mpc._gap = np.array([0.0, 2e-5, -1e-5, 0.0, 1e-4, 3e-5, 0.0, -2e-5])
     mpc._u_prev = np.full(8, 1e-5)  # and a previous step: the rate term's D^T u0
-    if case == "the predictive error drifting":  # e's trend (trend.py) in the cost and rows
+    if case in ("the predictive error drifting", PACED):  # e's trend in the cost and rows
         mpc.trend._change = np.array([3.0, -2.0])
         # what the step observes keeps that change: e(k) - e(k-1) = v
         mpc.trend._previous = inp.features - mpc.model - mpc.trend._change
@@ -110,6 +114,15 @@ def test_the_numpy_qp_is_the_casadi_one_and_its_solution_the_conic_one(params, c
     pinned = (inp.q_lo >= inp.q) & (inp.q_hi <= inp.q) | (inp.qdot_max <= 0)
     assert pinned.any() == (case != "the endoscope out, no actuator pinned")
     assert np.all(planned[:, pinned] == 0.0)
+    # the image's step over every period of the plan within the bound (the example's 10 px)
+    steps = np.diff(out.predicted, axis=0, prepend=inp.features[None])  # [px] a period
+    assert np.linalg.norm(steps, axis=1).max() <= inp.image_step_px + 1e-6
+    if case == PACED:  # where it binds; unbounded, the plan's first step is larger
+        assert "image speed" in out.active
+        free = VisualMPC(2, settings, camera_box=True)
+        free.reset(inp.features - np.array([4.0, -3.0]))
+        unpaced = free.step(ServoInput(**{**inp.__dict__, "image_step_px": None}))
+        assert np.linalg.norm(unpaced.predicted[0] - inp.features) > 6.0
 
 
 def _free_input(params, inp0, q, s, goal, jacobian, **extra) -> ServoInput:
@@ -367,8 +380,9 @@ def test_the_mpc_plans_short_of_the_wall(params: RobotParams) -> None:
     """The wall rows (beyond the paper): with a wall across the camera's unconstrained path,
     every predicted step keeps the tip's linearised clearance d + n^T J_p sum u >= keep where
     the free plan went through it (it may slide along the wall instead), and "wall" is
-    reported active once the step about to be taken meets it."""
-    inp = _example_input(params)
+    reported active once the step about to be taken meets it (the image's step unbounded:
+    the free plan's first step then heads where its last does)."""
+    inp = ServoInput(**{**_example_input(params).__dict__, "image_step_px": None})
     free = VisualMPC(2, camera_box=False)
     free.budget = free.budget.simulated()
     free.reset(inp.features)

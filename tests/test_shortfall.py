@@ -76,7 +76,11 @@ def test_a_new_goal_a_path_or_a_lost_target_clears_it_and_a_new_goal_is_told_aga
 
 
 def _rim(goal_px: tuple[float, float] | None):
+    """The biopsy without its forceps, the MPC unpaced (``blur_px = 0``: the case was found
+    on its route; paced, 2026-12-25, the tip meets the wall elsewhere toward (550, 180) px
+    and creeps along it, 10 px short after 5 s, the latch on and off)."""
     base = load_scenario("biopsy").model_dump()
+    base["controller"]["blur_px"] = 0.0
     data = {**base, "disturbances": []}
     if goal_px is not None:
         data["desired_px"] = list(goal_px)

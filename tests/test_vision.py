@@ -224,13 +224,16 @@ def test_the_pineal_marker_servoed_near_the_field_s_rim_stays_in_view(
     ring (its magnification rose again past 50 deg, to 1.7 at the rim), the tag reached
     past the rim, and both goals lost it for 6 frames on the way; with a barrel's
     magnification (falling out to the rim) it is seen in every frame and brought within
-    10 px (the second goal then closes slowly, 4 px after 5 s: not looked into). At the
+    10 px (the second goal then closes slowly: 4 px after 5 s; since the MPC keeps the tag's
+    image step within what its detector reads through the motion blur, 2026-12-25, its
+    approach is slower and it reaches the wall elsewhere: within 10 px after 4 s, 8.6 px
+    after 5 s; not looked into). At the
     third the tag is whole and clear, but its paper reaches past the rim, whose dark met
     the tag's border at a corner: lost for good until the detector lit the dark beyond the
     rim (apriltag.py, ``TagDetector._window``)."""
     base = load_scenario("biopsy").model_dump()
     sc = scenario_from_dict({**base, "disturbances": [], "desired_px": list(desired_px)})
-    trace = Trial(sc, params, target=30).run(duration_s=1.5)
+    trace = Trial(sc, params, target=30).run(duration_s=4.0)
     assert not trace.alarms
     assert set(trace.status) <= {"ok", "settled"}, sorted(set(trace.status))
     assert trace.error_px[-1] < 10.0

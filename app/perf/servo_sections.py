@@ -45,6 +45,7 @@ def _example_input(params: RobotParams) -> ServoInput:
         camera_jacobian=K.jacobian_q(q, params),
         camera_lo=pos - 0.01,
         camera_hi=pos + 0.01,
+        image_step_px=10.0,  # a tag's, at the default exposure (controller.blur_px)
     )
 
 

@@ -78,6 +78,10 @@ class ServoInput:
     # how many control periods before this step the features' frame was shot (the camera's
     # latency, as the frame's age tells it): s(k) shows the plant as it was then
     frame_delay: int = 0
+    # the target's largest image step in a period [px]: what keeps its frames sharp enough
+    # for its detector (the motion blur is the step times the shutter's share of the
+    # period); None: unbounded
+    image_step_px: float | None = None
 
 
 @dataclass(frozen=True)

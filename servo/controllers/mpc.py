@@ -53,7 +53,10 @@ ring's clearance gradient (RobotClearance.sheath); at every step of the horizon.
 layer's fixture stays behind both as the guard; the plan itself no longer aims into a wall.
 With the tip's row alone, servoing the pineal marker to (400, 200) px bent the sheath
 0.56 mm into the foramen's rim, which the fixture then held (SERVO paused); with the
-sheath's rows it gets there touching (0.015 mm clear, tests/test_anatomy.py).
+sheath's rows it gets there touching (0.015 mm clear, tests/test_anatomy.py). And, beyond
+the paper, the target's image step over each period, y(i) - y(i-1), within the octagon
+inside a circle of radius ``ServoInput.image_step_px`` (a tag's frames stay sharp enough to
+detect through the motion blur; mpc_qp.py), widened to the step that comes without one.
 
 The QP is condensed (U = u(0..Np-1) with Nc = Np), built by its structure
 (servo/controllers/mpc_qp.py: one Kronecker product per step where a dense build multiplied
@@ -93,6 +96,7 @@ from servo.controllers.mpc_qp import (
     OPEN,
     QP,
     SHEATH_ROWS,
+    STEP_DIRECTIONS,
     CondensedQP,
     QPArgs,
     Weights,
@@ -154,8 +158,9 @@ class VisualMPC:
         self.rows_y = n_features * n
         self.rows_p = 3 * n if camera_box else 0
         self.rows_w = N_WALLS * n
-        self.na = self.rows_q + self.rows_y + self.rows_p + self.rows_w
-        wall = self.na - self.rows_w
+        self.rows_s = len(STEP_DIRECTIONS) * n  # the image's step in each period
+        self.na = self.rows_q + self.rows_y + self.rows_p + self.rows_w + self.rows_s
+        wall = self.na - self.rows_w - self.rows_s
         self._groups = [  # the constraint groups ``active`` reports, by their rows
             ("actuator", slice(0, self.rows_q)),
             ("image", slice(self.rows_q, self.rows_q + self.rows_y)),
@@ -164,6 +169,7 @@ class VisualMPC:
             # at the horizon's end is still on its way, not held there)
             ("wall", slice(wall, wall + 1)),
             ("sheath wall", slice(wall + 1, wall + N_WALLS)),
+            ("image speed", slice(self.na - self.rows_s, self.na)),
         ]
         r_w = np.full(nu, float(self.s.r_weight))
         r_w[[0, 4]] += self.s.insertion_weight
@@ -263,6 +269,7 @@ class VisualMPC:
             wall_lo=np.array([lo for _, lo in rows]),
             pending=self._gap * MM_PER_M,
             drift=(self.trend.predicted() if drift is None else drift).ravel(),
+            image_step=np.array([OPEN if inp.image_step_px is None else inp.image_step_px]),
         )
 
     def _goals_ahead(self, inp: ServoInput) -> np.ndarray:

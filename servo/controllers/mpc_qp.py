@@ -17,7 +17,11 @@ so each step forms one (nu, nu) product and one Kronecker product instead of an 
 matrix product; every other block is constant and built once. The rows: the cumulative
 setpoint box (T (x) I: the setpoints are what is limited), the outputs (L (x) B), the camera
 box (L (x) J_p) and the walls (L (x) G, G's rows the tip's clearance gradient n^T J_p and
-the sheath's), the last three shifted by their part of the pending motion. Built this way
+the sheath's), the last three shifted by their part of the pending motion, and the image's
+step over each period, y(i) - y(i-1) = (L_i - L_(i-1)) (x) B U + f(i) - f(i-1), in four
+directions (x, y and the diagonals: an octagon inside the circle of radius the step bound),
+each row widened to where U = 0 takes it (the owed motion, the trend: a drift faster than
+the bound is not held against). Built this way
 (the step's part by one compiled call, qp_kernel.py) the QP is the CasADi function's to
 1e-12 (``tests/test_servo.py``), at a fraction of its cost (``microneuro perf``).
 """
@@ -37,6 +41,11 @@ OPEN = 1e9  # a bound that cannot bind (the walls' upper side, a box without lim
 # within a step; the plan is made again each step)
 SHEATH_ROWS = 4
 N_WALLS = 1 + SHEATH_ROWS
+# the image's step is bounded in an octagon: along x, y and the two diagonals
+STEP_DIRECTIONS = np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0], [1.0, -1.0]]) / np.array(
+    [[1.0], [1.0], [np.sqrt(2.0)], [np.sqrt(2.0)]]
+)
+STEP_FACE = np.cos(np.pi / 8)  # its faces' distance from the centre, over its corners'
 
 
 @dataclass(frozen=True)
@@ -64,6 +73,7 @@ class QPArgs:
     wall_lo: np.ndarray  # (N_WALLS,) keep - clearance [m]: wall_g sum u >= wall_lo
     pending: np.ndarray  # (nu,) the motion the lag still owes, the internal model's [mm]
     drift: np.ndarray  # (Np nf,) the predictive error's change ahead, stacked [px] (trend.py)
+    image_step: np.ndarray  # (1,) the target's largest image step in a period [px] (OPEN: none)
 
     def as_list(self) -> list:
         return [getattr(self, k) for k in self.__dataclass_fields__]
@@ -114,13 +124,21 @@ class CondensedQP:
         rate_d = np.eye(n * nu) - np.eye(n * nu, k=-nu)  # u(i) - u(i-1)
         self.h_const = 2 * (np.diag(np.tile(w.r_weight, n)) + w.rate_weight * rate_d.T @ rate_d)
         self.rate_u0 = 2 * w.rate_weight * rate_d.T[:, :nu]  # times u_prev: the D^T u0 term
-        # actuators, outputs, camera box, walls (the tip's and the sheath's at each stage)
-        self.rows = [nu * n, nf * n, 3 * n if w.camera_box else 0, N_WALLS * n]
+        # actuators, outputs, camera box, walls (the tip's and the sheath's at each stage),
+        # the image's step in each period
+        steps = len(STEP_DIRECTIONS) * n
+        self.rows = [nu * n, nf * n, 3 * n if w.camera_box else 0, N_WALLS * n, steps]
         self._h, self._g = np.empty((n * nu, n * nu)), np.empty(n * nu)
         self._a = np.zeros((sum(self.rows), n * nu))
         self._a[: nu * n] = np.kron(self.tril, np.eye(nu))  # the cumulative sum: constant
         self._lba, self._uba = np.empty(len(self._a)), np.empty(len(self._a))
-        self._uba[-N_WALLS * n :] = OPEN  # the walls' upper side
+        walls = sum(self.rows[:3])
+        self._uba[walls : walls + N_WALLS * n] = OPEN  # the walls' upper side
+        self.step_rows = slice(walls + N_WALLS * n, len(self._a))
+        # the centre's step (the features' mean) in the octagon's four directions, and each
+        # stage's share of a setpoint step taken at stage s: L_is - L_(i-1)s
+        self.step_gain = STEP_DIRECTIONS @ np.kron(np.full((1, nf // 2), 2.0 / nf), np.eye(2))
+        self.step_resp = np.diff(self.resp, axis=0, prepend=0.0)
         self._ubx = np.empty(n * nu)
         ltl = self.resp.T @ self.resp
         blocks = (self.resp, self.pend_resp, ltl, self.h_const, self.rate_u0, w.decay, w.q_weight)
@@ -145,7 +163,20 @@ class CondensedQP:
             self._uba,
             self._ubx,
         )
+        self._image_steps(x)
         return QP(self._h, self._g, self._a, self._lba, self._uba, -self._ubx, self._ubx)
+
+    def _image_steps(self, x: QPArgs) -> None:
+        """The image's step over each period within the octagon, widened to the step that
+        comes without any (the owed motion, the trend: u = 0 stays feasible)."""
+        n, nf, rows = self.w.horizon, self.nf, self.step_rows
+        gain = self.step_gain @ x.b
+        self._a[rows] = np.kron(self.step_resp, gain)
+        free = np.outer(self.pend_resp, x.b @ x.pending) + x.drift.reshape(n, nf)
+        free_step = (np.diff(free, axis=0, prepend=0.0) @ self.step_gain.T).ravel()
+        face = x.image_step[0] * STEP_FACE  # the octagon inside the circle of that radius
+        self._lba[rows] = np.minimum(-face - free_step, 0.0)
+        self._uba[rows] = np.maximum(face - free_step, 0.0)
 
 
 def _contiguous(v: np.ndarray) -> np.ndarray:
@@ -162,7 +193,7 @@ def casadi_qp_function(w: Weights, nu: int = 8) -> ca.Function:
     shapes = {"b": (nf, nu), "jp": (3, nu), "goals": (nf * n, 1), "wall_g": (N_WALLS, nu)}
     shapes["drift"] = (nf * n, 1)
     sizes = {"model": nf, "feat": nf, "goal": nf, "y_lo": nf, "y_hi": nf, "p": 3, "p_lo": 3}
-    sizes |= {"p_hi": 3, "wall_lo": N_WALLS}
+    sizes |= {"p_hi": 3, "wall_lo": N_WALLS, "image_step": 1}
     ins = {k: sym(k, *shapes.get(k, (sizes.get(k, nu), 1))) for k in names}
     x = ins
     resp_np, pend_np = w.response()
@@ -200,6 +231,14 @@ def casadi_qp_function(w: Weights, nu: int = 8) -> ca.Function:
     free_w = ca.kron(pend_r, x["wall_g"] @ x["pending"])
     lba.append(ca.kron(ones, x["wall_lo"]) - free_w)
     uba.append(ca.DM.ones(N_WALLS * n, 1) * OPEN)
+    # the image's step in each period (y(i) - y(i-1)) in the octagon, less the free part's
+    step_gain = ca.DM(STEP_DIRECTIONS @ np.kron(np.full((1, nf // 2), 2.0 / nf), np.eye(2)))
+    rows.append(ca.kron(ca.DM(np.diff(resp_np, axis=0, prepend=0.0)), step_gain @ x["b"]))
+    free_prev = ca.vertcat(ca.DM.zeros(nf, 1), free_y[: nf * (n - 1)])
+    free_step = ca.mtimes(ca.kron(ca.DM.eye(n), step_gain), free_y - free_prev)
+    face = ca.kron(ca.DM.ones(len(STEP_DIRECTIONS) * n, 1), x["image_step"] * STEP_FACE)
+    lba.append(-face - free_step)
+    uba.append(face - free_step)
     outs = [
         h,
         g,

@@ -174,6 +174,10 @@ class Controller(_S):
     trend_decay: Annotated[float, Field(ge=0, lt=1, allow_inf_nan=False)] = 0.3
     trend_smoothing: Annotated[float, Field(ge=0, lt=1, allow_inf_nan=False)] = 0.5
     trend_noise_px: NonNeg = 1.0
+    # MPC: the motion blur the detector still reads, a streak [px] (0: unbounded); the target's
+    # image step per period is kept to this over the shutter's share of the period
+    # (camera_effects.exposure)
+    blur_px: NonNeg = 5.0
     gain_per_s: Positive = 2.0  # IBVS constant gain, or lambda(inf) when adaptive
     adaptive_gain: bool = True  # IBVS: ViSP's vpAdaptiveGain
     gain_at_zero_per_s: Positive = 4.0
