@@ -96,7 +96,6 @@ from servo.controllers.mpc_qp import (
     OPEN,
     QP,
     SHEATH_ROWS,
-    STEP_DIRECTIONS,
     CondensedQP,
     QPArgs,
     Weights,
@@ -151,26 +150,6 @@ class VisualMPC:
         n, nu = self.s.horizon, 8
         self.nu = nu
         self.nv = n * nu
-        # constraint rows: cumulative actuators (8n), outputs (nf n), camera box (3n), the
-        # walls (N_WALLS n: by stage, the tip's and the sheath's nearest rings'; inactive,
-        # -inf, where there is none)
-        self.rows_q = nu * n
-        self.rows_y = n_features * n
-        self.rows_p = 3 * n if camera_box else 0
-        self.rows_w = N_WALLS * n
-        self.rows_s = len(STEP_DIRECTIONS) * n  # the image's step in each period
-        self.na = self.rows_q + self.rows_y + self.rows_p + self.rows_w + self.rows_s
-        wall = self.na - self.rows_w - self.rows_s
-        self._groups = [  # the constraint groups ``active`` reports, by their rows
-            ("actuator", slice(0, self.rows_q)),
-            ("image", slice(self.rows_q, self.rows_q + self.rows_y)),
-            ("camera box", slice(self.rows_q + self.rows_y, wall)),
-            # a wall: only when the step about to be taken meets it (a plan that reaches it
-            # at the horizon's end is still on its way, not held there)
-            ("wall", slice(wall, wall + 1)),
-            ("sheath wall", slice(wall + 1, wall + N_WALLS)),
-            ("image speed", slice(self.na - self.rows_s, self.na)),
-        ]
         r_w = np.full(nu, float(self.s.r_weight))
         r_w[[0, 4]] += self.s.insertion_weight
         self.weights = Weights(
@@ -184,6 +163,20 @@ class VisualMPC:
             lag=self._lag(),
         )
         self.condensed = CondensedQP(self.weights, nu)
+        # the constraint rows' groups, as CondensedQP lays them out: cumulative actuators,
+        # outputs, camera box, the walls (by stage, the tip's and the sheath's nearest rings';
+        # rows that cannot bind where there is none), the image's step in each period
+        act, out, cam, walls, self.na = np.cumsum(self.condensed.rows).tolist()
+        self._groups = [  # the constraint groups ``active`` reports, by their rows
+            ("actuator", slice(0, act)),
+            ("image", slice(act, out)),
+            ("camera box", slice(out, cam)),
+            # a wall: only when the step about to be taken meets it (a plan that reaches it
+            # at the horizon's end is still on its way, not held there)
+            ("wall", slice(cam, cam + 1)),
+            ("sheath wall", slice(cam + 1, cam + N_WALLS)),
+            ("image speed", slice(walls, self.na)),
+        ]
         self.trend = DisturbanceTrend(self.s.trend, n, n_features)
         self._reference: ca.Function | None = None  # built when first asked for
         # the bounds that cannot bind, where a step's input has none (read only)

@@ -110,6 +110,15 @@ class Weights:
         resp = np.where(k > 0, 1.0 - self.lag ** np.maximum(k, 1), 0.0)
         return resp, 1.0 - self.lag ** (i + 1)
 
+    def step_response(self) -> np.ndarray:
+        """L_ij - L_(i-1)j: each stage's share of a setpoint step taken at stage j."""
+        return np.diff(self.response()[0], axis=0, prepend=0.0)
+
+    def step_gain(self) -> np.ndarray:
+        """(4, nf): the features' centre (their mean) along the octagon's four directions."""
+        nf = self.n_features
+        return STEP_DIRECTIONS @ np.kron(np.full((1, nf // 2), 2.0 / nf), np.eye(2))
+
 
 class CondensedQP:
     """The QP's constant blocks, built once; ``build`` writes one step's numbers into them
@@ -135,10 +144,7 @@ class CondensedQP:
         walls = sum(self.rows[:3])
         self._uba[walls : walls + N_WALLS * n] = OPEN  # the walls' upper side
         self.step_rows = slice(walls + N_WALLS * n, len(self._a))
-        # the centre's step (the features' mean) in the octagon's four directions, and each
-        # stage's share of a setpoint step taken at stage s: L_is - L_(i-1)s
-        self.step_gain = STEP_DIRECTIONS @ np.kron(np.full((1, nf // 2), 2.0 / nf), np.eye(2))
-        self.step_resp = np.diff(self.resp, axis=0, prepend=0.0)
+        self.step_gain, self.step_resp = w.step_gain(), w.step_response()
         self._ubx = np.empty(n * nu)
         ltl = self.resp.T @ self.resp
         blocks = (self.resp, self.pend_resp, ltl, self.h_const, self.rate_u0, w.decay, w.q_weight)
@@ -232,8 +238,8 @@ def casadi_qp_function(w: Weights, nu: int = 8) -> ca.Function:
     lba.append(ca.kron(ones, x["wall_lo"]) - free_w)
     uba.append(ca.DM.ones(N_WALLS * n, 1) * OPEN)
     # the image's step in each period (y(i) - y(i-1)) in the octagon, less the free part's
-    step_gain = ca.DM(STEP_DIRECTIONS @ np.kron(np.full((1, nf // 2), 2.0 / nf), np.eye(2)))
-    rows.append(ca.kron(ca.DM(np.diff(resp_np, axis=0, prepend=0.0)), step_gain @ x["b"]))
+    step_gain = ca.DM(w.step_gain())
+    rows.append(ca.kron(ca.DM(w.step_response()), step_gain @ x["b"]))
     free_prev = ca.vertcat(ca.DM.zeros(nf, 1), free_y[: nf * (n - 1)])
     free_step = ca.mtimes(ca.kron(ca.DM.eye(n), step_gain), free_y - free_prev)
     face = ca.kron(ca.DM.ones(len(STEP_DIRECTIONS) * n, 1), x["image_step"] * STEP_FACE)
